@@ -1,0 +1,1 @@
+"""Simulation core: dual-UR5 scene, kinematics, Cartesian controller, batched env."""
