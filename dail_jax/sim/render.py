@@ -1,0 +1,554 @@
+"""Batched ray-cast camera in pure JAX: RGB, geom-id segmentation and depth from any MuJoCo camera.
+
+Why a fused analytic caster and not ``vmap(mujoco.mjx.ray)``: ``mjx.ray`` maps the ray into every
+geom's frame with per-ray vmaps and one argmin over a concatenation of per-type results, has no
+cylinder, and (mujoco-mjx 3.17) raises on a model without ``<material>``. Here every pixel ray of a
+block is tested against all visible geoms of one type as a dense ``[rays x geoms]`` elementwise
+expression, and the nearest hit is found with ONE integer ``min`` over keys that pack the distance's
+float bits with the geom index (no argmin + gather). XLA fuses the intersection arithmetic into
+the reduction, so nothing of size ``rays x geoms`` need be written to memory. Measured on the
+2-core CPU (``benchmarks/render.py --compare-mjx``; numbers in ``docs/RENDER.md``) this caster
+is far faster than ``vmap`` over pixels of ``mjx.ray`` for the same geom-id image.
+
+Conventions (MuJoCo's exactly, so that ``seg`` equals ``mujoco.mj_ray`` through pixel centres):
+the camera looks along its frame's -z axis, +y is image up, +x image right; ``cam_fovy`` is the
+vertical field of view and the horizontal extent follows the aspect ratio ``width/height``.
+Row 0 of the image is the top. Pixel (i, j) is the ray through its centre:
+``x = (2(j+0.5)/W - 1) tan(fovy/2) W/H``, ``y = (1 - 2(i+0.5)/H) tan(fovy/2)``, ``z = -1``.
+
+Visibility follows ``mj_ray``: a geom is skipped if its alpha (the material's alpha when it has a
+material) is 0, if its group is off in ``geomgroup`` (planes are never skipped by group, as in
+``mj_ray``), or, with ``flg_static=False``, if it is on the world body. Alpha in (0, 1) is drawn
+opaque. Colour follows ``mjv``: the material's rgba unless the geom's rgba is not the default
+(0.5, 0.5, 0.5, 1). Shading is the classic OpenGL model MuJoCo renders with: emission + per light
+(headlight included) attenuation * spot * (ambient + diffuse * max(n.l, 0) + Blinn-Phong
+specular), with optional hard shadows by shadow rays for lights with ``castshadow``. Not modelled:
+textures, reflections, fog/haze, skybox (background is a constant colour), meshes, height fields.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+
+# MuJoCo geom type codes (mjtGeom).
+PLANE, HFIELD, SPHERE, CAPSULE, ELLIPSOID, CYLINDER, BOX, MESH = range(8)
+_SUPPORTED = (PLANE, SPHERE, CAPSULE, ELLIPSOID, CYLINDER, BOX)
+_TYPE_NAMES = {PLANE: "plane", HFIELD: "hfield", SPHERE: "sphere", CAPSULE: "capsule",
+               ELLIPSOID: "ellipsoid", CYLINDER: "cylinder", BOX: "box", MESH: "mesh"}
+_MINVAL = 1e-15  # mjMINVAL
+_DEFAULT_RGBA = np.array([0.5, 0.5, 0.5, 1.0], np.float32)
+_INF = jnp.inf
+# MuJoCo's default visual geom groups (mjvOption.geomgroup): groups 0-2 drawn, 3-5 hidden.
+VISUAL_GEOMGROUP = (1, 1, 1, 0, 0, 0)
+
+
+def _name_or_id(mj_model, obj: int, key, what: str) -> int:
+    if isinstance(key, (int, np.integer)):
+        n = {mujoco.mjtObj.mjOBJ_CAMERA: mj_model.ncam}[obj]
+        if not 0 <= key < n:
+            raise ValueError(f"{what} id {key} out of range: the model has {n} {what}s")
+        return int(key)
+    idx = mujoco.mj_name2id(mj_model, obj, key)
+    if idx < 0:
+        names = [mujoco.mj_id2name(mj_model, obj, i) for i in range(mj_model.ncam)]
+        raise ValueError(f"no {what} named {key!r} in the model; it has {names}")
+    return idx
+
+
+@struct.dataclass
+class Camera:
+    """Pixel rays of one model camera at one resolution (precomputed once; a pytree of constants).
+
+    ``dirs`` are unit ray directions in the camera frame, one row per pixel in row-major order
+    (top row first). The world pose comes from ``data.cam_xpos`` / ``data.cam_xmat`` at render
+    time, so body-attached cameras move with their body.
+    """
+
+    dirs: jax.Array  # (H*W, 3) float32
+    cam_id: int = struct.field(pytree_node=False)
+    height: int = struct.field(pytree_node=False)
+    width: int = struct.field(pytree_node=False)
+
+    @classmethod
+    def create(cls, mj_model: mujoco.MjModel, camera: int | str, height: int, width: int) -> "Camera":
+        cam_id = _name_or_id(mj_model, mujoco.mjtObj.mjOBJ_CAMERA, camera, "camera")
+        if height < 1 or width < 1:
+            raise ValueError(f"image size must be positive, got height={height} width={width}")
+        if mj_model.cam_projection[cam_id] != 0:
+            raise ValueError(f"camera {camera!r} is orthographic; only perspective cameras are supported")
+        if np.any(mj_model.cam_sensorsize[cam_id] > 0):
+            raise ValueError(f"camera {camera!r} uses sensorsize/focal intrinsics; use fovy instead")
+        return cls(dirs=jnp.asarray(pixel_dirs(float(mj_model.cam_fovy[cam_id]), height, width)),
+                   cam_id=cam_id, height=int(height), width=int(width))
+
+
+def pixel_dirs(fovy_deg: float, height: int, width: int) -> np.ndarray:
+    """Unit camera-frame directions through pixel centres, (H*W, 3), MuJoCo camera convention."""
+    half_h = math.tan(math.radians(fovy_deg) / 2.0)
+    half_w = half_h * width / height
+    x = (2.0 * (np.arange(width) + 0.5) / width - 1.0) * half_w
+    y = (1.0 - 2.0 * (np.arange(height) + 0.5) / height) * half_h
+    xx, yy = np.meshgrid(x, y)  # (H, W), row = image row
+    d = np.stack([xx, yy, -np.ones_like(xx)], axis=-1).reshape(-1, 3)
+    return (d / np.linalg.norm(d, axis=-1, keepdims=True)).astype(np.float32)
+
+
+@struct.dataclass
+class Scene:
+    """Static table of the visible geoms and lights of a model, grouped by geom type.
+
+    Built once from the ``MjModel``; geoms that can never be seen (alpha 0, hidden group) are
+    dropped here, so the per-pixel loop only tests geoms that matter. Array fields are pytree
+    leaves (so colours could be randomised per world); the grouping is static.
+    """
+
+    geom_ids: jax.Array    # (K,) int32 model geom ids, ordered by group
+    size: jax.Array        # (K, 3)
+    rgb: jax.Array         # (K, 3) base colour
+    emission: jax.Array    # (K,)
+    specular: jax.Array    # (K,)
+    shininess: jax.Array   # (K,) OpenGL exponent (128 * MuJoCo shininess)
+    light_body: jax.Array  # (L,) int32
+    light_pos: jax.Array   # (L, 3) in body frame
+    light_dir: jax.Array   # (L, 3) in body frame
+    light_ambient: jax.Array
+    light_diffuse: jax.Array
+    light_specular: jax.Array
+    light_attenuation: jax.Array  # (L, 3)
+    light_cos_cutoff: jax.Array   # (L,)
+    light_exponent: jax.Array     # (L,)
+    head_ambient: jax.Array  # (3,)
+    head_diffuse: jax.Array
+    head_specular: jax.Array
+    background: jax.Array    # (3,) float in [0, 1]
+    groups: tuple = struct.field(pytree_node=False)  # ((geom type, start, count), ...)
+    light_kind: tuple = struct.field(pytree_node=False)   # per light: "dir" | "spot" | "point"
+    light_shadow: tuple = struct.field(pytree_node=False)  # per light: bool (shadows on & castshadow)
+    headlight: bool = struct.field(pytree_node=False)
+    index_bits: int = struct.field(pytree_node=False)
+    shadow_bias: float = struct.field(pytree_node=False)
+
+    @classmethod
+    def create(cls, mj_model: mujoco.MjModel, geomgroup: Sequence[int] | None = VISUAL_GEOMGROUP,
+               flg_static: bool = True, shadows: bool = False,
+               background: Sequence[float] = (0.0, 0.0, 0.0)) -> "Scene":
+        """``geomgroup``: 6 flags as in ``mj_ray``/``mjvOption`` (None = all groups)."""
+        m = mj_model
+        if geomgroup is not None and len(geomgroup) != mujoco.mjNGROUP:
+            raise ValueError(f"geomgroup needs {mujoco.mjNGROUP} flags, got {len(geomgroup)}")
+        keep = []
+        for g in range(m.ngeom):
+            mat = m.geom_matid[g]
+            alpha = m.mat_rgba[mat, 3] if mat >= 0 else m.geom_rgba[g, 3]
+            if alpha == 0:
+                continue
+            if not flg_static and m.geom_bodyid[g] == 0:
+                continue
+            gtype = int(m.geom_type[g])
+            if geomgroup is not None and gtype not in (PLANE, HFIELD):
+                if not geomgroup[min(mujoco.mjNGROUP - 1, max(0, int(m.geom_group[g])))]:
+                    continue
+            if gtype not in _SUPPORTED:
+                name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or f"#{g}"
+                raise ValueError(
+                    f"geom {name!r} is a {_TYPE_NAMES.get(gtype, gtype)}; the JAX camera draws "
+                    "primitives only: use a primitive or put it in a group hidden by geomgroup")
+            keep.append(g)
+        groups, ids, start = [], [], 0
+        for t in _SUPPORTED:
+            of_t = [g for g in keep if m.geom_type[g] == t]
+            if of_t:
+                groups.append((t, start, len(of_t)))
+                ids += of_t
+                start += len(of_t)
+        ids = np.asarray(ids, np.int32)
+
+        rgb, emission, specular, shininess = [], [], [], []
+        for g in ids:
+            mat = m.geom_matid[g]
+            rgba = m.geom_rgba[g]
+            if mat >= 0:
+                col = rgba if np.any(rgba != _DEFAULT_RGBA) else m.mat_rgba[mat]
+                emission.append(m.mat_emission[mat]); specular.append(m.mat_specular[mat])
+                shininess.append(m.mat_shininess[mat])
+            else:  # mjv's defaults for a geom without material
+                col = rgba
+                emission.append(0.0); specular.append(0.5); shininess.append(0.5)
+            rgb.append(col[:3])
+
+        lights = [i for i in range(m.nlight) if m.light_active[i]]
+        kinds, shadow = [], []
+        for i in lights:
+            if m.light_mode[i] != 0 and m.light_bodyid[i] != 0:
+                raise ValueError(f"light {i} uses a tracking mode; the JAX camera supports fixed lights")
+            ltype = int(m.light_type[i])
+            kinds.append({0: "spot", 1: "dir", 2: "point"}.get(ltype))
+            if kinds[-1] is None:
+                raise ValueError(f"light {i} has type {ltype} (image light); use spot, point or directional")
+            shadow.append(bool(shadows and m.light_castshadow[i]))
+        li = np.asarray(lights, np.int32)
+        f32 = lambda x, shape=None: jnp.asarray(np.asarray(x, np.float32).reshape(shape) if shape else np.asarray(x, np.float32))
+        hl = m.vis.headlight
+        return cls(
+            geom_ids=jnp.asarray(ids), size=f32(m.geom_size[ids]).reshape(-1, 3),
+            rgb=f32(rgb, (-1, 3)), emission=f32(emission), specular=f32(specular),
+            shininess=f32(np.asarray(shininess) * 128.0),
+            light_body=jnp.asarray(m.light_bodyid[li].astype(np.int32)),
+            light_pos=f32(m.light_pos[li], (-1, 3)), light_dir=f32(m.light_dir[li], (-1, 3)),
+            light_ambient=f32(m.light_ambient[li], (-1, 3)),
+            light_diffuse=f32(m.light_diffuse[li], (-1, 3)),
+            light_specular=f32(m.light_specular[li], (-1, 3)),
+            light_attenuation=f32(m.light_attenuation[li], (-1, 3)),
+            light_cos_cutoff=f32(np.cos(np.radians(m.light_cutoff[li]))),
+            light_exponent=f32(m.light_exponent[li]),
+            head_ambient=f32(hl.ambient), head_diffuse=f32(hl.diffuse), head_specular=f32(hl.specular),
+            background=f32(background),
+            groups=tuple(groups), light_kind=tuple(kinds), light_shadow=tuple(shadow),
+            headlight=bool(hl.active), index_bits=max(1, int(len(ids)).bit_length()),
+            shadow_bias=float(5e-4 * max(m.stat.extent, 1e-3)),
+        )
+
+    @property
+    def ngeom(self) -> int:
+        return sum(n for _, _, n in self.groups)
+
+
+@struct.dataclass
+class Poses:
+    """The kinematics the camera reads, as a pytree: lets plain ``mujoco.MjData`` go through jit."""
+
+    geom_xpos: jax.Array
+    geom_xmat: jax.Array
+    cam_xpos: jax.Array
+    cam_xmat: jax.Array
+    xpos: jax.Array
+    xmat: jax.Array
+
+    @classmethod
+    def from_data(cls, data) -> "Poses":
+        """From ``mujoco.MjData`` after ``mj_kinematics`` + ``mj_camlight`` (or an ``mjx.Data``)."""
+        f = lambda x, shape: jnp.asarray(np.asarray(x, np.float32).reshape(shape))
+        return cls(geom_xpos=f(data.geom_xpos, (-1, 3)), geom_xmat=f(data.geom_xmat, (-1, 3, 3)),
+                   cam_xpos=f(data.cam_xpos, (-1, 3)), cam_xmat=f(data.cam_xmat, (-1, 3, 3)),
+                   xpos=f(data.xpos, (-1, 3)), xmat=f(data.xmat, (-1, 3, 3)))
+
+
+# ----------------------------------------------------------------------------------------------
+# Intersection of rays with geoms in the geom's local frame. Inputs are tuples of broadcastable
+# arrays (x, y, z); outputs are distances with +inf for a miss (mj_ray semantics otherwise).
+
+def _quad_near(b, c):
+    """Smallest non-negative root of x^2 + 2bx + c = 0 (unit direction), inf if none."""
+    det = b * b - c
+    sq = jnp.sqrt(jnp.maximum(det, 0.0))
+    x0, x1 = -b - sq, -b + sq
+    x = jnp.where(x0 >= 0, x0, jnp.where(x1 >= 0, x1, _INF))
+    return jnp.where(det < _MINVAL, _INF, x)
+
+
+def _hit_plane(o, d, size):
+    t = -o[2] / jnp.where(d[2] < -_MINVAL, d[2], -1.0)
+    px, py = o[0] + t * d[0], o[1] + t * d[1]
+    ok = (d[2] < -_MINVAL) & (t >= 0)
+    ok &= (size[0] <= 0) | (jnp.abs(px) <= size[0])
+    ok &= (size[1] <= 0) | (jnp.abs(py) <= size[1])
+    return jnp.where(ok, t, _INF)
+
+
+def _hit_sphere(o, d, size):
+    b = o[0] * d[0] + o[1] * d[1] + o[2] * d[2]
+    c = o[0] * o[0] + o[1] * o[1] + o[2] * o[2] - size[0] * size[0]
+    return _quad_near(b, c)
+
+
+def _hit_ellipsoid(o, d, size):
+    s = [1.0 / size[0], 1.0 / size[1], 1.0 / size[2]]
+    os_ = [o[k] * s[k] for k in range(3)]
+    ds = [d[k] * s[k] for k in range(3)]
+    a = ds[0] * ds[0] + ds[1] * ds[1] + ds[2] * ds[2]
+    b = (os_[0] * ds[0] + os_[1] * ds[1] + os_[2] * ds[2]) / a
+    c = (os_[0] * os_[0] + os_[1] * os_[1] + os_[2] * os_[2] - 1.0) / a
+    return _quad_near(b, c)
+
+
+def _side(o, d, r, h):
+    """Round side of a z-axis cylinder of radius r, half-height h."""
+    a = d[0] * d[0] + d[1] * d[1]
+    ainv = 1.0 / jnp.maximum(a, _MINVAL)
+    b = (d[0] * o[0] + d[1] * o[1]) * ainv
+    c = (o[0] * o[0] + o[1] * o[1] - r * r) * ainv
+    x = _quad_near(b, c)
+    x = jnp.where(a < _MINVAL, _INF, x)
+    return jnp.where(jnp.abs(o[2] + x * d[2]) <= h, x, _INF)
+
+
+def _hit_capsule(o, d, size):
+    r, h = size[0], size[1]
+    x = _side(o, d, r, h)
+    bxy = o[0] * d[0] + o[1] * d[1]
+    cxy = o[0] * o[0] + o[1] * o[1] - r * r
+    for sgn in (1.0, -1.0):  # top (z >= h) and bottom (z <= -h) half-spheres
+        oz = o[2] - sgn * h
+        b = bxy + oz * d[2]
+        det = b * b - (cxy + oz * oz)
+        sq = jnp.sqrt(jnp.maximum(det, 0.0))
+        for root in (-b - sq, -b + sq):
+            ok = (det >= _MINVAL) & (root >= 0) & (sgn * (oz + root * d[2]) >= 0)
+            x = jnp.where(ok & (root < x), root, x)
+    return x
+
+
+def _hit_cylinder(o, d, size):
+    r, h = size[0], size[1]
+    x = _side(o, d, r, h)
+    dz = jnp.where(jnp.abs(d[2]) > _MINVAL, d[2], _MINVAL)
+    for sgn in (1.0, -1.0):
+        t = (sgn * h - o[2]) / dz
+        px, py = o[0] + t * d[0], o[1] + t * d[1]
+        ok = (jnp.abs(d[2]) > _MINVAL) & (t >= 0) & (px * px + py * py <= r * r)
+        x = jnp.where(ok & (t < x), t, x)
+    return x
+
+
+def _hit_box(o, d, size):
+    tnear, tfar = -_INF, _INF
+    for k in range(3):
+        dk = jnp.where(jnp.abs(d[k]) > _MINVAL, d[k], _MINVAL)
+        inv = 1.0 / dk
+        t1 = (-size[k] - o[k]) * inv
+        t2 = (size[k] - o[k]) * inv
+        tnear = jnp.maximum(tnear, jnp.minimum(t1, t2))
+        tfar = jnp.minimum(tfar, jnp.maximum(t1, t2))
+    hit = (tnear <= tfar) & (tfar >= 0)
+    return jnp.where(hit, jnp.where(tnear >= 0, tnear, tfar), _INF)
+
+
+_HIT = {PLANE: _hit_plane, SPHERE: _hit_sphere, CAPSULE: _hit_capsule,
+        ELLIPSOID: _hit_ellipsoid, CYLINDER: _hit_cylinder, BOX: _hit_box}
+
+
+def _local_rays(origin, dirs, pos, mat):
+    """Rays in the frames of n geoms. origin (3,) or (B,3); dirs (B,3); pos (n,3); mat (n,3,3).
+
+    Written as broadcast multiply-adds (not einsum) so XLA fuses it into the intersection and the
+    reduction instead of materialising a (B, n, 3) GEMM output.
+    """
+    rel = origin[..., None, :] - pos  # (n,3) or (B,n,3)
+    o = tuple(rel[..., 0] * mat[:, 0, k] + rel[..., 1] * mat[:, 1, k] + rel[..., 2] * mat[:, 2, k]
+              for k in range(3))
+    dx, dy, dz = dirs[:, None, 0], dirs[:, None, 1], dirs[:, None, 2]
+    d = tuple(dx * mat[:, 0, k] + dy * mat[:, 1, k] + dz * mat[:, 2, k] for k in range(3))
+    return o, d
+
+
+def _group_dists(scene: Scene, gpos, gmat, origin, dirs):
+    """Yields (start, count, dist (B, n)) per geom-type group."""
+    for t, start, n in scene.groups:
+        pos, mat = gpos[start:start + n], gmat[start:start + n]
+        size = tuple(scene.size[start:start + n, k] for k in range(3))
+        if t == SPHERE:  # rotation invariant: skip the frame change
+            rel = origin[..., None, :] - pos
+            o = tuple(rel[..., k] for k in range(3))
+            d = tuple(dirs[:, None, k] for k in range(3))
+        else:
+            o, d = _local_rays(origin, dirs, pos, mat)
+        yield start, n, _HIT[t](o, d, size)
+
+
+def _nearest(scene: Scene, gpos, gmat, origin, dirs):
+    """Nearest hit per ray: (t (B,), compact geom index (B,), hit (B,)).
+
+    One integer min over keys = float bits of t with the low ``index_bits`` replaced by the geom
+    index: non-negative floats order like their bit patterns, so this is argmin and min at once
+    (t loses the low mantissa bits, i.e. relative error < 2**(index_bits-23)).
+    """
+    nbits = scene.index_bits
+    mask = (1 << nbits) - 1
+    keep = jnp.int32(0x7FFFFFFF & ~mask)
+    miss = jnp.int32(0x7F800000 & ~mask)  # bits of +inf with the index bits cleared
+    best = None
+    for start, n, dist in _group_dists(scene, gpos, gmat, origin, dirs):
+        bits = jax.lax.bitcast_convert_type(dist.astype(jnp.float32), jnp.int32)
+        key = (bits & keep) | (start + jnp.arange(n, dtype=jnp.int32))
+        k = jnp.min(key, axis=-1)
+        best = k if best is None else jnp.minimum(best, k)
+    if best is None:
+        b = dirs.shape[0]
+        return jnp.full((b,), _INF), jnp.zeros((b,), jnp.int32), jnp.zeros((b,), bool)
+    hit = best < miss
+    t = jax.lax.bitcast_convert_type(best & keep, jnp.float32)
+    return t, best & mask, hit
+
+
+def _occluded(scene: Scene, gpos, gmat, origin, dirs, max_t):
+    """Any geom hit strictly before max_t along each ray (shadow rays)."""
+    tmin = None
+    for _, _, dist in _group_dists(scene, gpos, gmat, origin, dirs):
+        m = jnp.min(dist, axis=-1)
+        tmin = m if tmin is None else jnp.minimum(tmin, m)
+    return jnp.zeros(dirs.shape[:1], bool) if tmin is None else tmin < max_t
+
+
+def _normals(scene: Scene, idx, p, gpos, gmat):
+    """World-frame unit normals at world points p (B,3) on compact geoms idx (B,)."""
+    pos, mat, size = gpos[idx], gmat[idx], scene.size[idx]
+    rel = p - pos
+    q = jnp.einsum("bjk,bj->bk", mat, rel)  # R^T (p - pos)
+    gtype = jnp.zeros(idx.shape, jnp.int32)
+    for t, start, n in scene.groups:
+        gtype = jnp.where((idx >= start) & (idx < start + n), t, gtype)
+    zero = jnp.zeros_like(q[:, 0])
+    one = jnp.ones_like(zero)
+    qx, qy, qz = q[:, 0], q[:, 1], q[:, 2]
+    s0, s1, s2 = size[:, 0], size[:, 1], size[:, 2]
+    n_plane = jnp.stack([zero, zero, one], -1)
+    n_sphere = q
+    n_ell = q / jnp.maximum(size * size, _MINVAL)
+    n_caps = jnp.stack([qx, qy, qz - jnp.clip(qz, -s1, s1)], -1)
+    rho = jnp.sqrt(qx * qx + qy * qy)
+    on_cap = (jnp.abs(qz) - s1) > (rho - s0)
+    n_cyl = jnp.where(on_cap[:, None], jnp.stack([zero, zero, jnp.sign(qz)], -1),
+                      jnp.stack([qx, qy, zero], -1))
+    ratio = jnp.abs(q) / jnp.maximum(size, _MINVAL)
+    ax = jnp.argmax(ratio, axis=-1)
+    n_box = jax.nn.one_hot(ax, 3, dtype=q.dtype) * jnp.sign(q)
+    nl = n_plane
+    for t, v in ((SPHERE, n_sphere), (ELLIPSOID, n_ell), (CAPSULE, n_caps), (CYLINDER, n_cyl), (BOX, n_box)):
+        nl = jnp.where((gtype == t)[:, None], v, nl)
+    n = jnp.einsum("bjk,bk->bj", mat, nl)
+    return n / jnp.maximum(jnp.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+
+
+def _gather_poses(scene: Scene, data):
+    gpos = jnp.asarray(data.geom_xpos)[scene.geom_ids].astype(jnp.float32)
+    gmat = jnp.asarray(data.geom_xmat).reshape(-1, 3, 3)[scene.geom_ids].astype(jnp.float32)
+    return gpos, gmat
+
+
+def _cam_pose(cam: Camera, data):
+    pos = jnp.asarray(data.cam_xpos)[cam.cam_id].astype(jnp.float32)
+    mat = jnp.asarray(data.cam_xmat).reshape(-1, 3, 3)[cam.cam_id].astype(jnp.float32)
+    return pos, mat
+
+
+def _light_poses(scene: Scene, data):
+    if not scene.light_kind:
+        return None, None
+    xpos = jnp.asarray(data.xpos)[scene.light_body].astype(jnp.float32)
+    xmat = jnp.asarray(data.xmat).reshape(-1, 3, 3)[scene.light_body].astype(jnp.float32)
+    lpos = xpos + jnp.einsum("ljk,lk->lj", xmat, scene.light_pos)
+    ldir = jnp.einsum("ljk,lk->lj", xmat, scene.light_dir)
+    ldir = ldir / jnp.maximum(jnp.linalg.norm(ldir, axis=-1, keepdims=True), 1e-12)
+    return lpos, ldir
+
+
+def _shade(scene: Scene, idx, hit, p, n, view, gpos, gmat, lpos, ldir, cam_z):
+    """Classic OpenGL lighting per ray; returns float rgb (B,3) in [0, 1]."""
+    base = scene.rgb[idx]
+    spec_m = scene.specular[idx][:, None]
+    shin = scene.shininess[idx][:, None]
+    col = scene.emission[idx][:, None] * base
+
+    def add(col, lvec, amb, dif, spe, factor, lit):
+        ndl = jnp.sum(n * lvec, -1, keepdims=True)
+        h = lvec + view
+        h = h / jnp.maximum(jnp.linalg.norm(h, axis=-1, keepdims=True), 1e-12)
+        ndh = jnp.maximum(jnp.sum(n * h, -1, keepdims=True), 0.0)
+        spec = jnp.where(ndl > 0, jnp.power(ndh, shin), 0.0) * spec_m * spe
+        direct = dif * base * jnp.maximum(ndl, 0.0) + spec
+        if lit is not None:
+            direct = jnp.where(lit[:, None], direct, 0.0)
+        return col + factor * (amb * base + direct)
+
+    if scene.headlight:  # directional, along the camera's viewing direction
+        col = add(col, jnp.broadcast_to(cam_z, p.shape), scene.head_ambient, scene.head_diffuse,
+                  scene.head_specular, 1.0, None)
+    for i, kind in enumerate(scene.light_kind):
+        if kind == "dir":
+            lvec = jnp.broadcast_to(-ldir[i], p.shape)
+            dist = jnp.full(p.shape[:1], _INF)
+            factor = 1.0
+        else:
+            to_l = lpos[i] - p
+            dist = jnp.linalg.norm(to_l, axis=-1)
+            lvec = to_l / jnp.maximum(dist, 1e-12)[:, None]
+            att = scene.light_attenuation[i]
+            factor = 1.0 / jnp.maximum(att[0] + att[1] * dist + att[2] * dist * dist, 1e-12)
+            if kind == "spot":
+                cosang = -jnp.sum(lvec * ldir[i], -1)
+                spot = jnp.where(cosang >= scene.light_cos_cutoff[i],
+                                 jnp.power(jnp.maximum(cosang, 0.0), scene.light_exponent[i]), 0.0)
+                factor = factor * spot
+            factor = factor[:, None]
+        lit = None
+        if scene.light_shadow[i]:
+            origin = p + scene.shadow_bias * n
+            lit = ~_occluded(scene, gpos, gmat, origin, lvec, dist)
+        col = add(col, lvec, scene.light_ambient[i], scene.light_diffuse[i],
+                  scene.light_specular[i], factor, lit)
+    return jnp.where(hit[:, None], jnp.clip(col, 0.0, 1.0), scene.background)
+
+
+def _render_block(cam_pos, cam_mat, scene, gpos, gmat, lpos, ldir, dirs_cam, with_rgb):
+    dirs = dirs_cam @ cam_mat.T  # (B,3) world directions
+    t, idx, hit = _nearest(scene, gpos, gmat, cam_pos, dirs)
+    seg = jnp.where(hit, scene.geom_ids[idx], -1)
+    depth = jnp.where(hit, t, -1.0)
+    if not with_rgb:
+        return seg, depth
+    p = cam_pos + jnp.where(hit, t, 0.0)[:, None] * dirs
+    n = _normals(scene, idx, p, gpos, gmat)
+    n = jnp.where(jnp.sum(n * dirs, -1, keepdims=True) > 0, -n, n)  # face the viewer
+    rgb = _shade(scene, idx, hit, p, n, -dirs, gpos, gmat, lpos, ldir, cam_mat[:, 2])
+    return seg, depth, rgb
+
+
+def _blocks(cam: Camera, block_size: int | None):
+    """Camera rays split into equal blocks (padded); bounds memory to block x geoms per world."""
+    npix = cam.height * cam.width
+    b = npix if not block_size or block_size >= npix else int(block_size)
+    nblk = -(-npix // b)
+    dirs = cam.dirs
+    if nblk * b != npix:
+        dirs = jnp.concatenate([dirs, jnp.broadcast_to(dirs[:1], (nblk * b - npix, 3))])
+    return dirs.reshape(nblk, b, 3), npix
+
+
+def _run(cam: Camera, scene: Scene, data, block_size, with_rgb):
+    cam_pos, cam_mat = _cam_pose(cam, data)
+    gpos, gmat = _gather_poses(scene, data)
+    lpos, ldir = _light_poses(scene, data)
+    blocks, npix = _blocks(cam, block_size)
+    fn = lambda d: _render_block(cam_pos, cam_mat, scene, gpos, gmat, lpos, ldir, d, with_rgb)
+    out = fn(blocks[0]) if blocks.shape[0] == 1 else jax.lax.map(fn, blocks)
+    out = [x.reshape((-1,) + x.shape[(1 if blocks.shape[0] == 1 else 2):])[:npix] for x in out]
+    hw = (cam.height, cam.width)
+    return [x.reshape(hw + x.shape[1:]) for x in out]
+
+
+def render(cam: Camera, scene: Scene, data, block_size: int | None = 4096,
+           with_depth: bool = False):
+    """RGB uint8 (H, W, 3) and geom-id segmentation int32 (H, W), -1 = background.
+
+    ``data`` is an ``mjx.Data`` (or anything with geom_xpos, geom_xmat, cam_xpos, cam_xmat, xpos,
+    xmat after kinematics). Pure and jit/vmap-able: ``jax.vmap(lambda d: render(cam, scene, d))``.
+    ``block_size`` rays are cast at a time (``lax.map`` over blocks) to bound memory.
+    With ``with_depth`` also returns the float32 distance along each pixel's unit ray (the value
+    ``mj_ray`` returns, -1 = background).
+    """
+    seg, depth, rgb = _run(cam, scene, data, block_size, True)
+    rgb = jnp.round(rgb * 255.0).astype(jnp.uint8)
+    return (rgb, seg, depth) if with_depth else (rgb, seg)
+
+
+def render_seg(cam: Camera, scene: Scene, data, block_size: int | None = 4096):
+    """Geom-id segmentation (H, W) int32 and ray distance (H, W) float32 without shading."""
+    seg, depth = _run(cam, scene, data, block_size, False)
+    return seg, depth
