@@ -1,0 +1,287 @@
+"""Configs as code (ml_collections.ConfigDict) and the command-line override parser.
+
+A run is fully described by one ConfigDict: ``base_config`` below holds
+every field with the paper's defaults, and ``experiments/configs/<task>.py``
+only changes what the task needs. The command line can change any field
+with a dotted override and adds nothing else (except ``--workdir``):
+
+    python -m experiments.train --config experiments/configs/pick.py:smoke \
+        --config.model.name=baseline --config.optim.lr=3e-4 --workdir runs/x
+
+An unknown key or a value of the wrong type is a ``ConfigError`` whose
+message is one line naming the valid keys at that level.
+"""
+
+from __future__ import annotations
+
+import ast
+import importlib.util
+import os
+import sys
+from typing import Sequence
+
+import ml_collections
+from ml_collections import config_dict
+
+TASKS = ("pick", "box_push", "change_hands", "knot_tying")
+KNOT_TYING_SUBTASKS = ("pick_up", "grasp", "pull_out", "release_and_pick")
+
+
+class ConfigError(ValueError):
+    """A bad config spec or override; ``str(err)`` is a one-line, actionable message."""
+
+
+def base_config(task: str, dataset_name: str, mlp_hidden: int = 200) -> ml_collections.ConfigDict:
+    """Every field a run reads, with the paper's values where the paper gives one."""
+    c = ml_collections.ConfigDict()
+    c.seed = 0
+    c.task = task
+
+    c.dataset = ml_collections.ConfigDict()
+    c.dataset.name = dataset_name
+    # HDF5 dataset directory written by dail_jax.data; None -> the synthetic provider.
+    c.dataset.path = config_dict.placeholder(str)
+    c.dataset.val_fraction = 0.1  # paper: 90 / 10 split
+    c.dataset.image_size = 256  # global image side (paper: 256)
+    c.dataset.synthetic = ml_collections.ConfigDict()
+    c.dataset.synthetic.num_episodes = 40
+    c.dataset.synthetic.episode_len = 40
+    c.dataset.synthetic.seed = 0
+
+    c.model = ml_collections.ConfigDict()
+    c.model.name = "transformer"  # transformer | baseline | baseline_gap
+    c.model.crop_size = 64  # foveated crop side (paper: 64)
+    c.model.conv_channels = (8, 16, 16, 32, 64)  # paper
+    c.model.norm = "layer"  # layer | none (see models/conv.py for why not BatchNorm)
+    c.model.d_model = 64  # paper
+    c.model.num_layers = 3  # paper
+    c.model.num_heads = 8  # not in the paper; Vaswani et al.'s value
+    c.model.d_ff = 256  # not in the paper; Vaswani's 4 x d_model
+    c.model.dropout = 0.1  # Vaswani et al.
+    c.model.mlp_hidden = mlp_hidden  # paper: 200 (400 for knot tying)
+    c.model.baseline_hidden = 0  # 0 = solve for the Transformer's parameter count
+    c.model.baseline_gap_hidden = 0  # 0 = solve for the Transformer's parameter count
+    c.model.dtype = "float32"  # compute dtype (params stay float32): float32 | bfloat16
+
+    c.gaze = ml_collections.ConfigDict()
+    c.gaze.conv_channels = (8, 16, 16, 32, 64)
+    c.gaze.hidden = 200
+    c.gaze.num_mixtures = 8  # paper: N = 8
+    c.gaze.sigma_min = 1e-3  # floor on sigma, in normalised image units
+
+    c.loss = ml_collections.ConfigDict()
+    # Zhang et al. 2018's weights for the behaviour-cloning terms.
+    c.loss.l2 = 0.01
+    c.loss.l1 = 1.0
+    c.loss.angular = 0.005
+    c.loss.gripper = 1.0
+    # Weights of the two networks' losses in the joint objective (disjoint params,
+    # so they only scale each network's gradient).
+    c.loss.gaze = 1.0
+    c.loss.policy = 1.0
+
+    c.optim = ml_collections.ConfigDict()
+    c.optim.name = "radam"  # paper: RAdam
+    c.optim.lr = 1e-5  # paper
+    c.optim.b1 = 0.9
+    c.optim.b2 = 0.999
+    c.optim.eps = 1e-8
+    c.optim.warmup_steps = 0  # linear warm-up (0 = constant lr, as in the paper)
+    c.optim.grad_clip = 0.0  # global-norm clip (0 = off)
+
+    c.train = ml_collections.ConfigDict()
+    c.train.batch_size_per_device = 64  # paper: 64 per GPU
+    c.train.num_epochs = 100
+    c.train.max_steps = 0  # stop after this many steps (0 = num_epochs decides)
+    c.train.log_every = 50  # steps between host syncs (metrics, NaN check, TensorBoard)
+    c.train.checkpoint_every = 1000  # steps between "latest" checkpoints (also every epoch end)
+    c.train.keep_latest = 2
+    c.train.eval_batch_size_per_device = 64
+    c.train.distributed = False  # call jax.distributed.initialize() (multi-host)
+    c.train.progress = True  # tqdm bar
+    return c
+
+
+def apply_smoke(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    """Shrink a config so a whole run (compile + train + eval + checkpoint) takes seconds on CPU."""
+    c.dataset.image_size = 64
+    c.dataset.synthetic.num_episodes = 4
+    c.dataset.synthetic.episode_len = 12
+    c.model.crop_size = 16
+    c.model.conv_channels = (4, 4, 8, 8, 16)
+    c.model.d_model = 16
+    c.model.num_heads = 2
+    c.model.d_ff = 32
+    c.model.dropout = 0.0
+    c.model.mlp_hidden = 32
+    c.gaze.conv_channels = (4, 4, 8, 8, 16)
+    c.gaze.hidden = 32
+    c.optim.lr = 1e-3
+    c.train.batch_size_per_device = 8
+    c.train.eval_batch_size_per_device = 8
+    c.train.num_epochs = 2
+    c.train.log_every = 2
+    c.train.checkpoint_every = 4
+    c.train.progress = False
+    return c
+
+
+def parse_arg(arg: str | None, allowed: Sequence[str]) -> list[str]:
+    """'a,b' -> ['a', 'b'], each checked against ``allowed``."""
+    parts = [p for p in (arg or "").split(",") if p]
+    for p in parts:
+        if p not in allowed:
+            raise ConfigError(f"unknown config argument {p!r}; valid: {', '.join(allowed)}")
+    return parts
+
+
+# ----------------------------------------------------------------------------- loading
+
+
+def load_config(spec: str) -> ml_collections.ConfigDict:
+    """Load ``path/to/file.py[:arg]`` by calling its ``get_config(arg)``."""
+    path, _, arg = spec.partition(":")
+    if not path.endswith(".py") or not os.path.isfile(path):
+        raise ConfigError(f"config file {path!r} not found; pass e.g. "
+                          f"--config experiments/configs/pick.py[:smoke]")
+    name = "_dail_config_" + os.path.splitext(os.path.basename(path))[0]
+    spec_ = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec_)
+    spec_.loader.exec_module(mod)
+    if not hasattr(mod, "get_config"):
+        raise ConfigError(f"{path} has no get_config(arg) function")
+    cfg = mod.get_config(arg or None)
+    cfg.lock()  # from here on a typo raises instead of adding a field
+    return cfg
+
+
+def _valid_keys(node) -> str:
+    return ", ".join(sorted(node.keys()))
+
+
+def _parse_value(text: str, current):
+    if isinstance(current, bool):
+        low = text.lower()
+        if low in ("1", "true", "yes", "on"):
+            return True
+        if low in ("0", "false", "no", "off"):
+            return False
+        raise ConfigError(f"expected true/false, got {text!r}")
+    if isinstance(current, str):
+        return text
+    if text in ("None", "none", "null"):
+        return None
+    try:
+        value = ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text
+    if isinstance(current, float) and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if isinstance(current, tuple) and isinstance(value, (list, int)):
+        return tuple(value) if isinstance(value, list) else (value,)
+    return value
+
+
+def set_override(cfg: ml_collections.ConfigDict, dotted: str, text: str) -> None:
+    """Set ``cfg.<dotted>`` from a command-line string, checking key and type."""
+    keys = dotted.split(".")
+    node, walked = cfg, []
+    for k in keys[:-1]:
+        if k not in node or not isinstance(node[k], ml_collections.ConfigDict):
+            where = ".".join(walked) or "the config"
+            raise ConfigError(f"unknown config key {dotted!r}: {k!r} is not a section of {where}; "
+                              f"valid keys: {_valid_keys(node)}")
+        node = node[k]
+        walked.append(k)
+    leaf = keys[-1]
+    if leaf not in node:
+        where = ".".join(walked) or "the config"
+        raise ConfigError(f"unknown config key {dotted!r}; valid keys in {where}: {_valid_keys(node)}")
+    if isinstance(node[leaf], ml_collections.ConfigDict):
+        raise ConfigError(f"{dotted!r} is a section, not a field; set one of: {_valid_keys(node[leaf])}")
+    current = node[leaf]
+    value = _parse_value(text, current)
+    try:
+        with node.unlocked():
+            setattr(node, leaf, value)
+    except (TypeError, ValueError) as e:
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise ConfigError(f"bad value {text!r} for {dotted} (currently {current!r}): {msg}") from None
+
+
+def parse_command_line(argv: Sequence[str], extra: Sequence[str] = ("workdir",)):
+    """Parse ``--config SPEC``, ``--config.a.b=V`` (or ``--config.a.b V``) and ``--<extra> V``.
+
+    Returns (config, {extra: value}). Raises ConfigError with a one-line message.
+    """
+    spec, overrides, extras = None, [], {}
+    args = list(argv)
+    i = 0
+    while i < len(args):
+        a = args[i]
+        if not a.startswith("--"):
+            raise ConfigError(f"unexpected argument {a!r}; use --config SPEC, --config.KEY=VALUE"
+                              + "".join(f", --{e} VALUE" for e in extra))
+        name, eq, value = a[2:].partition("=")
+        if not eq:
+            if i + 1 >= len(args):
+                raise ConfigError(f"{a} needs a value")
+            value = args[i + 1]
+            i += 1
+        if name == "config":
+            spec = value
+        elif name.startswith("config."):
+            overrides.append((name[len("config."):], value))
+        elif name in extra:
+            extras[name] = value
+        else:
+            raise ConfigError(f"unknown flag --{name}; valid: --config, --config.KEY"
+                              + "".join(f", --{e}" for e in extra))
+        i += 1
+    if spec is None:
+        raise ConfigError("missing --config; e.g. --config experiments/configs/pick.py:smoke")
+    cfg = load_config(spec)
+    for k, v in overrides:
+        set_override(cfg, k, v)
+    return cfg, extras
+
+
+def main_guard(fn, argv=None):
+    """Run ``fn(argv)``; a ConfigError becomes one line on stderr and exit status 2."""
+    try:
+        return fn(sys.argv[1:] if argv is None else argv)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+
+
+# ----------------------------------------------------------------------------- task configs
+
+MODEL_ARGS = ("transformer", "baseline", "baseline_gap")
+
+
+def task_config(task: str, arg: str | None, mlp_hidden: int = 200,
+                subtasks: Sequence[str] = ()) -> ml_collections.ConfigDict:
+    """Shared body of experiments/configs/<task>.py.
+
+    ``arg`` is a comma list of: ``smoke``, a model name (transformer, baseline,
+    baseline_gap) and, for knot tying, the subtask dataset (required).
+    """
+    allowed = ("smoke",) + MODEL_ARGS + tuple(subtasks)
+    parts = parse_arg(arg, allowed)
+    name = task
+    if subtasks:
+        chosen = [p for p in parts if p in subtasks]
+        if len(chosen) != 1:
+            raise ConfigError(f"{task} needs exactly one subtask dataset, e.g. {task}.py:{subtasks[0]}; "
+                              f"valid: {', '.join(subtasks)}")
+        name = f"{task}/{chosen[0]}"
+    c = base_config(task, name, mlp_hidden=mlp_hidden)
+    models = [p for p in parts if p in MODEL_ARGS]
+    if len(models) > 1:
+        raise ConfigError(f"pick one model, got {', '.join(models)}")
+    if models:
+        c.model.name = models[0]
+    if "smoke" in parts:
+        apply_smoke(c)
+    return c

@@ -1,0 +1,21 @@
+"""Pick (paper Table I: 1,030 demos): left arm picks the apple, right arm the orange.
+
+Run:
+    python -m experiments.train --config experiments/configs/pick.py --workdir runs/pick/transformer
+    python -m experiments.train --config experiments/configs/pick.py:baseline --workdir runs/pick/baseline
+    python -m experiments.train --config experiments/configs/pick.py:smoke --workdir /tmp/pick_smoke
+
+Arg (comma list): ``smoke`` (64x64 images, 16x16 crop, tiny widths, synthetic data,
+2 epochs: a few seconds of training on CPU after ~20 s of compiling) and/or a model
+name (transformer | baseline | baseline_gap; same as --config.model.name=...).
+Real data: --config.dataset.path=data/pick (HDF5 episodes from dail_jax.data);
+without it the synthetic provider is used. Expect the policy loss to fall steadily
+and the gaze NLL to go negative as the MDN sharpens; paper hyper-parameters
+(RAdam, lr 1e-5, batch 64 per device, MLP hidden 200).
+"""
+
+from dail_jax.config import task_config
+
+
+def get_config(arg=None):
+    return task_config("pick", arg, mlp_hidden=200)
