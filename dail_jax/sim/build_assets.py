@@ -31,8 +31,8 @@ _COM_DH = np.array([[0, -0.02561, 0.00193], [0.2125, 0, 0.11336], [0.15, 0, 0.02
 
 # Position servos: stiffness, joint damping, armature, torque limit (UR5 joint
 # torque limits 150 N m for sizes 3, 28 N m for the wrists).
-ARM_KP = (3000.0, 3000.0, 2000.0, 500.0, 500.0, 500.0)
-ARM_DAMPING = (200.0, 200.0, 120.0, 20.0, 20.0, 20.0)
+ARM_KP = (5000.0, 5000.0, 3000.0, 1000.0, 1000.0, 1000.0)
+ARM_DAMPING = (150.0, 150.0, 80.0, 15.0, 15.0, 15.0)
 ARM_ARMATURE = (0.5, 0.5, 0.3, 0.1, 0.1, 0.1)
 ARM_FORCE = (150.0, 150.0, 150.0, 28.0, 28.0, 28.0)
 FINGER_KP, FINGER_DAMPING, FINGER_ARMATURE, FINGER_FORCE = 300.0, 10.0, 0.01, 40.0

@@ -116,3 +116,40 @@ def rotation_error(r_cur, r_tgt, xp=np):
   s = 0.5 * xp.sqrt(xp.sum(v * v) + 1e-20)
   ang = xp.arctan2(s, 0.5 * (tr - 1.0))
   return v * (0.5 * ang / xp.maximum(s, 1e-9))
+
+
+def ur5_frames(q, xp=np):
+  """The 7 DH frames 0..6 (4x4 each, base frame) for joint vector q."""
+  t = xp.eye(4, dtype=q.dtype) if xp is jnp else np.eye(4)
+  frames = [t]
+  for i in range(6):
+    t = t @ dh_transform(q[i], C.UR5_D[i], C.UR5_A[i], C.UR5_ALPHA[i], xp)
+    frames.append(t)
+  return frames
+
+
+def tcp_pose_and_jacobian(arm: str, q, xp=np):
+  """World TCP position (3,), rotation (3,3) and geometric Jacobian (6,6).
+
+  Jacobian rows: linear velocity (world), angular velocity (world). Closed form
+  from the DH frames (z_{i-1} x (p - p_{i-1}); z_{i-1}): no autodiff, no MJX
+  kinematics pass, so it is cheap to re-evaluate inside an IK loop.
+  """
+  fr = ur5_frames(q, xp)
+  off = np.eye(4)
+  off[2, 3] = C.TCP_OFFSET
+  tb = base_to_world(arm, xp)
+  t_tcp = fr[6] @ xp.asarray(off)
+  p = t_tcp[:3, 3]
+  zs = xp.stack([f[:3, 2] for f in fr[:6]])
+  ps = xp.stack([f[:3, 3] for f in fr[:6]])
+  jv = xp.cross(zs, p[None, :] - ps)
+  rb = tb[:3, :3]
+  jac = xp.concatenate([(rb @ jv.T), (rb @ zs.T)], axis=0)
+  t_w = tb @ t_tcp
+  return t_w[:3, 3], t_w[:3, :3], jac
+
+
+def wrap_angle(a, xp=np):
+  """Wrap to (-pi, pi]: use on every Euler difference (top-down grasps sit at alpha = +-pi)."""
+  return a - 2 * np.pi * xp.floor((a + np.pi) / (2 * np.pi))

@@ -1,0 +1,209 @@
+"""Batched dual-arm env: pure functions on an immutable state pytree.
+
+``Env`` holds only static things (the MuJoCo/MJX model and index arrays); all
+changing quantities live in ``EnvState``, so ``reset``/``step`` compose with
+``jit``, ``vmap`` and ``lax.scan`` without Python-side state (brax style).
+One env instance per scene XML; tasks build theirs with ``Env(xml_path)`` and
+place objects with ``reset_to(..., object_qpos=...)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from dail_jax.sim import constants as C
+from dail_jax.sim import controller
+from dail_jax.sim import kinematics as K
+from dail_jax.sim import mujoco_cpu
+
+
+@struct.dataclass
+class EnvState:
+  """Everything that changes during a rollout (one world; vmap adds a batch axis)."""
+
+  data: mjx.Data
+  step: jax.Array  # int32 control steps taken
+  key: jax.Array  # PRNG key (raw uint32[2])
+  failed: jax.Array  # bool: world frozen after a failure
+  fail_reason: jax.Array  # int32: constants.FAIL_* code of the first failure
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+  xml_path: str = C.PICK_XML
+  substeps: int = C.SUBSTEPS
+  ik_iters: int = controller.IK_ITERS
+  # reset(key) randomisation: uniform joint noise (rad) around HOME_Q and
+  # uniform xy jitter (m) of every free body around its XML position.
+  arm_q_noise: float = 0.0
+  object_xy_noise: float = 0.0
+
+
+def _concrete(tree):
+  """Strong-typed copies of every leaf (mujoco #2306: weak types compile mjx.step twice)."""
+  return jax.tree.map(lambda x: jnp.asarray(x, dtype=jnp.asarray(x).dtype), tree)
+
+
+class Env:
+  """Dual-UR5 scene + Cartesian controller at 10 Hz (see docs/SIM.md)."""
+
+  def __init__(self, config: EnvConfig | None = None, **overrides):
+    cfg = dataclasses.replace(config or EnvConfig(), **overrides)
+    self.config = cfg
+    m = mujoco_cpu.load_model(cfg.xml_path)
+    if abs(m.opt.timestep * cfg.substeps - C.CONTROL_DT) > 1e-9:
+      raise ValueError(f"timestep {m.opt.timestep} x substeps {cfg.substeps} != control dt {C.CONTROL_DT}")
+    self.mj_model = m
+    self.mjx_model = mjx.put_model(m)
+    joint = mujoco.mjtObj.mjOBJ_JOINT
+    act = mujoco.mjtObj.mjOBJ_ACTUATOR
+    self.arm_qadr = np.stack([mujoco_cpu.arm_qpos_adr(m, a) for a in C.ARMS])  # (2, 6)
+    self.finger_qadr = np.stack([mujoco_cpu.finger_qpos_adr(m, a) for a in C.ARMS])  # (2, 2)
+    self.arm_act = np.stack([mujoco_cpu.ids(m, act, C.arm_joints(a)) for a in C.ARMS])
+    self.finger_act = np.stack([mujoco_cpu.ids(m, act, C.finger_joints(a)) for a in C.ARMS])
+    free = [j for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
+    self.object_names = tuple(mujoco.mj_id2name(m, joint, j) for j in free)
+    self.object_qadr = np.array([m.jnt_qposadr[j] for j in free], dtype=np.int32).reshape(-1)
+    self.object_dadr = np.array([m.jnt_dofadr[j] for j in free], dtype=np.int32).reshape(-1)
+    d0 = mujoco_cpu.home_data(m)
+    self._data0 = _concrete(mjx.put_data(m, d0))
+    self._object_qpos0 = np.stack([d0.qpos[a:a + 7] for a in self.object_qadr]) if free else np.zeros((0, 7))
+
+  # ------------------------------------------------------------------ reset
+  def reset(self, key: jax.Array) -> EnvState:
+    """Home arms (+ optional noise), open grippers, objects at XML poses (+ optional xy jitter)."""
+    key, k_arm, k_obj = jax.random.split(key, 3)
+    arm_q = jnp.asarray(np.stack([C.HOME_Q[a] for a in C.ARMS]), jnp.float32)
+    arm_q = arm_q + self.config.arm_q_noise * jax.random.uniform(k_arm, arm_q.shape, jnp.float32, -1.0, 1.0)
+    obj = jnp.asarray(self._object_qpos0, jnp.float32)
+    jit = self.config.object_xy_noise * jax.random.uniform(k_obj, (obj.shape[0], 2), jnp.float32, -1.0, 1.0)
+    obj = obj.at[:, :2].add(jit)
+    return self.reset_to(key, arm_q=arm_q, object_qpos=obj)
+
+  def reset_to(self, key: jax.Array, arm_q=None, object_qpos=None, grip_deg=None) -> EnvState:
+    """State with given arm joints (2, 6), free-body poses (n_obj, 7: xyz + wxyz quat), grippers (2,) deg.
+
+    Position servos are set to hold the given pose. None keeps the default.
+    """
+    d = self._data0
+    qpos = d.qpos
+    if arm_q is not None:
+      qpos = qpos.at[self.arm_qadr.reshape(-1)].set(jnp.asarray(arm_q, jnp.float32).reshape(-1))
+    if grip_deg is not None:
+      tr = K.travel_from_gripper_angle(jnp.asarray(grip_deg, jnp.float32), jnp)
+      qpos = qpos.at[self.finger_qadr].set(jnp.broadcast_to(tr[:, None], (2, 2)))
+    if object_qpos is not None and len(self.object_qadr):
+      idx = (self.object_qadr[:, None] + np.arange(7)[None]).reshape(-1)
+      qpos = qpos.at[idx].set(jnp.asarray(object_qpos, jnp.float32).reshape(-1))
+    ctrl = qpos[self.mj_model.jnt_qposadr[self.mj_model.actuator_trnid[:, 0]]]
+    d = d.replace(qpos=qpos, qvel=jnp.zeros_like(d.qvel), ctrl=ctrl)
+    d = mjx.kinematics(self.mjx_model, d)
+    return EnvState(data=d, step=jnp.zeros((), jnp.int32), key=jnp.asarray(key),
+                    failed=jnp.zeros((), bool), fail_reason=jnp.zeros((), jnp.int32))
+
+  # ------------------------------------------------------------ observation
+  def arm_q(self, data: mjx.Data) -> jax.Array:
+    return data.qpos[self.arm_qadr]  # (2, 6)
+
+  def gripper_deg(self, data: mjx.Data) -> jax.Array:
+    return K.gripper_angle_from_travel(jnp.mean(data.qpos[self.finger_qadr], axis=-1), jnp)  # (2,)
+
+  def tcp_poses(self, data: mjx.Data):
+    """World TCP positions (2, 3) and rotations (2, 3, 3) from qpos via the DH FK (== MJCF by contract)."""
+    q = self.arm_q(data)
+    out = [K.tcp_pose_and_jacobian(a, q[i], jnp)[:2] for i, a in enumerate(C.ARMS)]
+    return jnp.stack([o[0] for o in out]), jnp.stack([o[1] for o in out])
+
+  def arm_states(self, data: mjx.Data) -> jax.Array:
+    """(20,) = [left 10, right 10] per docs/ARCHITECTURE.md (world frame, degrees for g)."""
+    pos, rot = self.tcp_poses(data)
+    g = self.gripper_deg(data)
+    return jnp.concatenate([K.pose_to_arm_state(pos[i], rot[i], g[i], jnp) for i in range(2)])
+
+  def observation(self, state: EnvState) -> jax.Array:
+    """The 20 arm-state entries of the 22-d policy state (gaze is prepended by the task)."""
+    return self.arm_states(state.data)
+
+  # ------------------------------------------------------------------- step
+  def step(self, state: EnvState, action: jax.Array, close: jax.Array) -> EnvState:
+    """One 10 Hz control step from the paper's action.
+
+    action (14,): per arm [dx dy dz dalpha dbeta dgamma dg] added to the
+    *measured* arm state (the action is a difference of recorded states);
+    close (2,): 1 = close, the gripper command goes to GRIPPER_CLOSE_CMD_DEG.
+    """
+    return self.step_to_rot(state, *self.targets_from_action(state.data, action, close))
+
+  def targets_from_action(self, data: mjx.Data, action, close):
+    """Paper action -> absolute targets (pos (2, 3), rot (2, 3, 3), gripper command (2,) deg)."""
+    a = jnp.asarray(action, jnp.float32).reshape(2, 7)
+    pos, rot = self.tcp_poses(data)
+    eul = jax.vmap(lambda r: K.mat_to_euler(r, jnp))(rot)
+    g = self.gripper_deg(data)
+    tgt_rot = jax.vmap(lambda e: K.euler_to_mat(e, jnp))(eul + a[:, 3:6])
+    grip = jnp.clip(g + a[:, 6], 0.0, C.GRIPPER_OPEN_DEG)
+    grip = jnp.where(jnp.asarray(close).reshape(2) > 0.5, C.GRIPPER_CLOSE_CMD_DEG, grip)
+    return pos + a[:, :3], tgt_rot, grip
+
+  def step_to(self, state: EnvState, tcp_pos, tcp_euler, grip_cmd_deg) -> EnvState:
+    """One control step towards absolute world targets: pos (2, 3), Euler (2, 3), gripper command (2,) deg."""
+    rot = jax.vmap(lambda e: K.euler_to_mat(e, jnp))(jnp.asarray(tcp_euler, jnp.float32))
+    return self.step_to_rot(state, tcp_pos, rot, grip_cmd_deg)
+
+  def step_to_rot(self, state: EnvState, tcp_pos, tcp_rot, grip_cmd_deg) -> EnvState:
+    d = state.data
+    q = self.arm_q(d)
+    tcp_pos = jnp.asarray(tcp_pos, jnp.float32)
+    q_cmd = jnp.stack([controller.solve_ik(a, q[i], tcp_pos[i], tcp_rot[i], iters=self.config.ik_iters)
+                       for i, a in enumerate(C.ARMS)])
+    travel = K.travel_from_gripper_angle(jnp.clip(jnp.asarray(grip_cmd_deg, jnp.float32), 0.0, C.GRIPPER_OPEN_DEG), jnp)
+    ctrl = d.ctrl.at[self.arm_act.reshape(-1)].set(q_cmd.reshape(-1))
+    ctrl = ctrl.at[self.finger_act].set(jnp.broadcast_to(travel[:, None], (2, 2)))
+    ctrl = jnp.clip(ctrl, self.mjx_model.actuator_ctrlrange[:, 0], self.mjx_model.actuator_ctrlrange[:, 1])
+    return self.physics(state, ctrl)
+
+  def physics(self, state: EnvState, ctrl: jax.Array) -> EnvState:
+    """Hold ctrl for one control period of substeps; freeze + flag the world if it goes non-finite."""
+    m = self.mjx_model
+
+    def sub(d, _):
+      return mjx.step(m, d), None
+
+    d1, _ = jax.lax.scan(sub, state.data.replace(ctrl=ctrl), None, length=self.config.substeps)
+    d1 = mjx.kinematics(m, d1)
+    ok = jnp.all(jnp.isfinite(d1.qpos)) & jnp.all(jnp.isfinite(d1.qvel))
+    bad_now = ~ok & ~state.failed
+    keep_old = state.failed | ~ok
+    d_out = jax.tree.map(lambda new, old: jnp.where(keep_old, old, new), d1, state.data)
+    return state.replace(
+        data=d_out,
+        step=state.step + jnp.where(keep_old, 0, 1).astype(jnp.int32),
+        failed=state.failed | ~ok,
+        fail_reason=jnp.where(bad_now, C.FAIL_NONFINITE, state.fail_reason).astype(jnp.int32),
+    )
+
+  # --------------------------------------------------------------- rollouts
+  def rollout(self, state: EnvState, actions, closes):
+    """lax.scan of step over actions (T, 14), closes (T, 2); returns (final state, arm states (T, 20))."""
+
+    def body(s, ac):
+      s = self.step(s, ac[0], ac[1])
+      return s, self.arm_states(s.data)
+
+    return jax.lax.scan(body, state, (actions, closes))
+
+  def rollout_to(self, state: EnvState, tcp_pos, tcp_euler, grip_cmd_deg):
+    """lax.scan of step_to over absolute targets (T, 2, 3), (T, 2, 3), (T, 2)."""
+
+    def body(s, tg):
+      s = self.step_to(s, *tg)
+      return s, self.arm_states(s.data)
+
+    return jax.lax.scan(body, state, (tcp_pos, tcp_euler, grip_cmd_deg))
