@@ -7,8 +7,9 @@ block is tested against all visible geoms of one type as a dense ``[rays x geoms
 expression, and the nearest hit is found with ONE integer ``min`` over keys that pack the distance's
 float bits with the geom index (no argmin + gather). XLA fuses the intersection arithmetic into
 the reduction, so nothing of size ``rays x geoms`` need be written to memory. Measured on the
-2-core CPU (``benchmarks/render.py --compare-mjx``; numbers in ``docs/RENDER.md``) this caster
-is far faster than ``vmap`` over pixels of ``mjx.ray`` for the same geom-id image.
+2-core CPU, Pick scene, one world, 64x64 geom-id image (``benchmarks/render.py --compare-mjx 64``,
+docs/RENDER.md): 2.07 ms/frame here vs 4.85 ms for ``vmap`` over pixels of ``mjx.ray``, with a
+shorter compile; it also draws cylinders and needs no ``<material>``, hence the choice.
 
 Conventions (MuJoCo's exactly, so that ``seg`` equals ``mujoco.mj_ray`` through pixel centres):
 the camera looks along its frame's -z axis, +y is image up, +x image right; ``cam_fovy`` is the

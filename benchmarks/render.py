@@ -1,0 +1,232 @@
+"""Frames/s of the JAX ray-cast camera (dail_jax.sim.render) vs batch size and resolution; prints a table.
+
+    python benchmarks/render.py [--scene assets/pick.xml] [--res 64,256] [--batch 1,8,32]
+                                [--block-size 4096] [--shadows] [--compare-mjx 32] [--save out.png]
+
+Device-agnostic (runs on whatever JAX's default backend is; the device is printed). Worlds are
+random joint states computed with CPU MuJoCo kinematics, so only rendering is timed. Compile time
+is the first ``jit(vmap(render)).lower().compile()`` per (resolution, batch). ``--compare-mjx R``
+also times ``vmap`` over pixels of ``mujoco.mjx.ray`` for an R x R geom-id image of one world
+against this module's ``render_seg`` on the same state (the measurement behind the caster choice).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import mujoco  # noqa: E402
+
+from dail_jax.sim import render  # noqa: E402
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+PICK = os.path.join(ROOT, "assets", "pick.xml")
+
+# Fallback scene (no cylinders: mjx.ray has none) used when assets/pick.xml does not exist.
+BENCH_XML = """
+<mujoco>
+  <default><geom contype="0" conaffinity="0"/></default>
+  <asset><material name="m" rgba="0.3 0.35 0.4 1"/></asset>
+  <worldbody>
+    <light directional="true" dir="0.3 0.2 -1" castshadow="true"/>
+    <geom type="plane" size="2 2 0.1" material="m"/>
+    <geom type="box" pos="0.6 0 0.2" size="0.3 0.4 0.02" rgba="0.6 0.4 0.2 1"/>
+    <body name="arm" pos="0 0 1.0">
+      <inertial pos="0 0 0" mass="0.1" diaginertia="1e-3 1e-3 1e-3"/>
+      <joint type="hinge" axis="0 0 1" range="-0.5 0.5"/>
+      <camera name="head" xyaxes="0 -1 0 0.7 0 0.7" fovy="55"/>
+    </body>
+    <body pos="0.5 0 0.35"><freejoint/><geom type="sphere" size="0.06" rgba="0.8 0.1 0.1 1"/></body>
+    <body pos="0.6 0.1 0.3"><freejoint/><geom type="box" size="0.05 0.03 0.08"/></body>
+    <body pos="0.7 -0.1 0.3"><freejoint/><geom type="capsule" size="0.03 0.07"/></body>
+    <body pos="0.5 0.2 0.3"><freejoint/><geom type="ellipsoid" size="0.07 0.04 0.03"/></body>
+  </worldbody>
+</mujoco>
+"""
+
+
+def ints(s: str) -> list[int]:
+    try:
+        return [int(x) for x in s.split(",") if x]
+    except ValueError:
+        raise SystemExit(f"error: expected comma-separated integers, got {s!r}")
+
+
+def load(scene: str | None) -> tuple[mujoco.MjModel, str]:
+    path = scene or (PICK if os.path.exists(PICK) else None)
+    if path is None:
+        return mujoco.MjModel.from_xml_string(BENCH_XML), "built-in bench scene"
+    if not os.path.exists(path):
+        raise SystemExit(f"error: scene file {path!r} not found; pass --scene PATH to an MJCF file")
+    return mujoco.MjModel.from_xml_path(path), path
+
+
+def random_worlds(m: mujoco.MjModel, n: int, seed: int = 0) -> list[mujoco.MjData]:
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        d = mujoco.MjData(m)
+        d.qpos[:] = m.qpos0
+        for j in range(m.njnt):
+            a = m.jnt_qposadr[j]
+            if m.jnt_type[j] in (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE):
+                lo, hi = m.jnt_range[j] if m.jnt_limited[j] else (-0.5, 0.5)
+                d.qpos[a] = rng.uniform(lo, hi)
+            elif m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE:
+                d.qpos[a:a + 3] += rng.uniform(-0.05, 0.05, 3)
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_camlight(m, d)
+        out.append(d)
+    return out
+
+
+def stack(poses: list[render.Poses]) -> render.Poses:
+    return jax.tree.map(lambda *x: jnp.stack(x), *poses)
+
+
+def timeit(fn, *args, iters: int, min_time: float = 0.5) -> float:
+    """Seconds per call (after one warm-up call), at least `iters` calls and `min_time` seconds."""
+    jax.block_until_ready(fn(*args))
+    n, t0 = 0, time.perf_counter()
+    while n < iters or time.perf_counter() - t0 < min_time:
+        jax.block_until_ready(fn(*args))
+        n += 1
+    return (time.perf_counter() - t0) / n
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--scene", default=None, help="MJCF path (default: assets/pick.xml if present)")
+    p.add_argument("--camera", default=None, help="camera name (default: head_left, else camera 0)")
+    p.add_argument("--res", default="64,256", help="square resolutions, comma-separated")
+    p.add_argument("--batch", default=None, help="batch sizes (default: 1,8,32 on CPU, 1,64,256,1024 on GPU)")
+    p.add_argument("--block-size", type=int, default=4096, help="rays per lax.map block (0 = all pixels)")
+    p.add_argument("--shadows", action="store_true", help="shadow rays for lights with castshadow")
+    p.add_argument("--seg-only", action="store_true", help="time render_seg (no shading) instead")
+    p.add_argument("--iters", type=int, default=3)
+    p.add_argument("--max-pixels", type=float, default=None,
+                   help="skip (res, batch) with more total pixels than this (default 3e6 CPU, 1e9 GPU)")
+    p.add_argument("--compare-mjx", type=int, default=0, metavar="R",
+                   help="also time vmap(mjx.ray) over an R x R image of one world (0 = off)")
+    p.add_argument("--save", default=None, help="write world 0's RGB at the largest resolution as PNG")
+    a = p.parse_args()
+
+    dev = jax.devices()[0]
+    on_cpu = dev.platform == "cpu"
+    batches = ints(a.batch) if a.batch else ([1, 8, 32] if on_cpu else [1, 64, 256, 1024])
+    res = ints(a.res)
+    max_pix = a.max_pixels or (3e6 if on_cpu else 1e9)
+    m, scene_name = load(a.scene)
+    cam_name = a.camera or ("head_left" if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "head_left") >= 0 else 0)
+    try:
+        scene = render.Scene.create(m, shadows=a.shadows)
+        cams = {r: render.Camera.create(m, cam_name, r, r) for r in res}
+    except ValueError as e:
+        raise SystemExit(f"error: {e}")
+    block = a.block_size or None
+
+    print(f"device: {dev.device_kind} ({dev.platform}), jax {jax.__version__}, {os.cpu_count()} CPU cores")
+    print(f"scene: {scene_name}; camera {cam_name!r}; {scene.ngeom} visible geoms "
+          f"{[(render._TYPE_NAMES[t], n) for t, _, n in scene.groups]}; lights {scene.light_kind}; "
+          f"shadows {'on' if a.shadows else 'off'}; block {block}; {'seg only' if a.seg_only else 'rgb+seg'}")
+    worlds = random_worlds(m, max(batches))
+    poses = [render.Poses.from_data(d) for d in worlds]
+
+    rows = []
+    for r in res:
+        cam = cams[r]
+        if a.seg_only:
+            one = lambda c, pz: render.render_seg(c, scene, pz, block)
+        else:
+            one = lambda c, pz: render.render(c, scene, pz, block)
+        for b in batches:
+            if r * r * b > max_pix:
+                rows.append((r, b, None, None, None))
+                continue
+            batch = stack(poses[:b])
+            fn = jax.jit(jax.vmap(one, in_axes=(None, 0)))
+            try:
+                t0 = time.perf_counter()
+                compiled = fn.lower(cam, batch).compile()
+                tc = time.perf_counter() - t0
+                dt = timeit(compiled, cam, batch, iters=a.iters)
+            except Exception as e:  # e.g. out of device memory: report the row, go on
+                msg = str(e).splitlines()[0][:120]
+                print(f"  {r}x{r} batch {b}: failed: {msg}", flush=True)
+                rows.append((r, b, None, None, msg))
+                continue
+            rows.append((r, b, tc, dt, b / dt))
+            print(f"  {r}x{r} batch {b}: compile {tc:.1f}s, {dt * 1e3:.2f} ms/call, {b / dt:,.0f} frames/s",
+                  flush=True)
+
+    print("\n| resolution | batch | compile s | ms / batch | frames/s |")
+    print("|---|---|---|---|---|")
+    for r, b, tc, dt, fps in rows:
+        if tc is None:
+            print(f"| {r}x{r} | {b} | {fps or 'skipped (> --max-pixels)'} | | |")
+        else:
+            print(f"| {r}x{r} | {b} | {tc:.1f} | {dt * 1e3:.2f} | {fps:,.0f} |")
+
+    if a.compare_mjx:
+        compare_mjx(m, worlds[0], cam_name, a.compare_mjx, scene, block, a.iters)
+
+    if a.save:
+        r = max(res)
+        rgb, _ = jax.jit(lambda pz: render.render(cams[r], scene, pz, block))(poses[0])
+        import imageio.v3 as iio
+        d = os.path.dirname(os.path.abspath(a.save))
+        with tempfile.NamedTemporaryFile(dir=d, suffix=".png", delete=False) as f:
+            tmp = f.name
+        iio.imwrite(tmp, np.asarray(rgb), extension=".png")
+        os.replace(tmp, a.save)
+        print(f"wrote {a.save}")
+
+
+def compare_mjx(m, d_cpu, cam_name, r, scene, block, iters):
+    """vmap over pixels of mjx.ray (one world) vs render_seg, same state, same pixel rays."""
+    from mujoco import mjx
+
+    if m.nmat == 0:
+        print("\nmjx.ray comparison skipped: mujoco-mjx 3.17 mjx.ray raises on a model without <material>")
+        return
+    mx = mjx.put_model(m)
+    dx = mjx.make_data(mx).replace(qpos=jnp.asarray(d_cpu.qpos, jnp.float32))
+    dx = jax.jit(lambda d: mjx.camlight(mx, mjx.kinematics(mx, d)))(dx)
+    cam = render.Camera.create(m, cam_name, r, r)
+    geomgroup = tuple(render.VISUAL_GEOMGROUP)
+
+    def mjx_seg(d):
+        pos, mat = d.cam_xpos[cam.cam_id], d.cam_xmat[cam.cam_id]
+        vecs = cam.dirs @ mat.T
+        dist, gid = jax.vmap(lambda v: mjx.ray(mx, d, pos, v, geomgroup))(vecs)
+        return gid.reshape(r, r), dist.reshape(r, r)
+
+    ours = lambda d: render.render_seg(cam, scene, d, block)
+    res = {}
+    for name, f in (("vmap(mjx.ray)", mjx_seg), ("render_seg (fused)", ours)):
+        g = jax.jit(f)
+        t0 = time.perf_counter()
+        c = g.lower(dx).compile()
+        tc = time.perf_counter() - t0
+        dt = timeit(c, dx, iters=iters)
+        res[name] = (tc, dt, np.asarray(c(dx)[0]))
+    agree = np.mean(res["vmap(mjx.ray)"][2] == res["render_seg (fused)"][2])
+    print(f"\nmjx.ray comparison, one world, {r}x{r} geom-id image (ids agree on {agree:.2%} of pixels;"
+          " mjx.ray has no cylinders):")
+    print("| method | compile s | ms / frame | frames/s |")
+    print("|---|---|---|---|")
+    for name, (tc, dt, _) in res.items():
+        print(f"| {name} | {tc:.1f} | {dt * 1e3:.2f} | {1 / dt:,.1f} |")
+
+
+if __name__ == "__main__":
+    main()
