@@ -38,6 +38,7 @@ import json
 import os
 import tempfile
 import threading
+import zlib
 from typing import Iterable
 
 import h5py
@@ -237,6 +238,7 @@ class Dataset:
     def __init__(self, path: str | os.PathLike, *, check_images: bool = False):
         self.path = os.fspath(path)
         self._lock = threading.RLock()
+        self._fast: dict = {}
         if not os.path.exists(self.path):
             raise DatasetError(f"{self.path}: file not found")
         try:
@@ -358,20 +360,73 @@ class Dataset:
     def episode_attrs(self, i: int) -> dict:
         return self._attrs[i]
 
-    def images(self, i: int, ts=None) -> np.ndarray:
+    def images(self, i: int, ts=None, executor=None) -> np.ndarray:
         """Frames `ts` (ints, any order, repeats allowed) of episode i; all frames if None."""
-        d = self._groups[i]["images"]
+        T = int(self.episode_lengths[i])
+        ts = np.arange(T) if ts is None else np.asarray(ts, dtype=np.int64).reshape(-1)
+        return self.frames(np.full(ts.shape, i), ts, executor=executor)
+
+    def frames(self, episodes, ts, executor=None) -> np.ndarray:
+        """Images at (episodes[k], ts[k]) pairs, shape (len(ts), H, W, 3).
+
+        For gzip files (the default) the compressed chunks are fetched under the
+        lock and inflated outside it, in `executor` if given (a thread pool):
+        zlib releases the GIL, so decoding scales with cores while h5py's own
+        filter pipeline would run serially under its global lock.
+        """
+        episodes = np.asarray(episodes, dtype=np.int64).reshape(-1)
+        ts = np.asarray(ts, dtype=np.int64).reshape(-1)
+        H, W = self.meta.image_size
+        out = np.empty((ts.size, H, W, 3), np.uint8)
+        jobs = []
+        e = -1
         try:
             with self._lock:
-                if ts is None:
-                    return d[()]
-                ts = np.asarray(ts, dtype=np.int64).reshape(-1)
-                uniq, inv = np.unique(ts, return_inverse=True)
-                if uniq.size and (uniq[0] < 0 or uniq[-1] >= d.shape[0]):
-                    raise self._err(f"frame index out of range [0, {d.shape[0]})", i)
-                return d[uniq.tolist()][inv] if uniq.size else np.zeros((0,) + d.shape[1:], np.uint8)
-        except OSError as e:
-            raise self._err(f"corrupt image data: {e}", i) from None
+                for e in np.unique(episodes).tolist():
+                    rows = np.flatnonzero(episodes == e)
+                    d = self._groups[e]["images"]
+                    if ts[rows].min() < 0 or ts[rows].max() >= d.shape[0]:
+                        raise self._err(f"frame index out of range [0, {d.shape[0]})", e)
+                    fast = self._fast_gzip(d)
+                    for r in rows.tolist():
+                        if fast:
+                            m, raw = d.id.read_direct_chunk((int(ts[r]), 0, 0, 0))
+                            jobs.append((out, r, m, raw, e))
+                        else:  # one read per frame: h5py's list (fancy) selection is ~100x slower
+                            d.read_direct(out, np.s_[int(ts[r])], np.s_[r])
+            e = -1
+            if executor is not None and len(jobs) > 1:
+                list(executor.map(self._inflate_into, jobs))
+            else:
+                for job in jobs:
+                    self._inflate_into(job)
+        except OSError as err:
+            raise self._err(f"corrupt image data: {err}", e if e >= 0 else None) from None
+        except zlib.error as err:
+            raise DatasetError(f"{self.path}: {err}") from None
+        return out
+
+    @staticmethod
+    def _inflate_into(job) -> None:
+        out, j, mask, raw, ep = job
+        payload = raw if mask & 2 else raw[:-4]  # strip the fletcher32 checksum (zlib's adler32 still checks)
+        try:
+            data = payload if mask & 1 else zlib.decompress(payload)
+        except zlib.error as err:
+            raise zlib.error(f"episode {ep}: corrupt image data (zlib: {err})") from None
+        if len(data) != out[j].nbytes:
+            raise zlib.error(f"episode {ep}: corrupt image chunk inflates to {len(data)} bytes, "
+                             f"expected {out[j].nbytes}")
+        out[j] = np.frombuffer(data, np.uint8).reshape(out.shape[1:])
+
+    def _fast_gzip(self, d) -> bool:
+        key = d.id.id
+        if key not in self._fast:
+            dcpl = d.id.get_create_plist()
+            filters = [dcpl.get_filter(k)[0] for k in range(dcpl.get_nfilters())]
+            self._fast[key] = (filters == [h5py.h5z.FILTER_DEFLATE, h5py.h5z.FILTER_FLETCHER32]
+                               and d.chunks == (1,) + d.shape[1:])
+        return self._fast[key]
 
     def episode(self, i: int, *, images: bool = True) -> Episode:
         """Episode i as an :class:`Episode` (images (T,0,0,3)-shaped placeholder if images=False)."""

@@ -17,8 +17,10 @@ Batch interface (what training code consumes)::
 
 from __future__ import annotations
 
+import os
 import queue
 import threading
+from concurrent.futures import ThreadPoolExecutor
 from typing import Iterator, Sequence
 
 import numpy as np
@@ -71,17 +73,21 @@ class BatchLoader:
     drop_last: drop the final short batch (fixed shapes for jit); with
     drop_last=False and shuffle=False/True every step appears exactly once per epoch.
     prefetch: batches read ahead by a background thread (0 = read inline).
+    num_workers: threads inflating image chunks (default min(8, cpu count); 0/1 = inline).
     """
 
     def __init__(self, dataset: Dataset | str, batch_size: int, *, split: str = "train", seed: int = 0,
                  val_fraction: float = 0.1, subtask: str | None = None, shuffle: bool = True,
-                 drop_last: bool = True, prefetch: int = 2, with_index: bool = False):
+                 drop_last: bool = True, prefetch: int = 2, num_workers: int | None = None,
+                 with_index: bool = False):
         self.ds = open_dataset(dataset) if isinstance(dataset, str) else dataset
         if batch_size < 1:
             raise DatasetError(f"batch_size must be >= 1, got {batch_size}")
         self.batch_size = int(batch_size)
         self.seed = int(seed)
         self.shuffle, self.drop_last, self.prefetch, self.with_index = shuffle, drop_last, int(prefetch), with_index
+        workers = min(8, os.cpu_count() or 1) if num_workers is None else int(num_workers)
+        self._pool = ThreadPoolExecutor(workers, thread_name_prefix="dail_jax-inflate") if workers > 1 else None
         train, val = split_episodes(self.ds.num_episodes, seed, val_fraction)
         if split == "train":
             self.episodes = train
@@ -120,19 +126,17 @@ class BatchLoader:
     def gather(self, pairs: np.ndarray) -> dict[str, np.ndarray]:
         """Batch for explicit (episode, t) rows; images are read per episode in one call."""
         B = len(pairs)
-        H, W = self.ds.meta.image_size
-        image = np.empty((B, H, W, 3), np.uint8)
         state = np.empty((B, 22), np.float32)
         gaze = np.empty((B, 2), np.float32)
         action = np.empty((B, 14), np.float32)
         close = np.empty((B, 2), np.float32)
         sub = np.empty((B,), np.int32)
         eps = pairs[:, 0]
+        image = self.ds.frames(eps, pairs[:, 1], executor=self._pool)
         for e in np.unique(eps):
             rows = np.flatnonzero(eps == e)
             ts = pairs[rows, 1]
             ld = self.ds.lowdim(int(e))
-            image[rows] = self.ds.images(int(e), ts)
             state[rows] = ld["state"][ts]
             gaze[rows] = ld["gaze"][ts]
             action[rows] = ld["action"][ts]
