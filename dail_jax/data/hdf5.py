@@ -8,8 +8,9 @@ Layout (every key, dtype and unit in ``docs/DATASET.md``)::
                            attrs: length, seed, success (S,) u1, success_all, initial_qpos, ...
 
 Why HDF5: per-frame chunks let the loader read one compressed image at a time
-without touching the rest of the file, and the checksum filter (fletcher32)
-turns silent corruption into a read error.
+without touching the rest of the file; checksums (fletcher32 on the low-dim
+arrays, zlib's adler32 inside every gzip image chunk) turn silent corruption
+into a read error.
 
 How a generator uses the writer (episodes are written as they finish, so RAM
 holds one batch of worlds at a time; the file only appears at ``path`` when the
@@ -39,6 +40,7 @@ import os
 import tempfile
 import threading
 import zlib
+from concurrent.futures import ThreadPoolExecutor
 from typing import Iterable
 
 import h5py
@@ -91,7 +93,8 @@ class DatasetWriter:
     """
 
     def __init__(self, path: str | os.PathLike, meta: DatasetMeta, *, compression: str = "gzip",
-                 compression_level: int = 4, timestamp: bool = True, overwrite: bool = True):
+                 compression_level: int = 4, timestamp: bool = True, overwrite: bool = True,
+                 num_workers: int | None = None):
         self.path = os.fspath(path)
         if os.path.exists(self.path) and not overwrite:
             raise DatasetError(f"{self.path}: already exists (pass overwrite=True to replace it)")
@@ -102,6 +105,9 @@ class DatasetWriter:
         self.meta = meta
         self._comp = None if compression == "none" else compression
         self._comp_opts = compression_level if compression == "gzip" else None
+        workers = min(8, os.cpu_count() or 1) if num_workers is None else int(num_workers)
+        self._pool = ThreadPoolExecutor(workers, thread_name_prefix="dail_jax-deflate") \
+            if (workers > 1 and compression == "gzip") else None
         directory = os.path.dirname(os.path.abspath(self.path))
         os.makedirs(directory, exist_ok=True)
         fd, self._tmp = tempfile.mkstemp(prefix=os.path.basename(self.path) + ".tmp-", dir=directory)
@@ -136,6 +142,23 @@ class DatasetWriter:
         g.create_dataset(name, data=data, chunks=chunks, compression=self._comp,
                          compression_opts=self._comp_opts, shuffle=False, fletcher32=True, track_times=False)
 
+    def _images(self, g: h5py.Group, images: np.ndarray) -> None:
+        """gzip: frames are deflated in a thread pool (zlib releases the GIL) and stored with
+        write_direct_chunk -- HDF5's own filter would compress serially. No fletcher32 here:
+        the zlib stream's adler32 already detects a corrupt image chunk."""
+        T, H, W, _ = images.shape
+        if self._comp != "gzip":
+            self._dataset(g, "images", images, (1, H, W, 3))
+            return
+        d = g.create_dataset("images", shape=images.shape, dtype=np.uint8, chunks=(1, H, W, 3),
+                             compression="gzip", compression_opts=self._comp_opts, track_times=False)
+        level = self._comp_opts
+        frames = [images[t].tobytes() for t in range(T)]
+        packed = (self._pool.map(lambda b: zlib.compress(b, level), frames) if self._pool is not None
+                  else (zlib.compress(b, level) for b in frames))
+        for t, raw in enumerate(packed):
+            d.id.write_direct_chunk((t, 0, 0, 0), raw, 0)
+
     @property
     def num_episodes(self) -> int:
         return self._n
@@ -151,7 +174,7 @@ class DatasetWriter:
         T = episode.length
         g = self._eps.create_group(episode_key(self._n))
         H, W = self.meta.image_size
-        self._dataset(g, "images", episode.images, (1, H, W, 3))
+        self._images(g, episode.images)
         for name, (dtype, tail) in LOWDIM_SPEC.items():
             self._dataset(g, name, getattr(episode, name).astype(dtype, copy=False), (T,) + tail)
         a = g.attrs
@@ -186,11 +209,15 @@ class DatasetWriter:
             self.abort()
             raise
         self._closed = True
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
         return self.path
 
     def abort(self) -> None:
         """Drop everything written so far; nothing is left on disk."""
         self._closed = True
+        if getattr(self, "_pool", None) is not None:
+            self._pool.shutdown(wait=True)
         f = getattr(self, "_f", None)
         if f is not None:
             try:
@@ -387,11 +414,11 @@ class Dataset:
                     d = self._groups[e]["images"]
                     if ts[rows].min() < 0 or ts[rows].max() >= d.shape[0]:
                         raise self._err(f"frame index out of range [0, {d.shape[0]})", e)
-                    fast = self._fast_gzip(d)
+                    nfilt = self._fast_gzip(d)
                     for r in rows.tolist():
-                        if fast:
+                        if nfilt:
                             m, raw = d.id.read_direct_chunk((int(ts[r]), 0, 0, 0))
-                            jobs.append((out, r, m, raw, e))
+                            jobs.append((out, r, m | (2 if nfilt == 1 else 0), raw, e))
                         else:  # one read per frame: h5py's list (fancy) selection is ~100x slower
                             d.read_direct(out, np.s_[int(ts[r])], np.s_[r])
             e = -1
@@ -419,13 +446,14 @@ class Dataset:
                              f"expected {out[j].nbytes}")
         out[j] = np.frombuffer(data, np.uint8).reshape(out.shape[1:])
 
-    def _fast_gzip(self, d) -> bool:
+    def _fast_gzip(self, d) -> int:
+        """Number of filters (1: deflate, 2: deflate + fletcher32) if chunks can be inflated by us, else 0."""
         key = d.id.id
         if key not in self._fast:
             dcpl = d.id.get_create_plist()
             filters = [dcpl.get_filter(k)[0] for k in range(dcpl.get_nfilters())]
-            self._fast[key] = (filters == [h5py.h5z.FILTER_DEFLATE, h5py.h5z.FILTER_FLETCHER32]
-                               and d.chunks == (1,) + d.shape[1:])
+            ok = filters in ([h5py.h5z.FILTER_DEFLATE], [h5py.h5z.FILTER_DEFLATE, h5py.h5z.FILTER_FLETCHER32])
+            self._fast[key] = (len(filters) if ok and d.chunks == (1,) + d.shape[1:] else 0)
         return self._fast[key]
 
     def episode(self, i: int, *, images: bool = True) -> Episode:
