@@ -194,6 +194,12 @@ class BatchLoader:
             stop.set()
             th.join(timeout=5)
 
+    def close(self) -> None:
+        """Stop the inflate threads (the dataset stays open; it may be shared)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+
     def __iter__(self) -> Iterator[dict[str, np.ndarray]]:
         """Endless: epochs 0, 1, 2, ... each with its own shuffle."""
         e = 0
