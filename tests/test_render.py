@@ -242,15 +242,16 @@ def test_vmap_jit_matches_single(model):
     rng = np.random.default_rng(1)
     qpos = np.stack([random_state(m, rng).qpos for _ in range(4)]).astype(np.float32)
 
-    def one(q):
-        d = mjx.kinematics(mx, mjx.make_data(mx).replace(qpos=q))
-        d = mjx.camlight(mx, d)
-        return render.render(cam, scene, d, block_size=128)
+    def kin(q):
+        return mjx.camlight(mx, mjx.kinematics(mx, mjx.make_data(mx).replace(qpos=q)))
 
-    rgb_b, seg_b = jax.jit(jax.vmap(one))(jnp.asarray(qpos))
+    dx = jax.jit(jax.vmap(kin))(jnp.asarray(qpos))
+    one = lambda d: render.render(cam, scene, d, block_size=128)
+    rgb_b, seg_b = jax.jit(jax.vmap(one))(dx)
     assert rgb_b.shape == (4, 16, 20, 3) and seg_b.shape == (4, 16, 20)
+    one_jit = jax.jit(one)
     for k in range(4):
-        rgb_k, seg_k = jax.jit(one)(jnp.asarray(qpos[k]))
+        rgb_k, seg_k = one_jit(jax.tree.map(lambda x: x[k], dx))
         np.testing.assert_array_equal(np.asarray(seg_b[k]), np.asarray(seg_k))
         assert np.abs(np.asarray(rgb_b[k], int) - np.asarray(rgb_k, int)).max() <= 1
     # the worlds differ (the camera moves), and the seg matches mj_ray on the mjx state

@@ -397,11 +397,23 @@ def _occluded(scene: Scene, gpos, gmat, origin, dirs, max_t):
     return jnp.zeros(dirs.shape[:1], bool) if tmin is None else tmin < max_t
 
 
+def _rot(mat, v):
+    """mat @ v for (..., 3, 3) x (..., 3) as multiply-adds (fusible; no tiny batched GEMM on GPU)."""
+    return jnp.stack([mat[..., j, 0] * v[..., 0] + mat[..., j, 1] * v[..., 1] + mat[..., j, 2] * v[..., 2]
+                      for j in range(3)], -1)
+
+
+def _rotT(mat, v):
+    """mat^T @ v, as ``_rot``."""
+    return jnp.stack([mat[..., 0, k] * v[..., 0] + mat[..., 1, k] * v[..., 1] + mat[..., 2, k] * v[..., 2]
+                      for k in range(3)], -1)
+
+
 def _normals(scene: Scene, idx, p, gpos, gmat):
     """World-frame unit normals at world points p (B,3) on compact geoms idx (B,)."""
     pos, mat, size = gpos[idx], gmat[idx], scene.size[idx]
     rel = p - pos
-    q = jnp.einsum("bjk,bj->bk", mat, rel)  # R^T (p - pos)
+    q = _rotT(mat, rel)  # R^T (p - pos)
     gtype = jnp.zeros(idx.shape, jnp.int32)
     for t, start, n in scene.groups:
         gtype = jnp.where((idx >= start) & (idx < start + n), t, gtype)
@@ -423,7 +435,7 @@ def _normals(scene: Scene, idx, p, gpos, gmat):
     nl = n_plane
     for t, v in ((SPHERE, n_sphere), (ELLIPSOID, n_ell), (CAPSULE, n_caps), (CYLINDER, n_cyl), (BOX, n_box)):
         nl = jnp.where((gtype == t)[:, None], v, nl)
-    n = jnp.einsum("bjk,bk->bj", mat, nl)
+    n = _rot(mat, nl)
     return n / jnp.maximum(jnp.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
 
 
@@ -498,7 +510,7 @@ def _shade(scene: Scene, idx, hit, p, n, view, gpos, gmat, lpos, ldir, cam_z):
 
 
 def _render_block(cam_pos, cam_mat, scene, gpos, gmat, lpos, ldir, dirs_cam, with_rgb):
-    dirs = dirs_cam @ cam_mat.T  # (B,3) world directions
+    dirs = _rot(cam_mat, dirs_cam)  # (B,3) world directions
     t, idx, hit = _nearest(scene, gpos, gmat, cam_pos, dirs)
     seg = jnp.where(hit, scene.geom_ids[idx], -1)
     depth = jnp.where(hit, t, -1.0)
