@@ -5,29 +5,29 @@
     <geom class="arm_joint" type="capsule" fromto="0 0 0.005 0 0 0.05" size="0.06"/>
     <body name="left_shoulder_link" pos="0 0 0" quat="1 0 0 0" gravcomp="1">
       <inertial pos="0 -0.00193 0.063549" mass="3.7" diaginertia="0.0102675 0.0102675 0.00666"/>
-      <joint name="left_shoulder_pan" axis="0 0 1" damping="200" armature="0.5"/>
+      <joint name="left_shoulder_pan" axis="0 0 1" damping="150" armature="0.5"/>
       <geom class="arm_link" type="capsule" fromto="0 0 0.03 0 0 0.089159" size="0.06"/>
       <body name="left_upper_arm_link" pos="0 0 0.089159" quat="0.707107 0.707107 0 0" gravcomp="1">
         <inertial pos="-0.2125 0 0.11336" mass="8.393" diaginertia="0.012237 0.132451 0.132451"/>
-        <joint name="left_shoulder_lift" axis="0 0 1" damping="200" armature="0.5"/>
+        <joint name="left_shoulder_lift" axis="0 0 1" damping="150" armature="0.5"/>
         <geom class="arm_joint" type="capsule" fromto="0 0 0 0 0 0.136" size="0.06"/>
         <geom class="arm_link" type="capsule" fromto="0 0 0.136 -0.425 0 0.136" size="0.054"/>
         <body name="left_forearm_link" pos="-0.425 0 0" quat="1 0 0 0" gravcomp="1">
           <inertial pos="-0.24225 0 0.0265" mass="2.275" diaginertia="0.00182 0.0300421 0.0300421"/>
-          <joint name="left_elbow" axis="0 0 1" damping="120" armature="0.3"/>
+          <joint name="left_elbow" axis="0 0 1" damping="80" armature="0.3"/>
           <geom class="arm_joint" type="capsule" fromto="0 0 0.016 0 0 0.136" size="0.05"/>
           <geom class="arm_link" type="capsule" fromto="0 0 0.016 -0.39225 0 0.016" size="0.04"/>
           <body name="left_wrist_1_link" pos="-0.39225 0 0" quat="1 0 0 0" gravcomp="1">
             <inertial pos="0 -0.01634 0.10735" mass="1.219" diaginertia="0.0019504 0.0019504 0.0009752"/>
-            <joint name="left_wrist_1" axis="0 0 1" damping="20" armature="0.1"/>
+            <joint name="left_wrist_1" axis="0 0 1" damping="15" armature="0.1"/>
             <geom class="arm_joint" type="capsule" fromto="0 0 0.016 0 0 0.10915" size="0.04"/>
             <body name="left_wrist_2_link" pos="0 0 0.10915" quat="0.707107 0.707107 0 0" gravcomp="1">
               <inertial pos="0 0.01634 0.09285" mass="1.219" diaginertia="0.0019504 0.0019504 0.0009752"/>
-              <joint name="left_wrist_2" axis="0 0 1" damping="20" armature="0.1"/>
+              <joint name="left_wrist_2" axis="0 0 1" damping="15" armature="0.1"/>
               <geom class="arm_joint" type="capsule" fromto="0 0 0 0 0 0.07465" size="0.04"/>
               <body name="left_wrist_3_link" pos="0 0 0.09465" quat="0.707107 -0.707107 0 0" gravcomp="1">
                 <inertial pos="0 0 0.081141" mass="0.1879" diaginertia="8.46959e-05 8.46959e-05 0.000132117"/>
-                <joint name="left_wrist_3" axis="0 0 1" damping="20" armature="0.1"/>
+                <joint name="left_wrist_3" axis="0 0 1" damping="15" armature="0.1"/>
                 <geom class="arm_link" type="capsule" fromto="0 0 0 0 0 0.0523" size="0.038"/>
                 <geom class="arm_joint" type="box" pos="0 0 0.0773" size="0.032 0.032 0.005"/>
                 <site name="left_flange" pos="0 0 0.0823" size="0.01" group="4"/>
