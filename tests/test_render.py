@@ -268,7 +268,6 @@ def test_bad_input(model):
         render.Scene.create(model, geomgroup=(1, 1))
 
 
-@pytest.mark.skipif(not os.path.exists(PICK_XML), reason="assets/pick.xml not built yet")
 def test_pick_scene_seg_matches_mj_ray():
     m = mujoco.MjModel.from_xml_path(PICK_XML)
     scene = render.Scene.create(m)
