@@ -1,0 +1,37 @@
+"""Tasks: one file each (scene, sampler, subtask detectors, expert, gaze target, metrics).
+
+``get_task(name, config=None)`` builds a task by name; ``default_config(name)``
+gives its config (ml_collections) to edit before building.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+# name -> (module, class). ChangeHands / KnotTying register here when they exist.
+_REGISTRY = {
+    "pick": ("dail_jax.tasks.pick", "Pick"),
+    "box_push": ("dail_jax.tasks.box_push", "BoxPush"),
+}
+
+# The paper's demonstration counts (Table I), the default for generate_demos.
+PAPER_DEMO_COUNTS = {"pick": 1030, "box_push": 460, "change_hands": 256}
+
+
+def task_names() -> tuple[str, ...]:
+  return tuple(_REGISTRY)
+
+
+def _cls(name: str):
+  if name not in _REGISTRY:
+    raise ValueError(f"unknown task {name!r}; available: {', '.join(_REGISTRY)}")
+  mod, cls = _REGISTRY[name]
+  return getattr(importlib.import_module(mod), cls)
+
+
+def default_config(name: str):
+  return _cls(name).default_config()
+
+
+def get_task(name: str, config=None):
+  return _cls(name)(config)

@@ -1,0 +1,276 @@
+"""The task interface: sampler, subtask detectors, expert, gaze target, metrics.
+
+A task is a static Python object (scene, index arrays, config) plus pure
+functions of pytrees, so that everything composes with ``jit``/``vmap``/
+``lax.scan`` (brax / mujoco_playground style). All changing quantities live in
+two immutable pytrees: the sim's :class:`~dail_jax.sim.env.EnvState` and the
+task's :class:`TaskState` below.
+
+Contract every task keeps (ChangeHands and KnotTying build on it):
+
+* ``sample_init(key) -> Init``: arm joints, free-body poses and task
+  parameters (e.g. a goal pose) drawn from the ranges in the task's config.
+* ``reset_from_init(init, key) -> (EnvState, TaskState)``; ``reset(key)`` is both.
+* ``detect(env_state, task_state) -> (S,) bool``: the instantaneous subtask
+  conditions from SIMULATOR STATE ONLY (plus ``task_state.params``, which holds
+  what the scene cannot: goals, initial heights). They never read expert
+  memory, so the evaluation code scores learned policies with the same code.
+* ``update(env_state, task_state) -> task_state``: after each control step,
+  latches ``achieved`` / ``first_step`` from ``detect`` and advances the
+  expert's phase machine (``expert_transition``).
+* ``expert(env_state, task_state, key) -> (action (14,), close (2,))`` in the
+  paper's format (docs/ARCHITECTURE.md), computed closed-loop from the
+  current sim state so it recovers from perturbations.
+* ``gaze_target(env_state, task_state) -> (3,)`` world point the operator
+  looks at in the current phase (projected by :mod:`dail_jax.tasks.gaze`).
+* ``metrics(env_state, task_state) -> dict`` at episode end.
+"""
+
+from __future__ import annotations
+
+import ml_collections
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from dail_jax.sim import constants as C
+from dail_jax.sim import kinematics as K
+from dail_jax.sim.env import Env, EnvConfig, EnvState
+from dail_jax.tasks import gaze as gaze_lib
+
+NO_SUBTASK = -1  # same value as dail_jax.data.NO_SUBTASK
+
+
+@struct.dataclass
+class Init:
+  """Everything an episode starts from (one world). ``params`` are task-specific floats (goal pose, ...)."""
+
+  arm_q: jax.Array  # (2, 6) rad
+  object_qpos: jax.Array  # (n_obj, 7) xyz + wxyz quaternion of every free body, in Env.object_names order
+  grip_deg: jax.Array  # (2,)
+  params: jax.Array  # (P,) float32
+
+
+@struct.dataclass
+class TaskState:
+  """Per-world task memory. Detector outputs are latched; expert memory is the phase machine."""
+
+  achieved: jax.Array  # (S,) bool: subtask condition has been met at some step
+  first_step: jax.Array  # (S,) int32: control step it was first met (-1 = never)
+  phase: jax.Array  # int32 expert phase (task-specific enum)
+  phase_steps: jax.Array  # int32 control steps spent in the current phase
+  memory: jax.Array  # (M,) float32 expert scratch (latched targets, retries, ...)
+  params: jax.Array  # (P,) float32 from Init (goals etc.; detectors may read these)
+  gaze: gaze_lib.GazeState
+  step: jax.Array  # int32 control steps taken
+
+
+def default_base_config() -> ml_collections.ConfigDict:
+  """Fields every task config has (a task's default_config() extends this)."""
+  c = ml_collections.ConfigDict()
+  c.episode_steps = 100  # control steps at 10 Hz
+  c.tail_steps = 5  # steps kept after the last subtask succeeds (recording is cut there)
+  c.memory_size = 8
+  c.gaze = gaze_lib.default_config()
+  # expert speed limits per control step
+  c.max_dpos = 0.025  # m
+  c.max_drot = 0.15  # rad
+  c.max_dgrip = 20.0  # deg
+  c.home_q_noise = 0.0  # rad, uniform joint noise of the initial arm pose around HOME_Q
+  # physics overrides (see EnvConfig; "" / 0 = as in the XML)
+  c.solver = ""
+  c.iterations = 0
+  # Friction-to-normal impedance ratio. The XML default (1) lets a pinched object creep out of
+  # the pads (soft-contact slip, measured ~0.9 mm per control step for the apple); a higher
+  # impratio makes friction stiffer (docs/TASKS.md has the measurements). 0 = as in the XML.
+  c.impratio = 10.0
+  return c
+
+
+class Task:
+  """Base class; subclasses set NAME, XML, SUBTASKS, N_PARAMS and implement the abstract methods."""
+
+  NAME: str = ""
+  XML: str = ""
+  SUBTASKS: tuple[str, ...] = ()
+  N_PARAMS: int = 0
+
+  def __init__(self, config: ml_collections.ConfigDict | None = None):
+    self.config = config if config is not None else self.default_config()
+    cfg = self.config
+    self.env = Env(EnvConfig(xml_path=self.XML, solver=cfg.solver, iterations=cfg.iterations))
+    m = self.env.mj_model
+    if cfg.impratio:
+      m.opt.impratio = float(cfg.impratio)
+      self.env.mjx_model = mjx.put_model(m)
+    self.mj_model = m
+    self.pad_geoms = np.array([[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"{a}_pad_{s}") for s in "ab"]
+                               for a in C.ARMS], np.int32)  # (2 arms, 2 pads)
+    self.table_geom = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, C.TABLE_GEOM)
+    self.home_q = np.stack([C.HOME_Q[a] for a in C.ARMS]).astype(np.float32)
+
+  # ------------------------------------------------------------------ config
+  @staticmethod
+  def default_config() -> ml_collections.ConfigDict:
+    return default_base_config()
+
+  @property
+  def name(self) -> str:
+    return self.NAME
+
+  @property
+  def subtask_names(self) -> tuple[str, ...]:
+    return self.SUBTASKS
+
+  @property
+  def num_subtasks(self) -> int:
+    return len(self.SUBTASKS)
+
+  @property
+  def episode_steps(self) -> int:
+    return int(self.config.episode_steps)
+
+  # ------------------------------------------------------------ name lookup
+  def geom_id(self, name: str) -> int:
+    i = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_GEOM, name)
+    if i < 0:
+      raise KeyError(f"geom {name!r} not in scene {self.XML}")
+    return int(i)
+
+  def body_id(self, name: str) -> int:
+    i = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, name)
+    if i < 0:
+      raise KeyError(f"body {name!r} not in scene {self.XML}")
+    return int(i)
+
+  def object_index(self, name: str) -> int:
+    """Index of a free body (its joint name) in Init.object_qpos."""
+    try:
+      return self.env.object_names.index(name)
+    except ValueError:
+      raise KeyError(f"no free joint {name!r} in {self.XML}; has {self.env.object_names}") from None
+
+  # ---------------------------------------------------------------- reset
+  def sample_init(self, key: jax.Array) -> Init:
+    raise NotImplementedError
+
+  def default_object_qpos(self) -> np.ndarray:
+    return np.asarray(self.env._object_qpos0, np.float32)
+
+  def reset_from_init(self, init: Init, key: jax.Array) -> tuple[EnvState, TaskState]:
+    k_env, k_gaze = jax.random.split(key)
+    s = self.env.reset_to(k_env, arm_q=init.arm_q, object_qpos=init.object_qpos, grip_deg=init.grip_deg)
+    S = self.num_subtasks
+    ts = TaskState(
+        achieved=jnp.zeros((S,), bool), first_step=jnp.full((S,), -1, jnp.int32),
+        phase=jnp.zeros((), jnp.int32), phase_steps=jnp.zeros((), jnp.int32),
+        memory=jnp.zeros((self.config.memory_size,), jnp.float32),
+        params=jnp.asarray(init.params, jnp.float32).reshape(self.N_PARAMS),
+        gaze=gaze_lib.GazeState.zeros(k_gaze), step=jnp.zeros((), jnp.int32))
+    ts = self.init_task_state(s, ts)
+    return s, ts.replace(gaze=gaze_lib.init(self.config.gaze, self.env, s.data, self.gaze_target(s, ts), ts.gaze.key))
+
+  def init_task_state(self, env_state: EnvState, ts: TaskState) -> TaskState:
+    """Hook: fill memory/params that depend on the reset sim state."""
+    return ts
+
+  def reset(self, key: jax.Array) -> tuple[EnvState, TaskState]:
+    k_init, k_reset = jax.random.split(key)
+    return self.reset_from_init(self.sample_init(k_init), k_reset)
+
+  # ---------------------------------------------------------- detectors
+  def detect(self, env_state: EnvState, ts: TaskState) -> jax.Array:
+    """(S,) bool instantaneous subtask conditions (sim state + ts.params only)."""
+    raise NotImplementedError
+
+  def update(self, env_state: EnvState, ts: TaskState) -> TaskState:
+    """Called after every control step: latch detectors, advance the expert phase machine."""
+    step = ts.step + 1
+    now = self.detect(env_state, ts)
+    new = now & ~ts.achieved
+    ts = ts.replace(achieved=ts.achieved | now, first_step=jnp.where(new, step, ts.first_step), step=step)
+    phase, memory = self.expert_transition(env_state, ts)
+    changed = phase != ts.phase
+    return ts.replace(phase=phase, memory=memory,
+                      phase_steps=jnp.where(changed, 0, ts.phase_steps + 1).astype(jnp.int32))
+
+  def current_subtask(self, ts: TaskState) -> jax.Array:
+    """Index of the subtask the operator is working on: the first not yet achieved; -1 when all are."""
+    S = self.num_subtasks
+    idx = jnp.argmin(ts.achieved.astype(jnp.int32))  # first False
+    return jnp.where(jnp.all(ts.achieved), NO_SUBTASK, idx).astype(jnp.int32)
+
+  def success(self, ts: TaskState) -> jax.Array:
+    return ts.achieved
+
+  def metrics(self, env_state: EnvState, ts: TaskState) -> dict:
+    """Episode-end numbers (per world). Subclasses add task metrics."""
+    out = {f"success_{n}": ts.achieved[i] for i, n in enumerate(self.SUBTASKS)}
+    out.update({f"first_step_{n}": ts.first_step[i] for i, n in enumerate(self.SUBTASKS)})
+    out["success_all"] = jnp.all(ts.achieved)
+    return out
+
+  # -------------------------------------------------------------- expert
+  def expert_transition(self, env_state: EnvState, ts: TaskState) -> tuple[jax.Array, jax.Array]:
+    """(new phase, new memory) from the sim state after a step."""
+    raise NotImplementedError
+
+  def expert(self, env_state: EnvState, ts: TaskState, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    raise NotImplementedError
+
+  def gaze_target(self, env_state: EnvState, ts: TaskState) -> jax.Array:
+    raise NotImplementedError
+
+  # --------------------------------------------------------- sim helpers
+  def tcp(self, env_state: EnvState):
+    """TCP positions (2, 3), Euler (2, 3), gripper angles (2,) deg of both arms."""
+    d = env_state.data
+    pos, rot = self.env.tcp_poses(d)
+    eul = jax.vmap(lambda r: K.mat_to_euler(r, jnp))(rot)
+    return pos, eul, self.env.gripper_deg(d), rot
+
+  def geom_pos(self, env_state: EnvState, geom: int) -> jax.Array:
+    return env_state.data.geom_xpos[geom]
+
+  def pad_contact(self, env_state: EnvState, obj_geoms, margin: float = 2e-3) -> jax.Array:
+    """(2 arms, 2 pads) bool: pad touches any geom in obj_geoms (contact distance < margin)."""
+    con = env_state.data.contact
+    g = con.geom  # (ncon, 2)
+    near = con.dist < margin
+    obj = jnp.isin(g, jnp.asarray(obj_geoms, jnp.int32))  # (ncon, 2)
+    pads = jnp.asarray(self.pad_geoms).reshape(-1)
+    hit = []
+    for p in pads:
+      pair = ((g[:, 0] == p) & obj[:, 1]) | ((g[:, 1] == p) & obj[:, 0])
+      hit.append(jnp.any(pair & near))
+    return jnp.stack(hit).reshape(2, 2)
+
+  def between_pads(self, env_state: EnvState, arm: int, point, radius) -> jax.Array:
+    """Geometric hold test: a ball (point, radius) sits between arm's pads and they are closed on it."""
+    d = env_state.data
+    pos, rot = self.env.tcp_poses(d)
+    local = rot[arm].T @ (point - pos[arm])  # TCP frame: fingers slide along x, pads span z in [-0.07, 0.01]
+    g = self.env.gripper_deg(d)[arm]
+    half_gap = K.travel_from_gripper_angle(g, jnp)
+    return ((jnp.abs(local[0]) < half_gap) & (jnp.abs(local[1]) < 0.012 + 0.5 * radius)
+            & (local[2] > -0.07) & (local[2] < 0.01 + 0.5 * radius)
+            & (2 * half_gap < 2 * radius + 0.004))
+
+  def move_action(self, env_state: EnvState, tgt_pos, tgt_eul, tgt_grip, close, max_dpos=None):
+    """Paper action (14,) moving each arm toward absolute targets, speed-limited per control step.
+
+    tgt_pos (2, 3), tgt_eul (2, 3), tgt_grip (2,) deg, close (2,) {0,1}; max_dpos (2,) or scalar.
+    """
+    cfg = self.config
+    pos, eul, g, _ = self.tcp(env_state)
+    dp = tgt_pos - pos
+    lim = jnp.broadcast_to(jnp.asarray(cfg.max_dpos if max_dpos is None else max_dpos, jnp.float32), (2,))
+    n = jnp.linalg.norm(dp, axis=-1, keepdims=True)
+    dp = dp * jnp.minimum(1.0, lim[:, None] / jnp.maximum(n, 1e-9))
+    de = jnp.clip(K.wrap_angle(tgt_eul - eul, jnp), -cfg.max_drot, cfg.max_drot)
+    dg = jnp.clip(tgt_grip - g, -cfg.max_dgrip, cfg.max_dgrip)
+    action = jnp.concatenate([dp, de, dg[:, None]], axis=-1).reshape(14)
+    return action.astype(jnp.float32), jnp.asarray(close, jnp.float32).reshape(2)
