@@ -1,0 +1,322 @@
+"""Export the whole inference step to a self-contained artifact (StableHLO or ONNX).
+
+The exported function is ``dail_jax.models.pipeline.make_infer(config)`` with the
+checkpoint's params and normalisation statistics closed over, i.e.
+
+    (image uint8 (b, H, W, 3), left_state (b, 10), right_state (b, 10))
+        -> gaze (b, 2), action (b, 14), gripper_logit (b, 2)[, attention_rollout (b, 23, 23)]
+
+with a symbolic batch ``b``. There is no second model implementation: the same
+``infer`` that evaluation uses is traced once and either serialised by
+``jax.export`` (lowered for CPU and CUDA) or converted by jax2onnx. Both payloads
+are checked against the in-framework ``infer`` on random inputs before the artifact
+is committed (written to a temp directory, then renamed), and ``metadata.json``
+records the max errors seen.
+
+Params are baked into the graph as constants (see docs/EXPORT.md for why): one
+payload file, one sha256 over weights AND graph, and a runtime that needs no
+knowledge of the parameter pytree.
+
+The format itself (names, version, hash check) is defined in ``dail_jax.deploy``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime
+import json
+import logging
+import os
+import shutil
+import tempfile
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import dail_jax
+from dail_jax import deploy
+from dail_jax.models.pipeline import make_infer
+from dail_jax.models.transformer import ACTION_DIM, GRIPPER_DIM
+
+NUM_TOKENS = 23
+BATCH_DIM = "b"
+ONNX_OPSET = 23
+CHECK_BATCH_SIZES = (1, 7)
+
+
+class ExportError(ValueError):
+    """Bad checkpoint / arguments / failed numerical check; ``str(err)`` is one line."""
+
+
+# --------------------------------------------------------------------------- the step
+
+
+def rollout_jnp(attention):
+    """In-graph attention rollout; same maths as ``dail_jax.attention.rollout`` (numpy, float64).
+
+    attention (L, B, heads, T, T) -> (B, T, T): heads averaged, identity added for the
+    residual, rows renormalised, layers multiplied first to last.
+    """
+    a = jnp.mean(attention.astype(jnp.float32), axis=2)
+    a = a + jnp.eye(a.shape[-1], dtype=jnp.float32)
+    a = a / jnp.sum(a, axis=-1, keepdims=True)
+    r = a[0]
+    for layer in range(1, a.shape[0]):
+        r = jnp.matmul(a[layer], r)
+    return r
+
+
+def output_names(attention: bool) -> tuple[str, ...]:
+    return deploy.OUTPUT_NAMES + ((deploy.ATTENTION_OUTPUT,) if attention else ())
+
+
+def make_step(config, params, norm, attention: bool = False):
+    """The exported function: ``step(image, left_state, right_state) -> tuple`` (output_names order).
+
+    ``params`` / ``norm`` are closed over, so tracing bakes them in as constants.
+    """
+    if attention and config.model.name != "transformer":
+        raise ExportError(f"--attention needs the transformer policy; this checkpoint is {config.model.name!r}")
+    infer = make_infer(config)
+    params = jax.tree.map(lambda x: jnp.asarray(x, jnp.asarray(x).dtype), params)
+    norm = {k: jnp.asarray(np.asarray(v, np.float32)) for k, v in norm.items()}
+
+    def step(image, left_state, right_state):
+        out = infer(params, image, left_state, right_state, norm, return_attention=attention)
+        res = (out["gaze"].astype(jnp.float32), out["action"].astype(jnp.float32),
+               out["gripper_logit"].astype(jnp.float32))
+        if attention:
+            res = res + (rollout_jnp(out["attention"]),)
+        return res
+
+    return step
+
+
+def io_spec(config, attention: bool) -> tuple[list, list]:
+    """Input/output records for metadata.json: name, shape (b = symbolic batch), dtype, units."""
+    s = int(config.dataset.image_size)
+    b = BATCH_DIM
+    arm_units = ("world frame: [x y z (m), cos a, sin a, cos b, sin b, cos g, sin g "
+                 "(extrinsic XYZ Euler), gripper angle g (deg, 0 = closed, 60 = open)]")
+    inputs = [
+        {"name": "image", "shape": [b, s, s, 3], "dtype": "uint8",
+         "units": "head_left RGB, 0-255, row 0 = top"},
+        {"name": "left_state", "shape": [b, 10], "dtype": "float32", "units": arm_units},
+        {"name": "right_state", "shape": [b, 10], "dtype": "float32", "units": arm_units},
+    ]
+    outputs = [
+        {"name": "gaze", "shape": [b, 2], "dtype": "float32",
+         "units": "normalised image coords [x = column / W, y = row / H] of the image, clipped to [0, 1]"},
+        {"name": "action", "shape": [b, ACTION_DIM], "dtype": "float32",
+         "units": "per arm [dx dy dz (m), dalpha dbeta dgamma (rad, extrinsic XYZ), dg (deg)], "
+                  "left then right; denormalised; next state minus current state"},
+        {"name": "gripper_logit", "shape": [b, GRIPPER_DIM], "dtype": "float32",
+         "units": "logit of the binary close signal [left, right]; > 0 = close"},
+    ]
+    if attention:
+        outputs.append({"name": deploy.ATTENTION_OUTPUT, "shape": [b, NUM_TOKENS, NUM_TOKENS],
+                        "dtype": "float32",
+                        "units": "attention rollout (query rows sum to 1); tokens 0 image, 1-2 gaze, "
+                                 "3-12 left arm, 13-22 right arm"})
+    return inputs, outputs
+
+
+# --------------------------------------------------------------------------- serialisers
+
+
+def _arg_specs(config, batch):
+    s = int(config.dataset.image_size)
+    return (jax.ShapeDtypeStruct((batch, s, s, 3), jnp.uint8),
+            jax.ShapeDtypeStruct((batch, 10), jnp.float32),
+            jax.ShapeDtypeStruct((batch, 10), jnp.float32))
+
+
+def serialize_stablehlo(step, config, platforms=("cpu", "cuda")) -> tuple[bytes, dict]:
+    b, = jax.export.symbolic_shape(BATCH_DIM)
+    exp = jax.export.export(jax.jit(step), platforms=tuple(platforms))(*_arg_specs(config, b))
+    info = {"platforms": list(exp.platforms), "jax_version": jax.__version__,
+            "calling_convention_version": int(exp.calling_convention_version)}
+    return bytes(exp.serialize()), info
+
+
+@contextlib.contextmanager
+def _quiet_loggers(names=("onnx_ir", "onnx_ir.serde", "jax2onnx")):
+    old = [(n, logging.getLogger(n).level) for n in names]
+    for n in names:
+        logging.getLogger(n).setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        for n, lvl in old:
+            logging.getLogger(n).setLevel(lvl)
+
+
+def serialize_onnx(step, config, attention: bool, opset: int = ONNX_OPSET) -> tuple[bytes, dict]:
+    try:
+        import jax2onnx
+    except ImportError:
+        raise ExportError("--format onnx needs jax2onnx and onnxruntime: pip install -e '.[export]'") from None
+    with _quiet_loggers():
+        model = jax2onnx.to_onnx(step, inputs=list(_arg_specs(config, BATCH_DIM)), model_name="dail_jax_policy",
+                                 opset=opset, input_names=list(deploy.INPUT_NAMES),
+                                 output_names=list(output_names(attention)))
+    import importlib.metadata as md
+
+    info = {"opset": opset, "jax2onnx_version": md.version("jax2onnx"), "jax_version": jax.__version__}
+    return model.SerializeToString(), info
+
+
+def run_payload(fmt: str, blob: bytes):
+    """A callable (image, left, right) -> tuple of numpy outputs for a serialised payload."""
+    if fmt == "stablehlo":
+        exp = jax.export.deserialize(bytearray(blob))
+        call = jax.jit(exp.call)
+        return lambda *a: tuple(np.asarray(x) for x in call(*a))
+    import onnxruntime as ort
+
+    sess = ort.InferenceSession(blob, providers=["CPUExecutionProvider"])
+    names = [o.name for o in sess.get_outputs()]
+    return lambda i, l, r: tuple(sess.run(names, {"image": i, "left_state": l, "right_state": r}))
+
+
+def random_inputs(config, norm, batch: int, seed: int = 0):
+    """Random uint8 images and arm states around the normalisation mean (inputs of the check)."""
+    rng = np.random.default_rng(seed)
+    s = int(config.dataset.image_size)
+    img = rng.integers(0, 256, (batch, s, s, 3), dtype=np.uint8)
+    mean = np.asarray(norm["state_mean"], np.float32)
+    std = np.maximum(np.asarray(norm["state_std"], np.float32), 1e-3)
+    st = (mean + std * rng.standard_normal((batch, mean.shape[0]))).astype(np.float32)
+    return img, np.ascontiguousarray(st[:, 2:12]), np.ascontiguousarray(st[:, 12:22])
+
+
+def compare(fn_a, fn_b, config, norm, names, batch_sizes=CHECK_BATCH_SIZES, seed: int = 0) -> dict:
+    """Max |a - b| per output over random inputs at each batch size."""
+    err = {n: 0.0 for n in names}
+    for i, bsz in enumerate(batch_sizes):
+        args = random_inputs(config, norm, bsz, seed + i)
+        for n, a, b in zip(names, fn_a(*args), fn_b(*args)):
+            a, b = np.asarray(a), np.asarray(b)
+            if a.shape != b.shape:
+                raise ExportError(f"output {n}: shape {a.shape} != reference {b.shape} at batch {bsz}")
+            err[n] = max(err[n], float(np.max(np.abs(a.astype(np.float64) - b))))
+    return err
+
+
+# --------------------------------------------------------------------------- artifact
+
+
+def _jsonable_config(config) -> dict:
+    return json.loads(config.to_json_best_effort()) if hasattr(config, "to_json_best_effort") else dict(config)
+
+
+def _sim_constants() -> dict:
+    from dail_jax.sim import constants as C
+
+    return {"gripper_open_deg": float(C.GRIPPER_OPEN_DEG), "gripper_close_cmd_deg": float(C.GRIPPER_CLOSE_CMD_DEG),
+            "control_dt_s": float(C.CONTROL_DT), "policy_camera": C.POLICY_CAMERA}
+
+
+def _commit_dir(tmp: str, out: str, force: bool) -> None:
+    """Atomically put the finished temp dir at ``out`` (replacing an old artifact only with force)."""
+    if os.path.exists(out):
+        if not force:
+            raise ExportError(f"{out} already exists; pass --force to replace it")
+        old = out.rstrip("/") + f".old-{os.getpid()}"
+        os.replace(out, old)
+        os.replace(tmp, out)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(tmp, out)
+
+
+def export_policy(config, params, norm, out: str, fmt: str = "stablehlo", *, attention: bool = False,
+                  source: dict | None = None, tolerance: float = 1e-4, force: bool = False,
+                  platforms=("cpu", "cuda")) -> dict:
+    """Serialise, check against ``infer``, and write ``out/{model.*, metadata.json}``. Returns metadata."""
+    if fmt not in deploy.FORMATS:
+        raise ExportError(f"unknown format {fmt!r}; valid: {', '.join(deploy.FORMATS)}")
+    if os.path.exists(out) and not force:
+        raise ExportError(f"{out} already exists; pass --force to replace it")
+    norm = {k: np.asarray(v, np.float32) for k, v in norm.items()}
+    missing = {"state_mean", "state_std", "action_mean", "action_std"} - set(norm)
+    if missing:
+        raise ExportError(f"normalisation statistics lack {', '.join(sorted(missing))}")
+    step = make_step(config, params, norm, attention)
+    names = output_names(attention)
+    if fmt == "stablehlo":
+        blob, info = serialize_stablehlo(step, config, platforms)
+    else:
+        blob, info = serialize_onnx(step, config, attention)
+    ref = jax.jit(step)
+    err = compare(run_payload(fmt, blob), lambda *a: tuple(np.asarray(x) for x in ref(*a)), config, norm, names)
+    worst = max(err.values())
+    if not np.isfinite(worst) or worst > tolerance:
+        raise ExportError(f"{fmt} payload differs from the in-framework infer by {worst:.3g} "
+                          f"(> tolerance {tolerance:g}) in {max(err, key=err.get)}; nothing written")
+
+    inputs, outputs = io_spec(config, attention)
+    fname = deploy.PAYLOAD_FILES[fmt]
+    parent = os.path.dirname(os.path.abspath(out))
+    os.makedirs(parent, exist_ok=True)
+    tmp = tempfile.mkdtemp(prefix=".export-", dir=parent)
+    try:
+        with open(os.path.join(tmp, fname), "wb") as f:
+            f.write(blob)
+        meta = {
+            "format": deploy.FORMAT_NAME,
+            "format_version": deploy.format_version_string(),
+            "dail_jax_version": dail_jax.__version__,
+            "created_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            "task": str(config.task),
+            "model": str(config.model.name),
+            "payload": {"format": fmt, "file": fname, "sha256": deploy.sha256_file(os.path.join(tmp, fname)),
+                        "bytes": len(blob), "params": "baked into the graph as constants",
+                        "symbolic_batch": BATCH_DIM, **info},
+            "inputs": inputs,
+            "outputs": outputs,
+            "constants": _sim_constants(),
+            "norm": {k: [float(x) for x in v] for k, v in norm.items()},
+            "config": _jsonable_config(config),
+            "source": source or {},
+            "check": {"reference": "dail_jax.models.pipeline.make_infer (jit, float32)",
+                      "batch_sizes": list(CHECK_BATCH_SIZES), "max_abs_err": err,
+                      "runtime": "onnxruntime CPU" if fmt == "onnx" else f"jax.export.deserialize ({jax.default_backend()})"},
+        }
+        with open(os.path.join(tmp, deploy.METADATA_FILE), "w") as f:
+            json.dump(meta, f, indent=2)
+        os.chmod(tmp, 0o755)
+        _commit_dir(tmp, out, force)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return meta
+
+
+def load_checkpoint(checkpoint: str, which: str = "best"):
+    """(config, params, norm, source) from a training run directory (dail_jax.train's orbax layout)."""
+    if not os.path.isdir(checkpoint):
+        raise ExportError(f"checkpoint run directory {checkpoint!r} not found; pass the --workdir of a "
+                          f"training run (it holds checkpoints/best and checkpoints/latest)")
+    from dail_jax.train import config_from_meta, restore_checkpoint
+
+    try:
+        state, meta = restore_checkpoint(checkpoint, which=which)
+    except FileNotFoundError as e:
+        raise ExportError(str(e).splitlines()[0] + " (try --which latest)") from None
+    cfg = config_from_meta(meta)
+    norm = state.get("norm") or {k: np.asarray(v, np.float32) for k, v in meta["norm"].items()}
+    source = {"checkpoint": os.path.abspath(checkpoint), "which": which, "step": meta.get("step"),
+              "epoch": meta.get("epoch"), "dataset": meta.get("dataset"), "val": meta.get("val")}
+    return cfg, state["params"], norm, source
+
+
+def export_checkpoint(checkpoint: str, out: str, fmt: str = "stablehlo", *, which: str = "best",
+                      **kw) -> dict:
+    cfg, params, norm, source = load_checkpoint(checkpoint, which)
+    return export_policy(cfg, params, norm, out, fmt, source=source, **kw)
+
+
+__all__ = ["ExportError", "export_policy", "export_checkpoint", "load_checkpoint", "make_step", "rollout_jnp",
+           "io_spec", "compare", "random_inputs", "run_payload", "output_names"]
