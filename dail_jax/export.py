@@ -233,8 +233,12 @@ def _commit_dir(tmp: str, out: str, force: bool) -> None:
 
 def export_policy(config, params, norm, out: str, fmt: str = "stablehlo", *, attention: bool = False,
                   source: dict | None = None, tolerance: float = 1e-4, force: bool = False,
-                  platforms=("cpu", "cuda")) -> dict:
-    """Serialise, check against ``infer``, and write ``out/{model.*, metadata.json}``. Returns metadata."""
+                  platforms=("cpu", "cuda"), progress=None) -> dict:
+    """Serialise, check against ``infer``, and write ``out/{model.*, metadata.json}``. Returns metadata.
+
+    ``progress(stage)`` (optional) is called before each of: serialize, check, write.
+    """
+    progress = progress or (lambda stage: None)
     if fmt not in deploy.FORMATS:
         raise ExportError(f"unknown format {fmt!r}; valid: {', '.join(deploy.FORMATS)}")
     if os.path.exists(out) and not force:
@@ -245,10 +249,12 @@ def export_policy(config, params, norm, out: str, fmt: str = "stablehlo", *, att
         raise ExportError(f"normalisation statistics lack {', '.join(sorted(missing))}")
     step = make_step(config, params, norm, attention)
     names = output_names(attention)
+    progress("serialize")
     if fmt == "stablehlo":
         blob, info = serialize_stablehlo(step, config, platforms)
     else:
         blob, info = serialize_onnx(step, config, attention)
+    progress("check")
     ref = jax.jit(step)
     err = compare(run_payload(fmt, blob), lambda *a: tuple(np.asarray(x) for x in ref(*a)), config, norm, names)
     worst = max(err.values())
@@ -256,6 +262,7 @@ def export_policy(config, params, norm, out: str, fmt: str = "stablehlo", *, att
         raise ExportError(f"{fmt} payload differs from the in-framework infer by {worst:.3g} "
                           f"(> tolerance {tolerance:g}) in {max(err, key=err.get)}; nothing written")
 
+    progress("write")
     inputs, outputs = io_spec(config, attention)
     fname = deploy.PAYLOAD_FILES[fmt]
     parent = os.path.dirname(os.path.abspath(out))

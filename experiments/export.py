@@ -1,0 +1,62 @@
+"""Export a trained checkpoint to a self-contained deployment artifact (docs/EXPORT.md).
+
+    python -m experiments.export --checkpoint runs/pick/transformer --format stablehlo --out exports/pick_transformer/
+    python -m experiments.export --checkpoint runs/pick/transformer --format onnx --out exports/pick_transformer_onnx/
+
+The artifact holds the whole inference step (image + arm states -> gaze, action,
+gripper logit[, attention rollout]) with the weights baked in, a metadata.json
+and the payload's sha256; it is checked against the in-framework model before it
+is written. Load it with ``dail_jax.deploy.Policy.load(out)``.
+A bad argument or checkpoint prints one line and exits 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m experiments.export", description=__doc__.splitlines()[0])
+    p.add_argument("--checkpoint", required=True, help="training run directory (the --workdir of experiments.train)")
+    p.add_argument("--out", required=True, help="artifact directory to create")
+    p.add_argument("--format", default="stablehlo", choices=("stablehlo", "onnx"),
+                   help="stablehlo: jax.export, lowered for cpu+cuda; onnx: jax2onnx, checked with onnxruntime")
+    p.add_argument("--which", default="best", choices=("best", "latest"), help="checkpoint to export (default best)")
+    p.add_argument("--attention", action="store_true", help="also output the attention rollout (transformer only)")
+    p.add_argument("--platforms", default="cpu,cuda", help="stablehlo lowering platforms (default cpu,cuda)")
+    p.add_argument("--tolerance", type=float, default=1e-4,
+                   help="max |artifact - infer| accepted by the export-time check (default 1e-4)")
+    p.add_argument("--force", action="store_true", help="replace an existing artifact at --out")
+    args = p.parse_args(argv)
+
+    from tqdm import tqdm
+
+    from dail_jax import deploy
+    from dail_jax.export import ExportError, export_checkpoint
+
+    bar = tqdm(total=4, desc=f"export {args.format}", unit="stage", dynamic_ncols=True)
+
+    def progress(stage):
+        bar.set_postfix_str(stage)
+        bar.update(1)
+
+    try:
+        bar.set_postfix_str("restore")
+        meta = export_checkpoint(args.checkpoint, args.out, args.format, which=args.which,
+                                 attention=args.attention, tolerance=args.tolerance, force=args.force,
+                                 platforms=tuple(x for x in args.platforms.split(",") if x), progress=progress)
+        bar.update(1)
+    except (ExportError, deploy.ArtifactError, ValueError, FileNotFoundError) as e:
+        bar.close()
+        print(f"error: {str(e).splitlines()[0] if str(e) else type(e).__name__}", file=sys.stderr)
+        return 2
+    bar.close()
+    print(f"wrote {args.out}: {deploy.describe(meta)}")
+    print("max |artifact - infer| on random inputs (batch 1, 7): "
+          + ", ".join(f"{k} {v:.2g}" for k, v in meta["check"]["max_abs_err"].items()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
