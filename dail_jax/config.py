@@ -42,6 +42,9 @@ def base_config(task: str, dataset_name: str, mlp_hidden: int = 200) -> ml_colle
     # HDF5 dataset directory written by dail_jax.data; None -> the synthetic provider.
     c.dataset.path = config_dict.placeholder(str)
     c.dataset.val_fraction = 0.1  # paper: 90 / 10 split
+    c.dataset.split_seed = 0  # the episode split (fixed per dataset, independent of c.seed)
+    # Only steps of this subtask (KnotTying: one subtask dataset per run); None = all.
+    c.dataset.subtask = config_dict.placeholder(str)
     c.dataset.image_size = 256  # global image side (paper: 256)
     c.dataset.synthetic = ml_collections.ConfigDict()
     c.dataset.synthetic.num_episodes = 40
@@ -86,7 +89,8 @@ def base_config(task: str, dataset_name: str, mlp_hidden: int = 200) -> ml_colle
     c.optim.b1 = 0.9
     c.optim.b2 = 0.999
     c.optim.eps = 1e-8
-    c.optim.warmup_steps = 0  # linear warm-up (0 = constant lr, as in the paper)
+    c.optim.schedule = "constant"  # constant (paper) | cosine (decay to 0 at the last step)
+    c.optim.warmup_steps = 0  # linear warm-up from 0 (0 = none, as in the paper)
     c.optim.grad_clip = 0.0  # global-norm clip (0 = off)
 
     c.train = ml_collections.ConfigDict()
@@ -122,7 +126,6 @@ def apply_smoke(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     c.train.num_epochs = 2
     c.train.log_every = 2
     c.train.checkpoint_every = 4
-    c.train.progress = False
     return c
 
 
@@ -277,6 +280,8 @@ def task_config(task: str, arg: str | None, mlp_hidden: int = 200,
                               f"valid: {', '.join(subtasks)}")
         name = f"{task}/{chosen[0]}"
     c = base_config(task, name, mlp_hidden=mlp_hidden)
+    if subtasks:
+        c.dataset.subtask = chosen[0]
     models = [p for p in parts if p in MODEL_ARGS]
     if len(models) > 1:
         raise ConfigError(f"pick one model, got {', '.join(models)}")

@@ -1,0 +1,502 @@
+"""Training: the gaze MDN and the policy, one jitted data-parallel step, orbax checkpoints.
+
+Pieces (each small, each usable alone):
+
+  make_optimizer(cfg)                 RAdam (paper), optional warm-up and clipping
+  init_state(cfg, data, tx)           the train state: a plain dict (big_vision style)
+  make_loss_fn(cfg)                   per-sample losses; train and eval share it
+  make_train_step(cfg, tx)            state, batch -> state, metrics   (jit, donated state)
+  make_eval_step(cfg)                 params, norm, batch, mask -> metric sums
+  Checkpoints(workdir)                orbax: "latest" (resume) and "best" (by val loss)
+  run(cfg, workdir)                   the loop: resume, train, validate, checkpoint, log
+
+Train state = {"params": {"gaze", "policy"}, "opt_state", "step", "rng", "norm"}.
+The two networks are trained together in one step on disjoint parameters: the
+gaze MDN on the whole image + gripper angles against the recorded gaze, the
+policy on the crop around the *recorded* gaze (paper); at test time
+``models.pipeline.make_infer`` crops around the predicted gaze.
+
+Data parallelism: a 1-D ``Mesh`` over all devices, the batch sharded along it
+(``NamedSharding(mesh, P("data"))``) and the state replicated; XLA inserts the
+gradient all-reduce. Multi-host: set ``train.distributed=True`` (calls
+``jax.distributed.initialize()``); each process reads only its slice of every
+global batch and ``jax.make_array_from_process_local_data`` assembles it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import queue
+import sys
+import threading
+import time
+from typing import Any, Iterator
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+import orbax.checkpoint as ocp
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from dail_jax import losses
+from dail_jax.models import get_model
+from dail_jax.models.foveation import foveate
+from dail_jax.models.pipeline import gaze_inputs, normalize_action, normalize_state, to_float_image
+from dail_jax.train_data import TRAIN_KEYS, TrainData, epoch_order, open_train_data
+
+METRIC_KEYS = ("loss", "gaze_nll", "policy", "l2", "l1", "angular", "bce")
+
+
+class TrainingDiverged(RuntimeError):
+    """A non-finite loss or gradient; the message says where the last good checkpoint is."""
+
+
+def log(msg: str) -> None:
+    if jax.process_index() == 0:
+        print(f"[dail_jax.train] {msg}", file=sys.stderr, flush=True)
+
+
+# ----------------------------------------------------------------------------- optimiser
+
+def lr_schedule(ocfg, total_steps: int):
+    """Linear warm-up (optional) then constant (paper) or cosine decay to 0 at ``total_steps``."""
+    warm = int(ocfg.warmup_steps)
+    if ocfg.schedule == "constant":
+        main = optax.constant_schedule(ocfg.lr)
+    elif ocfg.schedule == "cosine":
+        main = optax.cosine_decay_schedule(ocfg.lr, max(int(total_steps) - warm, 1))
+    else:
+        raise ValueError(f"optim.schedule {ocfg.schedule!r} is not supported; use constant or cosine")
+    if warm > 0:
+        return optax.join_schedules([optax.linear_schedule(0.0, ocfg.lr, warm), main], [warm])
+    return main
+
+
+def make_optimizer(cfg, total_steps: int) -> optax.GradientTransformation:
+    o = cfg.optim
+    if o.name != "radam":
+        raise ValueError(f"optim.name {o.name!r} is not supported; use 'radam' (the paper's)")
+    tx = optax.radam(lr_schedule(o, total_steps), b1=o.b1, b2=o.b2, eps=o.eps)
+    if o.grad_clip > 0:
+        tx = optax.chain(optax.clip_by_global_norm(o.grad_clip), tx)
+    return tx
+
+
+# ----------------------------------------------------------------------------- state
+
+def init_state(cfg, data: TrainData, tx) -> dict:
+    """Fresh train state (host numpy arrays); a pure function of cfg.seed and the data's stats."""
+    key = jax.random.PRNGKey(int(cfg.seed))
+    k_gaze, k_policy, k_train = jax.random.split(key, 3)
+    params = {"gaze": get_model("gaze_mdn", cfg).init(k_gaze),
+              "policy": get_model(cfg.model.name, cfg).init(k_policy)}
+    opt_state = jax.tree.map(np.asarray, tx.init(params))
+    return {"params": params, "opt_state": opt_state, "step": np.zeros((), np.int32),
+            "rng": np.asarray(k_train), "norm": {k: np.asarray(v, np.float32) for k, v in data.norm.items()}}
+
+
+# ----------------------------------------------------------------------------- steps
+
+def make_loss_fn(cfg):
+    """losses(params, batch, norm, train, rng) -> dict of per-sample (B,) arrays."""
+    gaze_model = get_model("gaze_mdn", cfg)
+    policy = get_model(cfg.model.name, cfg)
+    crop_size = int(cfg.model.crop_size)
+    lc = cfg.loss
+    weights = {"l2": float(lc.l2), "l1": float(lc.l1), "angular": float(lc.angular),
+               "gripper": float(lc.gripper)}
+    w_gaze, w_policy = float(lc.gaze), float(lc.policy)
+
+    def loss_fn(params, batch, norm, train: bool, rng=None):
+        img = to_float_image(batch["image"])
+        state_n = normalize_state(batch["state"], norm)
+        mdn = gaze_model.apply(params["gaze"], img, gaze_inputs(state_n))
+        nll = losses.mdn_nll(mdn["mu"], mdn["sigma"], mdn["rho"], mdn["log_p"], batch["gaze"])
+        # Policy input: the crop around the *recorded* gaze (paper), sampled from the uint8 image.
+        crop = foveate(batch["image"], batch["gaze"], crop_size) / 255.0
+        out = policy.apply(params["policy"], crop, state_n, train=train, rng=rng)
+        pl = losses.policy_loss(out["action"], normalize_action(batch["action"], norm),
+                                out["gripper_logit"], batch["gripper_close"], weights)
+        return {"loss": w_gaze * nll + w_policy * pl["total"], "gaze_nll": nll, "policy": pl["total"],
+                "l2": pl["l2"], "l1": pl["l1"], "angular": pl["angular"], "bce": pl["bce"]}
+
+    return loss_fn
+
+
+def make_train_step(cfg, tx, total_steps: int):
+    loss_fn = make_loss_fn(cfg)
+    sched = lr_schedule(cfg.optim, total_steps)
+
+    def train_step(state, batch):
+        rng, sub = jax.random.split(state["rng"])
+
+        def objective(params):
+            per = loss_fn(params, batch, state["norm"], True, sub)
+            return per["loss"].mean(), per
+
+        (_, per), grads = jax.value_and_grad(objective, has_aux=True)(state["params"])
+        updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
+        params = optax.apply_updates(state["params"], updates)
+        metrics = {k: v.mean() for k, v in per.items()}
+        metrics["grad_norm"] = optax.tree.norm(grads)
+        metrics["lr"] = sched(state["step"])
+        new = dict(state, params=params, opt_state=opt_state, step=state["step"] + 1, rng=rng)
+        return new, metrics
+
+    return train_step
+
+
+def make_eval_step(cfg):
+    loss_fn = make_loss_fn(cfg)
+
+    def eval_step(params, norm, batch, mask):
+        per = loss_fn(params, batch, norm, False)
+        sums = {k: jnp.sum(v * mask) for k, v in per.items()}
+        sums["count"] = jnp.sum(mask)
+        return sums
+
+    return eval_step
+
+
+# ----------------------------------------------------------------------------- devices
+
+@dataclasses.dataclass(frozen=True)
+class Parallel:
+    """The mesh and shardings of a data-parallel run."""
+
+    mesh: Mesh
+    replicated: NamedSharding
+    batch: NamedSharding
+
+    @classmethod
+    def over(cls, devices=None) -> "Parallel":
+        devices = list(devices) if devices is not None else jax.devices()
+        mesh = Mesh(np.asarray(devices), ("data",))
+        return cls(mesh, NamedSharding(mesh, P()), NamedSharding(mesh, P("data")))
+
+    @property
+    def num_devices(self) -> int:
+        return self.mesh.devices.size
+
+    @property
+    def num_local_devices(self) -> int:
+        return sum(d.process_index == jax.process_index() for d in self.mesh.devices.flat)
+
+    def put_replicated(self, tree):
+        """Host arrays (identical on every process) -> global replicated arrays."""
+        return jax.tree.map(
+            lambda x: jax.make_array_from_callback(np.shape(x), self.replicated,
+                                                   lambda idx, x=np.asarray(x): x[idx]), tree)
+
+    def put_batch(self, local_batch):
+        """This process's rows of a global batch -> one global array sharded along the batch."""
+        return jax.tree.map(lambda x: jax.make_array_from_process_local_data(self.batch, x), local_batch)
+
+
+def compile_steps(cfg, tx, par: Parallel, total_steps: int):
+    train_step = jax.jit(make_train_step(cfg, tx, total_steps), in_shardings=(par.replicated, par.batch),
+                         out_shardings=(par.replicated, par.replicated), donate_argnums=(0,))
+    eval_step = jax.jit(make_eval_step(cfg),
+                        in_shardings=(par.replicated, par.replicated, par.batch, par.batch),
+                        out_shardings=par.replicated)
+    return train_step, eval_step
+
+
+# ----------------------------------------------------------------------------- checkpoints
+
+def _config_json(cfg) -> dict:
+    return json.loads(cfg.to_json_best_effort())
+
+
+class Checkpoints:
+    """Two orbax managers under ``workdir/checkpoints``.
+
+    ``latest``: every ``train.checkpoint_every`` steps and at each epoch end
+    (keeps ``train.keep_latest``) -> automatic resume. ``best``: at each epoch
+    end with its validation loss, keeps the single best. Each checkpoint holds
+    ``state`` (params, opt_state, step, rng, norm) and ``meta`` (JSON: config,
+    dataset name and hash, norm stats, epoch, val metrics). Saving is
+    synchronous and orbax commits by atomic rename, so a killed run leaves
+    only complete checkpoints.
+    """
+
+    def __init__(self, workdir: str, keep_latest: int = 2):
+        root = os.path.join(os.path.abspath(workdir), "checkpoints")
+        common = dict(enable_async_checkpointing=False, create=True)
+        self.latest = ocp.CheckpointManager(
+            os.path.join(root, "latest"), item_names=("state", "meta"),
+            options=ocp.CheckpointManagerOptions(max_to_keep=keep_latest, **common))
+        self.best = ocp.CheckpointManager(
+            os.path.join(root, "best"), item_names=("state", "meta"),
+            options=ocp.CheckpointManagerOptions(max_to_keep=1, best_fn=lambda m: m["val_loss"],
+                                                 best_mode="min", **common))
+
+    @staticmethod
+    def _args(state, meta):
+        return ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta))
+
+    def save_latest(self, step: int, state, meta) -> None:
+        if step not in self.latest.all_steps():
+            self.latest.save(step, args=self._args(state, meta))
+
+    def save_best(self, step: int, state, meta, val_loss: float) -> None:
+        self.best.save(step, args=self._args(state, meta), metrics={"val_loss": float(val_loss)})
+
+    @staticmethod
+    def restore(manager, step, like):
+        """Restore ``step`` into arrays shaped and sharded like the pytree ``like``."""
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
+        got = manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract),
+                                                            meta=ocp.args.JsonRestore()))
+        return got["state"], got["meta"]
+
+    def close(self) -> None:
+        self.latest.close()
+        self.best.close()
+
+
+def restore_checkpoint(path: str, cfg=None, which: str = "best"):
+    """Load (state, meta) from a run directory for evaluation/export; the config comes from meta.
+
+    Returns host numpy arrays. ``which`` = "best" or "latest".
+    """
+    mgr = ocp.CheckpointManager(os.path.join(os.path.abspath(path), "checkpoints", which),
+                                item_names=("state", "meta"),
+                                options=ocp.CheckpointManagerOptions(read_only=True))
+    step = mgr.best_step() if which == "best" else mgr.latest_step()
+    if step is None:
+        raise FileNotFoundError(f"no {which} checkpoint under {path}/checkpoints/{which}")
+    got = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(),
+                                                    meta=ocp.args.JsonRestore()))
+    mgr.close()
+    return jax.tree.map(np.asarray, got["state"]), got["meta"]
+
+
+def config_from_meta(meta) -> ml_collections.ConfigDict:
+    """The run's config as saved in a checkpoint (lists turned back into tuples)."""
+    def fix(d):
+        return {k: fix(v) if isinstance(v, dict) else tuple(v) if isinstance(v, list) else v
+                for k, v in d.items()}
+    return ml_collections.ConfigDict(fix(meta["config"]))
+
+
+# ----------------------------------------------------------------------------- loop helpers
+
+def _prefetch(it: Iterator, size: int = 2) -> Iterator:
+    """Run ``it`` in a daemon thread, ``size`` items ahead (host batch assembly overlaps compute)."""
+    q: queue.Queue = queue.Queue(maxsize=size)
+    end = object()
+
+    def work():
+        try:
+            for x in it:
+                q.put(x)
+        except BaseException as e:  # re-raised in the consumer
+            q.put(e)
+        q.put(end)
+
+    threading.Thread(target=work, daemon=True, name="dail_jax-train-prefetch").start()
+    while True:
+        x = q.get()
+        if x is end:
+            return
+        if isinstance(x, BaseException):
+            raise x
+        yield x
+
+
+def _train_batches(data: TrainData, seed: int, start_step: int, spe: int, global_bs: int,
+                   local_bs: int, proc: int) -> Iterator[dict]:
+    """Host batches from ``start_step`` on: epoch e's order is epoch_order(seed, e)."""
+    step = start_step
+    while True:
+        epoch, b = divmod(step, spe)
+        order = epoch_order(seed, epoch, data.train.num_steps)
+        for i in range(b, spe):
+            rows = order[i * global_bs:(i + 1) * global_bs][proc * local_bs:(proc + 1) * local_bs]
+            yield data.train.gather(rows)
+        step = (epoch + 1) * spe
+
+
+def evaluate(eval_step, params, norm, data: TrainData, par: Parallel, per_device: int) -> dict:
+    """Mean of every metric over the whole validation split (last batch padded and masked)."""
+    gbs = per_device * par.num_devices
+    lbs = per_device * par.num_local_devices
+    proc = jax.process_index()
+    n = data.val.num_steps
+    sums = None
+    for start in range(0, n, gbs):
+        rows = np.arange(start, start + gbs)
+        mask = (rows < n).astype(np.float32)
+        rows = np.minimum(rows, n - 1)
+        sl = slice(proc * lbs, (proc + 1) * lbs)
+        batch = data.val.gather(rows[sl])
+        out = eval_step(params, norm, par.put_batch(batch), par.put_batch(mask[sl]))
+        sums = out if sums is None else jax.tree.map(jnp.add, sums, out)
+    sums = jax.device_get(sums)
+    count = float(sums.pop("count"))
+    return {k: float(v) / count for k, v in sums.items()}
+
+
+class _Metrics:
+    """Device metrics of recent steps; pulled to the host (one sync) only when needed."""
+
+    def __init__(self):
+        self.pending: list[tuple[int, dict]] = []
+
+    def add(self, step: int, m: dict) -> None:
+        self.pending.append((step, m))
+
+    def flush(self, last_good: int | None, ckpt_dir: str) -> list[tuple[int, dict]]:
+        got = [(s, jax.device_get(m)) for s, m in self.pending]
+        self.pending = []
+        for s, m in got:
+            bad = [k for k in ("loss", "grad_norm") if not math.isfinite(float(m[k]))]
+            if bad:
+                where = (f"last good checkpoint: step {last_good} in {ckpt_dir}" if last_good is not None
+                         else "no checkpoint was saved yet")
+                raise TrainingDiverged(
+                    f"{bad[0]} became {float(m[bad[0]])} at step {s}; {where}; try a lower "
+                    f"--config.optim.lr or --config.optim.grad_clip, and check the data for NaN/inf")
+        return got
+
+
+def _check_resume(meta: dict, data: TrainData, cfg) -> None:
+    if meta["dataset"]["hash"] != data.hash:
+        raise ValueError(f"the workdir's run was trained on {meta['dataset']['name']} "
+                         f"(hash {meta['dataset']['hash']}), not {data.name} (hash {data.hash}); "
+                         f"use a fresh --workdir")
+    saved = meta["config"]
+    for sec in ("model", "gaze"):
+        now = _config_json(cfg)[sec]
+        if saved[sec] != now:
+            diff = sorted(k for k in now if saved[sec].get(k) != now[k])
+            raise ValueError(f"the workdir's run used a different {sec} config (differs in: "
+                             f"{', '.join(diff)}); use a fresh --workdir or the same overrides")
+
+
+# ----------------------------------------------------------------------------- run
+
+def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None) -> dict:
+    """Train to the end of the configured schedule, resuming from ``workdir`` if it has a run.
+
+    Returns a summary: final step, last train/val metrics, best val loss.
+    """
+    if cfg.train.distributed:
+        jax.distributed.initialize()  # env (coordinator, process id/count) from the cluster
+    par = Parallel.over(devices)
+    data = data if data is not None else open_train_data(cfg)
+    t = cfg.train
+    gbs = int(t.batch_size_per_device) * par.num_devices
+    lbs = int(t.batch_size_per_device) * par.num_local_devices
+    spe = data.train.num_steps // gbs
+    if spe < 1:
+        raise ValueError(f"the training split has {data.train.num_steps} steps, fewer than one global "
+                         f"batch of {gbs}; lower --config.train.batch_size_per_device")
+    total = int(t.num_epochs) * spe
+    if t.max_steps > 0:
+        total = min(total, int(t.max_steps))
+
+    tx = make_optimizer(cfg, total)
+    train_step, eval_step = compile_steps(cfg, tx, par, total)
+    state = par.put_replicated(init_state(cfg, data, tx))
+    os.makedirs(workdir, exist_ok=True)
+    ckpt = Checkpoints(workdir, int(t.keep_latest))
+    ckpt_dir = os.path.join(os.path.abspath(workdir), "checkpoints", "latest")
+    last_saved = ckpt.latest.latest_step()
+    if last_saved is not None:
+        state, meta = Checkpoints.restore(ckpt.latest, last_saved, state)
+        _check_resume(meta, data, cfg)
+        log(f"resumed from checkpoint at step {last_saved} ({ckpt_dir})")
+    step = int(jax.device_get(state["step"]))
+
+    cfg_json = _config_json(cfg)
+    if jax.process_index() == 0:
+        tmp = os.path.join(workdir, "config.json.tmp")
+        with open(tmp, "w") as f:
+            json.dump(cfg_json, f, indent=2)
+        os.replace(tmp, os.path.join(workdir, "config.json"))
+
+    def meta(epoch, val=None):
+        return {"config": cfg_json, "dataset": {"name": data.name, "hash": data.hash},
+                "norm": {k: [float(x) for x in v] for k, v in data.norm.items()},
+                "step": step, "epoch": epoch, "val": val, "num_devices": par.num_devices,
+                "global_batch": gbs}
+
+    writer = None
+    if jax.process_index() == 0:
+        from tensorboardX import SummaryWriter
+        writer = SummaryWriter(os.path.join(workdir, "tb"))
+    from tqdm import tqdm
+    bar = tqdm(total=total, initial=step, desc=f"train {cfg.model.name}", unit="step", dynamic_ncols=True,
+               disable=not (t.progress and jax.process_index() == 0))
+    log(f"{data.name}: {data.train.num_steps} train / {data.val.num_steps} val steps; "
+        f"{par.num_devices} device(s), global batch {gbs}, {spe} steps/epoch, {total} steps")
+
+    metrics = _Metrics()
+    last = {"train": None, "val": None}
+    history: list[dict] = []  # one entry per host sync: mean train metrics since the previous one
+    batches = _prefetch(_train_batches(data, int(cfg.seed), step, spe, gbs, lbs, jax.process_index()))
+    t_log, step_log = time.perf_counter(), step
+
+    def flush_logs():
+        nonlocal t_log, step_log
+        got = metrics.flush(last_saved, ckpt_dir)
+        if not got:
+            return
+        now = time.perf_counter()
+        sps = (step - step_log) * gbs / max(now - t_log, 1e-9)
+        t_log, step_log = now, step
+        mean = {k: float(np.mean([float(m[k]) for _, m in got])) for k in got[0][1]}
+        last["train"] = mean
+        history.append({"step": step, **mean})
+        if writer is not None:
+            for k, v in mean.items():
+                writer.add_scalar(f"train/{k}", v, step)
+            writer.add_scalar("train/samples_per_sec", sps, step)
+        bar.set_postfix(loss=f"{mean['loss']:.4g}", pol=f"{mean['policy']:.4g}")
+
+    try:
+        while step < total:
+            batch = par.put_batch(next(batches))
+            state, m = train_step(state, batch)
+            step += 1
+            metrics.add(step, m)
+            bar.update(1)
+            end_of_epoch = step % spe == 0
+            if step % t.log_every == 0 or end_of_epoch or step == total:
+                flush_logs()
+            if end_of_epoch:
+                epoch = step // spe - 1
+                val = evaluate(eval_step, state["params"], state["norm"], data, par,
+                               int(t.eval_batch_size_per_device))
+                last["val"] = val
+                if not math.isfinite(val["loss"]):
+                    raise TrainingDiverged(f"validation loss became {val['loss']} after epoch {epoch}; "
+                                           f"last good checkpoint: step {last_saved} in {ckpt_dir}")
+                if writer is not None:
+                    for k, v in val.items():
+                        writer.add_scalar(f"val/{k}", v, step)
+                ckpt.save_latest(step, state, meta(epoch, val))
+                ckpt.save_best(step, state, meta(epoch, val), val["loss"])
+                last_saved = step
+                bar.write(f"epoch {epoch}: step {step} train loss {last['train']['loss']:.5g} "
+                          f"val loss {val['loss']:.5g} (policy {val['policy']:.5g}, "
+                          f"gaze nll {val['gaze_nll']:.5g})") if t.progress else None
+            elif step % t.checkpoint_every == 0 or step == total:
+                flush_logs()  # never checkpoint a state whose steps were not checked finite
+                ckpt.save_latest(step, state, meta(step // spe))
+                last_saved = step
+    finally:
+        bar.close()
+        if writer is not None:
+            writer.close()
+        ckpt.close()
+    best = ckpt.best.best_step() if ckpt.best.all_steps() else None
+    return {"step": step, "train": last["train"], "val": last["val"], "best_step": best,
+            "history": history, "state": state}

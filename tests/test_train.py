@@ -1,0 +1,265 @@
+"""Training: overfitting, checkpoint round trips, SIGKILL resume, NaN stop, config errors, sharding.
+
+CPU compile time dominates; the tests share the smoke config (so the
+persistent XLA cache in .jax_cache serves the subprocesses too) and keep
+step counts small.
+"""
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import jax
+import numpy as np
+import pytest
+
+from dail_jax.config import ConfigError, load_config, parse_command_line, set_override
+from dail_jax.models.pipeline import make_infer
+from dail_jax import train
+from dail_jax.train_data import Split, open_train_data
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SMOKE = os.path.join(ROOT, "experiments", "configs", "pick.py:smoke")
+
+
+def _env(**extra):
+    env = dict(os.environ)
+    env.update(JAX_PLATFORMS="cpu", MUJOCO_GL="disable",
+               JAX_COMPILATION_CACHE_DIR=os.path.join(ROOT, ".jax_cache"),
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="1")
+    env.update(extra)
+    return env
+
+
+def smoke(**overrides):
+    cfg = load_config(SMOKE)
+    cfg.train.progress = False
+    for k, v in overrides.items():
+        set_override(cfg, k, str(v))
+    return cfg
+
+
+def _leaves(tree):
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
+
+
+def _same(a, b):
+    la, lb = _leaves(a), _leaves(b)
+    return len(la) == len(lb) and all(x.shape == y.shape and np.array_equal(x, y) for x, y in zip(la, lb))
+
+
+# ----------------------------------------------------------------------------- learning
+
+def test_small_model_overfits_two_episodes():
+    # 3 synthetic episodes -> the 90/10 episode split keeps 2 for training (24 steps).
+    cfg = smoke(**{"dataset.synthetic.num_episodes": 3, "model.d_model": 32, "model.mlp_hidden": 128,
+                   "optim.lr": 3e-3, "optim.schedule": "cosine"})
+    data = open_train_data(cfg)
+    assert data.train.num_steps == 2 * cfg.dataset.synthetic.episode_len
+    steps, bs = 400, cfg.train.batch_size_per_device
+    par = train.Parallel.over()
+    tx = train.make_optimizer(cfg, steps)
+    train_step, _ = train.compile_steps(cfg, tx, par, steps)
+    state = par.put_replicated(train.init_state(cfg, data, tx))
+    batches = train._train_batches(data, cfg.seed, 0, data.train.num_steps // bs, bs, bs, 0)
+    hist = []
+    for _ in range(steps):
+        state, m = train_step(state, par.put_batch(next(batches)))
+        hist.append(m)
+    hist = jax.device_get(hist)
+    pol = np.array([h["policy"] for h in hist])
+    nll = np.array([h["gaze_nll"] for h in hist])
+    first, last = pol[:5].mean(), pol[-20:].mean()
+    assert first / last >= 10.0, (first, last)
+    assert nll[-20:].mean() < nll[:5].mean() - 1.0, (nll[:5].mean(), nll[-20:].mean())
+    assert int(state["step"]) == steps
+
+
+# ----------------------------------------------------------------------------- checkpoints
+
+@pytest.fixture(scope="module")
+def first_run(tmp_path_factory):
+    """6 steps of the smoke config: 4 steps per epoch -> epoch-end checkpoint at 4, final at 6."""
+    wd = str(tmp_path_factory.mktemp("run_a"))
+    cfg = smoke(**{"train.max_steps": 6})
+    return cfg, wd, train.run(cfg, wd)
+
+
+def test_checkpoint_holds_full_state_and_restores_bit_identical(first_run):
+    cfg, wd, summary = first_run
+    assert summary["step"] == 6 and summary["best_step"] == 4
+    state, meta = train.restore_checkpoint(wd, which="latest")
+    assert set(state) == {"params", "opt_state", "step", "rng", "norm"}
+    assert int(state["step"]) == 6
+    live = jax.device_get(summary["state"])
+    assert _same(state, live)  # params, optimizer state, rng, norm: bit for bit
+    assert meta["dataset"]["name"] == "synthetic/pick" and len(meta["dataset"]["hash"]) == 16
+    assert meta["config"]["model"]["name"] == "transformer" and meta["step"] == 6
+    np.testing.assert_array_equal(np.asarray(meta["norm"]["state_std"], np.float32), state["norm"]["state_std"])
+    # Same outputs from the restored params through the shared inference function.
+    infer = jax.jit(make_infer(train.config_from_meta(meta)))
+    s = cfg.dataset.image_size
+    img = np.random.default_rng(0).integers(0, 256, (2, s, s, 3), dtype=np.uint8)
+    left, right = np.zeros((2, 10), np.float32), np.ones((2, 10), np.float32)
+    a = infer(state["params"], img, left, right, state["norm"])
+    b = infer(live["params"], img, left, right, live["norm"])
+    for k in ("gaze", "action", "gripper_logit"):
+        np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]))
+    best, best_meta = train.restore_checkpoint(wd, which="best")
+    assert int(best["step"]) == 4 and np.isfinite(best_meta["val"]["loss"])
+    assert os.path.isfile(os.path.join(wd, "config.json"))
+    assert any(f.startswith("events") for f in os.listdir(os.path.join(wd, "tb")))
+
+
+def test_same_seed_same_run_and_resume_continues(first_run, tmp_path):
+    cfg, wd, summary = first_run
+    again = train.run(smoke(**{"train.max_steps": 6}), str(tmp_path / "b"))
+    assert _same(jax.device_get(again["state"]["params"]), jax.device_get(summary["state"]["params"]))
+    # Resume the first run for two more steps == an uninterrupted 8-step run.
+    resumed = train.run(smoke(**{"train.max_steps": 8}), wd)
+    straight = train.run(smoke(**{"train.max_steps": 8}), str(tmp_path / "c"))
+    assert resumed["step"] == straight["step"] == 8
+    assert _same(jax.device_get(resumed["state"]), jax.device_get(straight["state"]))
+
+
+def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path):
+    cfg = smoke(**{"train.max_steps": 12, "train.checkpoint_every": 2, "train.log_every": 1})
+    data = open_train_data(cfg)
+    calls = {"n": 0}
+
+    def poisoned(rows, gather=data.train.gather):
+        calls["n"] += 1
+        b = gather(rows)
+        if calls["n"] > 5:  # batches from the 6th on carry a NaN action
+            b["action"] = b["action"].copy()
+            b["action"][0, 0] = np.nan
+        return b
+
+    bad = dataclasses.replace(data, train=Split(data.train.num_steps, poisoned))
+    with pytest.raises(train.TrainingDiverged, match=r"loss became nan at step 6; last good checkpoint: step 4"):
+        train.run(cfg, str(tmp_path), data=bad)
+    state, _ = train.restore_checkpoint(str(tmp_path), which="latest")
+    assert int(state["step"]) == 4
+    assert all(np.all(np.isfinite(x)) for x in _leaves(state["params"]))
+
+
+# ----------------------------------------------------------------------------- SIGKILL
+
+def _steps(d):
+    return sorted(int(n) for n in os.listdir(d) if n.isdigit()) if os.path.isdir(d) else []
+
+
+def test_sigkill_mid_epoch_resumes_from_last_checkpoint(tmp_path):
+    wd = str(tmp_path / "killed")
+    latest = os.path.join(wd, "checkpoints", "latest")
+    base = [sys.executable, "-m", "experiments.train", "--config", SMOKE, "--workdir", wd,
+            "--config.train.checkpoint_every=2", "--config.train.progress=false",
+            "--config.train.num_epochs=1000"]
+    p = subprocess.Popen(base, cwd=ROOT, env=_env(),
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.time() + 150
+        # 4 steps per epoch: a checkpoint at step 4k+2 is a mid-epoch one.
+        while not any(s % 4 == 2 and s > 4 for s in _steps(latest)):
+            assert p.poll() is None, p.stderr.read().decode()[-2000:]
+            assert time.time() < deadline, "no mid-epoch checkpoint within 150 s"
+            time.sleep(0.05)
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait(timeout=30)
+    finally:
+        if p.poll() is None:
+            os.kill(p.pid, signal.SIGKILL)
+            p.wait()
+        p.stderr.close()
+    assert p.returncode == -signal.SIGKILL
+    last = _steps(latest)[-1]
+    target = last + 3
+    r = subprocess.run(base + [f"--config.train.max_steps={target}"], cwd=ROOT, env=_env(),
+                       capture_output=True, text=True, timeout=180)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert f"resumed from checkpoint at step {last}" in r.stderr
+    assert f"done: step {target}" in r.stdout
+    assert _steps(latest)[-1] == target
+    # The resumed run is the run that was never interrupted.
+    resumed, _ = train.restore_checkpoint(wd, which="latest")
+    straight = train.run(smoke(**{"train.max_steps": target, "train.checkpoint_every": 2,
+                                  "train.num_epochs": 1000}),
+                         str(tmp_path / "straight"))
+    assert _same(resumed["params"], jax.device_get(straight["state"]["params"]))
+    assert int(resumed["step"]) == target
+
+
+# ----------------------------------------------------------------------------- config errors
+
+def test_config_typo_gives_one_line_error_listing_keys():
+    with pytest.raises(ConfigError) as e:
+        parse_command_line(["--config", SMOKE, "--config.optim.lrr=3e-4"])
+    msg = str(e.value)
+    assert "\n" not in msg and "optim.lrr" in msg and "lr" in msg and "warmup_steps" in msg
+    with pytest.raises(ConfigError, match="valid keys: dataset, gaze, loss, model, optim, seed, task, train"):
+        parse_command_line(["--config", SMOKE, "--config.optimm.lr=1"])
+    with pytest.raises(ConfigError, match="bad value 'fast' for optim.lr"):
+        parse_command_line(["--config", SMOKE, "--config.optim.lr=fast"])
+    cfg, extra = parse_command_line(["--config", SMOKE, "--config.optim.lr=3e-4",
+                                     "--config.model.conv_channels=(4,8)", "--workdir", "/x"])
+    assert cfg.optim.lr == 3e-4 and cfg.model.conv_channels == (4, 8) and extra == {"workdir": "/x"}
+
+
+def test_cli_typo_exit_code_and_single_line():
+    r = subprocess.run([sys.executable, "-m", "experiments.train", "--config", SMOKE,
+                        "--config.train.num_epoch=3", "--workdir", "/tmp/unused"],
+                       cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "unknown config key 'train.num_epoch'" in lines[0]
+    assert "num_epochs" in lines[0]
+
+
+# ----------------------------------------------------------------------------- sharding
+
+_MULTI = textwrap.dedent("""
+    import json, jax, numpy as np
+    from dail_jax.config import load_config
+    from dail_jax import train
+    from dail_jax.train_data import open_train_data
+    assert jax.device_count() == 4, jax.devices()
+    out = {}
+    for ndev, per in ((1, 8), (4, 2)):
+        c = load_config(%r)
+        c.train.batch_size_per_device = per
+        d = open_train_data(c)
+        par = train.Parallel.over(jax.devices()[:ndev])
+        tx = train.make_optimizer(c, 3)
+        ts, es = train.compile_steps(c, tx, par, 3)
+        st = par.put_replicated(train.init_state(c, d, tx))
+        it = train._train_batches(d, 0, 0, d.train.num_steps // 8, 8, 8 // ndev * ndev, 0)
+        losses = []
+        for _ in range(3):
+            b = par.put_batch(next(it))
+            assert len(b["image"].sharding.device_set) == ndev
+            assert b["image"].addressable_shards[0].data.shape[0] == 8 // ndev
+            st, m = ts(st, b)
+            losses.append(float(m["loss"]))
+        ev = train.evaluate(es, st["params"], st["norm"], d, par, per)
+        leaves = [np.asarray(x, np.float64) for x in jax.tree_util.tree_leaves(st["params"])]
+        out[ndev] = {"losses": losses, "val": ev["loss"], "param_sum": float(sum(np.abs(x).sum() for x in leaves))}
+    print("RESULT " + json.dumps(out))
+""")
+
+
+def test_data_parallel_over_4_devices_matches_single_device():
+    r = subprocess.run([sys.executable, "-c", _MULTI % SMOKE], cwd=ROOT, capture_output=True, text=True,
+                       timeout=240, env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=4 "
+                                                       "--xla_backend_optimization_level=0"))
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads([ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")][0][7:])
+    one, four = res["1"], res["4"]
+    np.testing.assert_allclose(four["losses"], one["losses"], rtol=2e-5)
+    np.testing.assert_allclose(four["val"], one["val"], rtol=2e-5)
+    np.testing.assert_allclose(four["param_sum"], one["param_sum"], rtol=1e-5)
+    assert one["losses"][0] != one["losses"][-1]  # it trained
