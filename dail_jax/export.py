@@ -191,17 +191,65 @@ def random_inputs(config, norm, batch: int, seed: int = 0):
     return img, np.ascontiguousarray(st[:, 2:12]), np.ascontiguousarray(st[:, 12:22])
 
 
-def compare(fn_a, fn_b, config, norm, names, batch_sizes=CHECK_BATCH_SIZES, seed: int = 0) -> dict:
-    """Max |a - b| per output over random inputs at each batch size."""
+def make_policy_at_gaze(config, params, norm, attention: bool = False):
+    """In-framework second half of ``infer`` at a GIVEN gaze.
+
+    (image, gaze, left, right) -> {"action", "gripper_logit"[, "attention" (L, B, heads, 23, 23)]}.
+
+    Why: the crop is a bilinear sample at ``gaze * image_size``, so d(crop)/d(gaze) is
+    image_size x the image gradient (~64 per unit on a noise image). A gaze that differs
+    by a few float32 ULPs between runtimes (~5e-7) therefore moves action/logit by up to
+    ~1e-4 on random-noise images although every op agrees to ~1e-6. Comparing the
+    artifact's action with the reference evaluated at the ARTIFACT's gaze separates the
+    runtimes' arithmetic from that conditioning. Built from the pipeline's own pieces
+    (foveate, normalize_state, the policy's apply, denormalize_action).
+    """
+    from dail_jax.models import get_model
+    from dail_jax.models.foveation import foveate
+    from dail_jax.models.pipeline import denormalize_action, normalize_state, to_float_image
+
+    policy = get_model(config.model.name, config)
+    crop_size = int(config.model.crop_size)
+    norm = {k: jnp.asarray(np.asarray(v, np.float32)) for k, v in norm.items()}
+
+    @jax.jit
+    def at_gaze(image, gaze, left, right):
+        img = to_float_image(image)
+        state = jnp.concatenate([gaze, left, right], axis=-1).astype(jnp.float32)
+        out = policy.apply(params["policy"], foveate(img, gaze, crop_size), normalize_state(state, norm),
+                           return_attention=attention)
+        res = {"action": denormalize_action(out["action"], norm), "gripper_logit": out["gripper_logit"]}
+        if attention:
+            res["attention"] = out["attention"]
+        return res
+
+    return at_gaze
+
+
+def compare(fn_a, fn_b, config, norm, names, batch_sizes=CHECK_BATCH_SIZES, seed: int = 0,
+            at_gaze=None) -> tuple[dict, dict]:
+    """Max |a - b| per output over random inputs at each batch size.
+
+    Returns (end_to_end, conditioned): ``conditioned`` has gaze end to end and action /
+    gripper_logit against ``at_gaze`` evaluated at fn_a's gaze (see make_policy_at_gaze).
+    """
     err = {n: 0.0 for n in names}
+    cond = {"gaze": 0.0, "action": 0.0, "gripper_logit": 0.0}
     for i, bsz in enumerate(batch_sizes):
         args = random_inputs(config, norm, bsz, seed + i)
-        for n, a, b in zip(names, fn_a(*args), fn_b(*args)):
-            a, b = np.asarray(a), np.asarray(b)
+        outs_a = [np.asarray(x) for x in fn_a(*args)]
+        for n, a, b in zip(names, outs_a, fn_b(*args)):
+            b = np.asarray(b)
             if a.shape != b.shape:
                 raise ExportError(f"output {n}: shape {a.shape} != reference {b.shape} at batch {bsz}")
             err[n] = max(err[n], float(np.max(np.abs(a.astype(np.float64) - b))))
-    return err
+        if at_gaze is not None:
+            got = dict(zip(names, outs_a))
+            ref_g = at_gaze(args[0], got["gaze"], args[1], args[2])
+            for n in ("action", "gripper_logit"):
+                cond[n] = max(cond[n], float(np.max(np.abs(got[n] - np.asarray(ref_g[n])))))
+    cond["gaze"] = err["gaze"]
+    return err, cond
 
 
 # --------------------------------------------------------------------------- artifact
@@ -256,11 +304,13 @@ def export_policy(config, params, norm, out: str, fmt: str = "stablehlo", *, att
         blob, info = serialize_onnx(step, config, attention)
     progress("check")
     ref = jax.jit(step)
-    err = compare(run_payload(fmt, blob), lambda *a: tuple(np.asarray(x) for x in ref(*a)), config, norm, names)
-    worst = max(err.values())
+    err, cond = compare(run_payload(fmt, blob), lambda *a: tuple(np.asarray(x) for x in ref(*a)), config, norm,
+                        names, at_gaze=make_policy_at_gaze(config, params, norm))
+    checked = {**cond, **{k: v for k, v in err.items() if k not in cond}}
+    worst = max(checked.values())
     if not np.isfinite(worst) or worst > tolerance:
         raise ExportError(f"{fmt} payload differs from the in-framework infer by {worst:.3g} "
-                          f"(> tolerance {tolerance:g}) in {max(err, key=err.get)}; nothing written")
+                          f"(> tolerance {tolerance:g}) in {max(checked, key=checked.get)}; nothing written")
 
     progress("write")
     inputs, outputs = io_spec(config, attention)
@@ -288,7 +338,10 @@ def export_policy(config, params, norm, out: str, fmt: str = "stablehlo", *, att
             "config": _jsonable_config(config),
             "source": source or {},
             "check": {"reference": "dail_jax.models.pipeline.make_infer (jit, float32)",
-                      "batch_sizes": list(CHECK_BATCH_SIZES), "max_abs_err": err,
+                      "batch_sizes": list(CHECK_BATCH_SIZES), "inputs": "uniform uint8 noise images, "
+                      "states ~ N(state_mean, state_std)", "max_abs_err": err,
+                      "max_abs_err_at_artifact_gaze": cond, "tolerance": tolerance,
+                      "tolerance_applies_to": "max_abs_err_at_artifact_gaze (+ attention_rollout end to end)",
                       "runtime": "onnxruntime CPU" if fmt == "onnx" else f"jax.export.deserialize ({jax.default_backend()})"},
         }
         with open(os.path.join(tmp, deploy.METADATA_FILE), "w") as f:
@@ -326,4 +379,4 @@ def export_checkpoint(checkpoint: str, out: str, fmt: str = "stablehlo", *, whic
 
 
 __all__ = ["ExportError", "export_policy", "export_checkpoint", "load_checkpoint", "make_step", "rollout_jnp",
-           "io_spec", "compare", "random_inputs", "run_payload", "output_names"]
+           "io_spec", "compare", "make_policy_at_gaze", "random_inputs", "run_payload", "output_names"]

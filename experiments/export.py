@@ -53,8 +53,11 @@ def main(argv=None) -> int:
         return 2
     bar.close()
     print(f"wrote {args.out}: {deploy.describe(meta)}")
-    print("max |artifact - infer| on random inputs (batch 1, 7): "
-          + ", ".join(f"{k} {v:.2g}" for k, v in meta["check"]["max_abs_err"].items()))
+    chk = meta["check"]
+    print("max |artifact - infer| on random inputs (batch 1, 7), end to end: "
+          + ", ".join(f"{k} {v:.2g}" for k, v in chk["max_abs_err"].items())
+          + "; at the artifact's gaze: "
+          + ", ".join(f"{k} {v:.2g}" for k, v in chk["max_abs_err_at_artifact_gaze"].items()))
     return 0
 
 
