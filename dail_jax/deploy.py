@@ -141,8 +141,9 @@ class _StableHLOBackend:
         except Exception as e:  # flatbuffer / version errors from jax
             msg = str(e).splitlines()[0] if str(e) else type(e).__name__
             raise ArtifactError(f"cannot deserialize {payload} with jax {jax.__version__}: {msg}") from None
-        platform = jax.default_backend()
-        if platform not in self._exp.platforms:
+        platform = jax.default_backend()  # "cpu" | "gpu" | "tpu"; export names GPUs "cuda" / "rocm"
+        names = {"gpu": ("cuda", "rocm")}.get(platform, (platform,))
+        if not any(n in self._exp.platforms for n in names):
             raise ArtifactError(f"{payload} was lowered for {', '.join(self._exp.platforms)}, "
                                 f"not for this machine's {platform!r}; re-export with that platform")
         self._call = jax.jit(self._exp.call)
