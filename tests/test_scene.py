@@ -5,24 +5,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from dail_jax.sim import constants as C
+from dail_jax.sim import demo
 from dail_jax.sim.env import Env
 
 B, T = 8, 30  # same shapes as tests/test_controller.py: one compiled rollout for both
-LIFT = 0.10
-
-
-def _script(obj_xy, obj_z):
-  """Per-step absolute targets for both arms: above, descend, close, lift (T steps)."""
-  pos = np.zeros((B, T, 2, 3), np.float32)
-  grip = np.full((B, T, 2), C.GRIPPER_OPEN_DEG, np.float32)
-  for t in range(T):
-    z = obj_z + 0.12 if t < 6 else obj_z if t < 16 else obj_z + LIFT
-    pos[:, t, :, :2] = obj_xy
-    pos[:, t, :, 2] = z
-    if t >= 12:
-      grip[:, t] = C.GRIPPER_CLOSE_CMD_DEG
-  eul = np.broadcast_to(C.HOME_EULER.astype(np.float32), (B, T, 2, 3))
-  return jnp.asarray(pos), jnp.asarray(eul), jnp.asarray(grip)
+LIFT = demo.LIFT
 
 
 def test_collision_filter():
@@ -42,11 +29,9 @@ def test_collision_filter():
 def test_grippers_lift_fruit():
   env = Env(object_xy_noise=0.015)
   s0 = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(5), B))
-  qpos0 = np.asarray(s0.data.qpos)
-  adr = env.object_qadr  # [apple, orange]
-  obj_xy = np.stack([qpos0[:, a:a + 2] for a in adr], axis=1)  # (B, 2, 2): left arm -> apple, right -> orange
-  obj_z = np.array([qpos0[0, a + 2] for a in adr])
-  s, arm = jax.jit(jax.vmap(env.rollout_to))(s0, *_script(obj_xy, obj_z))
+  adr = env.object_qadr  # [apple, orange]: left arm -> apple, right -> orange
+  obj_xy, obj_z = demo.object_xy_z(env, np.asarray(s0.data.qpos))
+  s, arm = jax.jit(jax.vmap(env.rollout_to))(s0, *demo.fruit_lift_targets(obj_xy, obj_z, T))
   assert not bool(jnp.any(s.failed))
   qpos = np.asarray(s.data.qpos)
   sid = [env.mj_model.site(n).id for n in C.TCP_SITES]

@@ -44,6 +44,9 @@ class EnvConfig:
   # uniform xy jitter (m) of every free body around its XML position.
   arm_q_noise: float = 0.0
   object_xy_noise: float = 0.0
+  # solver overrides for experiments/benchmarks ("" / 0 = as in the XML).
+  solver: str = ""  # "newton" | "cg"
+  iterations: int = 0
 
 
 def _concrete(tree):
@@ -60,6 +63,10 @@ class Env:
     m = mujoco_cpu.load_model(cfg.xml_path)
     if abs(m.opt.timestep * cfg.substeps - C.CONTROL_DT) > 1e-9:
       raise ValueError(f"timestep {m.opt.timestep} x substeps {cfg.substeps} != control dt {C.CONTROL_DT}")
+    if cfg.solver:
+      m.opt.solver = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG}[cfg.solver]
+    if cfg.iterations:
+      m.opt.iterations = cfg.iterations
     self.mj_model = m
     self.mjx_model = mjx.put_model(m)
     joint = mujoco.mjtObj.mjOBJ_JOINT
