@@ -108,7 +108,7 @@ def _write_checkpoint(workdir, cfg, params, norm):
     from dail_jax.train import Checkpoints, _config_json
 
     ck = Checkpoints(str(workdir))
-    state = {"params": params, "norm": norm, "step": np.int32(3)}
+    state = {"params": params, "norm": norm, "step": np.asarray(3, np.int32)}
     meta = {"config": _config_json(cfg), "dataset": {"name": "pick", "hash": "test"},
             "norm": {k: [float(x) for x in v] for k, v in norm.items()}, "step": 3, "epoch": 0, "val": None}
     ck.save_best(3, state, meta, 1.0)
