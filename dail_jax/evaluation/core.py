@@ -1,0 +1,383 @@
+"""The batched closed-loop evaluator: every world in ONE jitted ``lax.scan`` over control steps.
+
+Per control step, for all worlds at once::
+
+    render head_left -> infer (gaze MDN -> foveate -> policy) -> [programmed override]
+        -> Env.step (Cartesian controller + physics) -> Task.update (the experts' detectors)
+
+The action source is the only thing that differs between ``model`` (the learned pipeline,
+``models.pipeline.make_infer``), ``expert`` (the task's scripted expert), ``zero`` and
+``random``; env, detectors, override hook and scan are the same code. ``model`` renders;
+the scripted sources render only the worlds recorded for video.
+
+Brax style: ``Evaluator`` is built once per (task, source, model config) and compiled once per
+chunk shape; params, normalisation stats and override switches are call ARGUMENTS, so several
+checkpoints with the same config share one compiled program. Worlds are sharded over all local
+devices with a 1-D ``Mesh`` along the world axis; N worlds run as ``ceil(N / chunk)`` calls of
+the same program (the last one padded), so N is not limited by device memory.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Any, Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from dail_jax.sim import constants as C
+from dail_jax.sim import render as render_lib
+from dail_jax.tasks import base
+from dail_jax.tasks import gaze as gaze_lib
+
+SOURCES = ("model", "expert", "random", "zero")
+SCRIPTED = ("expert", "random", "zero")  # one compiled program; the source is a runtime switch
+CPU_CHUNK = 64  # CPU MJX batches stay <= 128 (implicitfast at >= 256 hung on the 2-core CPU)
+MAX_CHUNK_PER_DEVICE = 4096
+MEMORY_FRACTION = 0.6  # of the device's bytes_limit a chunk may plan to use
+
+
+class EvalError(ValueError):
+  """Bad evaluation input; ``str(err)`` is one actionable line (the CLI prints it and exits 2)."""
+
+
+# --------------------------------------------------------------------------------------- starts
+
+@struct.dataclass
+class Starts:
+  """Initial positions of a batch of worlds (leading axis = world)."""
+
+  init: base.Init
+  qvel: jax.Array  # (B, nv) initial joint velocities (datasets store them; NaN here = a broken world)
+  key: jax.Array  # (B, 2) uint32 episode key; split like tasks.rollout: (init, reset, noise, policy)
+
+
+def take(starts: Starts, idx) -> Starts:
+  idx = np.asarray(idx)
+  return jax.tree.map(lambda x: np.asarray(x)[idx], starts)
+
+
+def num_worlds(starts: Starts) -> int:
+  return int(np.shape(starts.key)[0])
+
+
+# ------------------------------------------------------------------------------------ overrides
+
+class ActionOverride:
+  """Task-provided programmed actions applied on top of ANY action source (the paper's KnotTying
+  release and final tie). A task opts in by defining ``programmed_override() -> ActionOverride``.
+
+  ``switches`` names the runtime on/off flags (passed to every call, so switching does not
+  recompile); ``init`` gives one world's carry; ``apply`` edits one world's (action (14,),
+  close (2,)) and returns the new carry; ``events`` maps the final carry to per-world int32
+  "first step it fired" (-1 = never), reported per episode.
+  """
+
+  switches: tuple[str, ...] = ()
+
+  def init(self, env_state, task_state):
+    raise NotImplementedError
+
+  def apply(self, on: dict, env_state, task_state, carry, action, close):
+    raise NotImplementedError
+
+  def events(self, carry) -> dict:
+    return {}
+
+
+@dataclasses.dataclass(frozen=True)
+class ReleaseOverride(ActionOverride):
+  """The paper's programmed release (Sec. V-C), as ``deploy.ReleaseRule`` but in JAX per world:
+  open the right hand ONCE per episode when both hands are closed (measured angle below
+  ``closed_deg``) and the right TCP is right of the left one (``y_left - y_right > margin_m``);
+  hold it open for ``hold_steps`` steps so a lingering close signal cannot re-close it at once.
+  """
+
+  env: Any = None  # the task's Env (arm states from the sim state)
+  margin_m: float = 0.05
+  closed_deg: float = 15.0
+  hold_steps: int = 10
+  switch: str = "release"
+
+  @property
+  def switches(self):
+    return (self.switch,)
+
+  def init(self, env_state, task_state):
+    return {"fired": jnp.full((), -1, jnp.int32), "hold": jnp.zeros((), jnp.int32)}
+
+  def apply(self, on, env_state, task_state, carry, action, close):
+    arm = self.env.arm_states(env_state.data)
+    left, right = arm[:10], arm[10:]
+    both_closed = (left[9] < self.closed_deg) & (right[9] < self.closed_deg)
+    fire = on[self.switch] & (carry["fired"] < 0) & both_closed & ((left[1] - right[1]) > self.margin_m)
+    hold = jnp.where(fire, self.hold_steps, carry["hold"])
+    active = hold > 0
+    action = jnp.where(active, action.at[13].set(C.GRIPPER_OPEN_DEG), action)
+    close = jnp.where(active, close.at[1].set(0.0), close)
+    carry = {"fired": jnp.where(fire, env_state.step, carry["fired"]).astype(jnp.int32),
+             "hold": jnp.maximum(hold - 1, 0).astype(jnp.int32)}
+    return action, close, carry
+
+  def events(self, carry):
+    return {self.switch: carry["fired"]}
+
+
+@dataclasses.dataclass(frozen=True)
+class ComposedOverride(ActionOverride):
+  """Several overrides applied in order (e.g. release, then the final tie)."""
+
+  parts: tuple
+
+  @property
+  def switches(self):
+    return tuple(s for p in self.parts for s in p.switches)
+
+  def init(self, env_state, task_state):
+    return tuple(p.init(env_state, task_state) for p in self.parts)
+
+  def apply(self, on, env_state, task_state, carry, action, close):
+    new = []
+    for p, c in zip(self.parts, carry):
+      action, close, c = p.apply(on, env_state, task_state, c, action, close)
+      new.append(c)
+    return action, close, tuple(new)
+
+  def events(self, carry):
+    out = {}
+    for p, c in zip(self.parts, carry):
+      out.update(p.events(c))
+    return out
+
+
+def task_override(task) -> ActionOverride | None:
+  hook = getattr(task, "programmed_override", None)
+  return hook() if callable(hook) else None
+
+
+# ------------------------------------------------------------------------------------ evaluator
+
+def random_action(task, key):
+  """Uniform within the experts' per-step limits; close is a fair coin per arm."""
+  cfg = task.config
+  k_a, k_c = jax.random.split(key)
+  lim = jnp.asarray(([cfg.max_dpos] * 3 + [cfg.max_drot] * 3 + [cfg.max_dgrip]) * 2, jnp.float32)
+  action = lim * jax.random.uniform(k_a, (14,), jnp.float32, -1.0, 1.0)
+  return action, jax.random.bernoulli(k_c, 0.5, (2,)).astype(jnp.float32)
+
+
+class Evaluator:
+  """Built once per (task, source, model config); ``run(params, norm, starts, switches)``.
+
+  ``video`` > 0 records frames and gaze of the first ``video`` worlds of every chunk (only the
+  first chunk's are fetched): rendered at the model's image size, or ``video_size`` for the
+  scripted sources.
+  """
+
+  def __init__(self, task, source: str = "model", *, model_config=None, steps: int | None = None,
+               video: int = 0, video_size: int = 128, devices: Sequence | None = None,
+               block_size: int | None = 4096, override: ActionOverride | None | bool = True):
+    if source not in SOURCES:
+      raise EvalError(f"unknown policy {source!r}; valid: {', '.join(SOURCES)}")
+    if source == "model" and model_config is None:
+      raise EvalError("policy 'model' needs a checkpoint (pass --checkpoint DIR)")
+    self.task = task
+    self.env = task.env
+    self.source = source
+    self.steps = int(steps or task.episode_steps)
+    self.video = int(video)
+    self.override = task_override(task) if override is True else (override or None)
+    self.switch_names = tuple(self.override.switches) if self.override else ()
+    m = task.env.mj_model
+    cam_name = task.config.gaze.camera
+    self.scene = render_lib.Scene.create(m)
+    self.block_size = block_size
+    self.model_config = model_config
+    if source == "model":
+      from dail_jax.models.pipeline import make_infer
+      self.image_size = int(model_config.dataset.image_size)
+      self.infer = make_infer(model_config)
+    else:
+      self.image_size = int(video_size)
+      self.infer = None
+    self.camera = render_lib.Camera.create(m, cam_name, self.image_size, self.image_size)
+    self.devices = list(devices) if devices is not None else jax.local_devices()
+    self.mesh = Mesh(np.asarray(self.devices), ("world",))
+    self.replicated = NamedSharding(self.mesh, P())
+    self.sharded = NamedSharding(self.mesh, P("world"))
+    self._jit = jax.jit(self._program, in_shardings=(self.replicated, self.replicated, self.sharded,
+                                                     self.replicated, self.replicated))
+    self._compiled: dict[int, Any] = {}
+    self.compile_s = 0.0
+
+  @property
+  def num_devices(self) -> int:
+    return len(self.devices)
+
+  # ---------------------------------------------------------------------------- program
+  def _render(self, data):
+    rgb, _ = render_lib.render(self.camera, self.scene, data, block_size=self.block_size)
+    return rgb
+
+  def _program(self, params, norm, starts: Starts, switches, which):
+    task, env = self.task, self.env
+    gcfg = task.config.gaze
+    T, K = self.steps, self.video
+    v = jax.vmap
+    ks = v(lambda k: jax.random.split(k, 4))(starts.key)  # (B, 4, 2): init, reset, noise, policy
+    s, ts = v(task.reset_from_init)(starts.init, ks[:, 1])
+    s = s.replace(data=s.data.replace(qvel=starts.qvel.astype(s.data.qvel.dtype)))
+    ov = self.override
+    oc = v(ov.init)(s, ts) if ov else ()
+    step_keys = jnp.swapaxes(v(lambda k: jax.random.split(k, T))(ks[:, 3]), 0, 1)  # (T, B, 2)
+
+    def body(carry, k_t):
+      s, ts, oc = carry
+      target = v(task.gaze_target)(s, ts)
+      g_synth, gs = v(lambda d, st, tg: gaze_lib.step(gcfg, env, d, st, tg))(s.data, ts.gaze, target)
+      ts = ts.replace(gaze=gs)
+      rec = {}
+      if self.source == "model":
+        rgb = v(self._render)(s.data)
+        arm = v(env.arm_states)(s.data)
+        out = self.infer(params, rgb, arm[:, :10], arm[:, 10:], norm)
+        action = out["action"].astype(jnp.float32)
+        close = (out["gripper_logit"] > 0.0).astype(jnp.float32)
+        gaze = out["gaze"]
+        if K:
+          rec["frames"] = rgb[:K]
+      else:
+        b = k_t.shape[0]
+        # `which` is one replicated scalar (not per world), so this is a real conditional:
+        # only the chosen source runs.
+        action, close = jax.lax.switch(which, [
+            lambda s, ts, k: v(task.expert)(s, ts, k),
+            lambda s, ts, k: v(lambda kk: random_action(task, kk))(k),
+            lambda s, ts, k: (jnp.zeros((b, 14), jnp.float32), jnp.zeros((b, 2), jnp.float32)),
+        ], s, ts, k_t)
+        gaze = g_synth
+        if K:
+          rec["frames"] = v(self._render)(jax.tree.map(lambda x: x[:K], s.data))
+      if K:
+        rec["gaze"] = gaze[:K]
+      if ov:
+        action, close, oc = v(ov.apply, in_axes=(None, 0, 0, 0, 0, 0))(switches, s, ts, oc, action, close)
+      s = v(env.step)(s, action, close)
+      ts = v(task.update)(s, ts)
+      return (s, ts, oc), rec
+
+    (s, ts, oc), rec = jax.lax.scan(body, (s, ts, oc), step_keys)
+    out = {"achieved": ts.achieved, "first_step": ts.first_step, "failed": s.failed,
+           "fail_reason": s.fail_reason, "steps_run": s.step,
+           "metrics": v(task.metrics)(s, ts), "events": v(ov.events)(oc) if ov else {}}
+    return out, rec
+
+  # ---------------------------------------------------------------------------- compile
+  def _abstract(self, params, norm, chunk: int, starts: Starts):
+    sd = lambda x, sh: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype, sharding=sh)
+    a_starts = jax.tree.map(lambda x: jax.ShapeDtypeStruct((chunk,) + np.shape(x)[1:], np.asarray(x).dtype,
+                                                           sharding=self.sharded), starts)
+    return (jax.tree.map(lambda x: sd(x, self.replicated), params),
+            jax.tree.map(lambda x: sd(x, self.replicated), norm), a_starts,
+            {k: jax.ShapeDtypeStruct((), np.bool_, sharding=self.replicated) for k in self.switch_names},
+            jax.ShapeDtypeStruct((), np.int32, sharding=self.replicated))
+
+  def compile(self, params, norm, starts: Starts, chunk: int):
+    """Lower + compile for ``chunk`` worlds (a multiple of the device count); cached per chunk."""
+    if chunk not in self._compiled:
+      t0 = time.perf_counter()
+      self._compiled[chunk] = self._jit.lower(*self._abstract(params, norm, chunk, starts)).compile()
+      self.compile_s += time.perf_counter() - t0
+    return self._compiled[chunk]
+
+  def choose_chunk(self, params, norm, starts: Starts, n: int, chunk: int | None = None) -> int:
+    """Worlds per call. Given: rounded up to the device count. Auto: CPU -> CPU_CHUNK per
+    process; accelerators -> the largest power-of-two chunk (<= MAX_CHUNK_PER_DEVICE per
+    device, <= n) whose compiled program's memory_analysis fits MEMORY_FRACTION of the smallest
+    device's bytes_limit (halving and recompiling only when it does not)."""
+    d = self.num_devices
+    up = lambda x: int(math.ceil(x / d) * d)
+    if chunk:
+      return up(min(int(chunk), up(n)))
+    if self.devices[0].platform == "cpu":
+      return up(min(CPU_CHUNK, n))
+    c = up(min(MAX_CHUNK_PER_DEVICE * d, 2 ** int(math.ceil(math.log2(max(n, 1))))))
+    limit = _bytes_limit(self.devices)
+    while True:
+      compiled = self.compile(params, norm, starts, c)
+      need = _program_bytes(compiled)
+      if limit is None or need is None or need <= MEMORY_FRACTION * limit or c <= d:
+        return c
+      del self._compiled[c]
+      c = up(c // 2)
+
+  # -------------------------------------------------------------------------------- run
+  def run(self, params, norm, starts: Starts, switches: dict | None = None, *, chunk: int | None = None,
+          progress: bool = True, desc: str = "eval", source: str | None = None):
+    """Evaluate every world of ``starts``; returns (host numpy results, recordings, timing).
+
+    ``source``: for a scripted evaluator, any of SCRIPTED (same compiled program)."""
+    from tqdm import tqdm
+    source = source or self.source
+    if (source == "model") != (self.source == "model"):
+      raise EvalError(f"this evaluator was built for {self.source!r}; build another for {source!r}")
+    which = np.asarray(SCRIPTED.index(source) if source in SCRIPTED else 0, np.int32)
+    params = params if params is not None else {}
+    norm = norm if norm is not None else {}
+    sw = {k: np.asarray(bool((switches or {}).get(k, True))) for k in self.switch_names}
+    n = num_worlds(starts)
+    c0 = self.compile_s
+    c = self.choose_chunk(params, norm, starts, n, chunk)
+    compiled = self.compile(params, norm, starts, c)
+    params_d = jax.device_put(params, self.replicated)
+    norm_d = jax.device_put(norm, self.replicated)
+    sw_d = jax.device_put(sw, self.replicated)
+    which_d = jax.device_put(which, self.replicated)
+    outs, rec0 = [], None
+    t0 = time.perf_counter()
+    nchunks = int(math.ceil(n / c))
+    for i in tqdm(range(nchunks), desc=desc, unit="chunk", disable=not progress, dynamic_ncols=True):
+      idx = np.arange(i * c, (i + 1) * c)
+      valid = int(min(c, n - i * c))
+      idx = np.where(idx < n, idx, idx[0])  # pad the last chunk with copies of its first world
+      batch = jax.device_put(take(starts, idx), self.sharded)
+      out, rec = compiled(params_d, norm_d, batch, sw_d, which_d)
+      out = jax.tree.map(lambda x: np.asarray(x)[:valid], jax.device_get(out))
+      outs.append(out)
+      if i == 0 and self.video:
+        rec0 = jax.tree.map(np.asarray, jax.device_get(rec))
+    run_s = time.perf_counter() - t0
+    result = jax.tree.map(lambda *xs: np.concatenate(xs, 0), *outs)
+    timing = {"compile_s": self.compile_s - c0, "run_s": run_s, "chunk_size": c, "num_chunks": nchunks}
+    if rec0 is not None:
+      k = min(self.video, n)
+      rec0 = {"frames": np.swapaxes(rec0["frames"][:, :k], 0, 1), "gaze": np.swapaxes(rec0["gaze"][:, :k], 0, 1)}
+    return result, rec0, timing
+
+
+def _bytes_limit(devices):
+  try:
+    lims = [d.memory_stats().get("bytes_limit") for d in devices]
+  except Exception:  # CPU and some backends have no memory_stats
+    return None
+  lims = [x for x in lims if x]
+  return min(lims) * 1.0 if lims else None
+
+
+def _program_bytes(compiled):
+  try:
+    m = compiled.memory_analysis()
+    return float(m.temp_size_in_bytes + m.argument_size_in_bytes + m.output_size_in_bytes)
+  except Exception:
+    return None
+
+
+def device_info(devices=None) -> dict:
+  devices = list(devices) if devices is not None else jax.local_devices()
+  return {"platform": devices[0].platform, "count": len(devices),
+          "kinds": sorted({d.device_kind for d in devices}), "jax": jax.__version__}

@@ -1,0 +1,216 @@
+"""Orchestration: policies x the same initial positions -> scored results -> output files.
+
+``evaluate(task, policies, starts, seeds)`` is the Python entry point (tests, notebooks);
+``main(argv)`` is the CLI behind ``python -m experiments.evaluate``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+from dail_jax.evaluation import plots, report
+from dail_jax.evaluation.core import SOURCES, EvalError, Evaluator, Starts, device_info, num_worlds
+
+
+@dataclasses.dataclass
+class Policy:
+  """One column of an evaluation: an action source, and for 'model' a loaded checkpoint."""
+
+  source: str
+  label: str
+  checkpoint: dict | None = None  # inputs.load_checkpoint(...)
+
+
+def _evaluator_key(p: Policy):
+  if p.source != "model":
+    return ("scripted",)
+  c = p.checkpoint["config"]
+  return ("model", c.model.to_json(), c.gaze.to_json(), int(c.dataset.image_size))
+
+
+def evaluate(task, policies: list[Policy], starts: Starts, seeds, *, steps: int | None = None,
+             switches: dict | None = None, chunk: int | None = None, video: int = 0, video_size: int = 128,
+             progress: bool = True, devices=None, sources=None, seed: int | None = None,
+             initial_positions: dict | None = None):
+  """Run every policy on the same starts. Returns (results, episode records, recordings)."""
+  n = num_worlds(starts)
+  evaluators: dict = {}
+  blocks, outs, records, recs = [], [], [], {}
+  t_all = time.perf_counter()
+  for p in policies:
+    key = _evaluator_key(p)
+    if key not in evaluators:
+      evaluators[key] = Evaluator(task, p.source, model_config=p.checkpoint["config"] if p.checkpoint else None,
+                                  steps=steps, video=video, video_size=video_size, devices=devices)
+    ev = evaluators[key]
+    params = p.checkpoint["params"] if p.checkpoint else None
+    norm = p.checkpoint["norm"] if p.checkpoint else None
+    out, rec, timing = ev.run(params, norm, starts, switches, chunk=chunk, progress=progress,
+                              desc=f"eval {p.label}", source=p.source)
+    blk = {"label": p.label, "policy": p.source,
+           "checkpoint": p.checkpoint["path"] if p.checkpoint else None,
+           "checkpoint_step": p.checkpoint["step"] if p.checkpoint else None,
+           "model": p.checkpoint["config"].model.name if p.checkpoint else None,
+           "num_episodes": n}
+    blk.update(report.summarize(task, out, seeds))
+    eps_min = n / max(timing["run_s"], 1e-9) * 60.0
+    blk["wall_time"] = dict(timing, episodes_per_minute_run=eps_min)
+    blocks.append(blk)
+    outs.append(out)
+    records += report.episode_records(task, out, seeds, p.label, sources)
+    if rec is not None:
+      recs[p.label] = rec
+  steps_run = next(iter(evaluators.values())).steps
+  first = blocks[0]
+  results = {
+      "task": task.name, "policy": first["policy"], "checkpoint": first["checkpoint"],
+      "num_episodes": n, "seed": seed, "steps": steps_run,
+      "initial_positions": initial_positions or {"source": "given", "distinct": n},
+      "programmed_switches": {k: bool((switches or {}).get(k, True))
+                              for ev in evaluators.values() for k in ev.switch_names},
+      "subtasks": first["subtasks"], "all": first["all"], "metrics": first["metrics"],
+      "failed_worlds": first["failed_worlds"],
+      "wall_time": {"compile_s": sum(b["wall_time"]["compile_s"] for b in blocks),
+                    "run_s": sum(b["wall_time"]["run_s"] for b in blocks),
+                    "total_s": time.perf_counter() - t_all},
+      "device": device_info(devices),
+      "models": blocks,
+      "comparison": report.compare(task, outs, [b["label"] for b in blocks]) if len(blocks) > 1 else [],
+  }
+  return results, records, recs
+
+
+def write_outputs(out_dir: str, task, results: dict, records: list, recordings: dict) -> list[str]:
+  """All output files, atomically (temp dir then rename). Returns the file names written."""
+  tmp = report.AtomicDir(out_dir)
+  try:
+    report.write_json(tmp.path("results.json"), results)
+    report.write_jsonl(tmp.path("episodes.jsonl"), records)
+    with open(tmp.path("summary.md"), "w") as f:
+      f.write(report.summary_markdown(results))
+    plots.success_plot(tmp.path("success.png"), task.name, results["models"])
+    for label, rec in recordings.items():
+      for i in range(rec["frames"].shape[0]):
+        plots.write_video(tmp.path(os.path.join("videos", f"{label}_ep{i:04d}.mp4")),
+                          rec["frames"][i], rec["gaze"][i])
+    names = sorted(os.path.relpath(os.path.join(r, f), tmp.tmp) for r, _, fs in os.walk(tmp.tmp) for f in fs)
+    tmp.commit()
+    return names
+  except BaseException:
+    tmp.abort()
+    raise
+
+
+# -------------------------------------------------------------------------------------- CLI
+
+def build_parser() -> argparse.ArgumentParser:
+  p = argparse.ArgumentParser(
+      prog="python -m experiments.evaluate",
+      description="Closed-loop batched evaluation of policies on thousands of initial positions "
+                  "(one jitted scan per chunk of worlds, sharded over all local devices).",
+      epilog="example: python -m experiments.evaluate --checkpoint runs/pick/transformer --task pick "
+             "--num-episodes 1024 --out results/pick_transformer/   (docs/EVALUATION.md)")
+  p.add_argument("--checkpoint", action="append", default=[],
+                 help="training run directory (repeat to compare models on the SAME initial positions)")
+  p.add_argument("--task", required=True, help="pick | box_push | change_hands | knot_tying")
+  p.add_argument("--policy", default="model", choices=SOURCES,
+                 help="model (the checkpoints), expert (scripted), random or zero (sanity floors)")
+  p.add_argument("--num-episodes", type=int, default=1024)
+  p.add_argument("--out", required=True, help="output directory (written atomically)")
+  p.add_argument("--initial-positions", default="dataset", choices=("dataset", "random"),
+                 help="dataset: the validation episodes of the checkpoint's dataset (cycled); "
+                      "random: fresh draws from the task sampler with --seed")
+  p.add_argument("--dataset", default=None, help="HDF5 dataset for --initial-positions dataset "
+                 "(default: the first checkpoint's dataset.path)")
+  p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--steps", type=int, default=None, help="control steps per episode (default: the task's)")
+  p.add_argument("--chunk-size", type=int, default=None,
+                 help="worlds per compiled call (default: CPU 64; accelerators: from device memory)")
+  p.add_argument("--video", type=int, default=0, metavar="K", help="write videos/ of the first K episodes")
+  p.add_argument("--video-size", type=int, default=128, help="frame side for scripted-policy videos")
+  p.add_argument("--which", default="best", choices=("best", "latest"), help="checkpoint to restore")
+  p.add_argument("--model", default=None, help="refuse checkpoints whose model is not this one")
+  p.add_argument("--no-programmed-release", action="store_true",
+                 help="KnotTying: switch off the paper's programmed right-hand release")
+  p.add_argument("--no-programmed-tie", action="store_true",
+                 help="KnotTying: switch off the programmed final tie")
+  p.add_argument("--no-progress", action="store_true")
+  return p
+
+
+def _labels(paths):
+  out, seen = [], {}
+  for p in paths:
+    b = os.path.basename(os.path.normpath(p)) or "model"
+    seen[b] = seen.get(b, 0) + 1
+    out.append(b if seen[b] == 1 else f"{b}_{seen[b]}")
+  return out
+
+
+def run_cli(argv) -> dict:
+  args = build_parser().parse_args(argv)
+  from dail_jax import tasks
+  from dail_jax.evaluation import inputs
+  if args.task not in tasks.task_names():
+    raise EvalError(f"unknown task {args.task!r}; available: {', '.join(tasks.task_names())}")
+  if args.num_episodes < 1:
+    raise EvalError(f"--num-episodes must be >= 1, got {args.num_episodes}")
+  if args.chunk_size is not None and args.chunk_size < 1:
+    raise EvalError(f"--chunk-size must be >= 1, got {args.chunk_size}")
+  if args.video < 0:
+    raise EvalError(f"--video must be >= 0, got {args.video}")
+  if args.policy == "model" and not args.checkpoint:
+    raise EvalError("--policy model needs at least one --checkpoint DIR (or use --policy expert|random|zero)")
+  ckpts = [inputs.load_checkpoint(c, args.task, args.model, args.which) for c in args.checkpoint]
+  task = tasks.get_task(args.task)
+  if args.policy == "model":
+    policies = [Policy("model", lb, ck) for lb, ck in zip(_labels(args.checkpoint), ckpts)]
+  else:
+    policies = [Policy(args.policy, args.policy)]
+  n = int(args.num_episodes)
+  if args.initial_positions == "random":
+    starts, seeds = inputs.random_starts(task, args.seed, n)
+    sources = [f"random:{int(s)}" for s in seeds]
+    ip = {"source": "random", "seed": args.seed, "distinct": n}
+  else:
+    path = args.dataset or next((c["dataset"]["path"] for c in ckpts if c["dataset"]["path"]), None)
+    if not path:
+      why = "the checkpoint was trained on synthetic data" if ckpts else "no --checkpoint or --dataset given"
+      raise EvalError(f"no dataset for validation initial positions ({why}); pass --dataset PATH "
+                      f"or --initial-positions random --seed S")
+    cfg0 = ckpts[0]["config"] if ckpts else None
+    split_seed = int(cfg0.dataset.split_seed) if cfg0 else 0
+    val_fraction = float(cfg0.dataset.val_fraction) if cfg0 else 0.1
+    starts, seeds, ids = inputs.dataset_starts(task, path, n, split_seed, val_fraction)
+    sources = [f"dataset:{int(i)}" for i in ids]
+    ip = {"source": "dataset", "dataset": os.path.abspath(path), "distinct": int(len(np.unique(ids))),
+          "split_seed": split_seed, "val_fraction": val_fraction}
+  switches = {"release": not args.no_programmed_release, "final_tie": not args.no_programmed_tie}
+  results, records, recs = evaluate(
+      task, policies, starts, seeds, steps=args.steps, switches=switches, chunk=args.chunk_size,
+      video=args.video, video_size=args.video_size, progress=not args.no_progress, sources=sources,
+      seed=args.seed, initial_positions=ip)
+  write_outputs(args.out, task, results, records, recs)
+  return results
+
+
+def main(argv=None) -> int:
+  argv = sys.argv[1:] if argv is None else argv
+  try:
+    results = run_cli(argv)
+  except EvalError as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  for m in results["models"]:
+    rates = ", ".join(f"{k} {100 * v['success_rate']:.1f}%" for k, v in m["subtasks"].items())
+    w = m["wall_time"]
+    print(f"{m['label']} ({m['policy']}): {rates}; failed {m['failure_counts']}; "
+          f"compile {w['compile_s']:.1f} s, run {w['run_s']:.1f} s ({w['episodes_per_minute_run']:.0f} episodes/min)")
+  return 0
