@@ -73,7 +73,7 @@ def measure(policy, iters: int, warmup: int, seed: int = 0) -> np.ndarray:
     out = np.empty(iters)
     for i in range(iters):
         t = time.perf_counter()
-        policy.act(imgs[i % 8], s + 0.001 * i % 0.01, s)
+        policy.act(imgs[i % 8], s + np.float32(0.001 * (i % 10)), s)
         out[i] = (time.perf_counter() - t) * 1e3
     return out
 
