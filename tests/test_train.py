@@ -263,3 +263,35 @@ def test_data_parallel_over_4_devices_matches_single_device():
     np.testing.assert_allclose(four["val"], one["val"], rtol=2e-5)
     np.testing.assert_allclose(four["param_sum"], one["param_sum"], rtol=1e-5)
     assert one["losses"][0] != one["losses"][-1]  # it trained
+
+
+# ----------------------------------------------------------------------------- real dataset files
+
+def test_trains_from_dail_jax_data_hdf5(tmp_path):
+    from dail_jax.data import DatasetMeta, Episode, write_dataset
+    from dail_jax.train_data import synthetic_episode
+
+    rng = np.random.default_rng(0)
+    eps = []
+    for i in range(4):
+        e = synthetic_episode(rng, 12, 64)
+        T = len(e["state"])
+        eps.append(Episode(images=e["image"], state=e["state"], gaze=e["gaze"], action=e["action"],
+                           gripper_close=e["gripper_close"].astype(np.uint8),
+                           subtask=np.zeros(T, np.int8), success=np.ones(1, bool), seed=i,
+                           initial_qpos=np.zeros(3), initial_qvel=np.zeros(3)))
+    path = str(tmp_path / "pick.h5")
+    write_dataset(path, DatasetMeta(task="pick", subtask_names=("pick",), image_size=(64, 64)), eps)
+    cfg = smoke(**{"dataset.path": path, "train.max_steps": 4})
+    data = open_train_data(cfg)
+    assert (data.train.num_steps, data.val.num_steps) == (36, 12)  # 3 + 1 episodes of 12 steps
+    b = data.train.gather(np.array([0, 5, 13]))
+    assert b["image"].dtype == np.uint8 and b["image"].shape == (3, 64, 64, 3)
+    assert b["gripper_close"].dtype == np.float32 and b["state"].shape == (3, 22)
+    summary = train.run(cfg, str(tmp_path / "run"), data=data)
+    assert summary["step"] == 4 and np.isfinite(summary["val"]["loss"])
+    _, meta = train.restore_checkpoint(str(tmp_path / "run"), which="best")
+    assert meta["dataset"] == {"name": "pick", "hash": data.hash}
+    # A wrong image size is a one-line config error, not a crash deep in jit.
+    with pytest.raises(ConfigError, match="dataset.image_size"):
+        open_train_data(smoke(**{"dataset.path": path, "dataset.image_size": 128}))
