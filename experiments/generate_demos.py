@@ -1,0 +1,57 @@
+"""Generate scripted-expert demonstrations into one HDF5 file (format: docs/DATASET.md).
+
+    python -m experiments.generate_demos --task pick --num 1030 --out data/pick.h5
+    python -m experiments.generate_demos --task box_push --out data/box_push.h5 --video 4
+    python -m experiments.generate_demos --task pick --num 2 --image-size 32 --batch-size 2 --out /tmp/p.h5
+
+Defaults are the paper's counts (Pick 1,030; BoxPush 460). Worlds run --batch-size
+at a time in MJX (images rendered in the same jit); only episodes where every
+subtask succeeded are kept unless --keep-failures. Same arguments -> same file.
+On CPU use a small --image-size (e.g. 32-64) and --batch-size <= 128.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from dail_jax import tasks
+
+
+def parse_args(argv=None):
+  p = argparse.ArgumentParser(prog="python -m experiments.generate_demos", description=__doc__.split("\n\n")[0],
+                              formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
+  p.add_argument("--task", required=True, help=f"one of {', '.join(tasks.task_names())}")
+  p.add_argument("--num", type=int, default=None, help="episodes to keep (default: the paper's count for the task)")
+  p.add_argument("--out", required=True, help="output .h5 path (written atomically)")
+  p.add_argument("--batch-size", type=int, default=64, help="worlds simulated at once (default 64)")
+  p.add_argument("--image-size", type=int, default=256, help="head_left image side in pixels (default 256)")
+  p.add_argument("--seed", type=int, default=0, help="run seed (default 0)")
+  p.add_argument("--keep-failures", action="store_true", help="also keep episodes where a subtask failed")
+  p.add_argument("--noise-prob", type=float, default=None,
+                 help="per-step probability of an injected perturbation segment (default: the demo noise, 0.05)")
+  p.add_argument("--video", type=int, default=0, metavar="K", help="write MP4s of the first K episodes with the gaze drawn")
+  p.add_argument("--max-attempts", type=int, default=None, help="give up after this many rollouts (default 3 x num)")
+  p.add_argument("--no-progress", action="store_true", help="no progress bar")
+  return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+  args = parse_args(argv)
+  from dail_jax import demos  # heavy imports after --help
+  num = args.num if args.num is not None else tasks.PAPER_DEMO_COUNTS.get(args.task, 0) or 100
+  try:
+    s = demos.generate(args.task, num, args.out, batch_size=args.batch_size, image_size=args.image_size,
+                       seed=args.seed, keep_failures=args.keep_failures, noise_prob=args.noise_prob,
+                       video=args.video, max_attempts=args.max_attempts, progress=not args.no_progress)
+  except (demos.GenerateError, ValueError, OSError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  print(s.line())
+  for v in s.videos:
+    print(f"video: {v}")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
