@@ -26,7 +26,8 @@ def success_plot(path: str, task_name: str, models: list[dict]) -> None:
     hi = np.array([100 * m["subtasks"][s]["ci95"][1] for s in subs])
     pos = x - 0.4 + width * (i + 0.5)
     ax.bar(pos, rate, width * 0.92, color=PALETTE[i % len(PALETTE)], label=m["label"], zorder=2)
-    ax.errorbar(pos, rate, yerr=[rate - lo, hi - rate], fmt="none", ecolor="black", elinewidth=0.8,
+    yerr = np.clip(np.stack([rate - lo, hi - rate]), 0.0, None)  # float round-off at 0 / 100 %
+    ax.errorbar(pos, rate, yerr=yerr, fmt="none", ecolor="black", elinewidth=0.8,
                 capsize=2.5, zorder=3)
   ax.set_xticks(x)
   ax.set_xticklabels([s.replace("_", " ").title() for s in subs])

@@ -1,0 +1,273 @@
+"""Evaluation: expert/zero floors, determinism, NaN worlds, dataset starts, the override hook,
+checkpoint errors, and a smoke-trained checkpoint end to end through the CLI.
+
+CPU compile time dominates (one MJX program is ~1-2 min cold here, seconds from .jax_cache), so
+the tests share three compiled programs: Pick scripted (expert/zero/random are one program, the
+source is a runtime switch), the fake-override task, and the smoke model.
+"""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dail_jax import tasks, train
+from dail_jax.config import load_config, set_override
+from dail_jax.data import DatasetMeta, Episode, write_dataset
+from dail_jax.evaluation import core, inputs, report, run
+from dail_jax.sim import constants as C
+from dail_jax.tasks import pick as pick_lib
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SMOKE = os.path.join(ROOT, "experiments", "configs", "pick.py:smoke")
+B = 4
+SEED = 123  # the tasks tests measured the Pick expert at 4/4 on these seeds (with noise, even)
+
+
+@pytest.fixture(scope="module")
+def pick():
+  return tasks.get_task("pick")
+
+
+@pytest.fixture(scope="module")
+def scripted(pick):
+  return core.Evaluator(pick, "expert")
+
+
+@pytest.fixture(scope="module")
+def starts(pick):
+  return inputs.random_starts(pick, SEED, B)
+
+
+@pytest.fixture(scope="module")
+def expert_out(scripted, starts):
+  return scripted.run(None, None, starts[0], progress=False)[0]
+
+
+def _same(a, b):
+  la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+  return len(la) == len(lb) and all(np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)
+                                    for x, y in zip(la, lb))
+
+
+# ------------------------------------------------------------------------- scripted policies
+
+def test_expert_succeeds_zero_fails_same_seed_identical(pick, scripted, starts, expert_out):
+  st, seeds = starts
+  s = report.summarize(pick, expert_out, seeds)
+  assert s["subtasks"]["apple"]["successes"] == B and s["subtasks"]["orange"]["successes"] == B
+  assert s["failed_worlds"] == [] and not expert_out["failed"].any()
+  assert (expert_out["first_step"][:, 0] < expert_out["first_step"][:, 1]).all()  # apple, then orange
+  lo, hi = s["subtasks"]["apple"]["ci95"]
+  assert hi == 1.0 and 0.4 < lo < 0.6  # Wilson at 4/4
+  again, _, timing = scripted.run(None, None, st, progress=False)
+  assert _same(again, expert_out) and timing["compile_s"] == 0.0  # compiled once, same result
+  zero = scripted.run(None, None, st, source="zero", progress=False)[0]
+  z = report.summarize(pick, zero, seeds)
+  assert all(v["successes"] == 0 for v in z["subtasks"].values())
+  assert z["failure_counts"] == {"timeout": B}
+  rnd = scripted.run(None, None, st, source="random", progress=False)[0]
+  assert report.summarize(pick, rnd, seeds)["all"]["successes"] < B
+
+
+def test_nan_world_reported_and_rest_scored(pick, scripted, starts, expert_out):
+  st, seeds = starts
+  bad = jax.tree.map(np.array, st)
+  bad.qvel[1, :] = np.nan
+  out = scripted.run(None, None, bad, progress=False)[0]
+  s = report.summarize(pick, out, seeds)
+  assert s["failed_worlds"] == [{"episode": 1, "seed": int(seeds[1]), "reason": "nonfinite"}]
+  assert out["fail_reason"][1] == C.FAIL_NONFINITE
+  ok = [0, 2, 3]
+  np.testing.assert_array_equal(out["achieved"][ok], True)
+  np.testing.assert_array_equal(out["first_step"][ok], expert_out["first_step"][ok])
+  recs = report.episode_records(pick, out, seeds, "expert")
+  assert recs[1]["failure"] == "nonfinite" and recs[0]["failure"] is None
+  json.dumps(report._clean(recs), allow_nan=False)  # NaN metrics of the broken world -> null
+
+
+def test_dataset_initial_positions_are_the_validation_episodes(pick, scripted, starts, expert_out, tmp_path):
+  st, seeds = starts
+  s0, _ = jax.jit(jax.vmap(pick.reset_from_init))(st.init, jax.vmap(lambda k: jax.random.split(k, 4)[1])(st.key))
+  qpos = np.asarray(s0.data.qpos, np.float64)
+  nv = pick.env.mj_model.nv
+  meta = DatasetMeta(task="pick", subtask_names=pick.subtask_names, image_size=(8, 8))
+  eps = [Episode(images=np.zeros((2, 8, 8, 3), np.uint8), state=np.zeros((2, 22)), gaze=np.full((2, 2), 0.5),
+                 action=np.zeros((2, 14)), gripper_close=np.zeros((2, 2), np.uint8), subtask=np.zeros(2, np.int8),
+                 success=np.ones(2, bool), seed=int(seeds[i]), initial_qpos=qpos[i], initial_qvel=np.zeros(nv))
+         for i in range(B)]
+  path = write_dataset(str(tmp_path / "tiny"), meta, eps)
+  from dail_jax.data import split_episodes
+  _, val = split_episodes(B, 0, 0.5)
+  dst, dseeds, ids = inputs.dataset_starts(pick, path, B, split_seed=0, val_fraction=0.5)
+  np.testing.assert_array_equal(ids, np.asarray(val)[[0, 1, 0, 1]])  # cycled
+  np.testing.assert_array_equal(dseeds, seeds[ids])
+  np.testing.assert_allclose(dst.init.object_qpos, st.init.object_qpos[ids], atol=1e-6)
+  np.testing.assert_allclose(dst.init.arm_q, st.init.arm_q[ids], atol=1e-6)
+  out = scripted.run(None, None, dst, progress=False)[0]
+  np.testing.assert_array_equal(out["first_step"], expert_out["first_step"][ids])
+  with pytest.raises(core.EvalError, match="is for task 'pick', not 'box_push'"):
+    inputs.validation_episodes(path, "box_push", 0, 0.5)
+
+
+# --------------------------------------------------------------------------- override hook
+
+class _CloseBoth(core.ActionOverride):
+  """Fake 'final tie': from step 2 on, close both hands (so the release condition arises)."""
+
+  switches = ("final_tie",)
+
+  def init(self, env_state, ts):
+    return jnp.full((), -1, jnp.int32)
+
+  def apply(self, on, env_state, ts, carry, action, close):
+    act = on["final_tie"] & (env_state.step >= 2)
+    carry = jnp.where(act & (carry < 0), env_state.step, carry).astype(jnp.int32)
+    return action, jnp.where(act, jnp.ones_like(close), close), carry
+
+  def events(self, carry):
+    return {"final_tie": carry}
+
+
+class FakeKnot(pick_lib.Pick):
+  """Pick plus a task-provided override: the paper's release rule + a fake final tie."""
+
+  NAME = "fake_knot"
+
+  def programmed_override(self):
+    return core.ComposedOverride((_CloseBoth(), core.ReleaseOverride(env=self.env, hold_steps=100)))
+
+  def metrics(self, env_state, ts):
+    out = super().metrics(env_state, ts)
+    g = self.env.gripper_deg(env_state.data)
+    out.update(left_grip_deg=g[0], right_grip_deg=g[1])
+    return out
+
+
+def test_task_override_hook_release_and_switches():
+  task = FakeKnot()
+  st, seeds = inputs.random_starts(task, 7, 2)
+  ev = core.Evaluator(task, "zero", steps=12)
+  assert ev.switch_names == ("final_tie", "release")
+  on = ev.run(None, None, st, {"final_tie": True, "release": True}, progress=False)[0]
+  no_rel = ev.run(None, None, st, {"final_tie": True, "release": False}, progress=False)[0]
+  off = ev.run(None, None, st, {"final_tie": False, "release": False}, progress=False)[0]
+  m = lambda o, k: o["metrics"][k]
+  # both on: hands close from step 2, once both are shut the right one is forced open (once)
+  np.testing.assert_array_equal(on["events"]["final_tie"], 2)
+  assert (on["events"]["release"] > 2).all() and (m(on, "right_grip_deg") > 50).all()
+  assert (m(on, "left_grip_deg") < 15).all()
+  # release off: right stays closed; everything off: zero policy, both hands open, nothing fired
+  np.testing.assert_array_equal(no_rel["events"]["release"], -1)
+  assert (m(no_rel, "right_grip_deg") < 15).all()
+  np.testing.assert_array_equal(off["events"]["final_tie"], -1)
+  assert (m(off, "left_grip_deg") > 50).all() and (m(off, "right_grip_deg") > 50).all()
+  recs = report.episode_records(task, on, seeds, "zero")
+  assert recs[0]["programmed"]["final_tie"] == 2 and recs[0]["programmed"]["release"] > 2
+
+
+# ----------------------------------------------------------------------------- checkpoints
+
+def _smoke(**overrides):
+  cfg = load_config(SMOKE)
+  cfg.train.progress = False
+  for k, v in overrides.items():
+    set_override(cfg, k, str(v))
+  return cfg
+
+
+@pytest.fixture(scope="module")
+def ckpts(tmp_path_factory):
+  """Two smoke runs (seeds 0, 1) of 4 steps: same config -> one compiled evaluator for both."""
+  out = []
+  for seed in (0, 1):
+    wd = str(tmp_path_factory.mktemp(f"run{seed}") / "transformer")
+    train.run(_smoke(**{"train.max_steps": 4, "seed": seed}), wd)
+    out.append(wd)
+  return out
+
+
+def _one_line_error(capsys, argv):
+  code = run.main(argv)
+  err = capsys.readouterr().err.strip().splitlines()
+  assert code == 2 and len(err) == 1 and err[0].startswith("error: "), (code, err)
+  return err[0]
+
+
+def test_bad_inputs_give_one_line_errors(ckpts, capsys, tmp_path, monkeypatch):
+  out = str(tmp_path / "o")
+  msg = _one_line_error(capsys, ["--checkpoint", ckpts[0], "--task", "box_push", "--out", out])
+  assert "trained for task 'pick', not 'box_push'" in msg and "--task pick" in msg
+  msg = _one_line_error(capsys, ["--checkpoint", ckpts[0], "--task", "pick", "--model", "baseline", "--out", out])
+  assert "holds a 'transformer' model, not 'baseline'" in msg
+  msg = _one_line_error(capsys, ["--checkpoint", str(tmp_path / "nope"), "--task", "pick", "--out", out])
+  assert "not found" in msg
+  msg = _one_line_error(capsys, ["--checkpoint", ckpts[0], "--task", "pik", "--out", out])
+  assert "unknown task 'pik'" in msg
+  msg = _one_line_error(capsys, ["--checkpoint", ckpts[0], "--task", "pick", "--out", out])
+  assert "synthetic data" in msg and "--initial-positions random" in msg  # no dataset to take positions from
+  assert not os.path.exists(out)
+  # params that do not fit the checkpoint's own model config (e.g. another d_model)
+  real = train.restore_checkpoint
+
+  def other_config(path, which="best"):
+    state, meta = real(path, which=which)
+    meta["config"]["model"]["d_model"] = 32
+    return state, meta
+
+  monkeypatch.setattr(train, "restore_checkpoint", other_config)
+  with pytest.raises(core.EvalError, match="does not match its model config") as e:
+    inputs.load_checkpoint(ckpts[0], "pick")
+  assert "\n" not in str(e.value)
+
+
+def test_cli_exit_code_subprocess(tmp_path):
+  env = dict(os.environ, JAX_PLATFORMS="cpu", MUJOCO_GL="disable")
+  r = subprocess.run([sys.executable, "-m", "experiments.evaluate", "--checkpoint", str(tmp_path / "missing"),
+                      "--task", "pick", "--out", str(tmp_path / "o")], cwd=ROOT, env=env,
+                     capture_output=True, text=True, timeout=120)
+  assert r.returncode == 2
+  lines = [l for l in r.stderr.strip().splitlines() if "warp" not in l]
+  assert len(lines) == 1 and "not found" in lines[0]
+
+
+def test_smoke_checkpoints_end_to_end(ckpts, tmp_path, capsys):
+  out = str(tmp_path / "res")
+  argv = ["--checkpoint", ckpts[0], "--checkpoint", ckpts[1] + "/", "--task", "pick", "--num-episodes", "3",
+          "--initial-positions", "random", "--seed", "5", "--steps", "6", "--video", "1", "--no-progress",
+          "--out", out]
+  assert run.main(argv) == 0
+  files = sorted(os.path.relpath(os.path.join(r, f), out) for r, _, fs in os.walk(out) for f in fs)
+  assert files == ["episodes.jsonl", "results.json", "success.png", "summary.md",
+                   "videos/transformer_2_ep0000.mp4", "videos/transformer_ep0000.mp4"]
+  assert not [f for f in os.listdir(tmp_path) if f.startswith(".eval-")]  # temp dir renamed away
+  res = json.load(open(os.path.join(out, "results.json")))
+  assert res["task"] == "pick" and res["policy"] == "model" and res["num_episodes"] == 3 and res["seed"] == 5
+  assert res["checkpoint"] == os.path.abspath(ckpts[0]) and res["steps"] == 6
+  assert set(res["subtasks"]) == {"apple", "orange"}
+  for v in res["subtasks"].values():
+    assert set(v) == {"success_rate", "successes", "ci95"} and 0 <= v["ci95"][0] <= v["ci95"][1] <= 1
+  assert [m["label"] for m in res["models"]] == ["transformer", "transformer_2"]
+  assert res["wall_time"]["compile_s"] > 0 and res["wall_time"]["run_s"] > 0
+  assert res["models"][1]["wall_time"]["compile_s"] == 0.0  # same config: compiled once, params are args
+  assert res["device"]["platform"] == "cpu"
+  # 6 steps is far too short for a 4-step smoke model: every episode is a timeout, none NaN
+  assert len(res["failed_worlds"]) == 3 and {f["reason"] for f in res["failed_worlds"]} == {"timeout"}
+  assert set(res["comparison"][0]["subtasks"]) == {"apple", "orange", "all"}
+  lines = open(os.path.join(out, "episodes.jsonl")).read().splitlines()
+  assert len(lines) == 6
+  ep = json.loads(lines[0])
+  assert ep["seed"] == res["failed_worlds"][0]["seed"] and ep["initial_position"].startswith("random:")
+  assert set(ep["subtasks"]) == {"apple", "orange"} and ep["failure"] == "timeout"
+  md = open(os.path.join(out, "summary.md")).read()
+  assert "| transformer_2 |" in md and "Paired comparison" in md
+  assert open(os.path.join(out, "success.png"), "rb").read(8) == b"\x89PNG\r\n\x1a\n"
+  import imageio.v2 as imageio
+  frames = imageio.mimread(os.path.join(out, "videos", "transformer_ep0000.mp4"))
+  assert len(frames) == 6 and frames[0].shape == (64, 64, 3)
+  assert "transformer (model)" in capsys.readouterr().out
