@@ -1,0 +1,41 @@
+#!/usr/bin/env bash
+# Runs the benchmark scripts on a GPU machine in one call and writes each
+# table under $OUT (or ./out/gpu). Sections keep one call under 10 minutes:
+#   bash benchmarks/gpu_suite.sh core    # sim, render, train, latency
+#   bash benchmarks/gpu_suite.sh tasks   # expert bar, demo generation, evaluation
+# Each benchmark has its own time limit so one slow piece cannot eat the call.
+set -u
+out=${OUT:-out/gpu}
+mkdir -p "$out"
+export PYTHONUNBUFFERED=1
+export NCCL_NVLS_ENABLE=0
+run() {  # run NAME SECONDS CMD...
+  local name=$1 secs=$2; shift 2
+  echo "=== $name ($(date -u +%FT%TZ)): $*" | tee -a "$out/$name.txt"
+  timeout "$secs" "$@" 2>&1 | grep -v -E "Failed to import (warp|mujoco_warp)" | tee -a "$out/$name.txt"
+  echo "=== $name exit ${PIPESTATUS[0]}" | tee -a "$out/$name.txt"
+}
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/device.txt"
+python3 -c "import jax, mujoco; print('jax', jax.__version__, 'mujoco', mujoco.__version__, jax.devices())" | tee -a "$out/device.txt"
+case "${1:-core}" in
+  core)
+    run sim 200 python3 benchmarks/sim.py --batch 1,256,4096 --control-steps 5 --cpu-worlds 4096 --threads 16
+    run render 120 python3 benchmarks/render.py --res 64,256 --batch 1,256,1024
+    run train 150 python3 benchmarks/train.py --batch 64 --steps 30
+    run latency 90 python3 benchmarks/latency.py --formats stablehlo
+    ;;
+  tasks)
+    run expert_bar 150 python3 benchmarks/expert_bar.py --task pick --num 1000 --batch-size 1000
+    run generate 200 python3 benchmarks/generate.py --task pick --num 1030 --image-size 256 --batch-size 256
+    run evaluate 200 python3 benchmarks/evaluate.py --sizes 64,1024,4096 --cpu-worlds 256 --workers 16
+    ;;
+  all)  # everything once, trimmed to fit one 10-minute call
+    run sim 110 python3 benchmarks/sim.py --batch 1,4096 --control-steps 5 --cpu-worlds 4096 --threads 16
+    run render 60 python3 benchmarks/render.py --res 256 --batch 1,1024
+    run train 100 python3 benchmarks/train.py --batch 64 --steps 30 --models transformer,baseline
+    run evaluate 110 python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds 256 --workers 16 --no-components
+    run expert_bar 90 python3 benchmarks/expert_bar.py --task pick --num 1000 --batch-size 1000
+    run latency 60 python3 benchmarks/latency.py --formats stablehlo
+    ;;
+  *) echo "unknown section $1 (core|tasks|all)"; exit 2;;
+esac
