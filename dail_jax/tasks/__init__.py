@@ -12,6 +12,7 @@ import importlib
 _REGISTRY = {
     "pick": ("dail_jax.tasks.pick", "Pick"),
     "box_push": ("dail_jax.tasks.box_push", "BoxPush"),
+    "change_hands": ("dail_jax.tasks.change_hands", "ChangeHands"),
 }
 
 # The paper's demonstration counts (Table I), the default for generate_demos.
