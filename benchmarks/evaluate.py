@@ -1,0 +1,315 @@
+"""Closed-loop evaluation throughput: Pick episodes/minute with the Transformer, vs a CPU MuJoCo peer.
+
+    python benchmarks/evaluate.py                                  # paper config (256 px), N = 64..4096, 300 steps
+    python benchmarks/evaluate.py --smoke --sizes 4,16 --steps 5 --cpu-worlds 4,16 --cpu-steps 3   # 2-core CPU
+
+JAX rows (the device JAX picks; random-init params: throughput does not depend on the weights):
+  full      ``evaluation.core.Evaluator`` with policy 'model': render head_left -> gaze MDN ->
+            foveate -> Transformer -> Cartesian controller -> physics -> detectors, one jitted
+            lax.scan over ``--steps`` control steps, N worlds in one chunk.
+  physics   the same scan with only ``vmap(env.step)`` (IK + 20 MJX substeps), zero actions.
+  camera    the same scan with only ``vmap(render)`` of head_left (poses nudged per step so the
+            render cannot be hoisted out of the loop).
+  policy    the same scan with only ``make_infer`` on N images (nudged per step likewise).
+episodes/min = N * 60 / (run time of one episode), compile excluded; ``full+compile`` includes
+the first lower+compile (persistent cache OFF unless --cache, so it is the cold number).
+
+CPU peer (what one would otherwise write): one ``mujoco.MjData`` per world, split over worker
+processes (one per core, ``--workers``, each owning its worlds for the run), each stepping its worlds with plain MuJoCo (numpy
+Cartesian controller = ``controller.solve_ik`` numpy path, 20 ``mj_step`` per control step);
+the main process renders all N images with the pure-JAX camera on the JAX **CPU** backend and
+runs one batched policy call per step on the JAX CPU backend. The three stages run one after
+the other each step (no pipelining); detectors are not evaluated on this path. Its time is
+measured over ``--cpu-steps`` steps and scaled to ``--steps`` (linear in steps).
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import numpy as np  # noqa: E402
+
+
+def ints(s: str) -> list[int]:
+  try:
+    out = [int(x) for x in s.split(",") if x]
+  except ValueError:
+    raise argparse.ArgumentTypeError(f"expected comma-separated integers like 64,256, got {s!r}") from None
+  if not out or min(out) < 1:
+    raise argparse.ArgumentTypeError(f"sizes must be >= 1, got {s!r}")
+  return out
+
+
+# ----------------------------------------------------------------------------- CPU peer worker
+
+_W = {}
+
+
+def _worker_init(xml, impratio):
+  import mujoco
+  from dail_jax.sim import constants as C
+  from dail_jax.sim import mujoco_cpu
+  m = mujoco_cpu.load_model(xml)
+  if impratio:
+    m.opt.impratio = float(impratio)
+  act = mujoco.mjtObj.mjOBJ_ACTUATOR
+  _W.update(m=m, datas=[], arm_qadr=np.stack([mujoco_cpu.arm_qpos_adr(m, a) for a in C.ARMS]),
+            finger_qadr=np.stack([mujoco_cpu.finger_qpos_adr(m, a) for a in C.ARMS]),
+            arm_act=np.stack([mujoco_cpu.ids(m, act, C.arm_joints(a)) for a in C.ARMS]),
+            finger_act=np.stack([mujoco_cpu.ids(m, act, C.finger_joints(a)) for a in C.ARMS]))
+
+
+def _observe(d):
+  import mujoco
+  from dail_jax.sim import kinematics as K
+  from dail_jax.sim import constants as C
+  m = _W["m"]
+  mujoco.mj_kinematics(m, d)
+  mujoco.mj_camlight(m, d)
+  q = d.qpos[_W["arm_qadr"]]
+  g = K.gripper_angle_from_travel(d.qpos[_W["finger_qadr"]].mean(-1), np)
+  arm = [K.pose_to_arm_state(*K.tcp_pose_and_jacobian(a, q[i], np)[:2], g[i], np) for i, a in enumerate(C.ARMS)]
+  return (np.concatenate(arm).astype(np.float32), d.geom_xpos.copy(), d.geom_xmat.copy(), d.cam_xpos.copy(),
+          d.cam_xmat.copy(), d.xpos.copy(), d.xmat.copy())
+
+
+def _worker_reset(qpos):
+  import mujoco
+  m = _W["m"]
+  _W["datas"] = []
+  out = []
+  for qp in qpos:
+    d = mujoco.MjData(m)
+    d.qpos[:] = qp
+    d.ctrl[:] = qp[m.jnt_qposadr[m.actuator_trnid[:, 0]]]
+    _W["datas"].append(d)
+    out.append(_observe(d))
+  return out
+
+
+def _worker_step(args):
+  """Paper actions for this worker's worlds -> controller -> 20 mj_step -> observations."""
+  import mujoco
+  from dail_jax.sim import constants as C
+  from dail_jax.sim import controller
+  from dail_jax.sim import kinematics as K
+  actions, closes = args
+  m = _W["m"]
+  lo, hi = m.actuator_ctrlrange[:, 0], m.actuator_ctrlrange[:, 1]
+  out = []
+  for d, a, c in zip(_W["datas"], actions, closes):
+    a = np.asarray(a, np.float64).reshape(2, 7)
+    q = d.qpos[_W["arm_qadr"]].copy()
+    g = K.gripper_angle_from_travel(d.qpos[_W["finger_qadr"]].mean(-1), np)
+    for i, arm in enumerate(C.ARMS):
+      p, r, _ = K.tcp_pose_and_jacobian(arm, q[i], np)
+      rot = K.euler_to_mat(K.mat_to_euler(r, np) + a[i, 3:6], np)
+      d.ctrl[_W["arm_act"][i]] = controller.solve_ik(arm, q[i], p + a[i, :3], rot, xp=np)
+      grip = C.GRIPPER_CLOSE_CMD_DEG if c[i] > 0.5 else np.clip(g[i] + a[i, 6], 0.0, C.GRIPPER_OPEN_DEG)
+      d.ctrl[_W["finger_act"][i]] = K.travel_from_gripper_angle(np.clip(grip, 0.0, C.GRIPPER_OPEN_DEG), np)
+    d.ctrl[:] = np.clip(d.ctrl, lo, hi)
+    for _ in range(C.SUBSTEPS):
+      mujoco.mj_step(m, d)
+    out.append(_observe(d))
+  return out
+
+
+def _worker_main(conn, xml, impratio):
+  """One worker process: owns its worlds' MjData for the whole run (commands over a pipe)."""
+  _worker_init(xml, impratio)
+  while True:
+    cmd, arg = conn.recv()
+    if cmd == "stop":
+      break
+    conn.send(_worker_reset(arg) if cmd == "reset" else _worker_step(arg))
+
+
+def cpu_peer(task, infer, params, norm, qpos0, steps, workers, image_size):
+  """Per-step seconds of (physics, camera, policy) for N = len(qpos0) worlds."""
+  import jax
+  import jax.numpy as jnp
+  from dail_jax.sim import render as render_lib
+  cpu = jax.devices("cpu")[0]
+  m = task.env.mj_model
+  cam = render_lib.Camera.create(m, task.config.gaze.camera, image_size, image_size)
+  scene = render_lib.Scene.create(m)
+  with jax.default_device(cpu):
+    render_b = jax.jit(jax.vmap(lambda p: render_lib.render(cam, scene, p)[0]))
+    infer_j = jax.jit(infer)
+    params_c, norm_c = jax.device_put(params, cpu), jax.device_put(norm, cpu)
+  n = len(qpos0)
+  parts = [p for p in np.array_split(np.arange(n), workers) if len(p)]
+  ctx = mp.get_context("spawn")
+  procs, conns = [], []
+  for _ in parts:
+    a, b = ctx.Pipe()
+    pr = ctx.Process(target=_worker_main, args=(b, task.XML, float(task.config.impratio)), daemon=True)
+    pr.start()
+    procs.append(pr)
+    conns.append(a)
+
+  def scatter(cmd, args):
+    for c, a in zip(conns, args):
+      c.send((cmd, a))
+    return sum((c.recv() for c in conns), [])
+
+  try:
+    obs = scatter("reset", [qpos0[p] for p in parts])
+
+    def poses(obs):
+      st = lambda k: jnp.asarray(np.stack([o[k] for o in obs]).astype(np.float32))
+      return render_lib.Poses(geom_xpos=st(1), geom_xmat=st(2).reshape(n, -1, 3, 3), cam_xpos=st(3),
+                              cam_xmat=st(4).reshape(n, -1, 3, 3), xpos=st(5), xmat=st(6).reshape(n, -1, 3, 3))
+
+    def one(obs, timed):
+      t0 = time.perf_counter()
+      with jax.default_device(cpu):
+        img = jax.block_until_ready(render_b(poses(obs)))
+        t1 = time.perf_counter()
+        arm = jnp.asarray(np.stack([o[0] for o in obs]))
+        out = infer_j(params_c, img, arm[:, :10], arm[:, 10:], norm_c)
+        act = np.asarray(out["action"])
+        close = (np.asarray(out["gripper_logit"]) > 0).astype(np.float32)
+      t2 = time.perf_counter()
+      obs = scatter("step", [(act[p], close[p]) for p in parts])
+      t3 = time.perf_counter()
+      if timed is not None:
+        timed += np.array([t3 - t2, t1 - t0, t2 - t1])
+      return obs
+
+    obs = one(obs, None)  # compile camera + policy, warm the workers
+    timed = np.zeros(3)
+    for _ in range(steps):
+      obs = one(obs, timed)
+  finally:
+    for c in conns:
+      c.send(("stop", None))
+    for pr in procs:
+      pr.join(timeout=10)
+  return timed / steps
+
+
+# ------------------------------------------------------------------------------ JAX components
+
+def _scan_time(fn, carry, steps, reps=2):
+  import jax
+  f = jax.jit(lambda c: jax.lax.scan(lambda c, _: (fn(c), None), c, None, length=steps)[0])
+  t0 = time.perf_counter()
+  comp = f.lower(carry).compile()
+  c_s = time.perf_counter() - t0
+  jax.block_until_ready(comp(carry))
+  best = np.inf
+  for _ in range(reps):
+    t0 = time.perf_counter()
+    jax.block_until_ready(comp(carry))
+    best = min(best, time.perf_counter() - t0)
+  return best, c_s
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--sizes", type=ints, default=ints("64,256,1024,4096"), help="worlds N (JAX rows)")
+  p.add_argument("--steps", type=int, default=300, help="control steps per episode")
+  p.add_argument("--smoke", action="store_true", help="smoke model config (64 px images, tiny widths)")
+  p.add_argument("--cpu-worlds", type=ints, default=ints("64,256"), help="worlds for the CPU peer ('' = skip)")
+  p.add_argument("--cpu-steps", type=int, default=10, help="timed control steps of the CPU peer")
+  p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="CPU peer worker processes")
+  p.add_argument("--no-components", action="store_true", help="skip the physics/camera/policy-alone rows")
+  p.add_argument("--reps", type=int, default=2)
+  p.add_argument("--cache", action="store_true", help="keep JAX's persistent compile cache on")
+  args = p.parse_args(argv)
+
+  import jax
+  import jax.numpy as jnp
+  if not args.cache:
+    jax.config.update("jax_enable_compilation_cache", False)
+  from dail_jax import tasks
+  from dail_jax.config import load_config
+  from dail_jax.evaluation import core, inputs
+  from dail_jax.models import get_model
+  from dail_jax.models.pipeline import make_infer
+  from dail_jax.sim import render as render_lib
+
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  cfg = load_config(os.path.join(root, "experiments", "configs", "pick.py" + (":smoke" if args.smoke else "")))
+  task = tasks.get_task("pick")
+  env = task.env
+  params = {"gaze": get_model("gaze_mdn", cfg).init(jax.random.PRNGKey(0)),
+            "policy": get_model(cfg.model.name, cfg).init(jax.random.PRNGKey(1))}
+  norm = {"state_mean": np.zeros(22, np.float32), "state_std": np.ones(22, np.float32),
+          "action_mean": np.zeros(14, np.float32), "action_std": np.full(14, 0.01, np.float32)}
+  S = int(cfg.dataset.image_size)
+  infer = make_infer(cfg)
+  dev = core.device_info()
+  print(f"device: {dev['platform']} x{dev['count']} ({', '.join(dev['kinds'])}); host cores {os.cpu_count()}; "
+        f"model {cfg.model.name} ({'smoke' if args.smoke else 'paper'} config, {S} px image, "
+        f"{cfg.model.crop_size} px crop); {args.steps} control steps/episode; cache {'on' if args.cache else 'off'}")
+  print()
+  hdr = f"{'path':<30}{'N':>6}{'compile s':>11}{'s/episode-batch':>17}{'episodes/min':>14}{'phys %':>8}{'cam %':>7}{'pol %':>7}"
+  print(hdr, flush=True)
+  ev = core.Evaluator(task, "model", model_config=cfg, steps=args.steps)
+  cam = render_lib.Camera.create(env.mj_model, task.config.gaze.camera, S, S)
+  scene = render_lib.Scene.create(env.mj_model)
+  for n in args.sizes:
+    starts, _ = inputs.random_starts(task, 0, n)
+    t0 = time.perf_counter()
+    ev._compiled.clear()
+    out, _, timing = ev.run(params, norm, starts, chunk=n, progress=False)
+    wall = time.perf_counter() - t0
+    run_s = timing["run_s"]
+    comp = {}
+    if not args.no_components:
+      s0, _ = jax.jit(jax.vmap(task.reset_from_init))(jax.tree.map(jnp.asarray, starts.init),
+                                                       jax.random.split(jax.random.PRNGKey(0), n))
+      zero_a, zero_c = jnp.zeros((n, 14)), jnp.zeros((n, 2))
+      comp["physics"], _ = _scan_time(lambda s: jax.vmap(env.step)(s, zero_a, zero_c), s0, args.steps, args.reps)
+      d0 = s0.data
+
+      def cam_step(c):
+        d, acc = c
+        d = d.replace(geom_xpos=d.geom_xpos + 1e-7)
+        img = jax.vmap(lambda dd: render_lib.render(cam, scene, dd)[0])(d)
+        return d, acc + img[:, 0, 0, 0].astype(jnp.float32).sum()
+      comp["camera"], _ = _scan_time(cam_step, (d0, jnp.zeros(())), args.steps, args.reps)
+      img0 = jax.random.uniform(jax.random.PRNGKey(2), (n, S, S, 3))
+      arm0 = jax.vmap(env.arm_states)(d0)
+
+      def pol_step(c):
+        img, acc = c
+        o = infer(params, img, arm0[:, :10], arm0[:, 10:], norm)
+        return jnp.clip(img + 1e-3 * o["action"][:, :1, None, None], 0, 1), acc + o["action"].sum()
+      comp["policy"], _ = _scan_time(pol_step, (img0, jnp.zeros(())), args.steps, args.reps)
+    tot = sum(comp.values()) or np.nan
+    pct = lambda k: f"{100 * comp[k] / tot:>6.0f}%" if comp else f"{'-':>7}"
+    print(f"{'JAX full (' + dev['platform'] + ')':<30}{n:>6}{timing['compile_s']:>11.1f}{run_s:>17.2f}"
+          f"{n * 60 / run_s:>14,.0f}{pct('physics'):>8}{pct('camera'):>7}{pct('policy'):>7}", flush=True)
+    print(f"{'JAX full+compile':<30}{n:>6}{'':>11}{wall:>17.2f}{n * 60 / wall:>14,.0f}", flush=True)
+    for k, v in comp.items():
+      print(f"{'  ' + k + ' alone':<30}{n:>6}{'':>11}{v:>17.2f}{n * 60 / v:>14,.0f}", flush=True)
+    if out["failed"].any():
+      print(f"  note: {int(out['failed'].sum())} worlds went non-finite")
+  for n in (args.cpu_worlds or []):
+    starts, _ = inputs.random_starts(task, 0, n)
+    s0, _ = jax.jit(jax.vmap(task.reset_from_init))(jax.tree.map(jnp.asarray, starts.init),
+                                                     jax.random.split(jax.random.PRNGKey(0), n))
+    qpos0 = np.asarray(s0.data.qpos, np.float64)
+    per = cpu_peer(task, infer, params, norm, qpos0, args.cpu_steps, min(args.workers, n), S)
+    ep_s = per.sum() * args.steps
+    f = per / per.sum()
+    print(f"{'CPU MuJoCo peer (' + str(min(args.workers, n)) + ' proc)':<30}{n:>6}{'-':>11}{ep_s:>17.2f}"
+          f"{n * 60 / ep_s:>14,.0f}{100 * f[0]:>7.0f}%{100 * f[1]:>6.0f}%{100 * f[2]:>6.0f}%", flush=True)
+  print()
+  print("phys/cam/pol %: JAX rows = share of the sum of the three components timed alone; "
+        "CPU peer = share of its measured step time (camera + policy on the JAX CPU backend, "
+        "physics in worker processes); CPU peer times scaled from --cpu-steps to --steps.")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
