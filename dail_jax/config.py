@@ -103,6 +103,9 @@ def base_config(task: str, dataset_name: str, mlp_hidden: int = 200) -> ml_colle
     c.train.eval_batch_size_per_device = 64
     c.train.distributed = False  # call jax.distributed.initialize() (multi-host)
     c.train.progress = True  # tqdm bar
+    # Compile with XLA's backend optimisation off (xla_backend_optimization_level=0): on CPU
+    # ~4x faster compiles and ~2x slower steps. For smoke runs and tests, not for real training.
+    c.train.xla_fast_compile = False
     return c
 
 
@@ -126,6 +129,7 @@ def apply_smoke(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     c.train.num_epochs = 2
     c.train.log_every = 2
     c.train.checkpoint_every = 4
+    c.train.xla_fast_compile = True
     return c
 
 

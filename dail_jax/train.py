@@ -198,12 +198,28 @@ class Parallel:
         return jax.tree.map(lambda x: jax.make_array_from_process_local_data(self.batch, x), local_batch)
 
 
+_STEP_CACHE: dict = {}
+# train.xla_fast_compile: skip XLA's backend optimisation passes (CPU smoke runs and tests).
+FAST_COMPILE_OPTIONS = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+
+
 def compile_steps(cfg, tx, par: Parallel, total_steps: int):
+    """The jitted train and eval steps. Memoised per (model/gaze/loss/optim config, total steps,
+    devices) so repeated runs in one process (sweeps, resume, tests) don't retrace."""
+    c = _config_json(cfg)
+    fast = bool(cfg.train.xla_fast_compile)
+    key = (json.dumps({k: c[k] for k in ("model", "gaze", "loss", "optim")}, sort_keys=True),
+           int(total_steps), tuple(d.id for d in par.mesh.devices.flat), fast)
+    if key in _STEP_CACHE:
+        return _STEP_CACHE[key]
+    opts = FAST_COMPILE_OPTIONS if fast else None
     train_step = jax.jit(make_train_step(cfg, tx, total_steps), in_shardings=(par.replicated, par.batch),
-                         out_shardings=(par.replicated, par.replicated), donate_argnums=(0,))
+                         out_shardings=(par.replicated, par.replicated), donate_argnums=(0,),
+                         compiler_options=opts)
     eval_step = jax.jit(make_eval_step(cfg),
                         in_shardings=(par.replicated, par.replicated, par.batch, par.batch),
-                        out_shardings=par.replicated)
+                        out_shardings=par.replicated, compiler_options=opts)
+    _STEP_CACHE[key] = (train_step, eval_step)
     return train_step, eval_step
 
 

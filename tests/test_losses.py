@@ -7,9 +7,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dail_jax.losses import mdn_nll, policy_loss
+from dail_jax import losses
 
 W = {"l2": 0.01, "l1": 1.0, "angular": 0.005, "gripper": 1.0}
+# jit: eager op-by-op dispatch compiles every primitive separately (slow on CPU).
+mdn_nll = jax.jit(losses.mdn_nll)
+policy_loss = jax.jit(lambda p, t, g, y: losses.policy_loss(p, t, g, y, W))
 
 
 def _mdn(mu, sigma, rho, p, target):
@@ -80,15 +83,15 @@ def test_mdn_stable_at_extremes():
     rho = jnp.array([[1.0, -1.0, 0.0], [1.0, 1.0, 1.0]])
     log_p = jnp.log(jnp.full((2, 3), 1 / 3))
     e = jnp.array([[5.0, -5.0], [0.0, 0.0]])
-    f = lambda s, r: mdn_nll(mu, s, r, log_p, e).sum()
-    val, (gs, gr) = jax.value_and_grad(f, argnums=(0, 1))(sigma, rho)
+    f = lambda s, r: losses.mdn_nll(mu, s, r, log_p, e).sum()
+    val, (gs, gr) = jax.jit(jax.value_and_grad(f, argnums=(0, 1)))(sigma, rho)
     assert np.isfinite(float(val))
     assert np.all(np.isfinite(np.asarray(gs))) and np.all(np.isfinite(np.asarray(gr)))
 
 
 def _pl(pred, target, logit, y):
     out = policy_loss(jnp.asarray([pred], jnp.float32), jnp.asarray([target], jnp.float32),
-                      jnp.asarray([logit], jnp.float32), jnp.asarray([y], jnp.float32), W)
+                      jnp.asarray([logit], jnp.float32), jnp.asarray([y], jnp.float32))
     return {k: float(v[0]) for k, v in out.items()}
 
 
@@ -128,6 +131,6 @@ def test_policy_loss_bce_two_grippers():
 
 def test_policy_loss_gradient_finite_at_zero():
     # A zero prediction has no direction; the epsilon keeps the angular gradient finite.
-    g = jax.grad(lambda p: policy_loss(p, jnp.ones((1, 14)), jnp.zeros((1, 2)), jnp.ones((1, 2)),
-                                       W)["total"].sum())(jnp.zeros((1, 14)))
+    g = jax.jit(jax.grad(lambda p: losses.policy_loss(p, jnp.ones((1, 14)), jnp.zeros((1, 2)),
+                                                      jnp.ones((1, 2)), W)["total"].sum()))(jnp.zeros((1, 14)))
     assert np.all(np.isfinite(np.asarray(g)))

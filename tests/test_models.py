@@ -13,6 +13,8 @@ from dail_jax.models.gaze_mdn import select_gaze
 from dail_jax.models.pipeline import make_infer
 
 CFG = "experiments/configs/"
+# Tests check values, not speed: skip XLA's slow backend passes (4x faster CPU compiles).
+FAST = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 TASK_SPECS = ["pick.py", "box_push.py", "change_hands.py", "knot_tying.py:pick_up",
               "knot_tying.py:grasp", "knot_tying.py:pull_out", "knot_tying.py:release_and_pick"]
 
@@ -36,7 +38,8 @@ def _jitted(name, cfg):
     if name not in _APPLY:
         model = get_model(name, cfg)
         _APPLY[name] = (model, model.init(jax.random.PRNGKey(0)),
-                        jax.jit(model.apply, static_argnames=("train", "return_attention")))
+                        jax.jit(model.apply, static_argnames=("train", "return_attention"),
+                                compiler_options=FAST))
     return _APPLY[name]
 
 
@@ -127,7 +130,7 @@ def test_dropout_only_in_training(smoke):
     cfg.model.dropout = 0.5
     model = get_model("transformer", cfg)
     _, params, _ = _jitted("transformer", smoke)  # same shapes; dropout has no params
-    apply = jax.jit(model.apply, static_argnames=("train", "return_attention"))
+    apply = jax.jit(model.apply, static_argnames=("train", "return_attention"), compiler_options=FAST)
     crop, state = _inputs(cfg)
     t1 = apply(params, crop, state, train=True, rng=jax.random.PRNGKey(1))["action"]
     t2 = apply(params, crop, state, train=True, rng=jax.random.PRNGKey(2))["action"]
@@ -143,7 +146,7 @@ def test_gaze_mdn_outputs(smoke):
     params = model.init(jax.random.PRNGKey(0))
     s = smoke.dataset.image_size
     img = jax.random.uniform(jax.random.PRNGKey(3), (2, s, s, 3))
-    out = jax.jit(model.apply)(params, img, jnp.zeros((2, 2)))
+    out = jax.jit(model.apply, compiler_options=FAST)(params, img, jnp.zeros((2, 2)))
     n = smoke.gaze.num_mixtures
     assert out["mu"].shape == (2, n, 2) and out["sigma"].shape == (2, n, 2)
     assert out["rho"].shape == (2, n) and out["log_p"].shape == (2, n)
@@ -213,7 +216,7 @@ def test_foveation_half_pixel_shift_averages_neighbours():
 # ----------------------------------------------------------------------------- pipeline
 
 def test_pipeline_infer(smoke):
-    infer = jax.jit(make_infer(smoke), static_argnames=("return_attention",))
+    infer = jax.jit(make_infer(smoke), static_argnames=("return_attention",), compiler_options=FAST)
     params = {"gaze": get_model("gaze_mdn", smoke).init(jax.random.PRNGKey(0)),
               "policy": _jitted("transformer", smoke)[1]}
     norm = {"state_mean": jnp.zeros(22), "state_std": jnp.ones(22),

@@ -30,7 +30,8 @@ SMOKE = os.path.join(ROOT, "experiments", "configs", "pick.py:smoke")
 def _env(**extra):
     env = dict(os.environ)
     env.update(JAX_PLATFORMS="cpu", MUJOCO_GL="disable",
-               JAX_COMPILATION_CACHE_DIR=os.path.join(ROOT, ".jax_cache"),
+               JAX_COMPILATION_CACHE_DIR=os.environ.get("JAX_COMPILATION_CACHE_DIR",
+                                                        os.path.join(ROOT, ".jax_cache")),
                JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="1")
     env.update(extra)
     return env
@@ -61,7 +62,7 @@ def test_small_model_overfits_two_episodes():
                    "optim.lr": 3e-3, "optim.schedule": "cosine"})
     data = open_train_data(cfg)
     assert data.train.num_steps == 2 * cfg.dataset.synthetic.episode_len
-    steps, bs = 400, cfg.train.batch_size_per_device
+    steps, bs = 300, cfg.train.batch_size_per_device
     par = train.Parallel.over()
     tx = train.make_optimizer(cfg, steps)
     train_step, _ = train.compile_steps(cfg, tx, par, steps)
@@ -75,6 +76,7 @@ def test_small_model_overfits_two_episodes():
     pol = np.array([h["policy"] for h in hist])
     nll = np.array([h["gaze_nll"] for h in hist])
     first, last = pol[:5].mean(), pol[-20:].mean()
+    print(f"overfit: policy loss {first:.3f} -> {last:.3f} ({first / last:.1f}x)")
     assert first / last >= 10.0, (first, last)
     assert nll[-20:].mean() < nll[:5].mean() - 1.0, (nll[:5].mean(), nll[-20:].mean())
     assert int(state["step"]) == steps
@@ -102,7 +104,7 @@ def test_checkpoint_holds_full_state_and_restores_bit_identical(first_run):
     assert meta["config"]["model"]["name"] == "transformer" and meta["step"] == 6
     np.testing.assert_array_equal(np.asarray(meta["norm"]["state_std"], np.float32), state["norm"]["state_std"])
     # Same outputs from the restored params through the shared inference function.
-    infer = jax.jit(make_infer(train.config_from_meta(meta)))
+    infer = jax.jit(make_infer(train.config_from_meta(meta)), compiler_options=train.FAST_COMPILE_OPTIONS)
     s = cfg.dataset.image_size
     img = np.random.default_rng(0).integers(0, 256, (2, s, s, 3), dtype=np.uint8)
     left, right = np.zeros((2, 10), np.float32), np.ones((2, 10), np.float32)
@@ -222,43 +224,43 @@ def test_cli_typo_exit_code_and_single_line():
 
 # ----------------------------------------------------------------------------- sharding
 
+def _three_steps(ndev: int, per_device: int) -> dict:
+    """3 train steps + a validation pass of the smoke config on the first ``ndev`` devices."""
+    cfg = smoke(**{"train.batch_size_per_device": per_device})
+    data = open_train_data(cfg)
+    par = train.Parallel.over(jax.devices()[:ndev])
+    tx = train.make_optimizer(cfg, 8)
+    ts, es = train.compile_steps(cfg, tx, par, 8)
+    st = par.put_replicated(train.init_state(cfg, data, tx))
+    gbs = per_device * ndev
+    it = train._train_batches(data, 0, 0, data.train.num_steps // gbs, gbs, gbs, 0)
+    losses = []
+    for _ in range(3):
+        b = par.put_batch(next(it))
+        assert len(b["image"].sharding.device_set) == ndev
+        assert b["image"].addressable_shards[0].data.shape[0] == per_device
+        st, m = ts(st, b)
+        losses.append(float(m["loss"]))
+    ev = train.evaluate(es, st["params"], st["norm"], data, par, per_device)
+    leaves = [np.asarray(x, np.float64) for x in jax.tree_util.tree_leaves(st["params"])]
+    return {"losses": losses, "val": ev["loss"], "param_sum": float(sum(np.abs(x).sum() for x in leaves))}
+
+
 _MULTI = textwrap.dedent("""
-    import json, jax, numpy as np
-    from dail_jax.config import load_config
-    from dail_jax import train
-    from dail_jax.train_data import open_train_data
+    import json, jax
     assert jax.device_count() == 4, jax.devices()
-    out = {}
-    for ndev, per in ((1, 8), (4, 2)):
-        c = load_config(%r)
-        c.train.batch_size_per_device = per
-        d = open_train_data(c)
-        par = train.Parallel.over(jax.devices()[:ndev])
-        tx = train.make_optimizer(c, 3)
-        ts, es = train.compile_steps(c, tx, par, 3)
-        st = par.put_replicated(train.init_state(c, d, tx))
-        it = train._train_batches(d, 0, 0, d.train.num_steps // 8, 8, 8 // ndev * ndev, 0)
-        losses = []
-        for _ in range(3):
-            b = par.put_batch(next(it))
-            assert len(b["image"].sharding.device_set) == ndev
-            assert b["image"].addressable_shards[0].data.shape[0] == 8 // ndev
-            st, m = ts(st, b)
-            losses.append(float(m["loss"]))
-        ev = train.evaluate(es, st["params"], st["norm"], d, par, per)
-        leaves = [np.asarray(x, np.float64) for x in jax.tree_util.tree_leaves(st["params"])]
-        out[ndev] = {"losses": losses, "val": ev["loss"], "param_sum": float(sum(np.abs(x).sum() for x in leaves))}
-    print("RESULT " + json.dumps(out))
+    from tests.test_train import _three_steps
+    print("RESULT " + json.dumps(_three_steps(4, 2)))
 """)
 
 
 def test_data_parallel_over_4_devices_matches_single_device():
-    r = subprocess.run([sys.executable, "-c", _MULTI % SMOKE], cwd=ROOT, capture_output=True, text=True,
-                       timeout=240, env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=4 "
-                                                       "--xla_backend_optimization_level=0"))
+    # 4 forced CPU devices x 2 per device (subprocess) vs 1 device x 8 (here): same global batch.
+    r = subprocess.run([sys.executable, "-c", _MULTI], cwd=ROOT, capture_output=True, text=True,
+                       timeout=240, env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=4"))
     assert r.returncode == 0, r.stderr[-3000:]
-    res = json.loads([ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")][0][7:])
-    one, four = res["1"], res["4"]
+    four = json.loads([ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")][0][7:])
+    one = _three_steps(1, 8)
     np.testing.assert_allclose(four["losses"], one["losses"], rtol=2e-5)
     np.testing.assert_allclose(four["val"], one["val"], rtol=2e-5)
     np.testing.assert_allclose(four["param_sum"], one["param_sum"], rtol=1e-5)
