@@ -37,5 +37,10 @@ case "${1:-core}" in
     run expert_bar 90 python3 benchmarks/expert_bar.py --task pick --num 1000 --batch-size 1000
     run latency 60 python3 benchmarks/latency.py --formats stablehlo
     ;;
+  mini)  # the three headline tables, for a short device budget
+    run render 50 python3 benchmarks/render.py --res 256 --batch 1,1024
+    run sim 90 python3 benchmarks/sim.py --batch 4096 --control-steps 5 --cpu-worlds 4096 --threads 16
+    run train 80 python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --no-full
+    ;;
   *) echo "unknown section $1 (core|tasks|all)"; exit 2;;
 esac
