@@ -13,6 +13,7 @@ _REGISTRY = {
     "pick": ("dail_jax.tasks.pick", "Pick"),
     "box_push": ("dail_jax.tasks.box_push", "BoxPush"),
     "change_hands": ("dail_jax.tasks.change_hands", "ChangeHands"),
+    "knot_tying": ("dail_jax.tasks.knot_tying", "KnotTying"),
 }
 
 # The paper's demonstration counts (Table I), the default for generate_demos.
