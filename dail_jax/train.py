@@ -489,21 +489,25 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None) -> di
                 flush_logs()
             if end_of_epoch:
                 epoch = step // spe - 1
-                val = evaluate(eval_step, state["params"], state["norm"], data, par,
-                               int(t.eval_batch_size_per_device))
-                last["val"] = val
-                if not math.isfinite(val["loss"]):
-                    raise TrainingDiverged(f"validation loss became {val['loss']} after epoch {epoch}; "
-                                           f"last good checkpoint: step {last_saved} in {ckpt_dir}")
-                if writer is not None:
-                    for k, v in val.items():
-                        writer.add_scalar(f"val/{k}", v, step)
+                val = None
+                if data.val.num_steps > 0:
+                    val = evaluate(eval_step, state["params"], state["norm"], data, par,
+                                   int(t.eval_batch_size_per_device))
+                    last["val"] = val
+                    if not math.isfinite(val["loss"]):
+                        raise TrainingDiverged(f"validation loss became {val['loss']} after epoch {epoch}; "
+                                               f"last good checkpoint: step {last_saved} in {ckpt_dir}")
+                    if writer is not None:
+                        for k, v in val.items():
+                            writer.add_scalar(f"val/{k}", v, step)
                 ckpt.save_latest(step, state, meta(epoch, val))
-                ckpt.save_best(step, state, meta(epoch, val), val["loss"])
+                if val is not None:
+                    ckpt.save_best(step, state, meta(epoch, val), val["loss"])
                 last_saved = step
-                bar.write(f"epoch {epoch}: step {step} train loss {last['train']['loss']:.5g} "
-                          f"val loss {val['loss']:.5g} (policy {val['policy']:.5g}, "
-                          f"gaze nll {val['gaze_nll']:.5g})") if t.progress else None
+                if t.progress and val is not None:
+                    bar.write(f"epoch {epoch}: step {step} train loss {last['train']['loss']:.5g} "
+                              f"val loss {val['loss']:.5g} (policy {val['policy']:.5g}, "
+                              f"gaze nll {val['gaze_nll']:.5g})")
             elif step % t.checkpoint_every == 0 or step == total:
                 flush_logs()  # never checkpoint a state whose steps were not checked finite
                 ckpt.save_latest(step, state, meta(step // spe))

@@ -125,6 +125,9 @@ def _split_episodes(n: int, seed: int, val_fraction: float):
         return np.sort(perm[n_val:]), np.sort(perm[:n_val])
 
 
+NO_VAL = Split(0, lambda rows: {})  # dataset.val_fraction = 0: no validation, no "best" checkpoint
+
+
 def _array_split(arrays: dict) -> Split:
     n = len(arrays["state"])
     return Split(n, lambda rows: {k: arrays[k][rows] for k in TRAIN_KEYS})
@@ -140,14 +143,15 @@ def synthetic_data(cfg) -> TrainData:
     eps = [synthetic_episode(rng, T, size) for _ in range(n)]
     train_ids, val_ids = _split_episodes(n, int(cfg.dataset.split_seed), float(cfg.dataset.val_fraction))
     cat = lambda ids: {k: np.concatenate([eps[i][k] for i in ids]) for k in TRAIN_KEYS}
-    train, val = cat(train_ids), cat(val_ids)
+    train = cat(train_ids)
+    val = cat(val_ids) if len(val_ids) else None
     spec = {"kind": "synthetic", "num_episodes": n, "episode_len": T, "seed": int(s.seed), "size": size}
     h = hashlib.sha256(json.dumps(spec, sort_keys=True).encode())
     h.update(train["state"].tobytes())
     h.update(train["action"].tobytes())
     return TrainData(name=f"synthetic/{cfg.dataset.name}", hash=h.hexdigest()[:16],
                      norm=_norm_from(train["state"], train["action"]),
-                     train=_array_split(train), val=_array_split(val), image_size=size)
+                     train=_array_split(train), val=_array_split(val) if val else NO_VAL, image_size=size)
 
 
 # ----------------------------------------------------------------------------- HDF5 (dail_jax.data)
@@ -175,7 +179,7 @@ def hdf5_data(cfg) -> TrainData:
         kw = dict(batch_size=1, seed=int(d.split_seed), val_fraction=float(d.val_fraction),
                   subtask=d.subtask or None, shuffle=False, drop_last=False, prefetch=0)
         tr = BatchLoader(ds, split="train", **kw)
-        va = BatchLoader(ds, split="val", **kw)
+        va = BatchLoader(ds, split="val", **kw) if float(d.val_fraction) > 0 else None
         stats = compute_stats(ds, tr.episodes)
     except DatasetError as e:
         raise ConfigError(str(e)) from None
@@ -188,7 +192,8 @@ def hdf5_data(cfg) -> TrainData:
 
     norm = {k: np.asarray(getattr(stats, k), np.float32)
             for k in ("state_mean", "state_std", "action_mean", "action_std")}
-    return TrainData(name=d.name, hash=_hdf5_hash(ds), norm=norm, train=split(tr), val=split(va),
+    return TrainData(name=d.name, hash=_hdf5_hash(ds), norm=norm, train=split(tr),
+                     val=split(va) if va is not None else NO_VAL,
                      image_size=int(d.image_size))
 
 

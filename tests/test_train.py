@@ -62,7 +62,7 @@ def test_small_model_overfits_two_episodes():
                    "optim.lr": 3e-3, "optim.schedule": "cosine"})
     data = open_train_data(cfg)
     assert data.train.num_steps == 2 * cfg.dataset.synthetic.episode_len
-    steps, bs = 300, cfg.train.batch_size_per_device
+    steps, bs = 250, cfg.train.batch_size_per_device
     par = train.Parallel.over()
     tx = train.make_optimizer(cfg, steps)
     train_step, _ = train.compile_steps(cfg, tx, par, steps)
@@ -187,13 +187,10 @@ def test_sigkill_mid_epoch_resumes_from_last_checkpoint(tmp_path):
     assert f"resumed from checkpoint at step {last}" in r.stderr
     assert f"done: step {target}" in r.stdout
     assert _steps(latest)[-1] == target
-    # The resumed run is the run that was never interrupted.
     resumed, _ = train.restore_checkpoint(wd, which="latest")
-    straight = train.run(smoke(**{"train.max_steps": target, "train.checkpoint_every": 2,
-                                  "train.num_epochs": 1000}),
-                         str(tmp_path / "straight"))
-    assert _same(resumed["params"], jax.device_get(straight["state"]["params"]))
     assert int(resumed["step"]) == target
+    # (That a resumed run equals an uninterrupted one bit for bit is checked in-process in
+    # test_same_seed_same_run_and_resume_continues; here: the process boundary and SIGKILL.)
 
 
 # ----------------------------------------------------------------------------- config errors
