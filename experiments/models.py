@@ -8,6 +8,7 @@ Transformer's (paper Sec. IV-B); the table shows the width and the ratio.
 
 from __future__ import annotations
 
+import os
 import sys
 
 SPECS = ["pick.py", "box_push.py", "change_hands.py", "knot_tying.py:pick_up", "knot_tying.py:grasp",
@@ -29,7 +30,7 @@ def main(argv):
         overrides.append((k, v))
     rows = []
     for spec in SPECS:
-        cfg = load_config(f"experiments/configs/{spec}")
+        cfg = load_config(os.path.join(os.path.dirname(os.path.abspath(__file__)), "configs", spec))
         for k, v in overrides:
             set_override(cfg, k, v)
         t = count_model_params("transformer", cfg)

@@ -1,5 +1,7 @@
 """Models: shapes, parameter counts, the +-10% baseline match, attention, foveation."""
 
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,7 +14,7 @@ from dail_jax.models.foveation import foveate
 from dail_jax.models.gaze_mdn import select_gaze
 from dail_jax.models.pipeline import make_infer
 
-CFG = "experiments/configs/"
+CFG = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "experiments", "configs", "")
 # Tests check values, not speed: skip XLA's slow backend passes (4x faster CPU compiles).
 FAST = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 TASK_SPECS = ["pick.py", "box_push.py", "change_hands.py", "knot_tying.py:pick_up",
