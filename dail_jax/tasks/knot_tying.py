@@ -94,7 +94,8 @@ def default_config() -> ml_collections.ConfigDict:
   c.knot_lift_z = 0.10  # right TCP after picking the knot up
   c.pull_dy = 0.10  # left pulls end A to this far +y of the right hand ...
   c.pull_z = 0.10  # ... at this height
-  c.release_dz = 0.05  # right rises this much after opening
+  c.release_dz = 0.06  # right rises this much after opening ...
+  c.approach_b_dz = 0.14  # ... and comes down on end B from this high (its pads stay above end A)
   c.stretch_dy = 0.10  # programmed tie: each hand moves this far outward
   c.stretch_z = 0.12
   c.descend_speed = 0.015
@@ -300,7 +301,8 @@ class KnotTying(base.Task):
     nxt = jnp.where((ph == R_DESCEND) & ((jnp.linalg.norm(pos[1] - knot_g) < 0.006) | (n >= cfg.descend_timeout)),
                     R_CLOSE, nxt)
     nxt = jnp.where((ph == R_DESCEND) & (xy(1, knot_g) > 0.02), R_APPROACH, nxt)
-    nxt = jnp.where((ph == R_CLOSE) & (n >= cfg.close_steps - 1), jnp.where(missed[1], R_APPROACH, R_LIFT), nxt)
+    # after closing, go on only if the hand really holds its link (else open and approach again)
+    nxt = jnp.where((ph == R_CLOSE) & (n >= cfg.close_steps - 1), jnp.where(knot_held, R_LIFT, R_APPROACH), nxt)
     lift_ok = knot_held & (pos[1, 2] > cfg.knot_lift_z - 0.015)
     nxt = jnp.where((ph == R_LIFT) & lift_ok, L_APPROACH, nxt)
     nxt = jnp.where((ph == R_LIFT) & ~lift_ok & (missed[1] | (n >= cfg.lift_timeout)), R_APPROACH, nxt)
@@ -309,17 +311,20 @@ class KnotTying(base.Task):
     nxt = jnp.where((ph == L_DESCEND) & ((jnp.linalg.norm(pos[0] - a_g) < 0.006) | (n >= cfg.descend_timeout)),
                     L_CLOSE, nxt)
     nxt = jnp.where((ph == L_DESCEND) & (xy(0, a_g) > 0.02), L_APPROACH, nxt)
-    nxt = jnp.where((ph == L_CLOSE) & (n >= cfg.close_steps - 1), jnp.where(missed[0], L_APPROACH, L_PULL), nxt)
+    nxt = jnp.where((ph == L_CLOSE) & (n >= cfg.close_steps - 1), jnp.where(a_held, L_PULL, L_APPROACH), nxt)
     # pull out until the programmed release fires (it is the expert's release too)
     nxt = jnp.where((ph == L_PULL) & force_open, R_RELEASE, nxt)
-    nxt = jnp.where((ph == L_PULL) & missed[0] & ~a_held, L_APPROACH, nxt)
+    nxt = jnp.where((ph == L_PULL) & ~a_held & ~force_open, L_APPROACH, nxt)  # lost it: grasp again
     # right: open, rise, go to end B, grasp it (not before the release's hold is over)
     nxt = jnp.where((ph == R_RELEASE) & (g[1] > cfg.open_deg - 15.0) & (n >= 2), R_APPROACH_B, nxt)
-    nxt = jnp.where((ph == R_APPROACH_B) & arrived(1, b_g + up, self._grasp_yaw(env_state, self.end_b)), R_DESCEND_B, nxt)
+    up_b = jnp.array([0.0, 0.0, cfg.approach_b_dz])
+    nxt = jnp.where((ph == R_APPROACH_B) & arrived(1, b_g + up_b, self._grasp_yaw(env_state, self.end_b)), R_DESCEND_B,
+                    nxt)
     nxt = jnp.where((ph == R_DESCEND_B) & ((jnp.linalg.norm(pos[1] - b_g) < 0.006) | (n >= cfg.descend_timeout))
                     & ~force_open, R_CLOSE_B, nxt)
     nxt = jnp.where((ph == R_DESCEND_B) & (xy(1, b_g) > 0.02), R_APPROACH_B, nxt)
-    nxt = jnp.where((ph == R_CLOSE_B) & (n >= cfg.close_steps - 1), jnp.where(missed[1], R_APPROACH_B, STRETCH), nxt)
+    b_held = self.held_link(env_state, 1, self.end_b)
+    nxt = jnp.where((ph == R_CLOSE_B) & (n >= cfg.close_steps - 1), jnp.where(b_held, STRETCH, R_APPROACH_B), nxt)
     nxt = jnp.where((ph == STRETCH) & (n >= STRETCH_STEPS - 1), DONE, nxt).astype(jnp.int32)
 
     mem = ts.memory
@@ -344,7 +349,6 @@ class KnotTying(base.Task):
     r_hold = ts.memory[MEM_R_HOLD]
     r_lift = jnp.concatenate([r_hold[:2], jnp.array([cfg.knot_lift_z])])
     pull = jnp.concatenate([r_lift[:2] + jnp.array([0.0, cfg.pull_dy]), jnp.array([cfg.pull_z])])
-    l_keep = jnp.concatenate([pos[0, :2], jnp.array([cfg.pull_z])])
     r_rise = jnp.concatenate([pos[1, :2], jnp.array([cfg.knot_lift_z + cfg.release_dz])])
     st = ts.memory[MEM_STRETCH]
     l_st = jnp.stack([pos[0, 0], st[0], jnp.float32(cfg.stretch_z)])
@@ -352,11 +356,13 @@ class KnotTying(base.Task):
 
     sel = lambda *xs: jnp.select([ph == i for i in range(DONE)], list(xs[:DONE]), xs[DONE])
     # left: home until it goes for end A
-    l_pos = sel(home[0], home[0], home[0], home[0], a_g + up, a_g, a_g, pull, l_keep, l_keep, l_keep, l_keep, l_st, l_st)
+    # the left keeps pulling end A out while the right goes for end B (keeps A away from the right's path)
+    l_pos = sel(home[0], home[0], home[0], home[0], a_g + up, a_g, a_g, pull, pull, pull, pull, pull, l_st, l_st)
     l_e = jnp.asarray(C.HOME_EULER, jnp.float32)
     l_eul = sel(l_e, l_e, l_e, l_e, a_eul, a_eul, a_eul, a_eul, a_eul, a_eul, a_eul, a_eul, a_eul, a_eul)
     l_close = sel(*[jnp.float32(v) for v in (0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1, 1, 1)])
-    r_pos = sel(knot_g + up, knot_g, knot_g, r_lift, r_lift, r_lift, r_lift, r_lift, r_rise, b_g + up, b_g, b_g,
+    up_b = jnp.array([0.0, 0.0, cfg.approach_b_dz])
+    r_pos = sel(knot_g + up, knot_g, knot_g, r_lift, r_lift, r_lift, r_lift, r_lift, r_rise, b_g + up_b, b_g, b_g,
                 r_st, r_st)
     r_eul = sel(k_eul, k_eul, k_eul, k_eul, k_eul, k_eul, k_eul, k_eul, k_eul, b_eul, b_eul, b_eul, b_eul, b_eul)
     r_close = sel(*[jnp.float32(v) for v in (0, 0, 1, 1, 1, 1, 1, 1, 0, 0, 0, 1, 1, 1)])
@@ -366,7 +372,7 @@ class KnotTying(base.Task):
     close = jnp.stack([l_close, r_close])
     grip = jnp.where(close > 0.5, C.GRIPPER_CLOSE_CMD_DEG, cfg.open_deg)
     descending = (ph == R_DESCEND) | (ph == R_DESCEND_B)
-    speed = jnp.stack([jnp.where(ph == L_DESCEND, cfg.descend_speed, cfg.max_dpos),
+    speed = jnp.stack([jnp.where((ph == L_DESCEND) | (ph == L_PULL), cfg.descend_speed, cfg.max_dpos),
                        jnp.where(descending, cfg.descend_speed, cfg.max_dpos)])
     return self.move_action(env_state, jnp.stack([l_pos, r_pos]), jnp.stack([l_eul, r_eul]), grip, close, speed)
 
