@@ -224,6 +224,11 @@ class Task:
   def gaze_target(self, env_state: EnvState, ts: TaskState) -> jax.Array:
     raise NotImplementedError
 
+  def noise_mask(self, env_state: EnvState, ts: TaskState) -> jax.Array:
+    """(2,) per-arm factor on injected action noise (1 = perturb). Tasks switch it off where a
+    perturbation would end the episode rather than teach a recovery (e.g. an arm holding an object)."""
+    return jnp.ones((2,), jnp.float32)
+
   # --------------------------------------------------------- sim helpers
   def tcp(self, env_state: EnvState):
     """TCP positions (2, 3), Euler (2, 3), gripper angles (2,) deg of both arms."""

@@ -34,7 +34,7 @@ PHASE_NAMES = ("left_approach", "left_descend", "left_close", "left_lift",
 
 def default_config() -> ml_collections.ConfigDict:
   c = base.default_base_config()
-  c.episode_steps = 70
+  c.episode_steps = 80
   # sampler (world frame, metres)
   c.x_range = (0.38, 0.52)
   c.apple_y = (0.06, 0.20)
@@ -51,6 +51,8 @@ def default_config() -> ml_collections.ConfigDict:
   c.close_steps = 5
   c.lift_timeout = 25
   c.descend_timeout = 20
+  c.descend_xy_tol = 0.012  # descent pauses (holds z) while the TCP is further than this off the object
+  c.abort_xy = 0.04  # ... and restarts the approach beyond this
   c.open_deg = C.GRIPPER_OPEN_DEG
   return c
 
@@ -148,7 +150,7 @@ class Pick(base.Task):
                     & (a_g > cfg.open_deg - 10.0), DESCEND, nxt)
     reached = jnp.linalg.norm(a_pos - grasp[arm]) < 0.008
     nxt = jnp.where((sub == DESCEND) & (reached | (ts.phase_steps >= cfg.descend_timeout)), CLOSE, nxt)
-    nxt = jnp.where((sub == DESCEND) & (xy_err > 0.025), APPROACH, nxt)
+    nxt = jnp.where((sub == DESCEND) & (xy_err > cfg.abort_xy), APPROACH, nxt)
     nxt = jnp.where((sub == CLOSE) & (ts.phase_steps >= cfg.close_steps - 1), LIFT, nxt)
     nxt = jnp.where((sub == CLOSE) & missed & (ts.phase_steps >= cfg.close_steps - 1), APPROACH, nxt)
     lift_done = held[arm] & lifted[arm] & (a_pos[2] > cfg.lift_z - 0.03)
@@ -156,7 +158,11 @@ class Pick(base.Task):
     nxt = jnp.where((sub == LIFT) & lift_fail, APPROACH, nxt)
     phase = arm * 4 + nxt
     phase = jnp.where((sub == LIFT) & lift_done, (arm + 1) * 4, phase)
-    phase = jnp.where(ts.phase >= DONE, DONE, phase).astype(jnp.int32)
+    phase = jnp.where(ts.phase >= DONE, DONE, phase)
+    # a dropped object (was lifted before, now neither held nor lifted) is picked up again
+    dropped = ts.achieved & ~held & ~lifted
+    phase = jnp.where((ts.phase >= 4) & dropped[0], 0, phase)
+    phase = jnp.where((ts.phase >= DONE) & dropped[1] & ~dropped[0], 4, phase).astype(jnp.int32)
     # memory[2a:2a+2] = xy where arm a closed (the hold target after lifting); [4+a] = retries.
     mem = ts.memory
     entering_lift = (phase % 4 == LIFT) & (ts.phase % 4 == CLOSE) & (phase < DONE)
@@ -178,10 +184,12 @@ class Pick(base.Task):
       active = arm == i
       hold_xy = ts.memory[2 * i:2 * i + 2]
       hold = jnp.concatenate([hold_xy, jnp.array([cfg.lift_z])])
+      off = jnp.linalg.norm(pos[i, :2] - grasp[i, :2]) > cfg.descend_xy_tol
+      descend = jnp.where(off, grasp[i].at[2].set(jnp.maximum(pos[i, 2], grasp[i, 2])), grasp[i])
       t_active = jnp.select([sub == APPROACH, sub == DESCEND, sub == CLOSE],
-                            [above[i], grasp[i], grasp[i]], hold)
+                            [above[i], descend, grasp[i]], hold)
       c_active = (sub == CLOSE) | (sub == LIFT)
-      finished = arm > i
+      finished = (arm > i) | ts.achieved[i]  # done with its object (keeps holding while the other re-picks)
       tgt = jnp.where(active, t_active, jnp.where(finished, hold, home[i]))
       close = jnp.where(active, c_active, finished)
       speed = jnp.where(active & (sub == DESCEND), cfg.descend_speed, cfg.max_dpos)
@@ -190,6 +198,11 @@ class Pick(base.Task):
     eul = jnp.broadcast_to(jnp.asarray(C.HOME_EULER, jnp.float32), (2, 3))
     return self.move_action(env_state, jnp.stack(tgts), eul, jnp.stack(grips),
                             jnp.stack(closes).astype(jnp.float32), jnp.stack(speeds))
+
+  def noise_mask(self, env_state, ts):
+    """No perturbation of an arm holding its lifted object: in MJX the two-pad grasp of a sphere
+    drops it on a jerk (measured: 1-2 of 4 apples dropped at noise prob 0.08), which teaches no recovery."""
+    return (~(self.held(env_state) & self.lifted(env_state))).astype(jnp.float32)
 
   def gaze_target(self, env_state, ts):
     p = self.obj_pos(env_state)

@@ -10,7 +10,9 @@ Noise injection with recovery (DART-like): with probability ``prob`` per step a
 perturbation segment of ``len_min``..``len_max`` steps starts, during which a
 constant random offset (sd ``pos_sd`` m, ``rot_sd`` rad per component) is
 added to the executed Δpose. The expert sees the perturbed state next step and
-its label is the correction from there, so a policy learns to recover.
+its label is the correction from there, so a policy learns to recover. Tasks may
+mask the noise per arm (``Task.noise_mask``), e.g. Pick does not perturb an arm
+that holds its lifted object (two flat pads on a sphere drop it when jerked).
 """
 
 from __future__ import annotations
@@ -33,8 +35,8 @@ def default_noise_config() -> ml_collections.ConfigDict:
   c.prob = 0.0  # per-step probability that a perturbation segment starts (0 = off)
   c.len_min = 2
   c.len_max = 4
-  c.pos_sd = 0.01  # m per step, per axis
-  c.rot_sd = 0.03  # rad per step, per axis
+  c.pos_sd = 0.006  # m per step, per axis
+  c.rot_sd = 0.02  # rad per step, per axis
   c.grip_sd = 0.0  # deg per step
   return c
 
@@ -114,7 +116,7 @@ class Rollout:
       arm = env.arm_states(s.data)
       action, close = task.expert(s, ts, k)
       off, ns = noise_step(self.noise, ns)
-      executed = action + off
+      executed = action + off * jnp.repeat(task.noise_mask(s, ts), 7)
       out.update(state=jnp.concatenate([g, arm]), gaze=g, action=action, close=close, executed=executed,
                  subtask=task.current_subtask(ts), phase=ts.phase)
       s = env.step(s, executed, close)
