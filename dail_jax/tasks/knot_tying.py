@@ -89,7 +89,10 @@ def default_config() -> ml_collections.ConfigDict:
   c.release_closed_deg = 15.0  # a hand is "closed" below this measured gripper angle
   c.release_hold_steps = 10
   # expert geometry
-  c.approach_dz = 0.08
+  c.approach_dz = 0.08  # right above the knot link before descending
+  c.approach_a_dz = 0.14  # left above end A: its pads pass above the knot held at 10 cm
+  c.rope_open_deg = 35.0  # opening for rope grasps (5.2 cm gap for a 1.8 cm rope): the open pads stay
+  #                         clear of the other hand's link while descending next to it
   c.grasp_z = 0.012  # TCP height at a grasp on the table (pad tips 2 mm above it)
   c.knot_lift_z = 0.10  # right TCP after picking the knot up
   c.pull_dy = 0.10  # left pulls end A to this far +y of the right hand ...
@@ -291,7 +294,7 @@ class KnotTying(base.Task):
       r = K.euler_to_mat(jnp.stack([jnp.float32(np.pi), 0.0, yaw]), jnp)
       rot_err = jnp.linalg.norm(K.rotation_error(rot[arm], r, jnp))
       return ((jnp.linalg.norm(pos[arm, :2] - tgt[:2]) < tol_xy) & (jnp.abs(pos[arm, 2] - tgt[2]) < tol_z)
-              & (rot_err < 0.1) & (g[arm] > cfg.open_deg - 10.0))
+              & (rot_err < 0.1) & (g[arm] > cfg.rope_open_deg - 8.0))
 
     xy = lambda arm, tgt: jnp.linalg.norm(pos[arm, :2] - tgt[:2])
     force_open, fired, hold_left = self.release_now(env_state, ts)
@@ -307,7 +310,8 @@ class KnotTying(base.Task):
     nxt = jnp.where((ph == R_LIFT) & lift_ok, L_APPROACH, nxt)
     nxt = jnp.where((ph == R_LIFT) & ~lift_ok & (missed[1] | (n >= cfg.lift_timeout)), R_APPROACH, nxt)
     # left grasps end A
-    nxt = jnp.where((ph == L_APPROACH) & arrived(0, a_g + up, self._grasp_yaw(env_state, self.end_a)), L_DESCEND, nxt)
+    up_a = jnp.array([0.0, 0.0, cfg.approach_a_dz])
+    nxt = jnp.where((ph == L_APPROACH) & arrived(0, a_g + up_a, self._grasp_yaw(env_state, self.end_a)), L_DESCEND, nxt)
     nxt = jnp.where((ph == L_DESCEND) & ((jnp.linalg.norm(pos[0] - a_g) < 0.006) | (n >= cfg.descend_timeout)),
                     L_CLOSE, nxt)
     nxt = jnp.where((ph == L_DESCEND) & (xy(0, a_g) > 0.02), L_APPROACH, nxt)
@@ -316,7 +320,7 @@ class KnotTying(base.Task):
     nxt = jnp.where((ph == L_PULL) & force_open, R_RELEASE, nxt)
     nxt = jnp.where((ph == L_PULL) & ~a_held & ~force_open, L_APPROACH, nxt)  # lost it: grasp again
     # right: open, rise, go to end B, grasp it (not before the release's hold is over)
-    nxt = jnp.where((ph == R_RELEASE) & (g[1] > cfg.open_deg - 15.0) & (n >= 2), R_APPROACH_B, nxt)
+    nxt = jnp.where((ph == R_RELEASE) & (g[1] > cfg.rope_open_deg - 8.0) & (n >= 2), R_APPROACH_B, nxt)
     up_b = jnp.array([0.0, 0.0, cfg.approach_b_dz])
     nxt = jnp.where((ph == R_APPROACH_B) & arrived(1, b_g + up_b, self._grasp_yaw(env_state, self.end_b)), R_DESCEND_B,
                     nxt)
@@ -357,7 +361,8 @@ class KnotTying(base.Task):
     sel = lambda *xs: jnp.select([ph == i for i in range(DONE)], list(xs[:DONE]), xs[DONE])
     # left: home until it goes for end A
     # the left keeps pulling end A out while the right goes for end B (keeps A away from the right's path)
-    l_pos = sel(home[0], home[0], home[0], home[0], a_g + up, a_g, a_g, pull, pull, pull, pull, pull, l_st, l_st)
+    up_a = jnp.array([0.0, 0.0, cfg.approach_a_dz])
+    l_pos = sel(home[0], home[0], home[0], home[0], a_g + up_a, a_g, a_g, pull, pull, pull, pull, pull, l_st, l_st)
     l_e = jnp.asarray(C.HOME_EULER, jnp.float32)
     l_eul = sel(l_e, l_e, l_e, l_e, a_eul, a_eul, a_eul, a_eul, a_eul, a_eul, a_eul, a_eul, a_eul, a_eul)
     l_close = sel(*[jnp.float32(v) for v in (0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1, 1, 1)])
@@ -370,7 +375,9 @@ class KnotTying(base.Task):
     force_open, _, _ = self.release_now(env_state, ts)
     r_close = jnp.where(force_open, 0.0, r_close)
     close = jnp.stack([l_close, r_close])
-    grip = jnp.where(close > 0.5, C.GRIPPER_CLOSE_CMD_DEG, cfg.open_deg)
+    # open = the rope opening, except the left while it waits at home
+    open_deg = jnp.stack([jnp.where(ph < L_APPROACH, cfg.open_deg, cfg.rope_open_deg), jnp.float32(cfg.rope_open_deg)])
+    grip = jnp.where(close > 0.5, C.GRIPPER_CLOSE_CMD_DEG, open_deg)
     descending = (ph == R_DESCEND) | (ph == R_DESCEND_B)
     speed = jnp.stack([jnp.where((ph == L_DESCEND) | (ph == L_PULL), cfg.descend_speed, cfg.max_dpos),
                        jnp.where(descending, cfg.descend_speed, cfg.max_dpos)])
