@@ -68,8 +68,11 @@ def generate(task: str, num: int, out: str, *, batch_size: int = 64, image_size:
 
   cfg = tasks_lib.default_config(task)
   for k, v in (config_overrides or {}).items():
-    _check(k in cfg, f"unknown {task} config key '{k}'")
-    setattr(cfg, k, v)
+    _check(k in cfg, f"unknown {task} config key '{k}'; valid keys: {', '.join(sorted(cfg.keys()))}")
+    try:
+      setattr(cfg, k, type(cfg[k])(v) if isinstance(cfg[k], (int, float)) and not isinstance(cfg[k], bool) else v)
+    except (TypeError, ValueError):
+      raise GenerateError(f"config key '{k}' expects {type(cfg[k]).__name__}, got {v!r}") from None
   cfg.gaze.aspect = 1.0
   t_obj = tasks_lib.get_task(task, cfg)
   noise = rollout_lib.demo_noise_config()

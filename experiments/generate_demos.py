@@ -4,15 +4,18 @@
     python -m experiments.generate_demos --task box_push --out data/box_push.h5 --video 4
     python -m experiments.generate_demos --task pick --num 2 --image-size 32 --batch-size 2 --out /tmp/p.h5
 
-Defaults are the paper's counts (Pick 1,030; BoxPush 460). Worlds run --batch-size
+Defaults are the paper's counts (Pick 1,030; BoxPush 460; ChangeHands 256; KnotTying per
+subtask with --set init_subtask=X --set last_subtask=X: PickUp 1,858, Grasp 2,251,
+PullOut 607, ReleaseAndPick 1,950; 100 otherwise). Worlds run --batch-size
 at a time in MJX (images rendered in the same jit); only episodes where every
 subtask succeeded are kept unless --keep-failures. Same arguments -> same file.
-On CPU use a small --image-size (e.g. 32-64) and --batch-size <= 128.
+On CPU use a small --image-size (e.g. 32-64) and --batch-size <= 64 (128 hung on the 2-core CPU).
 """
 
 from __future__ import annotations
 
 import argparse
+import ast
 import sys
 
 from dail_jax import tasks
@@ -32,6 +35,9 @@ def parse_args(argv=None):
                  help="per-step probability of an injected perturbation segment (default: the demo noise, 0.05)")
   p.add_argument("--video", type=int, default=0, metavar="K", help="write MP4s of the first K episodes with the gaze drawn")
   p.add_argument("--max-attempts", type=int, default=None, help="give up after this many rollouts (default 3 x num)")
+  p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                 help="override a top-level task config field, e.g. --set episode_steps=100 "
+                      "(KnotTying per subtask: --set init_subtask=pull_out --set last_subtask=pull_out)")
   p.add_argument("--no-progress", action="store_true", help="no progress bar")
   return p.parse_args(argv)
 
@@ -39,11 +45,22 @@ def parse_args(argv=None):
 def main(argv=None) -> int:
   args = parse_args(argv)
   from dail_jax import demos  # heavy imports after --help
-  num = args.num if args.num is not None else tasks.PAPER_DEMO_COUNTS.get(args.task, 0) or 100
+  overrides = {}
+  for kv in args.set:
+    k, sep, v = kv.partition("=")
+    if not sep or not k:
+      print(f"error: --set expects KEY=VALUE, got '{kv}'", file=sys.stderr)
+      return 2
+    try:
+      overrides[k] = ast.literal_eval(v)
+    except (ValueError, SyntaxError):
+      overrides[k] = v  # a bare string such as pull_out
+  num = args.num if args.num is not None else tasks.paper_demo_count(args.task, overrides)
   try:
     s = demos.generate(args.task, num, args.out, batch_size=args.batch_size, image_size=args.image_size,
                        seed=args.seed, keep_failures=args.keep_failures, noise_prob=args.noise_prob,
-                       video=args.video, max_attempts=args.max_attempts, progress=not args.no_progress)
+                       video=args.video, max_attempts=args.max_attempts, progress=not args.no_progress,
+                       config_overrides=overrides)
   except (demos.GenerateError, ValueError, OSError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2

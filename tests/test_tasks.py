@@ -221,4 +221,8 @@ def test_generate_demos_bad_args_one_line(tmp_path, capsys):
   assert err.startswith("error: unknown task 'nope'") and "\n" not in err
   assert generate_demos.main(["--task", "pick", "--num", "0", "--out", str(tmp_path / "x.h5")]) == 2
   assert "--num must be >= 1" in capsys.readouterr().err
+  assert generate_demos.main(["--task", "pick", "--set", "no_such_key=1", "--out", str(tmp_path / "x.h5")]) == 2
+  assert "unknown pick config key 'no_such_key'" in capsys.readouterr().err
+  assert tasks.paper_demo_count("pick") == 1030
+  assert tasks.paper_demo_count("knot_tying", {"init_subtask": "pull_out", "last_subtask": "pull_out"}) == 607
   assert not os.path.exists(tmp_path / "x.h5")

@@ -18,6 +18,19 @@ _REGISTRY = {
 
 # The paper's demonstration counts (Table I), the default for generate_demos.
 PAPER_DEMO_COUNTS = {"pick": 1030, "box_push": 460, "change_hands": 256}
+# KnotTying was recorded per subtask in the paper.
+KNOT_TYING_DEMO_COUNTS = {"pick_up": 1858, "grasp": 2251, "pull_out": 607, "release_and_pick": 1950}
+
+
+def paper_demo_count(task: str, overrides=None) -> int:
+  """The paper's count for a task (KnotTying: for the subtask chosen by init_subtask == last_subtask)."""
+  o = overrides or {}
+  if task == "knot_tying":
+    sub = o.get("init_subtask")
+    if sub is not None and sub == o.get("last_subtask") and sub in KNOT_TYING_DEMO_COUNTS:
+      return KNOT_TYING_DEMO_COUNTS[sub]
+    return 100
+  return PAPER_DEMO_COUNTS.get(task, 100)
 
 
 def task_names() -> tuple[str, ...]:
