@@ -242,7 +242,8 @@ class Task:
 
   def pad_contact(self, env_state: EnvState, obj_geoms, margin: float = 2e-3) -> jax.Array:
     """(2 arms, 2 pads) bool: pad touches any geom in obj_geoms (contact distance < margin)."""
-    con = env_state.data.contact
+    d = env_state.data
+    con = d._impl.contact if hasattr(d, "_impl") else d.contact  # mjx >= 3.3 moved it (deprecation)
     g = con.geom  # (ncon, 2)
     near = con.dist < margin
     obj = jnp.isin(g, jnp.asarray(obj_geoms, jnp.int32))  # (ncon, 2)
