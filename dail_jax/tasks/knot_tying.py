@@ -130,7 +130,7 @@ def loop_layout(end_xy, yaw, bends, link_len):
   """Centres (N, 2) and headings (N,) of the links for a layout starting at end_xy."""
   heading = yaw + np.pi / 2 + jnp.cumsum(bends)
   d = jnp.stack([jnp.cos(heading), jnp.sin(heading)], -1)
-  starts = end_xy + jnp.concatenate([jnp.zeros((1, 2)), jnp.cumsum(link_len * d, 0)[:-1]], 0)
+  starts = end_xy + jnp.concatenate([jnp.zeros((1, 2)), jnp.cumsum(link_len * d, axis=0)[:-1]], 0)
   return starts + 0.5 * link_len * d, heading
 
 
