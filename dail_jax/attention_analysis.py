@@ -239,11 +239,21 @@ def verdict(contrast: dict) -> str:
 
 # ---------------------------------------------------------------------------------- figures
 
+def _save(plt, fig, ax, title: str, path: str) -> str:
+  """The finish both figures share: z-score axis label, title, legend, tight PNG."""
+  ax.set_ylabel("normalised attention (z)")
+  ax.set_title(title)
+  ax.legend(fontsize=7)
+  fig.tight_layout()
+  fig.savefig(path, dpi=100)
+  plt.close(fig)
+  return os.path.basename(path)
+
+
 def write_figures(result: dict, out_dir: str) -> list[str]:
   import matplotlib
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
-  names = []
   subs = result["subtask_names"]
   fig, ax = plt.subplots(figsize=(1.8 + 1.6 * len(subs), 3.2))
   w = 0.8 / len(DOMAINS)
@@ -254,13 +264,8 @@ def write_figures(result: dict, out_dir: str) -> list[str]:
     ax.bar(np.arange(len(subs)) + (j - 1.5) * w, m, w, yerr=e, label=d, capsize=2)
   ax.set_xticks(np.arange(len(subs)), subs)
   ax.axhline(0, color="k", lw=0.5)
-  ax.set_ylabel("normalised attention (z)")
-  ax.set_title(f"{result['task']}: attention per input domain ({result['mode']}, n={result['num_episodes_used']})")
-  ax.legend(fontsize=7)
-  fig.tight_layout()
-  fig.savefig(os.path.join(out_dir, "attention_by_subtask.png"), dpi=100)
-  plt.close(fig)
-  names.append("attention_by_subtask.png")
+  names = [_save(plt, fig, ax, f"{result['task']}: attention per input domain ({result['mode']}, "
+                 f"n={result['num_episodes_used']})", os.path.join(out_dir, "attention_by_subtask.png"))]
   ts = result["time_series"]
   fig, ax = plt.subplots(figsize=(5, 3))
   x = np.linspace(0, 100, ts["length"])
@@ -271,37 +276,18 @@ def write_figures(result: dict, out_dir: str) -> list[str]:
     ax.plot(x, m, label=d)
     ax.fill_between(x, m - s, m + s, alpha=0.25)
   ax.set_xlabel("episode progress (%)")
-  ax.set_ylabel("normalised attention (z)")
-  ax.set_title(f"{result['task']}: attention over the episode")
-  ax.legend(fontsize=7)
-  fig.tight_layout()
-  fig.savefig(os.path.join(out_dir, "attention_time_series.png"), dpi=100)
-  plt.close(fig)
-  names.append("attention_time_series.png")
+  names.append(_save(plt, fig, ax, f"{result['task']}: attention over the episode",
+                     os.path.join(out_dir, "attention_time_series.png")))
   return names
-
-
-def _json_safe(x):
-  if isinstance(x, dict):
-    return {k: _json_safe(v) for k, v in x.items()}
-  if isinstance(x, (list, tuple)):
-    return [_json_safe(v) for v in x]
-  if isinstance(x, float) and not math.isfinite(x):
-    return None
-  if isinstance(x, (np.floating,)):
-    return _json_safe(float(x))
-  if isinstance(x, (np.integer,)):
-    return int(x)
-  return x
 
 
 def write_outputs(result: dict, out_dir: str) -> list[str]:
   """attention.json + PNGs, atomically (temp dir, then rename over ``out_dir``)."""
-  from dail_jax.evaluation.report import AtomicDir
+  from dail_jax.evaluation.report import AtomicDir, json_clean
   tmp = AtomicDir(out_dir)
   try:
     with open(tmp.path("attention.json"), "w") as f:
-      json.dump(_json_safe(result), f, indent=1)
+      json.dump(json_clean(result), f, indent=1)
     names = ["attention.json"] + write_figures(result, tmp.tmp)
     tmp.commit()
     return names
@@ -341,30 +327,22 @@ def run_cli(argv) -> dict:
   args = build_parser().parse_args(argv)
   from dail_jax import tasks
   from dail_jax.evaluation import inputs
-  if args.task not in tasks.task_names():
-    raise EvalError(f"unknown task {args.task!r}; available: {', '.join(tasks.task_names())}")
-  if args.num_episodes < 1:
-    raise EvalError(f"--num-episodes must be >= 1, got {args.num_episodes}")
+  from dail_jax.evaluation.run import check_args, cli_starts
+  check_args(args)
   ckpt = inputs.load_checkpoint(args.checkpoint, args.task, "transformer", args.which)
   cfg = ckpt["config"]
   path = args.dataset or ckpt["dataset"]["path"]
   progress = not args.no_progress
-  if args.offline or args.initial_positions == "dataset":
+  if args.offline:
     if not path:
       raise EvalError("the checkpoint was trained on synthetic data, so it has no dataset; pass --dataset PATH "
-                      "or (closed loop) --initial-positions random")
-  if args.offline:
+                      "or run closed loop with --initial-positions random")
     col = collect_offline(args.task, ckpt, path, args.num_episodes, progress=progress)
   else:
     task = tasks.get_task(args.task)
-    n = int(args.num_episodes)
-    if args.initial_positions == "random":
-      starts, seeds = inputs.random_starts(task, args.seed, n)
-      sources = [f"random:{int(s)}" for s in seeds]
-    else:
-      starts, _, ids = inputs.dataset_starts(task, path, n, int(cfg.dataset.split_seed),
-                                             float(cfg.dataset.val_fraction))
-      sources = [f"dataset:{int(i)}" for i in ids]
+    starts, _, sources, _ = cli_starts(task, args.initial_positions, int(args.num_episodes), args.seed, path,
+                                       int(cfg.dataset.split_seed), float(cfg.dataset.val_fraction),
+                                       "the checkpoint was trained on synthetic data")
     col = collect_closed_loop(task, ckpt, starts, sources, steps=args.steps, chunk=args.chunk_size,
                               progress=progress)
   result = analyse(col)

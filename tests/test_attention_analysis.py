@@ -10,11 +10,10 @@ import pytest
 
 from dail_jax import attention_analysis as aa
 from dail_jax import train
-from dail_jax.config import load_config, set_override
 from dail_jax.data import DatasetMeta, Episode, write_dataset
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SMOKE = os.path.join(ROOT, "experiments", "configs", "pick.py:smoke")
+from _helpers import smoke
+
 R5 = math.sqrt(5.0)
 
 
@@ -80,11 +79,8 @@ def test_box_push_contrast_same_domain_across_subtasks():
 
 @pytest.fixture(scope="module")
 def ckpt(tmp_path_factory):
-  cfg = load_config(SMOKE)
-  cfg.train.progress = False
-  set_override(cfg, "train.max_steps", "2")
   wd = str(tmp_path_factory.mktemp("att") / "transformer")
-  train.run(cfg, wd)
+  train.run(smoke(**{"train.max_steps": 2}), wd)
   return wd
 
 

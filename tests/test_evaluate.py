@@ -17,14 +17,13 @@ import numpy as np
 import pytest
 
 from dail_jax import tasks, train
-from dail_jax.config import load_config, set_override
 from dail_jax.data import DatasetMeta, Episode, write_dataset
 from dail_jax.evaluation import core, inputs, report, run
 from dail_jax.sim import constants as C
 from dail_jax.tasks import pick as pick_lib
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SMOKE = os.path.join(ROOT, "experiments", "configs", "pick.py:smoke")
+from _helpers import ROOT, cpu_env, smoke
+
 B = 4
 SEED = 123  # the tasks tests measured the Pick expert at 4/4 on these seeds (with noise, even)
 
@@ -88,7 +87,7 @@ def test_nan_world_reported_and_rest_scored(pick, scripted, starts, expert_out):
   np.testing.assert_array_equal(out["first_step"][ok], expert_out["first_step"][ok])
   recs = report.episode_records(pick, out, seeds, "expert")
   assert recs[1]["failure"] == "nonfinite" and recs[0]["failure"] is None
-  json.dumps(report._clean(recs), allow_nan=False)  # NaN metrics of the broken world -> null
+  json.dumps(report.json_clean(recs), allow_nan=False)  # NaN metrics of the broken world -> null
 
 
 def test_dataset_initial_positions_are_the_validation_episodes(pick, scripted, starts, expert_out, tmp_path):
@@ -173,21 +172,13 @@ def test_task_override_hook_release_and_switches():
 
 # ----------------------------------------------------------------------------- checkpoints
 
-def _smoke(**overrides):
-  cfg = load_config(SMOKE)
-  cfg.train.progress = False
-  for k, v in overrides.items():
-    set_override(cfg, k, str(v))
-  return cfg
-
-
 @pytest.fixture(scope="module")
 def ckpts(tmp_path_factory):
   """Two smoke runs (seeds 0, 1) of 4 steps: same config -> one compiled evaluator for both."""
   out = []
   for seed in (0, 1):
     wd = str(tmp_path_factory.mktemp(f"run{seed}") / "transformer")
-    train.run(_smoke(**{"train.max_steps": 4, "seed": seed}), wd)
+    train.run(smoke(**{"train.max_steps": 4, "seed": seed}), wd)
     out.append(wd)
   return out
 
@@ -227,7 +218,7 @@ def test_bad_inputs_give_one_line_errors(ckpts, capsys, tmp_path, monkeypatch):
 
 
 def test_cli_exit_code_subprocess(tmp_path):
-  env = dict(os.environ, JAX_PLATFORMS="cpu", MUJOCO_GL="disable")
+  env = cpu_env()
   r = subprocess.run([sys.executable, "-m", "experiments.evaluate", "--checkpoint", str(tmp_path / "missing"),
                       "--task", "pick", "--out", str(tmp_path / "o")], cwd=ROOT, env=env,
                      capture_output=True, text=True, timeout=120)

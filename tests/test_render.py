@@ -168,6 +168,22 @@ def test_camera_convention(model):
         assert abs(rows.mean() - row) < 0.5 and abs(cols.mean() - col) < 0.5, (rows, cols, row, col)
 
 
+def _posed(xml, h, w):
+    """(model, data after kinematics + camlight, camera "c" at h x w) of a test scene."""
+    m = mujoco.MjModel.from_xml_string(xml)
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)
+    mujoco.mj_camlight(m, d)
+    return m, d, render.Camera.create(m, "c", h, w)
+
+
+def _hit_points(m, d, depth):
+    """World point (h, w, 3) each pixel's ray hits, from the depth image of camera 0."""
+    h, w = depth.shape
+    dirs = render.pixel_dirs(float(m.cam_fovy[0]), h, w) @ d.cam_xmat[0].reshape(3, 3).T
+    return (d.cam_xpos[0] + depth.reshape(-1, 1) * dirs).reshape(h, w, 3)
+
+
 def test_rgb_lit_faces_brighter():
     """A box lit by a directional light only: its lit top face is brighter than a side face."""
     xml = """
@@ -180,18 +196,12 @@ def test_rgb_lit_faces_brighter():
         <camera name="c" pos="1.0 0 0.9" xyaxes="0 1 0 -0.6 0 0.8" fovy="50"/>
       </worldbody>
     </mujoco>"""
-    m = mujoco.MjModel.from_xml_string(xml)
-    d = mujoco.MjData(m)
-    mujoco.mj_kinematics(m, d)
-    mujoco.mj_camlight(m, d)
-    cam = render.Camera.create(m, "c", 32, 32)
+    m, d, cam = _posed(xml, 32, 32)
     rgb, seg, depth = render_jit(cam, render.Scene.create(m), render.Poses.from_data(d), with_depth=True)
     rgb, seg, depth = np.asarray(rgb), np.asarray(seg), np.asarray(depth)
     assert rgb.dtype == np.uint8 and rgb.shape == (32, 32, 3) and seg.dtype == np.int32
     # classify box pixels by the world z of the hit point: top face z = 0.2
-    cam_pos, cam_mat = d.cam_xpos[0], d.cam_xmat[0].reshape(3, 3)
-    dirs = render.pixel_dirs(50.0, 32, 32) @ cam_mat.T
-    z = (cam_pos + depth.reshape(-1, 1) * dirs)[:, 2].reshape(32, 32)
+    z = _hit_points(m, d, depth)[..., 2]
     top = (seg == 0) & (np.abs(z - 0.2) < 1e-3)
     side = (seg == 0) & (z < 0.19)
     assert top.sum() > 20 and side.sum() > 20
@@ -215,17 +225,12 @@ def test_shadows_darken_floor():
         <camera name="c" pos="0.6 0 1.2" xyaxes="0 1 0 -0.9 0 0.44" fovy="45"/>
       </worldbody>
     </mujoco>"""
-    m = mujoco.MjModel.from_xml_string(xml)
-    d = mujoco.MjData(m)
-    mujoco.mj_kinematics(m, d)
-    mujoco.mj_camlight(m, d)
-    cam = render.Camera.create(m, "c", 48, 48)
+    m, d, cam = _posed(xml, 48, 48)
     poses = render.Poses.from_data(d)
     rgb_s, seg, depth = render_jit(cam, render.Scene.create(m, shadows=True), poses, with_depth=True)
     rgb_n, _ = render_jit(cam, render.Scene.create(m, shadows=False), poses)
     rgb_s, rgb_n, seg, depth = map(np.asarray, (rgb_s, rgb_n, seg, depth))
-    dirs = render.pixel_dirs(45.0, 48, 48) @ d.cam_xmat[0].reshape(3, 3).T
-    hitp = (d.cam_xpos[0] + depth.reshape(-1, 1) * dirs).reshape(48, 48, 3)
+    hitp = _hit_points(m, d, depth)
     under = (seg == 0) & (np.linalg.norm(hitp[..., :2], axis=-1) < 0.09)
     away = (seg == 0) & (np.linalg.norm(hitp[..., :2], axis=-1) > 0.12)
     assert under.sum() > 5 and away.sum() > 100

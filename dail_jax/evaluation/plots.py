@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from dail_jax import video
+
 # One colour per model, in the order given (colour-blind-safe palette, Wong 2011).
 PALETTE = ("#0072B2", "#E69F00", "#009E73", "#CC79A7", "#56B4E9", "#D55E00", "#F0E442", "#000000")
 
@@ -46,28 +48,10 @@ def success_plot(path: str, task_name: str, models: list[dict]) -> None:
 
 def draw_gaze(frames: np.ndarray, gaze: np.ndarray) -> np.ndarray:
   """Red ring at the gaze (normalised x = col/W, y = row/H) on every frame (T, H, W, 3)."""
-  frames = np.array(frames, np.uint8, copy=True)
-  T, H, W, _ = frames.shape
-  r = max(2.0, H / 24.0)
-  yy, xx = np.mgrid[0:H, 0:W]
-  for t in range(T):
-    g = gaze[t]
-    if not np.all(np.isfinite(g)):
-      continue
-    d = np.sqrt((xx + 0.5 - g[0] * W) ** 2 + (yy + 0.5 - g[1] * H) ** 2)
-    ring = np.abs(d - r) < max(0.75, H / 128.0)
-    frames[t][ring] = (255, 0, 0)
-  return frames
+  H = frames.shape[1]
+  return video.draw_gaze(frames, gaze, max(2.0, H / 24.0), max(0.75, H / 128.0), (255, 0, 0))
 
 
 def write_video(path: str, frames: np.ndarray, gaze: np.ndarray, fps: int = 10) -> None:
-  import imageio.v2 as imageio
-  frames = draw_gaze(frames, gaze)
-  H, W = frames.shape[1:3]
-  if H % 16 or W % 16:  # H.264 encoders want multiples of 16: pad, never resample
-    ph, pw = (-H) % 16, (-W) % 16
-    frames = np.pad(frames, ((0, 0), (0, ph), (0, pw), (0, 0)))
-  with imageio.get_writer(path, fps=fps, codec="libx264", quality=7, macro_block_size=16,
-                          ffmpeg_log_level="error") as w:
-    for f in frames:
-      w.append_data(f)
+  """Evaluation video: red gaze ring, black padding up to 16-multiples (never resampled)."""
+  video.write_mp4(path, draw_gaze(frames, gaze), fps=fps, quality=7, align="pad")

@@ -114,11 +114,12 @@ def compare(task, outs: list[dict], labels: list[str]) -> list[dict]:
   return res
 
 
-def _clean(obj):
+def json_clean(obj):
+  """Nested dicts/lists of numpy or python scalars -> plain JSON values (NaN/Inf -> None)."""
   if isinstance(obj, dict):
-    return {k: _clean(v) for k, v in obj.items()}
+    return {k: json_clean(v) for k, v in obj.items()}
   if isinstance(obj, (list, tuple)):
-    return [_clean(v) for v in obj]
+    return [json_clean(v) for v in obj]
   if isinstance(obj, (float, np.floating)):
     f = float(obj)
     return f if math.isfinite(f) else None
@@ -216,11 +217,11 @@ class AtomicDir:
 
 def write_json(path: str, obj) -> None:
   with open(path, "w") as f:
-    json.dump(_clean(obj), f, indent=2, allow_nan=False)
+    json.dump(json_clean(obj), f, indent=2, allow_nan=False)
     f.write("\n")
 
 
 def write_jsonl(path: str, records) -> None:
   with open(path, "w") as f:
     for r in records:
-      f.write(json.dumps(_clean(r), allow_nan=False) + "\n")
+      f.write(json.dumps(json_clean(r), allow_nan=False) + "\n")

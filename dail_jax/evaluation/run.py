@@ -154,16 +154,40 @@ def _labels(paths):
   return out
 
 
-def run_cli(argv) -> dict:
-  args = build_parser().parse_args(argv)
+def check_args(args) -> None:
+  """Argument checks shared by the evaluate and attention CLIs (one EvalError line each)."""
   from dail_jax import tasks
-  from dail_jax.evaluation import inputs
   if args.task not in tasks.task_names():
     raise EvalError(f"unknown task {args.task!r}; available: {', '.join(tasks.task_names())}")
   if args.num_episodes < 1:
     raise EvalError(f"--num-episodes must be >= 1, got {args.num_episodes}")
   if args.chunk_size is not None and args.chunk_size < 1:
     raise EvalError(f"--chunk-size must be >= 1, got {args.chunk_size}")
+
+
+def cli_starts(task, mode: str, n: int, seed: int, path, split_seed: int, val_fraction: float, why: str):
+  """(starts, seeds, sources, initial_positions block) for ``--initial-positions`` random|dataset.
+
+  ``why`` says why ``path`` may be missing; it ends the error raised when it is.
+  """
+  from dail_jax.evaluation import inputs
+  if mode == "random":
+    starts, seeds = inputs.random_starts(task, seed, n)
+    return starts, seeds, [f"random:{int(s)}" for s in seeds], {"source": "random", "seed": seed, "distinct": n}
+  if not path:
+    raise EvalError(f"no dataset for validation initial positions ({why}); pass --dataset PATH "
+                    f"or --initial-positions random --seed S")
+  starts, seeds, ids = inputs.dataset_starts(task, path, n, split_seed, val_fraction)
+  ip = {"source": "dataset", "dataset": os.path.abspath(path), "distinct": int(len(np.unique(ids))),
+        "split_seed": split_seed, "val_fraction": val_fraction}
+  return starts, seeds, [f"dataset:{int(i)}" for i in ids], ip
+
+
+def run_cli(argv) -> dict:
+  args = build_parser().parse_args(argv)
+  from dail_jax import tasks
+  from dail_jax.evaluation import inputs
+  check_args(args)
   if args.video < 0:
     raise EvalError(f"--video must be >= 0, got {args.video}")
   if args.policy == "model" and not args.checkpoint:
@@ -174,24 +198,12 @@ def run_cli(argv) -> dict:
     policies = [Policy("model", lb, ck) for lb, ck in zip(_labels(args.checkpoint), ckpts)]
   else:
     policies = [Policy(args.policy, args.policy)]
-  n = int(args.num_episodes)
-  if args.initial_positions == "random":
-    starts, seeds = inputs.random_starts(task, args.seed, n)
-    sources = [f"random:{int(s)}" for s in seeds]
-    ip = {"source": "random", "seed": args.seed, "distinct": n}
-  else:
-    path = args.dataset or next((c["dataset"]["path"] for c in ckpts if c["dataset"]["path"]), None)
-    if not path:
-      why = "the checkpoint was trained on synthetic data" if ckpts else "no --checkpoint or --dataset given"
-      raise EvalError(f"no dataset for validation initial positions ({why}); pass --dataset PATH "
-                      f"or --initial-positions random --seed S")
-    cfg0 = ckpts[0]["config"] if ckpts else None
-    split_seed = int(cfg0.dataset.split_seed) if cfg0 else 0
-    val_fraction = float(cfg0.dataset.val_fraction) if cfg0 else 0.1
-    starts, seeds, ids = inputs.dataset_starts(task, path, n, split_seed, val_fraction)
-    sources = [f"dataset:{int(i)}" for i in ids]
-    ip = {"source": "dataset", "dataset": os.path.abspath(path), "distinct": int(len(np.unique(ids))),
-          "split_seed": split_seed, "val_fraction": val_fraction}
+  path = args.dataset or next((c["dataset"]["path"] for c in ckpts if c["dataset"]["path"]), None)
+  cfg0 = ckpts[0]["config"] if ckpts else None
+  starts, seeds, sources, ip = cli_starts(
+      task, args.initial_positions, int(args.num_episodes), args.seed, path,
+      int(cfg0.dataset.split_seed) if cfg0 else 0, float(cfg0.dataset.val_fraction) if cfg0 else 0.1,
+      "the checkpoint was trained on synthetic data" if ckpts else "no --checkpoint or --dataset given")
   switches = {"release": not args.no_programmed_release, "final_tie": not args.no_programmed_tie}
   results, records, recs = evaluate(
       task, policies, starts, seeds, steps=args.steps, switches=switches, chunk=args.chunk_size,

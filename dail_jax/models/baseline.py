@@ -4,9 +4,12 @@ Conv blocks on the foveated crop -> flatten (h x w x 64) -> concat with the
 22-d state -> MLP with one hidden layer -> 14 actions + 2 gripper logits.
 The hidden width ``baseline_hidden`` is chosen so the parameter count is
 that of the Transformer policy (0 = solve for it, see models/__init__.py).
+``baseline_gap.BaselineGAPPolicy`` is this module with GAP and more layers.
 """
 
 from __future__ import annotations
+
+from typing import ClassVar
 
 import flax.linen as nn
 import jax.numpy as jnp
@@ -20,14 +23,20 @@ class BaselinePolicy(nn.Module):
     norm: str = "layer"
     hidden: int = 1500
     dtype: jnp.dtype = jnp.float32
+    # Class constants (not module fields) that the GAP variant overrides.
+    GAP: ClassVar[bool] = False  # global average pooling instead of flattening the feature map
+    NUM_HIDDEN: ClassVar[int] = 1  # hidden Dense+ReLU layers before the 16-d output
+    NAME: ClassVar[str] = "the baseline model"
 
     @nn.compact
     def __call__(self, crop, state, train: bool = False, return_attention: bool = False):
         if return_attention:
-            raise ValueError("the baseline model has no attention weights; use model.name=transformer")
+            raise ValueError(f"{self.NAME} has no attention weights; use model.name=transformer")
         feat = ConvEncoder(self.conv_channels, self.norm, self.dtype)(crop)
-        x = jnp.concatenate([feat.reshape(feat.shape[0], -1), state.astype(self.dtype)], axis=-1)
-        x = nn.relu(nn.Dense(self.hidden, dtype=self.dtype)(x))
+        feat = feat.mean(axis=(1, 2)) if self.GAP else feat.reshape(feat.shape[0], -1)
+        x = jnp.concatenate([feat, state.astype(self.dtype)], axis=-1)
+        for _ in range(self.NUM_HIDDEN):
+            x = nn.relu(nn.Dense(self.hidden, dtype=self.dtype)(x))
         out = nn.Dense(ACTION_DIM + GRIPPER_DIM, dtype=self.dtype)(x).astype(jnp.float32)
         return {"action": out[:, :ACTION_DIM], "gripper_logit": out[:, ACTION_DIM:]}
 

@@ -9,31 +9,20 @@ layers gives five; the width is solved to match the Transformer's count.
 
 from __future__ import annotations
 
-import flax.linen as nn
+from typing import ClassVar
+
 import jax.numpy as jnp
 
-from dail_jax.models.conv import ConvEncoder
-from dail_jax.models.transformer import ACTION_DIM, GRIPPER_DIM
+from dail_jax.models.baseline import BaselinePolicy
 
 NUM_FC = 5
 
 
-class BaselineGAPPolicy(nn.Module):
-    conv_channels: tuple = (8, 16, 16, 32, 64)
-    norm: str = "layer"
+class BaselineGAPPolicy(BaselinePolicy):
     hidden: int = 380
-    dtype: jnp.dtype = jnp.float32
-
-    @nn.compact
-    def __call__(self, crop, state, train: bool = False, return_attention: bool = False):
-        if return_attention:
-            raise ValueError("baseline_gap has no attention weights; use model.name=transformer")
-        feat = ConvEncoder(self.conv_channels, self.norm, self.dtype)(crop).mean(axis=(1, 2))
-        x = jnp.concatenate([feat, state.astype(self.dtype)], axis=-1)
-        for _ in range(NUM_FC - 1):
-            x = nn.relu(nn.Dense(self.hidden, dtype=self.dtype)(x))
-        out = nn.Dense(ACTION_DIM + GRIPPER_DIM, dtype=self.dtype)(x).astype(jnp.float32)
-        return {"action": out[:, :ACTION_DIM], "gripper_logit": out[:, ACTION_DIM:]}
+    GAP: ClassVar[bool] = True
+    NUM_HIDDEN: ClassVar[int] = NUM_FC - 1
+    NAME: ClassVar[str] = "baseline_gap"
 
 
 def module_from_config(cfg, hidden: int) -> BaselineGAPPolicy:
