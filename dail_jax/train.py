@@ -29,9 +29,7 @@ import dataclasses
 import json
 import math
 import os
-import queue
 import sys
-import threading
 import time
 from typing import Any, Iterator
 
@@ -44,6 +42,7 @@ import orbax.checkpoint as ocp
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from dail_jax import losses
+from dail_jax.data.loader import prefetch
 from dail_jax.models import get_model
 from dail_jax.models.foveation import foveate
 from dail_jax.models.pipeline import gaze_inputs, normalize_action, normalize_state, to_float_image
@@ -303,29 +302,6 @@ def config_from_meta(meta) -> ml_collections.ConfigDict:
 
 # ----------------------------------------------------------------------------- loop helpers
 
-def _prefetch(it: Iterator, size: int = 2) -> Iterator:
-    """Run ``it`` in a daemon thread, ``size`` items ahead (host batch assembly overlaps compute)."""
-    q: queue.Queue = queue.Queue(maxsize=size)
-    end = object()
-
-    def work():
-        try:
-            for x in it:
-                q.put(x)
-        except BaseException as e:  # re-raised in the consumer
-            q.put(e)
-        q.put(end)
-
-    threading.Thread(target=work, daemon=True, name="dail_jax-train-prefetch").start()
-    while True:
-        x = q.get()
-        if x is end:
-            return
-        if isinstance(x, BaseException):
-            raise x
-        yield x
-
-
 def _train_batches(data: TrainData, seed: int, start_step: int, spe: int, global_bs: int,
                    local_bs: int, proc: int) -> Iterator[dict]:
     """Host batches from ``start_step`` on: epoch e's order is epoch_order(seed, e)."""
@@ -457,7 +433,8 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None) -> di
     metrics = _Metrics()
     last = {"train": None, "val": None}
     history: list[dict] = []  # one entry per host sync: mean train metrics since the previous one
-    batches = _prefetch(_train_batches(data, int(cfg.seed), step, spe, gbs, lbs, jax.process_index()))
+    batches = prefetch(_train_batches(data, int(cfg.seed), step, spe, gbs, lbs, jax.process_index()),
+                       name="dail_jax-train-prefetch")
     t_log, step_log = time.perf_counter(), step
 
     def flush_logs():

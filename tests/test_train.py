@@ -18,31 +18,13 @@ import jax
 import numpy as np
 import pytest
 
-from dail_jax.config import ConfigError, load_config, parse_command_line, set_override
+from dail_jax.config import ConfigError, parse_command_line
 from dail_jax.models.pipeline import make_infer
 from dail_jax import train
 from dail_jax.train_data import Split, open_train_data
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SMOKE = os.path.join(ROOT, "experiments", "configs", "pick.py:smoke")
-
-
-def _env(**extra):
-    env = dict(os.environ)
-    env.update(JAX_PLATFORMS="cpu", MUJOCO_GL="disable",
-               JAX_COMPILATION_CACHE_DIR=os.environ.get("JAX_COMPILATION_CACHE_DIR",
-                                                        os.path.join(ROOT, ".jax_cache")),
-               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="1")
-    env.update(extra)
-    return env
-
-
-def smoke(**overrides):
-    cfg = load_config(SMOKE)
-    cfg.train.progress = False
-    for k, v in overrides.items():
-        set_override(cfg, k, str(v))
-    return cfg
+from _helpers import ROOT, SMOKE, smoke
+from _helpers import cpu_env as _env
 
 
 def _leaves(tree):
@@ -244,9 +226,10 @@ def _three_steps(ndev: int, per_device: int) -> dict:
 
 
 _MULTI = textwrap.dedent("""
-    import json, jax
+    import json, sys, jax
     assert jax.device_count() == 4, jax.devices()
-    from tests.test_train import _three_steps
+    sys.path.insert(0, "tests")  # as pytest does: test modules import _helpers by name
+    from test_train import _three_steps
     print("RESULT " + json.dumps(_three_steps(4, 2)))
 """)
 

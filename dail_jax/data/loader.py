@@ -158,41 +158,7 @@ class BatchLoader:
         if self.prefetch <= 0:
             yield from self._batches(epoch)
             return
-        q: queue.Queue = queue.Queue(maxsize=self.prefetch)
-        stop = threading.Event()
-        done = object()
-
-        def put(item) -> bool:
-            while not stop.is_set():
-                try:
-                    q.put(item, timeout=0.1)
-                    return True
-                except queue.Full:
-                    continue
-            return False
-
-        def work():
-            try:
-                for batch in self._batches(epoch):
-                    if not put(batch):
-                        return
-                put(done)
-            except BaseException as e:  # surfaced in the consumer
-                put(e)
-
-        th = threading.Thread(target=work, daemon=True, name="dail_jax-prefetch")
-        th.start()
-        try:
-            while True:
-                item = q.get()
-                if item is done:
-                    return
-                if isinstance(item, BaseException):
-                    raise item
-                yield item
-        finally:
-            stop.set()
-            th.join(timeout=5)
+        yield from prefetch(self._batches(epoch), self.prefetch, "dail_jax-prefetch")
 
     def close(self) -> None:
         """Stop the inflate threads (the dataset stays open; it may be shared)."""
@@ -206,3 +172,46 @@ class BatchLoader:
         while True:
             yield from self.epoch(e)
             e += 1
+
+
+def prefetch(it: Iterator, size: int = 2, name: str = "dail_jax-prefetch") -> Iterator:
+    """Run ``it`` in a daemon thread, ``size`` items ahead; errors re-raise in the consumer.
+
+    Why a stop flag: a consumer that stops early (closes the generator) must not leave the
+    thread blocked on a full queue, still holding dataset reads.
+    """
+    q: queue.Queue = queue.Queue(maxsize=size)
+    stop = threading.Event()
+    done = object()
+
+    def put(item) -> bool:
+        while not stop.is_set():
+            try:
+                q.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def work():
+        try:
+            for x in it:
+                if not put(x):
+                    return
+            put(done)
+        except BaseException as e:  # surfaced in the consumer
+            put(e)
+
+    th = threading.Thread(target=work, daemon=True, name=name)
+    th.start()
+    try:
+        while True:
+            item = q.get()
+            if item is done:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+        th.join(timeout=5)
