@@ -19,6 +19,7 @@ import jax
 import numpy as np
 
 from dail_jax import tasks as tasks_lib
+from dail_jax import video
 from dail_jax.data import DatasetMeta, DatasetWriter, Episode
 from dail_jax.tasks import rollout as rollout_lib
 
@@ -114,7 +115,8 @@ def generate(task: str, num: int, out: str, *, batch_size: int = 64, image_size:
           ep = Episode(images=traj["images"][i, :T], state=traj["state"][i, :T], gaze=traj["gaze"][i, :T],
                        action=traj["action"][i, :T], gripper_close=(traj["close"][i, :T] > 0.5).astype(np.uint8),
                        subtask=traj["subtask"][i, :T], success=succ, seed=int(seeds[i]),
-                       initial_qpos=traj["qpos0"][i], initial_qvel=traj["qvel0"][i])
+                       initial_qpos=traj["qpos0"][i], initial_qvel=traj["qvel0"][i],
+                       executed_action=traj["executed"][i, :T])
           writer.add(ep)
           if len(videos) < video:
             os.makedirs(vid_dir, exist_ok=True)
@@ -132,29 +134,10 @@ def generate(task: str, num: int, out: str, *, batch_size: int = 64, image_size:
 
 def draw_gaze(images: np.ndarray, gaze: np.ndarray, radius: int | None = None) -> np.ndarray:
   """Copy of images (T, H, W, 3) with a green ring at each step's gaze (x = col/W, y = row/H)."""
-  T, H, W, _ = images.shape
-  r = radius or max(2, H // 32)
-  out = images.copy()
-  yy, xx = np.mgrid[0:H, 0:W]
-  for t in range(T):
-    cx, cy = gaze[t, 0] * W, gaze[t, 1] * H
-    d = np.sqrt((xx + 0.5 - cx) ** 2 + (yy + 0.5 - cy) ** 2)
-    ring = np.abs(d - r) < max(1.0, r / 4)
-    out[t][ring] = (0, 255, 0)
-  return out
+  r = radius or max(2, images.shape[1] // 32)
+  return video.draw_gaze(images, gaze, r, max(1.0, r / 4), (0, 255, 0))
 
 
 def write_video(path: str, images: np.ndarray, gaze: np.ndarray, fps: int = 10) -> str:
-  """MP4 (H.264 via imageio-ffmpeg) of one episode with the gaze ring drawn; written atomically."""
-  import imageio.v2 as imageio
-  frames = draw_gaze(images, gaze)
-  H, W = frames.shape[1:3]
-  if H % 16 or W % 16:  # H.264 wants macroblock-aligned frames: upscale by pixel repetition
-    k = 16 // int(np.gcd(16, np.gcd(H, W)))
-    frames = frames.repeat(k, axis=1).repeat(k, axis=2)
-  tmp = path + ".tmp.mp4"
-  with imageio.get_writer(tmp, fps=fps, codec="libx264", quality=8, macro_block_size=16) as w:
-    for f in frames:
-      w.append_data(f)
-  os.replace(tmp, path)
-  return path
+  """MP4 of one episode with the gaze ring drawn (upscaled by pixel repetition to 16-multiples)."""
+  return video.write_mp4(path, draw_gaze(images, gaze), fps=fps, quality=8, align="repeat")

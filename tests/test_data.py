@@ -31,12 +31,14 @@ def smooth_images(rng, T):
 
 
 def make_episode(rng, T, subtask_name=""):
+    action = rng.normal(scale=0.01, size=(T, 14))
+    noisy = rng.uniform(size=(T, 1)) < 0.5  # noise injection on about half of the steps
     return Episode(
         images=smooth_images(rng, T), state=rng.normal(size=(T, 22)), gaze=rng.uniform(size=(T, 2)),
-        action=rng.normal(scale=0.01, size=(T, 14)), gripper_close=rng.integers(0, 2, (T, 2)),
+        action=action, gripper_close=rng.integers(0, 2, (T, 2)),
         subtask=rng.integers(-1, len(NAMES), T), success=rng.integers(0, 2, len(NAMES)).astype(bool),
         seed=int(rng.integers(1 << 30)), initial_qpos=rng.normal(size=23), initial_qvel=rng.normal(size=21),
-        subtask_name=subtask_name)
+        subtask_name=subtask_name, executed_action=action + noisy * rng.normal(scale=0.005, size=(T, 14)))
 
 
 META = DatasetMeta(task="pick", subtask_names=NAMES, image_size=(H, W), seed=7, config={"num": 20, "b": [1, 2]})
@@ -80,11 +82,15 @@ def test_round_trip_exact(h5file, episodes):
         assert ds.total_steps == sum(e.length for e in episodes)
         for i, ref in enumerate(episodes):
             got = ds.episode(i)
-            for k in ("images", "state", "gaze", "action", "gripper_close", "subtask", "success",
-                      "initial_qpos", "initial_qvel"):
+            for k in ("images", "state", "gaze", "action", "executed_action", "gripper_close", "subtask",
+                      "success", "initial_qpos", "initial_qvel"):
                 a, b = getattr(got, k), getattr(ref, k)
                 assert a.dtype == b.dtype and np.array_equal(a, b), k
             assert (got.seed, got.success_all, got.subtask_name) == (ref.seed, ref.success_all, ref.subtask_name)
+            assert np.array_equal(ds.executed_action(i), ref.executed_action)
+        assert ds.executed_action_recorded.tolist() == [True] * len(episodes)
+        # the fixture perturbs some steps: labels and what ran are told apart, not silently equal
+        assert any(np.any(ds.executed_action(i) != ds.lowdim(i)["action"]) for i in range(ds.num_episodes))
         f = h5py.File(h5file, "r")
         assert f["episodes/000000/images"].chunks == (1, H, W, 3)
         assert f["episodes/000000/images"].compression == "gzip"
@@ -135,6 +141,39 @@ def test_episode_schema_rejects_bad_arrays():
     _one_line_error(lambda: Episode(**{**kw, "gripper_close": kw["gripper_close"] * 3}), "gripper_close")
     w = DatasetMeta(task="pick", subtask_names=("a",), image_size=(H, W))
     _one_line_error(lambda: good.validate(w), "'success'")
+
+
+def test_executed_action_optional_and_validated(tmp_path, h5file, episodes):
+    # A file written before executed_action existed still reads; the default is the label itself.
+    p = _copy(h5file, tmp_path)
+    with h5py.File(p, "a") as f:
+        for k in ("000000", "000003"):
+            del f[f"episodes/{k}/executed_action"]
+    with open_dataset(p) as ds:
+        rec = ds.executed_action_recorded
+        assert rec.tolist() == [i not in (0, 3) for i in range(len(episodes))]
+        assert np.array_equal(ds.executed_action(0), episodes[0].action)
+        assert np.array_equal(ds.episode(0, images=False).executed_action, episodes[0].action)
+        assert np.array_equal(ds.executed_action(1), episodes[1].executed_action)
+    # Present but wrong: refused like the required keys.
+    p = _copy(h5file, tmp_path, "shape.h5")
+    with h5py.File(p, "a") as f:
+        g = f["episodes/000002"]
+        T = g.attrs["length"]
+        del g["executed_action"]
+        g.create_dataset("executed_action", data=np.zeros((T, 16), np.float32))
+    _one_line_error(lambda: open_dataset(p), p, "episode 2", "'executed_action'", "16")
+    p = _copy(h5file, tmp_path, "nan.h5")
+    with h5py.File(p, "a") as f:
+        f["episodes/000004/executed_action"][0, 1] = np.inf
+    _one_line_error(lambda: open_dataset(p), p, "episode 4", "'executed_action'", "non-finite")
+    # An Episode without it records the label (no noise), so writer and reader agree.
+    e = episodes[5]
+    plain = Episode(images=e.images, state=e.state, gaze=e.gaze, action=e.action, gripper_close=e.gripper_close,
+                    subtask=e.subtask, success=e.success, seed=e.seed, initial_qpos=e.initial_qpos,
+                    initial_qvel=e.initial_qvel)
+    assert np.array_equal(plain.executed_action, e.action) and plain.executed_action is not plain.action
+    _one_line_error(lambda: Episode(**{**plain.__dict__, "executed_action": e.action[:-1]}), "'executed_action'")
 
 
 def test_truncated_file(tmp_path, h5file):
@@ -205,6 +244,7 @@ def test_cli_dataset_info(tmp_path, h5file):
     r = _cli("experiments.dataset_info", h5file)
     assert r.returncode == 0, r.stderr
     assert "episodes        20" in r.stdout and "apple" in r.stdout and "min at 10 Hz" in r.stdout
+    assert "executed action stored in 20/20 episodes" in r.stdout
     p = _copy(h5file, tmp_path)
     with h5py.File(p, "a") as f:
         f["episodes/000000/state"][0, 0] = np.nan
@@ -318,16 +358,17 @@ def test_lerobot_round_trip(tmp_path, h5file):
     assert info["codebase_version"] == "v3.0" and info["fps"] == 10 and info["total_episodes"] == 20
     data = pq.read_table(os.path.join(out, "data/chunk-000/file-000.parquet"))
     assert info["total_frames"] == data.num_rows
-    assert {"observation.state", "action", "episode_index", "frame_index", "index", "timestamp",
-            "task_index"} <= set(data.column_names)
+    assert {"observation.state", "action", "executed_action", "episode_index", "frame_index", "index",
+            "timestamp", "task_index"} <= set(data.column_names)
+    assert info["features"]["executed_action"]["shape"] == [14]
     back = import_lerobot(out, str(tmp_path / "back.h5"), timestamp=False)
     with open_dataset(h5file) as a, open_dataset(back) as b:
         assert a.meta == b.meta and a.num_episodes == b.num_episodes
         err = []
         for i in range(a.num_episodes):
             ea, eb = a.episode(i), b.episode(i)
-            for k in ("state", "gaze", "action", "gripper_close", "subtask", "success", "initial_qpos",
-                      "initial_qvel"):
+            for k in ("state", "gaze", "action", "executed_action", "gripper_close", "subtask", "success",
+                      "initial_qpos", "initial_qvel"):
                 assert np.array_equal(getattr(ea, k), getattr(eb, k)), (i, k)
             assert ea.seed == eb.seed and ea.images.shape == eb.images.shape
             err.append(np.abs(ea.images.astype(np.int16) - eb.images).mean())

@@ -76,7 +76,7 @@ class Episode:
     images         (T, H, W, 3) uint8   RGB from ``head_left`` at step t (before the action)
     state          (T, 22) float32      [gaze x, gaze y, left arm 10, right arm 10]
     gaze           (T, 2) float32       normalised head_left image coords (x = col/W, y = row/H)
-    action         (T, 14) float32      next arm state minus current (m, rad, deg)
+    action         (T, 14) float32      next arm state minus current (m, rad, deg): the expert's label
     gripper_close  (T, 2) uint8         binary close signal [left, right], 1 = close
     subtask        (T,) int8            index into DatasetMeta.subtask_names, -1 = none/done
     success        (S,) bool            per subtask, S = len(subtask_names)
@@ -85,6 +85,9 @@ class Episode:
     initial_qvel   (nv,) float64        simulator qvel at t = 0
     success_all    bool | None          overall success; None -> all(success)
     subtask_name   str                  KnotTying per-subtask recordings: which subtask; "" otherwise
+    executed_action (T, 14) float32     what was sent to the controller: the label plus injected
+                                        noise (issue 4: perturb what runs, keep the corrective
+                                        label); None -> a copy of ``action`` (no noise / not recorded)
     """
 
     images: np.ndarray
@@ -99,6 +102,7 @@ class Episode:
     initial_qvel: np.ndarray
     success_all: bool | None = None
     subtask_name: str = ""
+    executed_action: np.ndarray | None = None
 
     def __post_init__(self):
         # Coerce what is safe (float64/jax arrays -> float32, bool -> uint8); refuse what is a bug.
@@ -109,6 +113,8 @@ class Episode:
         self.state = _as_float("state", self.state)
         self.gaze = _as_float("gaze", self.gaze)
         self.action = _as_float("action", self.action)
+        self.executed_action = (self.action.copy() if self.executed_action is None
+                                else _as_float("executed_action", self.executed_action))
         close = np.asarray(self.gripper_close)
         if close.size and not np.isin(close, (0, 1)).all():
             raise DatasetError("'gripper_close' must contain only 0/1")
@@ -143,11 +149,12 @@ class Episode:
         _check_shape("state", self.state, (T, STATE_DIM))
         _check_shape("gaze", self.gaze, (T, GAZE_DIM))
         _check_shape("action", self.action, (T, ACTION_DIM))
+        _check_shape("executed_action", self.executed_action, (T, ACTION_DIM))
         _check_shape("gripper_close", self.gripper_close, (T, CLOSE_DIM))
         _check_shape("subtask", self.subtask, (T,))
         _check_shape("initial_qpos", self.initial_qpos, (None,))
         _check_shape("initial_qvel", self.initial_qvel, (None,))
-        for name in ("state", "gaze", "action", "initial_qpos", "initial_qvel"):
+        for name in ("state", "gaze", "action", "executed_action", "initial_qpos", "initial_qvel"):
             _check_finite(name, getattr(self, name))
         if meta is not None:
             h, w = meta.image_size

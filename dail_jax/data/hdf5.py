@@ -4,7 +4,7 @@ Layout (every key, dtype and unit in ``docs/DATASET.md``)::
 
     /                      attrs: format, format_version, task, subtask_names, image_height, ...
     /episodes/000000/      images (T,H,W,3) u1 | state (T,22) f4 | gaze (T,2) f4 | action (T,14) f4
-                           gripper_close (T,2) u1 | subtask (T,) i1
+                           gripper_close (T,2) u1 | subtask (T,) i1 | executed_action (T,14) f4
                            attrs: length, seed, success (S,) u1, success_all, initial_qpos, ...
 
 Why HDF5: per-frame chunks let the loader read one compressed image at a time
@@ -27,6 +27,7 @@ holds one batch of worlds at a time; the file only appears at ``path`` when the
                     writer.add(Episode(
                         images=batch.images[i, :T_i], state=batch.state[i, :T_i],
                         gaze=batch.gaze[i, :T_i], action=batch.action[i, :T_i],
+                        executed_action=batch.executed[i, :T_i],
                         gripper_close=batch.close[i, :T_i], subtask=batch.subtask[i, :T_i],
                         success=batch.success[i], seed=batch.seeds[i],
                         initial_qpos=batch.qpos0[i], initial_qvel=batch.qvel0[i]))
@@ -59,6 +60,11 @@ LOWDIM_SPEC = {
     "action": (np.float32, (ACTION_DIM,)),
     "gripper_close": (np.uint8, (CLOSE_DIM,)),
     "subtask": (np.int8, ()),
+}
+# Written by this version, optional on read: files from before it lack them and read with the
+# default below (the label itself, i.e. what a noise-free generator executed).
+OPTIONAL_LOWDIM_SPEC = {
+    "executed_action": (np.float32, (ACTION_DIM,)),
 }
 EPISODE_ATTRS = ("length", "seed", "success", "success_all", "initial_qpos", "initial_qvel", "subtask_name")
 FILE_ATTRS = ("format", "format_version", "task", "subtask_names", "image_height", "image_width",
@@ -175,7 +181,7 @@ class DatasetWriter:
         g = self._eps.create_group(episode_key(self._n))
         H, W = self.meta.image_size
         self._images(g, episode.images)
-        for name, (dtype, tail) in LOWDIM_SPEC.items():
+        for name, (dtype, tail) in {**LOWDIM_SPEC, **OPTIONAL_LOWDIM_SPEC}.items():
             self._dataset(g, name, getattr(episode, name).astype(dtype, copy=False), (T,) + tail)
         a = g.attrs
         a["length"] = np.int64(T)
@@ -316,6 +322,8 @@ class Dataset:
                             f"(expected keys 000000..{episode_key(n - 1) if n else '-'})")
         self._groups = [g[episode_key(i)] for i in range(n)]
         self._lowdim: list[dict[str, np.ndarray]] = []
+        self._executed: list[np.ndarray] = []
+        self._executed_recorded: list[bool] = []
         self._attrs: list[dict] = []
         H, W = self.meta.image_size
         S = len(self.meta.subtask_names)
@@ -331,7 +339,9 @@ class Dataset:
             if img.dtype != np.uint8 or img.shape != (T, H, W, 3):
                 raise self._err(f"'images' is {img.dtype}{img.shape}, expected uint8{(T, H, W, 3)}", i)
             arrays = {}
-            for k, (dtype, tail) in LOWDIM_SPEC.items():
+            for k, (dtype, tail) in {**LOWDIM_SPEC, **OPTIONAL_LOWDIM_SPEC}.items():
+                if k not in eg:  # only optional keys get here (required ones were checked above)
+                    continue
                 d = eg[k]
                 if d.dtype != dtype or d.shape != (T,) + tail:
                     raise self._err(f"'{k}' is {d.dtype}{d.shape}, expected {np.dtype(dtype)}{(T,) + tail}", i)
@@ -360,6 +370,8 @@ class Dataset:
                     except OSError as e:
                         raise self._err(f"corrupt image at t={t}: {e}", i) from None
             self._lowdim.append(ep.lowdim())
+            self._executed.append(ep.executed_action)
+            self._executed_recorded.append("executed_action" in arrays)
             self._attrs.append({"length": T, "seed": ep.seed, "success": ep.success, "success_all": ep.success_all,
                                 "initial_qpos": ep.initial_qpos, "initial_qvel": ep.initial_qvel,
                                 "subtask_name": ep.subtask_name})
@@ -386,6 +398,16 @@ class Dataset:
 
     def episode_attrs(self, i: int) -> dict:
         return self._attrs[i]
+
+    def executed_action(self, i: int) -> np.ndarray:
+        """(T, 14) action the simulator ran in episode i (label + injected noise); for an episode
+        written before the key existed, the label itself (see :attr:`executed_action_recorded`)."""
+        return self._executed[i]
+
+    @property
+    def executed_action_recorded(self) -> np.ndarray:
+        """(num_episodes,) bool: True where the file stores ``executed_action`` (False: defaulted)."""
+        return np.asarray(self._executed_recorded, dtype=bool)
 
     def images(self, i: int, ts=None, executor=None) -> np.ndarray:
         """Frames `ts` (ints, any order, repeats allowed) of episode i; all frames if None."""
@@ -465,7 +487,7 @@ class Dataset:
         return Episode(images=img, **{k: v.copy() for k, v in self._lowdim[i].items()},
                        success=at["success"].copy(), seed=at["seed"], initial_qpos=at["initial_qpos"].copy(),
                        initial_qvel=at["initial_qvel"].copy(), success_all=at["success_all"],
-                       subtask_name=at["subtask_name"])
+                       subtask_name=at["subtask_name"], executed_action=self._executed[i].copy())
 
     def __iter__(self):
         for i in range(self.num_episodes):

@@ -35,6 +35,9 @@ def summarize(ds: Dataset, *, image_sample: int = 256, seed: int = 0) -> dict:
         px = np.concatenate(px).astype(np.float64) / 255.0
         mean, std = px.mean(0), px.std(0)
     lengths = ds.episode_lengths
+    # Steps where what ran differs from the label (injected noise), over the episodes that store it.
+    rec = ds.executed_action_recorded
+    perturbed = [np.any(ds.executed_action(i) != ds.lowdim(i)["action"], axis=1) for i in np.flatnonzero(rec)]
     return {
         "path": ds.path, "task": ds.meta.task, "episodes": n, "total_steps": steps,
         "minutes": steps / ds.meta.control_hz / 60.0, "control_hz": ds.meta.control_hz,
@@ -45,7 +48,17 @@ def summarize(ds: Dataset, *, image_sample: int = 256, seed: int = 0) -> dict:
         "image_mean": [float(v) for v in mean], "image_std": [float(v) for v in std],
         "file_bytes": os.path.getsize(ds.path), "seed": ds.meta.seed, "created_utc": ds.meta.created_utc,
         "dail_jax_version": ds.meta.dail_jax_version,
+        "executed_action_episodes": int(rec.sum()),
+        "perturbed_step_share": float(np.concatenate(perturbed).mean()) if perturbed else float("nan"),
     }
+
+
+def _executed_line(s: dict) -> str:
+    k, n = s["executed_action_episodes"], s["episodes"]
+    if k == 0:
+        return "not stored (file predates it): read as equal to the labels"
+    share = s["perturbed_step_share"]
+    return f"stored in {k}/{n} episodes; {100 * share:.1f} % of their steps differ from the label (noise)"
 
 
 def format_summary(s: dict) -> str:
@@ -60,6 +73,7 @@ def format_summary(s: dict) -> str:
         f"  image size      {s['image_size'][0]}x{s['image_size'][1]}",
         f"  file size       {mb:.1f} MiB ({s['file_bytes'] / max(s['total_steps'], 1) / 1024:.1f} KiB/step)",
         f"  seed            {s['seed']}   created {s['created_utc'] or '-'}   dail_jax {s['dail_jax_version']}",
+        f"  executed action {_executed_line(s)}",
         "",
         f"  {'subtask':<20} {'share of steps':>14} {'success':>9} {'recorded eps':>13}",
     ]

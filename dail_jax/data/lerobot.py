@@ -11,7 +11,7 @@ Layout written (one chunk, one file each; see docs/DATASET.md for every column):
     videos/observation.images.head_left/chunk-000/file-000.mp4   all episodes back to back, H.264 yuv420p
 
 Why: so demonstrations can be browsed and shared with that ecosystem's tools.
-State, gaze, action, gripper and labels round-trip exactly; images go through
+State, gaze, action, executed action, gripper and labels round-trip exactly; images go through
 lossy H.264, so they come back close but not equal (see ``crf``).
 """
 
@@ -127,11 +127,12 @@ def export_lerobot(h5_path: str, out_dir: str, *, crf: int = 18, gop: int = 2, o
         f32 = pa.float32()
         schema = pa.schema([
             ("observation.state", pa.list_(f32, 22)), ("observation.gaze", pa.list_(f32, 2)),
-            ("action", pa.list_(f32, 16)), ("subtask_index", pa.int64()), ("timestamp", f32),
+            ("action", pa.list_(f32, 16)), ("executed_action", pa.list_(f32, 14)),
+            ("subtask_index", pa.int64()), ("timestamp", f32),
             ("frame_index", pa.int64()), ("episode_index", pa.int64()), ("index", pa.int64()),
             ("task_index", pa.int64())])
         moments = {"observation.state": RunningMoments(22), "observation.gaze": RunningMoments(2),
-                   "action": RunningMoments(16)}
+                   "action": RunningMoments(16), "executed_action": RunningMoments(14)}
         img_m = RunningMoments(3)
         rng = np.random.default_rng(0)
         sample_p = min(1.0, image_sample / max(ds.total_steps, 1))
@@ -149,7 +150,7 @@ def export_lerobot(h5_path: str, out_dir: str, *, crf: int = 18, gop: int = 2, o
             from tqdm import tqdm
             it = tqdm(it, desc="export", unit="ep")
         for i in it:
-            ld, at = ds.lowdim(i), ds.episode_attrs(i)
+            ld, at, executed = ds.lowdim(i), ds.episode_attrs(i), ds.executed_action(i)
             T = at["length"]
             act16 = np.concatenate([ld["action"], ld["gripper_close"].astype(np.float32)], axis=1)
             task = _episode_task(meta, at["subtask_name"])
@@ -157,6 +158,7 @@ def export_lerobot(h5_path: str, out_dir: str, *, crf: int = 18, gop: int = 2, o
                 "observation.state": pa.FixedSizeListArray.from_arrays(pa.array(ld["state"].reshape(-1), f32), 22),
                 "observation.gaze": pa.FixedSizeListArray.from_arrays(pa.array(ld["gaze"].reshape(-1), f32), 2),
                 "action": pa.FixedSizeListArray.from_arrays(pa.array(act16.reshape(-1), f32), 16),
+                "executed_action": pa.FixedSizeListArray.from_arrays(pa.array(executed.reshape(-1), f32), 14),
                 "subtask_index": pa.array(ld["subtask"].astype(np.int64)),
                 "timestamp": pa.array((np.arange(T) / fps).astype(np.float32)),
                 "frame_index": pa.array(np.arange(T, dtype=np.int64)),
@@ -168,6 +170,7 @@ def export_lerobot(h5_path: str, out_dir: str, *, crf: int = 18, gop: int = 2, o
             moments["observation.state"].update(ld["state"])
             moments["observation.gaze"].update(ld["gaze"])
             moments["action"].update(act16)
+            moments["executed_action"].update(executed)
             frames = ds.images(i)
             for t in range(T):
                 video.send(frames[t].tobytes())
@@ -217,6 +220,7 @@ def export_lerobot(h5_path: str, out_dir: str, *, crf: int = 18, gop: int = 2, o
             "observation.state": _feature("float32", STATE_NAMES),
             "observation.gaze": _feature("float32", ["gaze_x", "gaze_y"]),
             "action": _feature("float32", ACTION_NAMES + CLOSE_NAMES),
+            "executed_action": _feature("float32", ACTION_NAMES),
             "subtask_index": {"dtype": "int64", **scalar},
             "timestamp": {"dtype": "float32", **scalar}, "frame_index": {"dtype": "int64", **scalar},
             "episode_index": {"dtype": "int64", **scalar}, "index": {"dtype": "int64", **scalar},
@@ -284,6 +288,9 @@ def _import(pa, pq, in_dir, h5_path, progress, writer_kw) -> str:
         return cols[name].flatten().to_numpy(zero_copy_only=False).reshape(-1, d)
 
     state, gaze, act16 = mat("observation.state", 22), mat("observation.gaze", 2), mat("action", 16)
+    # Exports made before executed_action existed lack the column: the episodes default to the label.
+    executed = (data.column("executed_action").combine_chunks().flatten().to_numpy(zero_copy_only=False)
+                .reshape(-1, 14) if "executed_action" in data.column_names else None)
     sub = cols["subtask_index"].to_numpy()
     ep_index = cols["episode_index"].to_numpy()
     frames = imageio_ffmpeg.read_frames(need(VIDEO_PATH.format(video_key=vkey, chunk_index=0, file_index=0)),
@@ -314,7 +321,8 @@ def _import(pa, pq, in_dir, h5_path, progress, writer_kw) -> str:
                               success=np.asarray(r["dail/success"], bool), seed=r["dail/seed"],
                               initial_qpos=np.asarray(r["dail/initial_qpos"], np.float64),
                               initial_qvel=np.asarray(r["dail/initial_qvel"], np.float64),
-                              success_all=r["dail/success_all"], subtask_name=r["dail/subtask_name"]))
+                              success_all=r["dail/success_all"], subtask_name=r["dail/subtask_name"],
+                              executed_action=None if executed is None else executed[a:b]))
             if next(frames, None) is not None:
                 raise DatasetError(f"{in_dir}: video has more frames than the {len(ep_index)} data rows")
     finally:
