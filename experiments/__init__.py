@@ -1,0 +1,5 @@
+"""Thin command-line entry points (``python -m experiments.<name>``); logic lives in ``dail_jax``."""
+
+from dail_jax.cli import quiet_mjx_warp
+
+quiet_mjx_warp()  # MJX's "Failed to import warp" stdout lines would precede our one-line errors

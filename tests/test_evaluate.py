@@ -222,8 +222,8 @@ def test_cli_exit_code_subprocess(tmp_path):
   r = subprocess.run([sys.executable, "-m", "experiments.evaluate", "--checkpoint", str(tmp_path / "missing"),
                       "--task", "pick", "--out", str(tmp_path / "o")], cwd=ROOT, env=env,
                      capture_output=True, text=True, timeout=120)
-  assert r.returncode == 2
-  lines = [l for l in r.stderr.strip().splitlines() if "warp" not in l]
+  assert r.returncode == 2 and r.stdout == ""  # MJX's warp import lines are filtered (dail_jax.cli)
+  lines = r.stderr.strip().splitlines()
   assert len(lines) == 1 and "not found" in lines[0]
 
 

@@ -1,0 +1,63 @@
+"""Small helpers for the command-line entry points (``python -m experiments.*``).
+
+``quiet_mjx_warp()``: importing ``mujoco.mjx`` without NVIDIA Warp installed makes
+``mujoco/mjx/warp/__init__.py`` ``print()`` two lines to *stdout* ("Failed to import warp: ...",
+"Failed to import mujoco_warp: ..."). Our CLIs run MJX's JAX backend, never the Warp one, so the
+lines are noise, and they land in front of a one-line error or a ``--json`` summary. The hook
+drops exactly those two lines, only while that one module executes, and passes any other output
+through; warnings and logging are untouched. It is lazy: nothing is imported until a CLI itself
+imports MJX (the deploy runtime and dataset tools never do).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.abc
+import importlib.machinery
+import io
+import sys
+
+WARP_MODULE = "mujoco.mjx.warp"
+WARP_MESSAGES = ("Failed to import warp:", "Failed to import mujoco_warp:")
+
+
+def _filtered_stdout(text: str) -> str:
+  return "".join(line for line in text.splitlines(keepends=True) if not line.startswith(WARP_MESSAGES))
+
+
+class _QuietLoader(importlib.abc.Loader):
+  """Wraps the real loader of ``mujoco.mjx.warp``: runs it with stdout captured and filtered."""
+
+  def __init__(self, loader):
+    self._loader = loader
+
+  def __getattr__(self, name):  # get_resource_reader, is_package, ...: the real loader's
+    return getattr(self._loader, name)
+
+  def create_module(self, spec):
+    return self._loader.create_module(spec)
+
+  def exec_module(self, module):
+    buf = io.StringIO()
+    try:
+      with contextlib.redirect_stdout(buf):
+        self._loader.exec_module(module)
+    finally:
+      sys.stdout.write(_filtered_stdout(buf.getvalue()))
+
+
+class _QuietFinder(importlib.abc.MetaPathFinder):
+  def find_spec(self, fullname, path, target=None):
+    if fullname != WARP_MODULE:
+      return None
+    spec = importlib.machinery.PathFinder.find_spec(fullname, path)
+    if spec is not None and spec.loader is not None:
+      spec.loader = _QuietLoader(spec.loader)
+    return spec
+
+
+def quiet_mjx_warp() -> None:
+  """Install the hook (idempotent); a no-op once ``mujoco.mjx.warp`` has been imported."""
+  if WARP_MODULE in sys.modules or any(isinstance(f, _QuietFinder) for f in sys.meta_path):
+    return
+  sys.meta_path.insert(0, _QuietFinder())

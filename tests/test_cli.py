@@ -1,0 +1,56 @@
+"""CLI hygiene: MJX's "Failed to import warp" print is dropped, so a bad-input call prints one line."""
+
+import importlib.util
+import subprocess
+import sys
+import warnings
+
+import pytest
+
+from dail_jax import cli
+
+from _helpers import ROOT, cpu_env
+
+
+def test_bad_input_prints_exactly_one_line(tmp_path):
+    # experiments.evaluate imports mujoco.mjx (through dail_jax.tasks) before it checks its input
+    r = subprocess.run([sys.executable, "-m", "experiments.evaluate", "--checkpoint", str(tmp_path / "missing"),
+                        "--task", "pick", "--out", str(tmp_path / "o")], cwd=ROOT, env=cpu_env(),
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    assert r.stdout == "", r.stdout  # was: "Failed to import warp: ..." and "Failed to import mujoco_warp: ..."
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "not found" in lines[0], r.stderr
+
+
+def test_filter_drops_only_the_warp_lines(tmp_path, capsys):
+    src = tmp_path / "fake_warp.py"
+    src.write_text("import warnings\n"
+                   "print('Failed to import warp: No module named warp')\n"
+                   "print('kept line')\n"
+                   "print('Failed to import mujoco_warp: No module named warp')\n"
+                   "warnings.warn('other warnings still show')\n"
+                   "VALUE = 42\n")
+    spec = importlib.util.spec_from_file_location("fake_warp", src)
+    spec.loader = cli._QuietLoader(spec.loader)
+    mod = importlib.util.module_from_spec(spec)
+    with pytest.warns(UserWarning, match="other warnings still show"):
+        spec.loader.exec_module(mod)
+    assert mod.VALUE == 42
+    assert capsys.readouterr().out == "kept line\n"
+
+
+def test_hook_targets_only_mjx_warp(monkeypatch):
+    finder = cli._QuietFinder()
+    assert finder.find_spec("json", None) is None
+    assert finder.find_spec("mujoco.mjx", None) is None
+    import mujoco.mjx
+    spec = finder.find_spec(cli.WARP_MODULE, mujoco.mjx.__path__)
+    assert isinstance(spec.loader, cli._QuietLoader) and spec.name == cli.WARP_MODULE
+    # as in a fresh CLI process: no hook yet, warp module not imported
+    monkeypatch.setattr(sys, "meta_path", [f for f in sys.meta_path if not isinstance(f, cli._QuietFinder)])
+    monkeypatch.delitem(sys.modules, cli.WARP_MODULE, raising=False)
+    cli.quiet_mjx_warp()
+    cli.quiet_mjx_warp()  # idempotent
+    assert sum(isinstance(f, cli._QuietFinder) for f in sys.meta_path) == 1
+    assert isinstance(sys.meta_path[0], cli._QuietFinder)
