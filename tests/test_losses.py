@@ -134,3 +134,5 @@ def test_policy_loss_gradient_finite_at_zero():
     g = jax.jit(jax.grad(lambda p: losses.policy_loss(p, jnp.ones((1, 14)), jnp.zeros((1, 2)),
                                                       jnp.ones((1, 2)), W)["total"].sum()))(jnp.zeros((1, 14)))
     assert np.all(np.isfinite(np.asarray(g)))
+    # and it is a usable gradient, not a zeroed one: descent moves every output towards the target (1)
+    assert np.all(np.asarray(g) < 0), g

@@ -112,6 +112,11 @@ def test_explicit_baseline_hidden_is_used():
     # flatten (1x1x16 at a 16x16 crop) + 22 state -> 7 -> 16
     conv = _conv_count(3, cfg.model.conv_channels)
     assert count_model_params("baseline", cfg) == conv + (16 + 22) * 7 + 7 + 7 * 16 + 16
+    # baseline_gap: GAP (last conv width) + 22 state -> 4 hidden layers of 5 -> 16
+    cfg.model.baseline_gap_hidden = 5
+    c = cfg.model.conv_channels[-1]
+    assert resolved_hidden("baseline_gap", cfg) == 5
+    assert count_model_params("baseline_gap", cfg) == conv + (c + 22) * 5 + 5 + 3 * (5 * 5 + 5) + 5 * 16 + 16
 
 
 def test_attention_weights(smoke):
@@ -139,6 +144,11 @@ def test_dropout_only_in_training(smoke):
     t1b = apply(params, crop, state, train=True, rng=jax.random.PRNGKey(1))["action"]
     assert not np.allclose(np.asarray(t1), np.asarray(t2))
     np.testing.assert_array_equal(np.asarray(t1), np.asarray(t1b))
+    # outside training the dropout model is the dropout-free one (same params, no rng needed)
+    ev = apply(params, crop, state, train=False)["action"]
+    ref = get_model("transformer", smoke).apply(params, crop, state)["action"]
+    np.testing.assert_allclose(np.asarray(ev), np.asarray(ref), rtol=1e-5, atol=1e-6)
+    assert not np.allclose(np.asarray(t1), np.asarray(ev))
     with pytest.raises(ValueError, match="needs an rng"):
         model.apply(params, crop, state, train=True)
 
