@@ -360,12 +360,5 @@ def summary_line(result: dict) -> str:
 
 
 def main(argv=None) -> int:
-  import sys
-  argv = sys.argv[1:] if argv is None else argv
-  try:
-    result = run_cli(argv)
-  except EvalError as e:
-    print(f"error: {e}", file=sys.stderr)
-    return 2
-  print(summary_line(result))
-  return 0
+  from dail_jax.evaluation.run import guarded_main
+  return guarded_main(run_cli, lambda result: [summary_line(result)], argv)

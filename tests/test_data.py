@@ -63,6 +63,15 @@ def _copy(src, tmp_path, name="copy.h5"):
     return dst
 
 
+def _replace_dataset(path, episode, name, make):
+    """Swap dataset ``name`` of an episode for ``make(T, old_array)`` (corrupting a copy on purpose)."""
+    with h5py.File(path, "a") as f:
+        g = f[f"episodes/{episode:06d}"]
+        old = g[name][()]
+        del g[name]
+        g.create_dataset(name, data=make(int(g.attrs["length"]), old))
+
+
 def _one_line_error(fn, *must_contain):
     with pytest.raises(DatasetError) as ei:
         fn()
@@ -157,11 +166,7 @@ def test_executed_action_optional_and_validated(tmp_path, h5file, episodes):
         assert np.array_equal(ds.executed_action(1), episodes[1].executed_action)
     # Present but wrong: refused like the required keys.
     p = _copy(h5file, tmp_path, "shape.h5")
-    with h5py.File(p, "a") as f:
-        g = f["episodes/000002"]
-        T = g.attrs["length"]
-        del g["executed_action"]
-        g.create_dataset("executed_action", data=np.zeros((T, 16), np.float32))
+    _replace_dataset(p, 2, "executed_action", lambda T, _: np.zeros((T, 16), np.float32))
     _one_line_error(lambda: open_dataset(p), p, "episode 2", "'executed_action'", "16")
     p = _copy(h5file, tmp_path, "nan.h5")
     with h5py.File(p, "a") as f:
@@ -201,18 +206,10 @@ def test_missing_key(tmp_path, h5file):
 
 def test_wrong_shape_and_dtype(tmp_path, h5file):
     p = _copy(h5file, tmp_path)
-    with h5py.File(p, "a") as f:
-        g = f["episodes/000001"]
-        T = g.attrs["length"]
-        del g["state"]
-        g.create_dataset("state", data=np.zeros((T, 21), np.float32))
+    _replace_dataset(p, 1, "state", lambda T, _: np.zeros((T, 21), np.float32))
     _one_line_error(lambda: open_dataset(p), p, "episode 1", "'state'", "21")
     p = _copy(h5file, tmp_path, "dtype.h5")
-    with h5py.File(p, "a") as f:
-        g = f["episodes/000004"]
-        img = g["images"][()]
-        del g["images"]
-        g.create_dataset("images", data=img.astype(np.float32))
+    _replace_dataset(p, 4, "images", lambda T, img: img.astype(np.float32))
     _one_line_error(lambda: open_dataset(p), p, "episode 4", "'images'", "float32")
 
 

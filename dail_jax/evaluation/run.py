@@ -213,16 +213,29 @@ def run_cli(argv) -> dict:
   return results
 
 
-def main(argv=None) -> int:
+def guarded_main(run_cli, summary, argv=None) -> int:
+  """CLI shell shared with the attention CLI: ``run_cli(argv)``, then print ``summary(result)``'s
+  lines; an EvalError becomes one ``error: ...`` line on stderr and exit status 2."""
   argv = sys.argv[1:] if argv is None else argv
   try:
-    results = run_cli(argv)
+    result = run_cli(argv)
   except EvalError as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
+  for line in summary(result):
+    print(line)
+  return 0
+
+
+def summary_lines(results: dict) -> list[str]:
+  out = []
   for m in results["models"]:
     rates = ", ".join(f"{k} {100 * v['success_rate']:.1f}%" for k, v in m["subtasks"].items())
     w = m["wall_time"]
-    print(f"{m['label']} ({m['policy']}): {rates}; failed {m['failure_counts']}; "
-          f"compile {w['compile_s']:.1f} s, run {w['run_s']:.1f} s ({w['episodes_per_minute_run']:.0f} episodes/min)")
-  return 0
+    out.append(f"{m['label']} ({m['policy']}): {rates}; failed {m['failure_counts']}; "
+               f"compile {w['compile_s']:.1f} s, run {w['run_s']:.1f} s ({w['episodes_per_minute_run']:.0f} episodes/min)")
+  return out
+
+
+def main(argv=None) -> int:
+  return guarded_main(run_cli, summary_lines, argv)
