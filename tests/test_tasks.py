@@ -226,3 +226,25 @@ def test_generate_demos_bad_args_one_line(tmp_path, capsys):
   assert tasks.paper_demo_count("pick") == 1030
   assert tasks.paper_demo_count("knot_tying", {"init_subtask": "pull_out", "last_subtask": "pull_out"}) == 607
   assert not os.path.exists(tmp_path / "x.h5")
+
+
+def test_base_helpers_shared_by_the_tasks(pick):
+  """The task boilerplate in tasks/base.py: config lookup per task module, grasp fields, Init, yaw quaternion."""
+  from dail_jax.tasks import base, box_push, knot_tying
+  assert tasks.default_config("box_push") == box_push.default_config()
+  assert type(pick).default_config() == tasks.default_config("pick") and pick.config.lift_timeout == 25
+  kc = knot_tying.default_config()
+  assert (kc.close_steps, kc.lift_timeout, kc.descend_timeout, kc.descend_speed) == (4, 15, 15, 0.015)
+  with pytest.raises(KeyError, match="unknown field 'close_step'"):
+    base.add_grasp_config(base.default_base_config(), close_step=3)
+  init = pick.make_init(jax.random.PRNGKey(0), pick.default_object_qpos())
+  assert np.abs(np.asarray(init.arm_q) - pick.home_q).max() <= pick.config.home_q_noise + 1e-6
+  assert np.asarray(init.arm_q).std() > 0 and init.params.shape == (0,)
+  np.testing.assert_array_equal(init.grip_deg, pick.config.open_deg)
+  yaw = np.array([0.3, -1.2])
+  q = np.asarray(base.yaw_quat(yaw))
+  np.testing.assert_allclose(2 * np.arctan2(q[:, 3], q[:, 0]), yaw, atol=1e-6)
+  np.testing.assert_allclose(np.linalg.norm(q, axis=-1), 1.0, atol=1e-6)
+  np.testing.assert_array_equal(pick.geom_ids(["apple", "orange"]), pick.obj_geoms)
+  with pytest.raises(KeyError, match="no_such_geom"):
+    pick.geom_ids(["apple", "no_such_geom"])

@@ -28,6 +28,8 @@ Contract every task keeps (ChangeHands and KnotTying build on it):
 
 from __future__ import annotations
 
+import sys
+
 import ml_collections
 import jax
 import jax.numpy as jnp
@@ -90,8 +92,34 @@ def default_base_config() -> ml_collections.ConfigDict:
   return c
 
 
+def add_grasp_config(c: ml_collections.ConfigDict, **overrides) -> ml_collections.ConfigDict:
+  """Fields of the approach / descend / close / lift experts that grasp an object (Pick,
+  ChangeHands, KnotTying), with their shared defaults; ``overrides`` set task-specific values."""
+  c.descend_speed = 0.015  # m per control step on the way down to a grasp
+  c.close_steps = 5  # steps the gripper closes before the hold is checked
+  c.lift_timeout = 20  # steps to reach the lift height holding the object before re-approaching
+  c.descend_timeout = 20  # steps of descent before closing anyway
+  c.open_deg = C.GRIPPER_OPEN_DEG  # opening while approaching
+  for k, v in overrides.items():
+    if k not in c:
+      raise KeyError(f"add_grasp_config: unknown field {k!r}; has {', '.join(c.keys())}")
+    c[k] = v
+  return c
+
+
+def yaw_quat(yaw):
+  """wxyz quaternion(s) of a rotation by ``yaw`` (rad, any shape) about world z."""
+  yaw = jnp.asarray(yaw)
+  z = jnp.zeros_like(yaw)
+  return jnp.stack([jnp.cos(yaw / 2), z, z, jnp.sin(yaw / 2)], -1)
+
+
 class Task:
-  """Base class; subclasses set NAME, XML, SUBTASKS, N_PARAMS and implement the abstract methods."""
+  """Base class; subclasses set NAME, XML, SUBTASKS, N_PARAMS and implement the abstract methods.
+
+  A task's config function is the module-level ``default_config()`` of the file that defines
+  the subclass (one per task file); :meth:`default_config` finds it, so a subclass does not repeat it.
+  """
 
   NAME: str = ""
   XML: str = ""
@@ -113,8 +141,14 @@ class Task:
     self.home_q = np.stack([C.HOME_Q[a] for a in C.ARMS]).astype(np.float32)
 
   # ------------------------------------------------------------------ config
-  @staticmethod
-  def default_config() -> ml_collections.ConfigDict:
+  @classmethod
+  def default_config(cls) -> ml_collections.ConfigDict:
+    """The ``default_config()`` of the module defining this class (or the nearest base class
+    whose module has one; the base fields alone if none does)."""
+    for k in cls.__mro__:
+      fn = getattr(sys.modules.get(k.__module__), "default_config", None)
+      if k is not Task and callable(fn):
+        return fn()
     return default_base_config()
 
   @property
@@ -146,6 +180,17 @@ class Task:
       raise KeyError(f"body {name!r} not in scene {self.XML}")
     return int(i)
 
+  def geom_ids(self, names) -> np.ndarray:
+    """int32 ids of several geoms (KeyError naming the first missing one)."""
+    return np.array([self.geom_id(n) for n in names], np.int32)
+
+  def count_geoms(self, prefix: str) -> int:
+    """How many geoms ``prefix0``, ``prefix1``, ... the scene has (e.g. the links of a rope)."""
+    n = 0
+    while mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_GEOM, f"{prefix}{n}") >= 0:
+      n += 1
+    return n
+
   def object_index(self, name: str) -> int:
     """Index of a free body (its joint name) in Init.object_qpos."""
     try:
@@ -159,6 +204,20 @@ class Task:
 
   def default_object_qpos(self) -> np.ndarray:
     return np.asarray(self.env._object_qpos0, np.float32)
+
+  def sample_arm_q(self, key: jax.Array) -> jax.Array:
+    """(2, 6) initial arm joints: HOME_Q + uniform(+-config.home_q_noise) per joint."""
+    u = jax.random.uniform(key, (2, 6), jnp.float32, -1, 1)
+    return jnp.asarray(self.home_q) + self.config.home_q_noise * u
+
+  def make_init(self, key_arm: jax.Array, object_qpos, params=(), grip_deg=None) -> Init:
+    """Init with sampled arm joints (``sample_arm_q(key_arm)``) and the grippers at ``grip_deg``
+    (default ``config.open_deg``, else fully open)."""
+    if grip_deg is None:
+      grip_deg = self.config.get("open_deg", C.GRIPPER_OPEN_DEG)
+    return Init(arm_q=self.sample_arm_q(key_arm), object_qpos=object_qpos,
+                grip_deg=jnp.full((2,), grip_deg, jnp.float32),
+                params=jnp.asarray(params, jnp.float32).reshape(self.N_PARAMS))
 
   def reset_from_init(self, init: Init, key: jax.Array) -> tuple[EnvState, TaskState]:
     k_env, k_gaze = jax.random.split(key)

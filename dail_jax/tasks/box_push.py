@@ -94,10 +94,6 @@ class BoxPush(base.Task):
   SUBTASKS = ("set", "push")
   N_PARAMS = 3  # goal x, y, yaw (rad)
 
-  @staticmethod
-  def default_config():
-    return default_config()
-
   def __init__(self, config=None):
     super().__init__(config)
     m = self.mj_model
@@ -118,14 +114,10 @@ class BoxPush(base.Task):
     y = jax.random.uniform(k_y, (), jnp.float32, *cfg.box_y)
     yaw = jnp.deg2rad(jax.random.uniform(k_yaw, (), jnp.float32, *cfg.box_yaw_deg))
     obj = jnp.asarray(self.default_object_qpos())
-    row = jnp.stack([x, y, jnp.float32(self.box_half[2] + C.TABLE_Z + 1e-4),
-                     jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)])
+    row = jnp.concatenate([jnp.stack([x, y, jnp.float32(self.box_half[2] + C.TABLE_Z + 1e-4)]), base.yaw_quat(yaw)])
     obj = obj.at[self.box_obj].set(row)
-    arm_q = jnp.asarray(self.home_q) + cfg.home_q_noise * jax.random.uniform(k_q, (2, 6), jnp.float32, -1, 1)
     g = jnp.asarray(cfg.goal, jnp.float32)
-    params = jnp.stack([g[0], g[1], jnp.deg2rad(g[2])])
-    return base.Init(arm_q=arm_q, object_qpos=obj, grip_deg=jnp.full((2,), C.GRIPPER_OPEN_DEG, jnp.float32),
-                     params=params)
+    return self.make_init(k_q, obj, params=jnp.stack([g[0], g[1], jnp.deg2rad(g[2])]))
 
   # ------------------------------------------------------------ geometry
   def box_pose(self, env_state):

@@ -91,13 +91,9 @@ def default_config() -> ml_collections.ConfigDict:
   c.retreat_dy = 0.12  # left backs off along +y after opening
   c.flip_rot_deg = 150.0  # right turns the banana by this about its finger axis
   c.flip_dz = 0.04  # and lifts it by this
-  c.descend_speed = 0.015
-  c.close_steps = 5
+  base.add_grasp_config(c)
   c.release_steps = 4
-  c.lift_timeout = 20
   c.stand_timeout = 30
-  c.descend_timeout = 20
-  c.open_deg = C.GRIPPER_OPEN_DEG
   return c
 
 
@@ -107,14 +103,10 @@ class ChangeHands(base.Task):
   SUBTASKS = ("grasp", "stand_up", "regrasp", "flip")
   N_PARAMS = 0
 
-  @staticmethod
-  def default_config():
-    return default_config()
-
   def __init__(self, config=None):
     super().__init__(config)
     m = self.mj_model
-    self.caps = np.array([self.geom_id(n) for n in CAPSULES], np.int32)
+    self.caps = self.geom_ids(CAPSULES)
     self.radius = float(m.geom_size[self.caps[0], 0])
     self.half_len = np.asarray(m.geom_size[self.caps, 1], np.float32)  # (3,) capsule half lengths
     self.banana_body = self.body_id("banana")
@@ -140,9 +132,7 @@ class ChangeHands(base.Task):
     centre = jnp.stack([x, y, jnp.float32(self.radius + C.TABLE_Z + 1e-4)]) - rot @ jnp.asarray(self.mid_offset)
     row = jnp.concatenate([centre, quat])
     obj = jnp.asarray(self.default_object_qpos()).at[self.banana_obj].set(row)
-    arm_q = jnp.asarray(self.home_q) + cfg.home_q_noise * jax.random.uniform(k_q, (2, 6), jnp.float32, -1, 1)
-    return base.Init(arm_q=arm_q, object_qpos=obj, grip_deg=jnp.full((2,), cfg.open_deg, jnp.float32),
-                     params=jnp.zeros((0,), jnp.float32))
+    return self.make_init(k_q, obj)
 
   # ------------------------------------------------------------ geometry
   def stem_axis(self, env_state):

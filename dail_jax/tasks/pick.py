@@ -47,13 +47,9 @@ def default_config() -> ml_collections.ConfigDict:
   c.grasp_dz = -0.015  # TCP relative to the object centre at grasp (pad tips 2.5 cm below the centre)
   c.min_tcp_z = 0.012  # keep pad tips (1 cm below the TCP) off the table
   c.lift_z = 0.20  # TCP height after lifting
-  c.descend_speed = 0.015  # m per control step
-  c.close_steps = 5
-  c.lift_timeout = 25
-  c.descend_timeout = 20
+  base.add_grasp_config(c, lift_timeout=25)
   c.descend_xy_tol = 0.012  # descent pauses (holds z) while the TCP is further than this off the object
   c.abort_xy = 0.04  # ... and restarts the approach beyond this
-  c.open_deg = C.GRIPPER_OPEN_DEG
   return c
 
 
@@ -64,15 +60,10 @@ class Pick(base.Task):
   N_PARAMS = 0
   OBJECTS = ("apple", "orange")  # object of arm 0 (left), arm 1 (right)
 
-  @staticmethod
-  def default_config():
-    return default_config()
-
   def __init__(self, config=None):
     super().__init__(config)
-    m = self.mj_model
-    self.obj_geoms = np.array([self.geom_id(n) for n in self.OBJECTS], np.int32)
-    self.obj_radius = np.array([float(m.geom_size[g, 0]) for g in self.obj_geoms], np.float32)
+    self.obj_geoms = self.geom_ids(self.OBJECTS)
+    self.obj_radius = np.asarray(self.mj_model.geom_size[self.obj_geoms, 0], np.float32)
     self.obj_index = np.array([self.object_index(n) for n in self.OBJECTS], np.int32)
 
   # ------------------------------------------------------------- sampler
@@ -85,14 +76,12 @@ class Pick(base.Task):
     xy = jnp.stack([jnp.stack([u(ka[0], cfg.x_range), u(ka[1], cfg.apple_y)]),
                     jnp.stack([u(ko[0], cfg.x_range), u(ko[1], cfg.orange_y)])])
     yaw = jax.random.uniform(k_yaw, (2,), jnp.float32, -np.pi, np.pi)
-    quat = jnp.stack([jnp.cos(yaw / 2), jnp.zeros(2), jnp.zeros(2), jnp.sin(yaw / 2)], -1)
+    quat = base.yaw_quat(yaw)
     obj = jnp.asarray(self.default_object_qpos())
     z = jnp.asarray(self.obj_radius) + C.TABLE_Z + 1e-4
     rows = jnp.concatenate([xy, z[:, None], quat], -1)
     obj = obj.at[self.obj_index].set(rows)
-    arm_q = jnp.asarray(self.home_q) + cfg.home_q_noise * jax.random.uniform(k_q, (2, 6), jnp.float32, -1, 1)
-    return base.Init(arm_q=arm_q, object_qpos=obj, grip_deg=jnp.full((2,), cfg.open_deg, jnp.float32),
-                     params=jnp.zeros((0,), jnp.float32))
+    return self.make_init(k_q, obj)
 
   # ----------------------------------------------------------- detectors
   def obj_pos(self, env_state):
