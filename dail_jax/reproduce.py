@@ -1,7 +1,12 @@
-"""The paper's experiments end to end, stage by stage and resumable (issue 7, docs/RESULTS.md).
+"""The paper's experiments end to end, stage by stage and resumable (issue 7, docs/REPRODUCE.md).
 
     demos -> train (transformer, baseline [+ baseline_gap on Pick]) x seeds (0, 1)
           -> evaluate every model on the SAME initial positions -> attention -> RESULTS.md
+
+KnotTying, as in the paper, is recorded and trained per subtask (pick_up, grasp, pull_out,
+release_and_pick): one dataset and one model per subtask, each evaluated from the expert's
+pre-rolled start of its subtask, with the paper's programmed release and final tie applied on
+top of the learned actions.
 
 Every stage writes its outputs atomically and is skipped when they exist, so the full scale can
 be run in 10-minute calls (a killed training resumes from its latest checkpoint, see train.py).
@@ -19,6 +24,7 @@ import math
 import os
 import tempfile
 import time
+from typing import Any
 
 import numpy as np
 
@@ -27,6 +33,10 @@ from dail_jax import stats
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SEEDS = (0, 1)
 EVAL_SEED = 1000  # sampler seed of the evaluation initial positions (disjoint from demo seeds 0..)
+KNOT_SUBTASKS = ("pick_up", "grasp", "pull_out", "release_and_pick")
+# XLA's backend optimisation off (as train.xla_fast_compile): ~2x faster CPU compiles of the MJX
+# programs, ~3.5x slower physics; the smoke scale is compile-bound, so it wins there.
+FAST_COMPILE_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
 
 # The paper's numbers. Only BoxPush has numbers in the tex (Table II, medians of 24 trials); the
 # success rates of Pick, ChangeHands and KnotTying are bar charts whose values are not in the text.
@@ -43,7 +53,7 @@ PAPER = {
                              "no numbers in the tex"},
     "knot_tying": {"trials": 12, "numbers": None,
                    "text": "Fig. 12 (bar chart, 12 trials): Transformer above baseline; the text gives the Transformer's "
-                           "failures: 1 at PickUp, 3 at Grasp, 3 at ReleaseAndPick"},
+                           "failures: 1 at PickUp, 3 at Grasp, 3 at ReleaseAndPick; no rates in the tex"},
 }
 CLAIMS = {
     "a": ("pick", "the Transformer has higher Pick subtask success than the baseline and baseline-GAP"),
@@ -53,17 +63,18 @@ CLAIMS = {
     "d": (None, "attention goes to the working arm (Pick: left while picking the apple, right while picking "
                 "the orange) and to the image while pushing the box (BoxPush)"),
 }
+ALL_TASKS = ("pick", "box_push", "change_hands", "knot_tying")
 
 
 class ReproduceError(ValueError):
-  """Bad arguments; one line."""
+  """Bad arguments or inconsistent stage outputs; one line."""
 
 
 @dataclasses.dataclass(frozen=True)
 class Scale:
   name: str
   tasks: tuple
-  num_demos: dict | None  # None = the paper's counts
+  num_demos: dict | None  # task -> count (KnotTying: per subtask); None = the paper's counts
   image_size: int
   demo_batch: int
   config_arg: str  # appended to experiments/configs/<task>.py: ('' = paper config, 'smoke')
@@ -72,19 +83,59 @@ class Scale:
   eval_steps: int | None
   attention_episodes: int
   attention_offline: bool
+  # "shared": one evaluation stage per task with ONE compiled program for all its models (CPU:
+  # the MJX physics compile is paid once, not once per architecture); "per_model": one stage per
+  # model (both seeds), so each stays inside a 10-minute GPU call.
+  eval_groups: str = "shared"
+  fast_compile: bool = False  # the CLI sets FAST_COMPILE_XLA_FLAGS before JAX starts
 
 
 SCALES = {
-    # CPU, minutes: 64 px (the smoke model's size), 8 demos, 4 train steps, 4 worlds, offline attention.
-    "smoke": Scale("smoke", ("pick",), {"pick": 8, "box_push": 8, "change_hands": 8}, 64, 8, "smoke",
-                   {"train.max_steps": 4, "train.progress": False}, 4, None, 2, True),
+    # CPU, minutes: 64 px (the smoke model's size), 8 demos (KnotTying 4 per subtask), 4 train steps,
+    # 4 worlds, offline attention.
+    "smoke": Scale("smoke", ("pick",), {"pick": 8, "box_push": 8, "change_hands": 8, "knot_tying": 4}, 64, 8,
+                   "smoke", {"train.max_steps": 4, "train.progress": False}, 4, None, 2, True,
+                   eval_groups="shared", fast_compile=True),
     # GPU: the paper's demo counts, 256 px, paper configs (RAdam lr 1e-5, 100 epochs), 1024 worlds.
-    "full": Scale("full", ("pick", "box_push", "change_hands"), None, 256, 64, "", {}, 1024, None, 256, False),
+    "full": Scale("full", ("pick", "box_push", "change_hands", "knot_tying"), None, 256, 64, "", {}, 1024, None,
+                  256, False, eval_groups="per_model"),
 }
 
 
 def models_for(task: str) -> tuple:
   return ("transformer", "baseline", "baseline_gap") if task == "pick" else ("transformer", "baseline")
+
+
+def labels_for(task: str):
+  return [(m, s, f"{m}_s{s}") for m in models_for(task) for s in SEEDS]
+
+
+@dataclasses.dataclass(frozen=True)
+class Unit:
+  """One dataset and its models: a task, or (KnotTying) one subtask of it."""
+
+  task: str
+  subtask: str | None = None
+
+  @property
+  def key(self) -> str:
+    return self.task if self.subtask is None else f"{self.task}/{self.subtask}"
+
+  @property
+  def task_overrides(self) -> dict:
+    return {} if self.subtask is None else {"init_subtask": self.subtask, "last_subtask": self.subtask}
+
+
+def units_for(task: str) -> list:
+  return [Unit(task, s) for s in KNOT_SUBTASKS] if task == "knot_tying" else [Unit(task)]
+
+
+def eval_groups(scale: Scale, task: str) -> list:
+  """(group name, [(model, seed, label)]) evaluated together in one stage."""
+  labels = labels_for(task)
+  if scale.eval_groups == "shared":
+    return [("all", labels)]
+  return [(m, [x for x in labels if x[0] == m]) for m in models_for(task)]
 
 
 # ------------------------------------------------------------------------------------- utils
@@ -116,34 +167,185 @@ def _clean(x):
 
 
 class Paths:
-  def __init__(self, out: str, task: str):
+  def __init__(self, out: str, unit: Unit):
     self.out = out
-    self.task = task
-    self.data = os.path.join(out, "data", f"{task}.h5")
-    self.eval = os.path.join(out, "eval", task)
-    self.attention = lambda seed: os.path.join(out, "attention", f"{task}_s{seed}")
+    self.unit = unit
+    self.data = os.path.join(out, "data", f"{unit.key}.h5")
 
   def run(self, model, seed):
-    return os.path.join(self.out, "runs", self.task, f"{model}_s{seed}")
+    return os.path.join(self.out, "runs", self.unit.key, f"{model}_s{seed}")
 
   def train_done(self, model, seed):
     return os.path.join(self.run(model, seed), "train_done.json")
 
+  def eval(self, group: str):
+    return os.path.join(self.out, "eval", self.unit.key, group)
+
+  def attention(self, seed):
+    return os.path.join(self.out, "attention", f"{self.unit.key.replace('/', '_')}_s{seed}")
+
+
+# ------------------------------------------------------------------------ tasks and evaluation
+
+def knot_tie_override_cls():
+  """The paper's programmed final tie as an evaluation override (imports JAX lazily)."""
+  import jax.numpy as jnp
+  from dail_jax.evaluation import core
+  from dail_jax.sim import constants as C
+
+  @dataclasses.dataclass(frozen=True)
+  class KnotTieOverride(core.ActionOverride):
+    """Once ``release_and_pick`` is achieved (both rope ends held), both hands stretch apart for
+    ``steps`` steps, whatever the policy outputs: the left to +y, the right to -y by the task's
+    ``stretch_dy`` at ``stretch_z``, grippers closed, orientation kept. The same motion as the
+    expert's ``stretch`` phase; it comes after the last scored subtask, so it changes no success
+    rate, only the tie metrics (rope_end_distance_m, hand_distance_m)."""
+
+    task: Any = None
+    steps: int = 15
+    switch: str = "final_tie"
+
+    @property
+    def switches(self):
+      return (self.switch,)
+
+    def init(self, env_state, task_state):
+      return {"fired": jnp.full((), -1, jnp.int32), "target": jnp.zeros((2, 3), jnp.float32)}
+
+    def apply(self, on, env_state, task_state, carry, action, close):
+      cfg = self.task.config
+      pos, eul, _, _ = self.task.tcp(env_state)
+      start = on[self.switch] & (carry["fired"] < 0) & task_state.achieved[-1]
+      dy = jnp.asarray([cfg.stretch_dy, -cfg.stretch_dy], jnp.float32)
+      tgt_new = jnp.stack([pos[:, 0], pos[:, 1] + dy, jnp.full((2,), cfg.stretch_z, jnp.float32)], axis=-1)
+      target = jnp.where(start, tgt_new, carry["target"])
+      fired = jnp.where(start, env_state.step, carry["fired"]).astype(jnp.int32)
+      active = (fired >= 0) & (env_state.step - fired < self.steps)
+      a, c = self.task.move_action(env_state, target, eul, jnp.full((2,), C.GRIPPER_CLOSE_CMD_DEG, jnp.float32),
+                                   jnp.ones((2,), jnp.float32))
+      return jnp.where(active, a, action), jnp.where(active, c, close), {"fired": fired, "target": target}
+
+    def events(self, carry):
+      return {self.switch: carry["fired"]}
+
+  return KnotTieOverride
+
+
+def unit_task(unit: Unit):
+  """The task object a unit's demos and evaluation use (KnotTying: its subtask range, plus the
+  paper's programmed release and final tie when the task does not provide them itself)."""
+  from dail_jax import tasks
+  from dail_jax.evaluation import core
+  cfg = tasks.default_config(unit.task)
+  for k, v in unit.task_overrides.items():
+    setattr(cfg, k, v)
+  task = tasks.get_task(unit.task, cfg)
+  if unit.task == "knot_tying" and core.task_override(task) is None:
+    parts = [core.ReleaseOverride(env=task.env, margin_m=float(cfg.release_margin),
+                                  closed_deg=float(cfg.release_closed_deg), hold_steps=int(cfg.release_hold_steps))]
+    if unit.subtask in (None, KNOT_SUBTASKS[-1]):  # the tie follows release_and_pick
+      from dail_jax.tasks import knot_tying
+      parts.append(knot_tie_override_cls()(task=task, steps=knot_tying.STRETCH_STEPS))
+    task.programmed_override = lambda: core.ComposedOverride(tuple(parts))
+  return task
+
+
+def shared_evaluator(task, configs: list, **kw):
+  """One closed-loop Evaluator for several model configs of one image size: the policy is a
+  ``lax.switch`` over the models on a replicated index passed with the params, so the physics,
+  renderer and detectors (the slow part of every compile) are compiled once for all of them.
+  Params: {"which": int32, "models": tuple of each config's params}; norm likewise."""
+  import jax
+  import jax.numpy as jnp
+  from dail_jax.evaluation import core
+  from dail_jax.models.pipeline import make_infer
+  sizes = {int(c.dataset.image_size) for c in configs}
+  if len(sizes) != 1:
+    raise ReproduceError(f"models of one evaluation stage need one image size, got {sorted(sizes)}")
+  ev = core.Evaluator(task, "model", model_config=configs[0], **kw)
+  infers = [make_infer(c) for c in configs]
+
+  def infer(params, image, left, right, norm):
+    def branch(i):
+      def f():
+        o = infers[i](params["models"][i], image, left, right, norm["models"][i])
+        return {k: o[k].astype(jnp.float32) for k in ("action", "gripper_logit", "gaze")}
+      return f
+    if len(infers) == 1:
+      return branch(0)()
+    return jax.lax.switch(params["which"], [branch(i) for i in range(len(infers))])
+
+  ev.infer = infer  # read when the program is traced (first compile), after this assignment
+  return ev
+
+
+def evaluate_checkpoints(task, ckpts: list, labels: list, starts, seeds, *, steps=None, video=0, progress=True,
+                         sources=None, initial_positions=None):
+  """Like evaluation.run.evaluate for model checkpoints, but ONE compiled program for all of them.
+  Returns (results, episode records, recordings) in run.evaluate's format."""
+  from dail_jax.evaluation import core, report
+  key = lambda c: (c["config"].model.to_json(), c["config"].gaze.to_json())
+  configs, index = [], {}
+  for c in ckpts:
+    if key(c) not in index:
+      index[key(c)] = len(configs)
+      configs.append(c)
+  ev = shared_evaluator(task, [c["config"] for c in configs], steps=steps, video=video)
+  n = core.num_worlds(starts)
+  blocks, outs, records, recs = [], [], [], {}
+  t_all = time.perf_counter()
+  for ck, label in zip(ckpts, labels):
+    i = index[key(ck)]
+    models = [ck if j == i else c for j, c in enumerate(configs)]
+    params = {"which": np.asarray(i, np.int32), "models": tuple(m["params"] for m in models)}
+    norm = {"models": tuple(m["norm"] for m in models)}
+    out, rec, timing = ev.run(params, norm, starts, None, progress=progress, desc=f"eval {label}")
+    blk = {"label": label, "policy": "model", "checkpoint": ck["path"], "checkpoint_step": ck["step"],
+           "model": ck["config"].model.name, "num_episodes": n}
+    blk.update(report.summarize(task, out, seeds))
+    blk["wall_time"] = dict(timing, episodes_per_minute_run=n / max(timing["run_s"], 1e-9) * 60.0)
+    blocks.append(blk)
+    outs.append(out)
+    records += report.episode_records(task, out, seeds, label, sources)
+    if rec is not None:
+      recs[label] = rec
+  first = blocks[0]
+  results = {
+      "task": task.name, "policy": "model", "checkpoint": first["checkpoint"], "num_episodes": n,
+      "seed": EVAL_SEED, "steps": ev.steps,
+      "initial_positions": initial_positions or {"source": "given", "distinct": n},
+      "programmed_switches": {k: True for k in ev.switch_names},
+      "subtasks": first["subtasks"], "all": first["all"], "metrics": first["metrics"],
+      "failed_worlds": first["failed_worlds"],
+      "wall_time": {"compile_s": ev.compile_s, "run_s": sum(b["wall_time"]["run_s"] for b in blocks),
+                    "total_s": time.perf_counter() - t_all, "programs_compiled": len(ev._compiled)},
+      "device": core.device_info(), "models": blocks,
+      "comparison": report.compare(task, outs, labels) if len(blocks) > 1 else [],
+  }
+  return results, records, recs
+
 
 # ------------------------------------------------------------------------------------ stages
 
+def demo_count(scale: Scale, unit: Unit) -> int:
+  from dail_jax import tasks
+  if scale.num_demos is not None and unit.task in scale.num_demos:
+    return int(scale.num_demos[unit.task])
+  return int(tasks.paper_demo_count(unit.task, unit.task_overrides))
+
+
 def stage_demos(scale: Scale, p: Paths, progress: bool) -> dict:
-  from dail_jax import demos, tasks
-  num = (scale.num_demos or {}).get(p.task) or tasks.PAPER_DEMO_COUNTS.get(p.task, 100)
-  s = demos.generate(p.task, int(num), p.data, batch_size=scale.demo_batch, image_size=scale.image_size,
-                     seed=0, progress=progress)
+  from dail_jax import demos
+  s = demos.generate(p.unit.task, demo_count(scale, p.unit), p.data, batch_size=scale.demo_batch,
+                     image_size=scale.image_size, seed=0, progress=progress,
+                     config_overrides=p.unit.task_overrides or None)
   return {"line": s.line()}
 
 
-def train_config(scale: Scale, task: str, model: str, seed: int, data_path: str):
+def train_config(scale: Scale, unit: Unit, model: str, seed: int, data_path: str):
   from dail_jax.config import load_config, set_override
-  arg = ",".join(x for x in (scale.config_arg, model) if x)
-  cfg = load_config(os.path.join(ROOT, "experiments", "configs", f"{task}.py:{arg}"))
+  arg = ",".join(x for x in (unit.subtask, scale.config_arg, model) if x)
+  cfg = load_config(os.path.join(ROOT, "experiments", "configs", f"{unit.task}.py:{arg}"))
   set_override(cfg, "dataset.path", os.path.abspath(data_path))
   set_override(cfg, "seed", str(seed))
   for k, v in scale.train_overrides.items():
@@ -153,7 +355,7 @@ def train_config(scale: Scale, task: str, model: str, seed: int, data_path: str)
 
 def stage_train(scale: Scale, p: Paths, model: str, seed: int, progress: bool) -> dict:
   from dail_jax import train
-  cfg = train_config(scale, p.task, model, seed, p.data)
+  cfg = train_config(scale, p.unit, model, seed, p.data)
   if not progress:
     with cfg.unlocked():
       cfg.train.progress = False
@@ -167,38 +369,29 @@ def stage_train(scale: Scale, p: Paths, model: str, seed: int, progress: bool) -
   return info
 
 
-def labels_for(task: str):
-  return [(m, s, f"{m}_s{s}") for m in models_for(task) for s in SEEDS]
-
-
-def stage_evaluate(scale: Scale, p: Paths, progress: bool) -> dict:
-  from dail_jax import tasks
+def stage_evaluate(scale: Scale, p: Paths, group: str, labels: list, progress: bool, video: int = 0) -> dict:
   from dail_jax.evaluation import inputs, run
-  task = tasks.get_task(p.task)
-  policies = []
-  for m, s, label in labels_for(p.task):
-    ck = inputs.load_checkpoint(p.run(m, s), p.task, m)
-    policies.append(run.Policy("model", label, ck))
+  task = unit_task(p.unit)
+  ckpts = [inputs.load_checkpoint(p.run(m, s), p.unit.task, m) for m, s, _ in labels]
   n = int(scale.eval_episodes)
   starts, seeds = inputs.random_starts(task, EVAL_SEED, n)
-  sources = [f"random:{int(x)}" for x in seeds]
-  results, records, recs = run.evaluate(task, policies, starts, seeds, steps=scale.eval_steps, progress=progress,
-                                        sources=sources, seed=EVAL_SEED,
-                                        initial_positions={"source": "random", "seed": EVAL_SEED, "distinct": n})
-  run.write_outputs(p.eval, task, results, records, recs)
-  return {"num_episodes": n}
+  results, records, recs = evaluate_checkpoints(
+      task, ckpts, [lb for _, _, lb in labels], starts, seeds, steps=scale.eval_steps, video=video,
+      progress=progress, sources=[f"random:{int(x)}" for x in seeds],
+      initial_positions={"source": "random", "seed": EVAL_SEED, "distinct": n})
+  run.write_outputs(p.eval(group), task, results, records, recs)
+  return {"num_episodes": n, "compile_s": results["wall_time"]["compile_s"], "run_s": results["wall_time"]["run_s"]}
 
 
 def stage_attention(scale: Scale, p: Paths, seed: int, progress: bool) -> dict:
   from dail_jax import attention_analysis as aa
-  from dail_jax import tasks
   from dail_jax.evaluation import inputs
-  ck = inputs.load_checkpoint(p.run("transformer", seed), p.task, "transformer")
+  ck = inputs.load_checkpoint(p.run("transformer", seed), p.unit.task, "transformer")
   n = int(scale.attention_episodes)
   if scale.attention_offline:
-    col = aa.collect_offline(p.task, ck, p.data, n, progress=progress)
+    col = aa.collect_offline(p.unit.task, ck, p.data, n, progress=progress)
   else:
-    task = tasks.get_task(p.task)
+    task = unit_task(p.unit)
     starts, seeds = inputs.random_starts(task, EVAL_SEED, n)
     col = aa.collect_closed_loop(task, ck, starts, [f"random:{int(x)}" for x in seeds], progress=progress)
   res = aa.analyse(col)
@@ -238,19 +431,27 @@ def claim_verdict(comparisons: list) -> str:
   return "mixed"
 
 
-def task_numbers(task_name: str, eval_dir: str) -> dict:
-  """Per-model rates/metrics and the paper-direction paired comparisons for one task."""
-  from dail_jax import tasks
-  from dail_jax.evaluation.report import task_metric_names
-  task = tasks.get_task(task_name)
-  subs = list(task.subtask_names)
-  eps = _episodes(eval_dir)
-  res = json.load(open(os.path.join(eval_dir, "results.json")))
-  models = {m["label"]: {"subtasks": m["subtasks"], "all": m["all"], "metrics": m["metrics"],
-                         "checkpoint_step": m["checkpoint_step"]} for m in res["models"]}
+def unit_numbers(scale: Scale, out: str, unit: Unit) -> dict:
+  """Per-model rates/metrics and the paper-direction paired comparisons of one unit, read from
+  its evaluation outputs (results.json, episodes.jsonl) only."""
+  p = Paths(out, unit)
+  models, eps, first = {}, {}, None
+  for group, _ in eval_groups(scale, unit.task):
+    res = json.load(open(os.path.join(p.eval(group), "results.json")))
+    first = first or res
+    for m in res["models"]:
+      models[m["label"]] = {"subtasks": m["subtasks"], "all": m["all"], "metrics": m["metrics"],
+                            "checkpoint_step": m["checkpoint_step"], "programmed": m.get("programmed", {})}
+    eps.update(_episodes(p.eval(group)))
+  ref = [r.get("initial_position") for r in eps["transformer_s0"]]
+  for label, rs in eps.items():
+    if [r.get("initial_position") for r in rs] != ref:
+      raise ReproduceError(f"{unit.key}: {label} was not evaluated on the same initial positions as "
+                           f"transformer_s0; delete {os.path.join(out, 'eval', unit.key)} and rerun")
+  subs = list(first["models"][0]["subtasks"])
+  metric_names = list(first["models"][0]["metrics"])  # the task's report metrics (BoxPush errors)
   comps = []
-  metric_names = list(task_metric_names(task))
-  for opp in models_for(task_name)[1:]:
+  for opp in models_for(unit.task)[1:]:
     for seed in SEEDS:
       a, b = eps[f"transformer_s{seed}"], eps[f"{opp}_s{seed}"]
       if metric_names:  # lower error is better: baseline - transformer > 0
@@ -267,15 +468,37 @@ def task_numbers(task_name: str, eval_dir: str) -> dict:
           d = stats.paired_difference(sa, sb)
           comps.append({"vs": opp, "seed": seed, "what": f"{k} success", "kind": "rate_diff",
                         "diff": d["diff"], "ci95": d["ci95"], "a_only": d["a_only"], "b_only": d["b_only"]})
-  return {"task": task_name, "subtasks": subs, "num_episodes": res["num_episodes"], "steps": res["steps"],
-          "initial_positions": res["initial_positions"], "device": res["device"], "models": models,
+  return {"task": unit.task, "subtasks": subs, "num_episodes": first["num_episodes"], "steps": first["steps"],
+          "initial_positions": first["initial_positions"], "device": first["device"], "models": models,
+          "programmed_switches": first.get("programmed_switches", {}),
           "comparisons": _clean(comps), "metric_names": metric_names}
+
+
+def task_numbers(scale: Scale, out: str, task_name: str) -> dict:
+  """unit_numbers of a task; KnotTying's four subtask units merged into one table (its 'all'
+  column is undefined: each subtask is evaluated in its own episodes)."""
+  units = units_for(task_name)
+  if len(units) == 1:
+    return unit_numbers(scale, out, units[0])
+  parts = {u.subtask: unit_numbers(scale, out, u) for u in units}
+  one = next(iter(parts.values()))
+  models = {}
+  for label in one["models"]:
+    models[label] = {"subtasks": {s: parts[s]["models"][label]["subtasks"][s] for s in parts},
+                     "all": None, "metrics": {},
+                     "checkpoint_step": {s: parts[s]["models"][label]["checkpoint_step"] for s in parts},
+                     "programmed": {s: parts[s]["models"][label]["programmed"] for s in parts}}
+  return {"task": task_name, "subtasks": list(parts), "num_episodes": one["num_episodes"],
+          "steps": {s: parts[s]["steps"] for s in parts}, "initial_positions": one["initial_positions"],
+          "device": one["device"], "models": models,
+          "programmed_switches": {s: parts[s]["programmed_switches"] for s in parts},
+          "comparisons": [c for s in parts for c in parts[s]["comparisons"]], "metric_names": []}
 
 
 def attention_numbers(out: str, task_name: str) -> list:
   comps = []
   for seed in SEEDS:
-    path = os.path.join(Paths(out, task_name).attention(seed), "attention.json")
+    path = os.path.join(Paths(out, Unit(task_name)).attention(seed), "attention.json")
     if not os.path.exists(path):
       continue
     a = json.load(open(path))
@@ -301,6 +524,10 @@ def _ci_str(c, pct):
   return f"{fmt(c['diff'])} [{fmt(lo)}, {fmt(hi)}]"
 
 
+def _rate_cell(s):
+  return "n/a" if s is None else f"{_pct(s['success_rate'])} [{_pct(s['ci95'][0])}, {_pct(s['ci95'][1])}]"
+
+
 def claim_sentence(key: str, comps: list) -> str:
   task, text = CLAIMS[key]
   v = claim_verdict(comps)
@@ -317,27 +544,36 @@ def claim_sentence(key: str, comps: list) -> str:
           f"(largest {desc(best)}: {_ci_str(best, pct)}; smallest {desc(worst)}: {_ci_str(worst, pct)}).")
 
 
-def build_report(scale: Scale, out: str, task_names, stage_log: list, json_name: str = "RESULTS.json"
-                 ) -> tuple[str, dict]:
-  numbers = {t: task_numbers(t, Paths(out, t).eval) for t in task_names}
+def _train_budget(scale: Scale) -> str:
+  if scale.name == "smoke":
+    return (f"trained for {scale.train_overrides.get('train.max_steps')} steps on {scale.image_size}-px images of "
+            "a handful of demonstrations")
+  return "trained with the budgets in the table below"
+
+
+def build_report(scale: Scale, out: str, task_names, stage_log: list, json_name: str = "RESULTS.json",
+                 figures: dict | None = None) -> tuple[str, dict]:
+  """RESULTS.md text and the JSON it is computed from: every number in the tables and every
+  verdict is read from the stage outputs under ``out``."""
+  numbers = {t: task_numbers(scale, out, t) for t in task_names}
   train_info = {}
   for t in task_names:
-    for m, s, label in labels_for(t):
-      train_info[f"{t}/{label}"] = json.load(open(Paths(out, t).train_done(m, s)))
-  att = [c for t in task_names for c in attention_numbers(out, t)]
+    for u in units_for(t):
+      for m, s, label in labels_for(t):
+        train_info[f"{u.key}/{label}"] = json.load(open(Paths(out, u).train_done(m, s)))
+  att = [c for t in task_names if t != "knot_tying" for c in attention_numbers(out, t)]
   claims = {}
   for key, (task, _) in CLAIMS.items():
     comps = att if key == "d" else (numbers[task]["comparisons"] if task in numbers else [])
     claims[key] = {"verdict": claim_verdict(comps), "comparisons": comps, "sentence": claim_sentence(key, comps)}
   L = [f"# Reproduction results ({scale.name} scale)", "",
-       "Generated by `python -m experiments.reproduce --scale " + scale.name + "` from the numbers in "
-       f"`{json_name}` beside this file; the verdicts are computed, not written by hand (rule: a paired "
+       f"Generated by `python -m experiments.reproduce --scale {scale.name} --tasks {','.join(task_names)}` from the "
+       f"numbers in `{json_name}` beside this file; the verdicts are computed, not written by hand (rule: a paired "
        "comparison counts as a win when its 95% CI is above 0 in the paper's direction; a claim is *reproduced* "
        "when all its comparisons are wins, *not reproduced* when none is, *mixed* otherwise).", ""]
   if scale.name == "smoke":
     L += ["**Smoke scale: this exercises the pipeline, it is not evidence about the paper.** The models are "
-          f"trained for {scale.train_overrides.get('train.max_steps')} steps on {scale.image_size}-px images of "
-          "a handful of demonstrations, so near-zero success and 'not reproduced' verdicts are expected.", ""]
+          f"{_train_budget(scale)}, so near-zero success and 'not reproduced' verdicts are expected.", ""]
   if scale.name == "full":
     L += ["Full scale: paper demonstration counts, 256-px images, the paper's training configs, "
           f"{scale.eval_episodes} evaluation initial positions per task.", ""]
@@ -350,15 +586,24 @@ def build_report(scale: Scale, out: str, task_names, stage_log: list, json_name:
   L.append("")
   for t, nb in numbers.items():
     ip = nb["initial_positions"]
+    steps = nb["steps"]
+    steps_txt = (", ".join(f"{s} {n}" for s, n in steps.items()) if isinstance(steps, dict) else str(steps))
     L += [f"## {t}", "", f"Paper: {PAPER[t]['text']}.", "",
           f"Ours: {nb['num_episodes']} episodes from {ip.get('distinct')} distinct {ip.get('source')} initial "
-          f"positions (sampler seed {ip.get('seed')}), the same for every model; {nb['steps']} control steps; "
-          f"device {nb['device']['platform']} x{nb['device']['count']}.", "",
-          "Success rate (95% Wilson interval):", "",
+          f"positions (sampler seed {ip.get('seed')}), the same for every model; {steps_txt} control steps; "
+          f"device {nb['device']['platform']} x{nb['device']['count']}.", ""]
+    if t == "knot_tying":
+      sw = sorted({k for v in nb["programmed_switches"].values() for k in v})
+      L += ["One dataset and one model per subtask (as the paper recorded them); each subtask is evaluated in its "
+            "own episodes, started from the scripted expert's pre-rolled state at the start of that subtask (the "
+            "paper ran the subtask models one after another in one trial), so there is no 'all' rate. Programmed "
+            f"on top of the policy: {', '.join(sw) or 'nothing'} (the paper's release and final tie).", ""]
+    if figures and t in figures:
+      L += [f"![{t} success]({figures[t]})", ""]
+    L += ["Success rate (95% Wilson interval):", "",
           "| model | " + " | ".join(nb["subtasks"]) + " | all |", "|---" * (len(nb["subtasks"]) + 2) + "|"]
     for label, m in nb["models"].items():
-      cells = [f"{_pct(s['success_rate'])} [{_pct(s['ci95'][0])}, {_pct(s['ci95'][1])}]"
-               for s in [m["subtasks"][k] for k in nb["subtasks"]] + [m["all"]]]
+      cells = [_rate_cell(m["subtasks"][k]) for k in nb["subtasks"]] + [_rate_cell(m["all"])]
       L.append(f"| {label} | " + " | ".join(cells) + " |")
     L.append("")
     if nb["metric_names"]:
@@ -393,10 +638,9 @@ def build_report(scale: Scale, out: str, task_names, stage_log: list, json_name:
       L.append(f"| {c['task']} | {c['seed']} | {c['mode']} | {c['what']} | {_ci_str(c, False)} | {c['n']} | "
                f"{_outcome(c)} |")
     L.append("")
-  missing = [t for t in ("pick", "box_push", "change_hands", "knot_tying") if t not in numbers]
+  missing = [t for t in ALL_TASKS if t not in numbers]
   if missing:
-    L += ["## Not run", "", "Tasks not in this run: " + ", ".join(missing) + ". KnotTying is not wired into this "
-          "pipeline (its per-subtask datasets/models and the programmed release need their own stages).", ""]
+    L += ["## Not run", "", "Tasks not in this run: " + ", ".join(missing) + ".", ""]
   L += ["## Stages", "", "| stage | status | seconds |", "|---|---|---|"]
   L += [f"| {s['stage']} | {s['status']} | {s.get('seconds', 0):.1f} |" for s in stage_log]
   data = {"scale": scale.name, "tasks": list(task_names), "paper": PAPER, "numbers": numbers,
@@ -404,23 +648,48 @@ def build_report(scale: Scale, out: str, task_names, stage_log: list, json_name:
   return "\n".join(L) + "\n", data
 
 
+def write_figures(numbers: dict, fig_dir: str, rel_to: str) -> dict:
+  """One success-rate bar chart per task (all models, 95% Wilson whiskers) -> {task: relative path}."""
+  from dail_jax.evaluation import plots
+  os.makedirs(fig_dir, exist_ok=True)
+  out = {}
+  for t, nb in numbers.items():
+    blocks = [{"label": label, "num_episodes": nb["num_episodes"],
+               "subtasks": {k: m["subtasks"][k] for k in nb["subtasks"]}} for label, m in nb["models"].items()]
+    path = os.path.join(fig_dir, f"{t}_success.png")
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".png", dir=fig_dir)
+    os.close(fd)
+    plots.success_plot(tmp, t, blocks)
+    os.replace(tmp, path)
+    out[t] = os.path.relpath(path, rel_to)
+  return out
+
+
 # ---------------------------------------------------------------------------------- pipeline
 
-def stages(scale: Scale, out: str, task_names, progress: bool):
+def stages(scale: Scale, out: str, task_names, progress: bool, video: int = 0):
   """(name, done-path, fn) in order; a stage is skipped when its done-path exists."""
   for t in task_names:
-    p = Paths(out, t)
-    yield f"{t}/demos", p.data, (lambda p=p: stage_demos(scale, p, progress))
-    for m, s, label in labels_for(t):
-      yield f"{t}/train/{label}", p.train_done(m, s), (lambda p=p, m=m, s=s: stage_train(scale, p, m, s, progress))
-    yield f"{t}/evaluate", os.path.join(p.eval, "results.json"), (lambda p=p: stage_evaluate(scale, p, progress))
-    for s in SEEDS:
-      yield (f"{t}/attention/transformer_s{s}", os.path.join(p.attention(s), "attention.json"),
-             (lambda p=p, s=s: stage_attention(scale, p, s, progress)))
+    for u in units_for(t):
+      p = Paths(out, u)
+      yield f"{u.key}/demos", p.data, (lambda p=p: stage_demos(scale, p, progress))
+      for m, s, label in labels_for(t):
+        yield (f"{u.key}/train/{label}", p.train_done(m, s),
+               (lambda p=p, m=m, s=s: stage_train(scale, p, m, s, progress)))
+      for g, labels in eval_groups(scale, t):
+        yield (f"{u.key}/evaluate/{g}", os.path.join(p.eval(g), "results.json"),
+               (lambda p=p, g=g, labels=labels: stage_evaluate(scale, p, g, labels, progress, video)))
+      if t == "knot_tying":  # claim (d) is about Pick and BoxPush; no attention stage here
+        continue
+      for s in SEEDS:
+        yield (f"{u.key}/attention/transformer_s{s}", os.path.join(p.attention(s), "attention.json"),
+               (lambda p=p, s=s: stage_attention(scale, p, s, progress)))
 
 
 def run(scale_name: str, out: str, task_names=None, *, progress: bool = True, results_path: str | None = None,
-        log=print) -> dict:
+        log=print, video: int = 0, max_seconds: float | None = None, force_report: bool = False) -> dict:
+  """Run the missing stages, then (re)write the report. With ``max_seconds`` no stage is STARTED
+  after that much time; the result then has finished=False and no report (run again)."""
   if scale_name not in SCALES:
     raise ReproduceError(f"unknown --scale {scale_name!r}; valid: {', '.join(SCALES)}")
   scale = SCALES[scale_name]
@@ -429,31 +698,42 @@ def run(scale_name: str, out: str, task_names=None, *, progress: bool = True, re
   for t in task_names:
     if t not in tasks.task_names():
       raise ReproduceError(f"task {t!r} is not available; valid: {', '.join(tasks.task_names())}")
+  if video < 0:
+    raise ReproduceError(f"--video must be >= 0, got {video}")
   results_path = results_path or os.path.join(out, "RESULTS.md")
   stage_log = []
-  for name, done, fn in stages(scale, out, task_names, progress):
+  t_start = time.perf_counter()
+  for name, done, fn in stages(scale, out, task_names, progress, video):
     if os.path.exists(done):
       stage_log.append({"stage": name, "status": "skipped (outputs exist)"})
       log(f"[skip] {name}: {done} exists")
       continue
+    if max_seconds is not None and time.perf_counter() - t_start > max_seconds:
+      log(f"[stop] {max_seconds:.0f} s budget spent before {name}; run the same command again to continue")
+      return {"stages": stage_log, "finished": False, "results": None, "json": None}
     log(f"[run]  {name}")
     t0 = time.perf_counter()
     info = fn()
     stage_log.append({"stage": name, "status": "ran", "seconds": time.perf_counter() - t0, "info": info})
+    log(f"[ok]   {name} ({time.perf_counter() - t0:.1f} s)")
   json_path = os.path.splitext(results_path)[0] + ".json"
-  if os.path.exists(results_path) and os.path.exists(json_path) and all(s["status"] != "ran" for s in stage_log):
+  if (not force_report and os.path.exists(results_path) and os.path.exists(json_path)
+      and all(s["status"] != "ran" for s in stage_log)):
     stage_log.append({"stage": "report", "status": "skipped (outputs exist)"})
     log(f"[skip] report: {results_path} exists")
-    return {"stages": stage_log, "results": results_path, "json": json_path}
+    return {"stages": stage_log, "finished": True, "results": results_path, "json": json_path}
   t0 = time.perf_counter()
   stage_log.append({"stage": "report", "status": "ran", "seconds": 0.0})
-  md, data = build_report(scale, out, task_names, stage_log, os.path.basename(json_path))
+  res_dir = os.path.dirname(os.path.abspath(results_path))
+  numbers = {t: task_numbers(scale, out, t) for t in task_names}
+  figures = write_figures(numbers, os.path.splitext(os.path.abspath(results_path))[0] + "_figures", res_dir)
+  md, data = build_report(scale, out, task_names, stage_log, os.path.basename(json_path), figures)
   data["stages"] = stage_log
   _json(json_path, data)
   _atomic_write(results_path, md)
   stage_log[-1]["seconds"] = time.perf_counter() - t0
   log(f"[done] {results_path}")
-  return {"stages": stage_log, "results": results_path, "json": json_path}
+  return {"stages": stage_log, "finished": True, "results": results_path, "json": json_path}
 
 
 def main(argv=None) -> int:
@@ -463,24 +743,45 @@ def main(argv=None) -> int:
       prog="python -m experiments.reproduce",
       description="The paper's experiments stage by stage (demos -> train x seeds -> evaluate on the same "
                   "initial positions -> attention -> RESULTS.md). Stages whose outputs exist are skipped.",
-      epilog="example: python -m experiments.reproduce --scale smoke   (CPU, minutes; out/reproduce_smoke/)\n"
-             "         python -m experiments.reproduce --scale full --out runs/reproduce   (GPU; docs/RESULTS.md)")
+      formatter_class=argparse.RawDescriptionHelpFormatter,
+      epilog="examples:\n"
+             "  python -m experiments.reproduce --scale smoke --tasks pick --video 1   # `make run`: CPU, minutes\n"
+             "  python -m experiments.reproduce --scale smoke --tasks knot_tying       # CPU, long (see docs)\n"
+             "  timeout 590 python -m experiments.reproduce --scale full --out runs/reproduce --max-seconds 420\n"
+             "      # GPU: repeat until it prints 'results:' (docs/REPRODUCE.md)")
   p.add_argument("--scale", default="smoke", choices=tuple(SCALES))
-  p.add_argument("--tasks", default=None, help="comma list (default: smoke pick; full pick,box_push,change_hands)")
+  p.add_argument("--tasks", default=None,
+                 help=f"comma list of {', '.join(ALL_TASKS)} (default: smoke pick; full all four)")
   p.add_argument("--out", default=None, help="work directory for data/runs/eval/attention "
                  "(default: out/reproduce_smoke or out/reproduce_full)")
   p.add_argument("--results", default=None,
                  help="RESULTS markdown path (default: smoke OUT/RESULTS.md; full docs/RESULTS.md)")
+  p.add_argument("--video", type=int, default=0, metavar="K",
+                 help="evaluation MP4s of the first K episodes per model (eval/<task>/<group>/videos/)")
+  p.add_argument("--max-seconds", type=float, default=None,
+                 help="start no new stage after this many seconds (exit 3: run again to continue)")
+  p.add_argument("--force-report", action="store_true", help="rewrite RESULTS.md even if no stage ran")
+  p.add_argument("--no-fast-compile", action="store_true",
+                 help="smoke: keep XLA's backend optimisation on (slower compiles, faster physics)")
   p.add_argument("--no-progress", action="store_true")
   a = p.parse_args(sys.argv[1:] if argv is None else argv)
+  if SCALES[a.scale].fast_compile and not a.no_fast_compile and "xla_backend_optimization_level" not in \
+      os.environ.get("XLA_FLAGS", ""):
+    # before JAX creates its CPU client (it reads XLA_FLAGS once); a no-op if it already has
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + FAST_COMPILE_XLA_FLAGS).strip()
   out = a.out or os.path.join("out", f"reproduce_{a.scale}")
   results = a.results or (os.path.join("docs", "RESULTS.md") if a.scale == "full" else None)
   task_names = [t for t in (a.tasks or "").split(",") if t] or None
   from dail_jax.evaluation.core import EvalError
+  t0 = time.perf_counter()
   try:
-    r = run(a.scale, out, task_names, progress=not a.no_progress, results_path=results)
+    r = run(a.scale, out, task_names, progress=not a.no_progress, results_path=results, video=a.video,
+            max_seconds=a.max_seconds, force_report=a.force_report)
   except (ReproduceError, EvalError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
-  print(f"results: {r['results']} ({r['json']})")
+  if not r["finished"]:
+    print(f"not finished after {time.perf_counter() - t0:.0f} s: run the same command again")
+    return 3
+  print(f"results: {r['results']} ({r['json']}) in {time.perf_counter() - t0:.0f} s")
   return 0

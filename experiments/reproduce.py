@@ -1,7 +1,9 @@
 """The paper's experiments end to end, resumable stage by stage (logic: dail_jax/reproduce.py).
 
-    python -m experiments.reproduce --scale smoke                 # CPU, minutes -> out/reproduce_smoke/RESULTS.md
-    python -m experiments.reproduce --scale full --out runs/repro # GPU -> docs/RESULTS.md (rerun until done)
+    python -m experiments.reproduce --scale smoke --tasks pick --video 1   # `make run`: CPU, minutes
+    python -m experiments.reproduce --scale smoke --tasks knot_tying       # CPU, long: 16 models
+    timeout 590 python -m experiments.reproduce --scale full --out runs/reproduce --max-seconds 420
+        # GPU -> docs/RESULTS.md; repeat until it prints 'results:' (docs/REPRODUCE.md)
 """
 
 import sys

@@ -1,10 +1,16 @@
-"""`make run` for now: a batched, jitted rollout of the Pick scene -> throughput numbers + an MP4.
+"""`make run`: the reproduce pipeline's smoke scale for Pick, end to end, on the CPU.
 
-    python -m experiments.run_default [--worlds 8] [--steps 50] [--res 128] [--out out/pick_rollout.mp4]
+    python -m experiments.run_default [--out out/reproduce_smoke] [--video 1]
+    python -m experiments.run_default --rollout [--worlds 8] [--steps 50] [--res 128]   # physics only
 
-Every world runs the scripted two-arm fruit pick (dail_jax.sim.demo) from its
-own randomised start; world 0 is rendered from head_left with the pure-JAX
-camera and written as an MP4 (10 fps = real time).
+Default: ``python -m experiments.reproduce --scale smoke --tasks pick --video K`` —
+scripted-expert demos -> 6 tiny trainings (transformer, baseline, baseline_gap x seeds 0, 1)
+-> closed-loop evaluation of all six in batched MJX worlds (MP4s of the first K episodes)
+-> attention rollout -> RESULTS.md; then prints where the outputs are. A second call skips
+every stage whose outputs exist (delete OUT to start again).
+
+``--rollout``: the scripted two-arm pick alone (dail_jax.sim.demo) in a batch of worlds,
+printing compile time and physics throughput, world 0 rendered to out/pick_rollout.mp4.
 """
 
 from __future__ import annotations
@@ -14,21 +20,18 @@ import os
 import sys
 import time
 
+LOOK_AT = (
+    ("RESULTS.md", "the report: claims and verdicts, success tables with 95% CIs, paired differences"),
+    ("RESULTS_figures/pick_success.png", "success rate per subtask of the six models"),
+    ("eval/pick/all/videos/", "one MP4 per model: its first evaluation episode, head_left camera, red ring = predicted gaze"),
+    ("attention/pick_s0/attention_time_series.png", "attention to left arm / right arm / image over the episode"),
+    ("data/pick.h5", "the demonstrations (python -m experiments.dataset_info OUT/data/pick.h5)"),
+    ("runs/pick/", "training runs (checkpoints, TensorBoard logs)"),
+)
 
-def main(argv=None) -> int:
-  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--worlds", type=int, default=8, help="parallel worlds (vmap batch; CPU first calls at 32 did not finish on the shared 2-core machine, see docs/SIM.md)")
-  p.add_argument("--steps", type=int, default=50, help="10 Hz control steps per world")
-  p.add_argument("--res", type=int, default=128, help="video resolution (square)")
-  p.add_argument("--out", default=os.path.join("out", "pick_rollout.mp4"), help="MP4 path")
-  args = p.parse_args(argv)
-  if args.worlds < 1 or args.steps < 10 or args.res < 16:
-    print("error: need --worlds >= 1, --steps >= 10, --res >= 16", file=sys.stderr)
-    return 2
-  if not args.out.endswith(".mp4"):
-    print(f"error: --out must end in .mp4, got {args.out!r}", file=sys.stderr)
-    return 2
 
+def rollout(args) -> int:
+  """The scripted pick in a batch of MJX worlds -> throughput numbers + an MP4 of world 0."""
   import imageio.v2 as imageio
   import jax
   import numpy as np
@@ -59,17 +62,49 @@ def main(argv=None) -> int:
   lifted = [(q[:, -1, a + 2] - q[:, 0, a + 2] > 0.5 * demo.LIFT).mean() for a in env.object_qadr[:2]]
   print(f"failed worlds: {int(np.asarray(s.failed).sum())}/{args.worlds}; fruit lifted: "
         + ", ".join(f"{n} {100 * f:.0f}%" for n, f in zip(env.object_names, lifted)))
-
   t0 = time.perf_counter()
   frames = np.asarray(demo.render_qpos_frames(env, qpos[0], args.res, args.res))
   print(f"rendered {len(frames)} frames {args.res}x{args.res} of world 0 in {time.perf_counter() - t0:.1f} s "
         "(incl. compile)")
-  os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-  tmp = args.out[:-4] + ".tmp.mp4"
+  out = args.mp4
+  os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+  tmp = out[:-4] + ".tmp.mp4"
   imageio.mimwrite(tmp, list(frames), fps=int(round(1 / C.CONTROL_DT)), macro_block_size=1)
-  os.replace(tmp, args.out)
-  print(f"wrote {args.out} ({len(frames)} frames)")
+  os.replace(tmp, out)
+  print(f"wrote {out} ({len(frames)} frames)")
   return 0
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(prog="python -m experiments.run_default", description=__doc__.split("\n\n")[0],
+                              epilog=__doc__.split("\n\n", 1)[1], formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--out", default=os.path.join("out", "reproduce_smoke"), help="pipeline work directory")
+  p.add_argument("--video", type=int, default=1, metavar="K", help="evaluation MP4s per model (default 1)")
+  p.add_argument("--no-progress", action="store_true")
+  p.add_argument("--rollout", action="store_true", help="only the scripted physics rollout (no learning)")
+  p.add_argument("--worlds", type=int, default=8, help="--rollout: parallel worlds")
+  p.add_argument("--steps", type=int, default=50, help="--rollout: 10 Hz control steps per world")
+  p.add_argument("--res", type=int, default=128, help="--rollout: video resolution (square)")
+  p.add_argument("--mp4", default=os.path.join("out", "pick_rollout.mp4"), help="--rollout: MP4 path")
+  args = p.parse_args(argv)
+  if args.rollout:
+    if args.worlds < 1 or args.steps < 10 or args.res < 16:
+      print("error: need --worlds >= 1, --steps >= 10, --res >= 16", file=sys.stderr)
+      return 2
+    if not args.mp4.endswith(".mp4"):
+      print(f"error: --mp4 must end in .mp4, got {args.mp4!r}", file=sys.stderr)
+      return 2
+    return rollout(args)
+  from dail_jax import reproduce
+  cmd = ["--scale", "smoke", "--tasks", "pick", "--out", args.out, "--video", str(args.video)]
+  cmd += ["--no-progress"] if args.no_progress else []
+  print("python -m experiments.reproduce " + " ".join(cmd))
+  rc = reproduce.main(cmd)
+  if rc == 0:
+    print("\nWhat to look at (under " + args.out + "):")
+    for path, what in LOOK_AT:
+      print(f"  {path:45s} {what}")
+  return rc
 
 
 if __name__ == "__main__":

@@ -1,13 +1,17 @@
-"""experiments.reproduce at smoke scale: every artifact, resumability, and verdicts that follow
-from the numbers written beside them."""
+"""experiments.reproduce at smoke scale: every artifact, resumability, and a report whose tables
+and verdicts follow from the numbers written beside them (perturbing the numbers changes them)."""
 
+import dataclasses
 import json
 import os
 import re
+import shutil
 
+import numpy as np
 import pytest
 
 from dail_jax import reproduce as rp
+from dail_jax import stats
 
 
 def test_claim_verdict_rule():
@@ -36,33 +40,39 @@ def _mtimes(root):
 def smoke(tmp_path_factory):
   out = str(tmp_path_factory.mktemp("repro") / "smoke")
   logs = []
-  r = rp.run("smoke", out, ["pick"], progress=False, log=logs.append)
+  r = rp.run("smoke", out, ["pick"], progress=False, log=logs.append, video=1)
   return out, r, logs
 
 
 def test_smoke_pipeline_artifacts_and_verdicts(smoke):
   out, r, _ = smoke
-  assert all(s["status"] == "ran" for s in r["stages"])
+  assert r["finished"] and all(s["status"] == "ran" for s in r["stages"])
   names = [s["stage"] for s in r["stages"]]
   assert names[0] == "pick/demos" and names[-1] == "report"
   assert len([n for n in names if "/train/" in n]) == 6  # 3 models x seeds 0, 1
+  assert [n for n in names if "/evaluate/" in n] == ["pick/evaluate/all"]  # one shared program
   assert os.path.isfile(os.path.join(out, "data", "pick.h5"))
   for m in ("transformer", "baseline", "baseline_gap"):
     for s in (0, 1):
       info = json.load(open(os.path.join(out, "runs", "pick", f"{m}_s{s}", "train_done.json")))
       assert info["step"] == 4 and info["model"] == m and info["seed"] == s
-  ev = os.path.join(out, "eval", "pick")
-  assert {"results.json", "episodes.jsonl", "summary.md", "success.png"} <= set(os.listdir(ev))
+  ev = os.path.join(out, "eval", "pick", "all")
+  assert {"results.json", "episodes.jsonl", "summary.md", "success.png", "videos"} <= set(os.listdir(ev))
+  labels = [f"{m}_s{s}" for m in ("transformer", "baseline", "baseline_gap") for s in (0, 1)]
+  assert sorted(os.listdir(os.path.join(ev, "videos"))) == sorted(f"{lb}_ep0000.mp4" for lb in labels)
   res = json.load(open(os.path.join(ev, "results.json")))
-  assert [m["label"] for m in res["models"]] == [f"{m}_s{s}" for m in ("transformer", "baseline", "baseline_gap")
-                                                  for s in (0, 1)]
-  assert res["num_episodes"] == 4
+  assert [m["label"] for m in res["models"]] == labels
+  assert res["num_episodes"] == 4 and res["wall_time"]["programs_compiled"] == 1
+  for m in res["models"]:  # every model ran (its own params) on the full episode
+    assert m["num_episodes"] == 4 and m["checkpoint_step"] == 4
   for s in (0, 1):
     a = os.path.join(out, "attention", f"pick_s{s}")
     assert sorted(os.listdir(a)) == ["attention.json", "attention_by_subtask.png", "attention_time_series.png"]
+  assert os.path.isfile(os.path.join(out, "RESULTS_figures", "pick_success.png"))
   md = open(r["results"]).read()
   data = json.load(open(r["json"]))
   assert r["results"] == os.path.join(out, "RESULTS.md")
+  assert "](RESULTS_figures/pick_success.png)" in md
   # every claim's verdict follows from its comparisons (recomputed here from the JSON numbers)
   for key, claim in data["claims"].items():
     v = _independent_verdict(claim["comparisons"])
@@ -72,12 +82,131 @@ def test_smoke_pipeline_artifacts_and_verdicts(smoke):
   assert len(a) == 2 * 2 * 2  # apple/orange x baseline/baseline_gap x seeds
   wins = sum(1 for c in a if c["ci95"][0] > 0)
   assert f"{wins} of 8 paired comparisons" in md
-  # ours beside the paper's: the Pick rates in the table are the ones in results.json
   t0 = res["models"][0]["subtasks"]["apple"]
   assert f"| transformer_s0 | {100 * t0['success_rate']:.1f}% [" in md
   assert "no numbers in the tex" in md and "Smoke scale" in md
   assert data["claims"]["b"]["verdict"] == "not run"  # BoxPush is not in the smoke run
+  assert data["claims"]["c2"]["verdict"] == "not run"
   assert len(data["claims"]["d"]["comparisons"]) == 4  # 2 Pick contrasts x 2 seeds
+
+
+def _rewrite_eval(ev_dir, success):
+  """Replace the per-episode successes (label -> (N, S) bool) in episodes.jsonl and the rates in
+  results.json, as another evaluation would have written them."""
+  recs = [json.loads(x) for x in open(os.path.join(ev_dir, "episodes.jsonl"))]
+  idx = {}
+  for r in recs:
+    i = idx[r["model"]] = idx.get(r["model"], -1) + 1
+    for j, k in enumerate(r["subtasks"]):
+      r["subtasks"][k]["success"] = bool(success[r["model"]][i, j])
+  with open(os.path.join(ev_dir, "episodes.jsonl"), "w") as f:
+    f.write("".join(json.dumps(r) + "\n" for r in recs))
+  res = json.load(open(os.path.join(ev_dir, "results.json")))
+  for m in res["models"]:
+    s = success[m["label"]]
+    for j, k in enumerate(m["subtasks"]):
+      n = int(s[:, j].sum())
+      m["subtasks"][k] = {"success_rate": n / len(s), "successes": n, "ci95": list(stats.wilson_interval(n, len(s)))}
+  json.dump(res, open(os.path.join(ev_dir, "results.json"), "w"))
+
+
+def test_report_is_derived_from_the_numbers(smoke, tmp_path):
+  """Render the report on a copy of the smoke outputs whose numbers were changed: the tables,
+  paired differences and verdicts move with them (nothing in RESULTS.md is fixed text)."""
+  out, _, _ = smoke
+  cp = str(tmp_path / "copy")
+  shutil.copytree(out, cp)
+  ev = os.path.join(cp, "eval", "pick", "all")
+  n = 4
+  rng = np.random.default_rng(0)
+  success = {}
+  for m in ("transformer", "baseline", "baseline_gap"):
+    for s in (0, 1):
+      success[f"{m}_s{s}"] = np.ones((n, 2), bool) if m == "transformer" else rng.random((n, 2)) < 0.25
+  success["baseline_s1"][:] = False
+  _rewrite_eval(ev, success)
+  scale = rp.SCALES["smoke"]
+  md, data = rp.build_report(scale, cp, ["pick"], [])
+  comps = data["claims"]["a"]["comparisons"]
+  for c in comps:  # every paired difference is the one of the rewritten episodes
+    opp = success[f"{c['vs']}_s{c['seed']}"][:, 0 if c["what"].startswith("apple") else 1]
+    ref = stats.paired_difference(success[f"transformer_s{c['seed']}"][:, 0 if c["what"].startswith("apple") else 1], opp)
+    assert c["diff"] == pytest.approx(ref["diff"]) and c["ci95"] == pytest.approx(list(ref["ci95"]))
+    assert f"| {c['vs']} | {c['seed']} | {c['what']} | {100 * c['diff']:.1f}% [" in md
+  assert data["claims"]["a"]["verdict"] == _independent_verdict(comps)
+  assert f"**Claim (a) {_independent_verdict(comps)}**" in md
+  wins = sum(1 for c in comps if c["ci95"][0] > 0)
+  assert f"{wins} of 8 paired comparisons" in md
+  assert "| transformer_s0 | 100.0% [" in md and "| baseline_s1 | 0.0% [" in md
+  # all-win numbers give 'reproduced' (n large enough for CIs above 0)
+  n = 64
+  for k in success:
+    success[k] = np.ones((n, 2), bool) if k.startswith("transformer") else np.zeros((n, 2), bool)
+  recs = [json.loads(x) for x in open(os.path.join(ev, "episodes.jsonl"))]
+  big = []
+  for lb in success:
+    r0 = next(r for r in recs if r["model"] == lb)
+    big += [dict(r0, episode=i, initial_position=f"random:{i}") for i in range(n)]
+  with open(os.path.join(ev, "episodes.jsonl"), "w") as f:
+    f.write("".join(json.dumps(r) + "\n" for r in big))
+  _rewrite_eval(ev, success)
+  md, data = rp.build_report(dataclasses.replace(rp.SCALES["full"], eval_groups="shared"), cp, ["pick"], [])
+  assert data["claims"]["a"]["verdict"] == "reproduced" and "**Claim (a) reproduced**" in md
+  assert "8 of 8 paired comparisons" in md and "Full scale" in md
+
+
+def _fake_unit_eval(ev_dir, labels, sub, success, n):
+  os.makedirs(ev_dir, exist_ok=True)
+  models, recs = [], []
+  for lb in labels:
+    k = int(success[lb].sum())
+    models.append({"label": lb, "subtasks": {sub: {"success_rate": k / n, "successes": k,
+                                                  "ci95": list(stats.wilson_interval(k, n))}},
+                   "all": {"success_rate": k / n, "successes": k, "ci95": list(stats.wilson_interval(k, n))},
+                   "metrics": {}, "checkpoint_step": 7, "programmed": {"release": {"fired": 1}}})
+    recs += [{"model": lb, "episode": i, "initial_position": f"random:{i}",
+              "subtasks": {sub: {"success": bool(success[lb][i])}}, "metrics": {}} for i in range(n)]
+  json.dump({"models": models, "num_episodes": n, "steps": 30, "device": {"platform": "cpu", "count": 1},
+             "initial_positions": {"source": "random", "seed": 1000, "distinct": n},
+             "programmed_switches": {"release": True}}, open(os.path.join(ev_dir, "results.json"), "w"))
+  with open(os.path.join(ev_dir, "episodes.jsonl"), "w") as f:
+    f.write("".join(json.dumps(r) + "\n" for r in recs))
+
+
+def test_knot_tying_subtask_units_merge_into_one_table(tmp_path):
+  """KnotTying: four per-subtask evaluations -> one table with a column per subtask and the
+  paired comparisons of each subtask (claim c2), read from the files only."""
+  out, n = str(tmp_path), 20
+  rng = np.random.default_rng(1)
+  scale = rp.SCALES["smoke"]
+  labels = [lb for _, _, lb in rp.labels_for("knot_tying")]
+  truth = {}
+  for u in rp.units_for("knot_tying"):
+    truth[u.subtask] = {lb: rng.random(n) < (0.8 if lb.startswith("transformer") else 0.3) for lb in labels}
+    _fake_unit_eval(rp.Paths(out, u).eval("all"), labels, u.subtask, truth[u.subtask], n)
+  nb = rp.task_numbers(scale, out, "knot_tying")
+  assert nb["subtasks"] == list(rp.KNOT_SUBTASKS)
+  assert len(nb["comparisons"]) == 4 * 2  # subtasks x seeds vs baseline
+  for c in nb["comparisons"]:
+    sub = c["what"].split(" ")[0]
+    ref = stats.paired_difference(truth[sub][f"transformer_s{c['seed']}"], truth[sub][f"baseline_s{c['seed']}"])
+    assert c["diff"] == pytest.approx(ref["diff"])
+  for lb in labels:
+    for sub in rp.KNOT_SUBTASKS:
+      assert nb["models"][lb]["subtasks"][sub]["successes"] == int(truth[sub][lb].sum())
+  # the Paths of a subtask unit keep the subtask apart
+  p = rp.Paths(out, rp.Unit("knot_tying", "grasp"))
+  assert p.data.endswith(os.path.join("data", "knot_tying", "grasp.h5"))
+  assert os.path.join("runs", "knot_tying", "grasp", "transformer_s1") in p.run("transformer", 1)
+  assert rp.Unit("knot_tying", "grasp").task_overrides == {"init_subtask": "grasp", "last_subtask": "grasp"}
+  # a model evaluated on other initial positions is refused (paired comparisons need the same ones)
+  ev = rp.Paths(out, rp.Unit("knot_tying", "pull_out")).eval("all")
+  recs = [json.loads(x) for x in open(os.path.join(ev, "episodes.jsonl"))]
+  recs[-1]["initial_position"] = "random:999"
+  with open(os.path.join(ev, "episodes.jsonl"), "w") as f:
+    f.write("".join(json.dumps(r) + "\n" for r in recs))
+  with pytest.raises(rp.ReproduceError, match="same initial positions"):
+    rp.task_numbers(scale, out, "knot_tying")
 
 
 def test_rerun_skips_completed_stages(smoke):
@@ -88,16 +217,25 @@ def test_rerun_skips_completed_stages(smoke):
   assert all(s["status"].startswith("skipped") for s in r["stages"]), r["stages"]
   assert _mtimes(out) == before  # nothing rewritten
   # remove one stage's outputs: only that stage and the report run again
-  import shutil
   shutil.rmtree(os.path.join(out, "attention", "pick_s1"))
   r = rp.run("smoke", out, ["pick"], progress=False, log=logs.append)
   ran = [s["stage"] for s in r["stages"] if s["status"] == "ran"]
   assert ran == ["pick/attention/transformer_s1", "report"]
   assert re.search(r"\| pick/attention/transformer_s1 \| ran \|", open(r["results"]).read())
+  # a time budget that is already spent starts nothing and writes no report
+  shutil.rmtree(os.path.join(out, "attention", "pick_s1"))
+  os.remove(r["results"])
+  r = rp.run("smoke", out, ["pick"], progress=False, log=logs.append, max_seconds=0.0)
+  assert not r["finished"] and not os.path.exists(os.path.join(out, "RESULTS.md"))
+  assert any(x.startswith("[stop]") for x in logs)
 
 
-def test_bad_arguments_one_line(tmp_path, capsys):
+def test_bad_arguments_one_line(tmp_path, capsys, monkeypatch):
+  monkeypatch.delenv("XLA_FLAGS", raising=False)  # main() sets it for smoke; restored after the test
   assert rp.main(["--scale", "smoke", "--tasks", "pik", "--out", str(tmp_path / "o")]) == 2
   err = capsys.readouterr().err.strip().splitlines()
   assert len(err) == 1 and "task 'pik' is not available" in err[0]
   assert not os.path.exists(tmp_path / "o")
+  assert rp.FAST_COMPILE_XLA_FLAGS in os.environ["XLA_FLAGS"]
+  assert rp.main(["--scale", "smoke", "--video", "-1", "--out", str(tmp_path / "o")]) == 2
+  assert "--video must be >= 0" in capsys.readouterr().err
