@@ -20,6 +20,8 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
+# The reproduce pipeline's smoke scale for Pick (demos -> 6 trainings -> evaluation + MP4s ->
+# attention -> out/reproduce_smoke/RESULTS.md); stages whose outputs exist are skipped.
 run: $(STAMP)
 	$(BIN)/python -m experiments.run_default
 

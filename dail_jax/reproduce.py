@@ -454,7 +454,7 @@ def unit_numbers(scale: Scale, out: str, unit: Unit) -> dict:
   for opp in models_for(unit.task)[1:]:
     for seed in SEEDS:
       a, b = eps[f"transformer_s{seed}"], eps[f"{opp}_s{seed}"]
-      if metric_names:  # lower error is better: baseline - transformer > 0
+      if unit.task == "box_push":  # claim (b) is about errors; lower is better: baseline - transformer > 0
         for m in metric_names:
           va = np.array([np.nan if r["metrics"].get(m) is None else r["metrics"][m] for r in a], float)
           vb = np.array([np.nan if r["metrics"].get(m) is None else r["metrics"][m] for r in b], float)
