@@ -68,6 +68,9 @@ MEM_R_HOLD = slice(0, 3)  # right TCP where it closed on the knot (held there)
 MEM_FIRED = 3  # programmed release has fired (0/1)
 MEM_HOLD_LEFT = 4  # steps the release still holds the right hand open
 MEM_STRETCH = slice(5, 7)  # (left y, right y) stretch targets, latched at STRETCH entry
+MEM_L_SUB = 7  # left hand after the release: HOLDING, or re-grasping a lost end A (L_SUB_*)
+MEM_L_STEPS = 8  # control steps in the current MEM_L_SUB state
+L_HOLD, L_SUB_APPROACH, L_SUB_DESCEND, L_SUB_CLOSE = range(4)
 
 
 def default_config() -> ml_collections.ConfigDict:
@@ -75,6 +78,7 @@ def default_config() -> ml_collections.ConfigDict:
   c.init_subtask = "pick_up"
   c.last_subtask = "release_and_pick"
   c.episode_steps = 0  # 0 = the sum of SUBTASK_STEPS over the chosen range (+ STRETCH_STEPS at the end)
+  c.memory_size = 10  # MEM_* slots below
   c.home_q_noise = 0.03
   # sampler: end A's start (the rope's first point) and the layout's yaw
   c.end_x = (0.48, 0.54)
@@ -94,6 +98,12 @@ def default_config() -> ml_collections.ConfigDict:
   c.rope_open_deg = 35.0  # opening for rope grasps (5.2 cm gap for a 1.8 cm rope): the open pads stay
   #                         clear of the other hand's link while descending next to it
   c.grasp_z = 0.012  # TCP height at a grasp on the table (pad tips 2 mm above it)
+  # an end link with another pad-touching link lying across it (end B over end A in the alpha
+  # crossing, the dropped knot next to end B) is grasped off-centre, away from that link, so the
+  # pads close on the end alone (they stopped on both links and the grasp failed)
+  c.end_clear = 0.021  # pad half width (1.2 cm) + rope radius: wanted pad-edge clearance along the link
+  c.end_max_offset = 0.013  # at most this far from the link centre (pads stay on the 3.5 cm link)
+  c.end_near = 0.035  # only for a link whose centre is this close to the end link's axis
   c.knot_lift_z = 0.10  # right TCP after picking the knot up
   c.pull_dy = 0.10  # left pulls end A to this far +y of the right hand ...
   c.pull_z = 0.10  # ... at this height
@@ -101,11 +111,7 @@ def default_config() -> ml_collections.ConfigDict:
   c.approach_b_dz = 0.14  # ... and comes down on end B from this high (its pads stay above end A)
   c.stretch_dy = 0.10  # programmed tie: each hand moves this far outward
   c.stretch_z = 0.12
-  c.descend_speed = 0.015
-  c.close_steps = 4
-  c.lift_timeout = 15
-  c.descend_timeout = 15
-  c.open_deg = C.GRIPPER_OPEN_DEG
+  base.add_grasp_config(c, close_steps=4, lift_timeout=15, descend_timeout=15)
   return c
 
 
@@ -140,10 +146,6 @@ class KnotTying(base.Task):
   SUBTASKS = ALL_SUBTASKS
   N_PARAMS = 2  # end A's initial (x, y)
 
-  @staticmethod
-  def default_config():
-    return default_config()
-
   def __init__(self, config=None):
     cfg = config if config is not None else self.default_config()
     for k in ("init_subtask", "last_subtask"):
@@ -160,7 +162,7 @@ class KnotTying(base.Task):
                               + (STRETCH_STEPS if i1 == len(ALL_SUBTASKS) - 1 else 0))
     super().__init__(cfg)
     m = self.mj_model
-    self.links = np.array([self.geom_id(f"rope_{i}") for i in range(self._n_links())], np.int32)
+    self.links = self.geom_ids([f"rope_{i}" for i in range(self.count_geoms("rope_"))])
     self.n_links = len(self.links)
     if self.n_links != len(LOOP_BENDS):
       raise ValueError(f"{self.XML} has {self.n_links} rope links; the layout expects {len(LOOP_BENDS)}")
@@ -169,13 +171,6 @@ class KnotTying(base.Task):
     self.link_obj = np.array([self.object_index(f"rope_{i}") for i in range(self.n_links)], np.int32)
     self.end_a, self.end_b, self.knot = int(self.links[0]), int(self.links[-1]), int(self.links[KNOT_LINK])
     self.preroll_steps = int(sum(SUBTASK_STEPS[s] for s in ALL_SUBTASKS[:i0]))
-
-  def _n_links(self):
-    import mujoco
-    n = 0
-    while mujoco.mj_name2id(self.env.mj_model, mujoco.mjtObj.mjOBJ_GEOM, f"rope_{n}") >= 0:
-      n += 1
-    return n
 
   # ------------------------------------------------------------- sampler
   def sample_init(self, key):
@@ -188,12 +183,10 @@ class KnotTying(base.Task):
     bends = jnp.asarray(LOOP_BENDS, jnp.float32) + jnp.where(jnp.asarray(LOOP_BENDS) > 0, noise, 0.0)
     centres, heading = loop_layout(end, yaw, bends, self.link_len)
     z = jnp.full((self.n_links, 1), self.radius + C.TABLE_Z + 1e-4, jnp.float32)
-    quat = jnp.stack([jnp.cos(heading / 2), jnp.zeros_like(heading), jnp.zeros_like(heading), jnp.sin(heading / 2)], -1)
+    quat = base.yaw_quat(heading)
     rows = jnp.concatenate([centres, z, quat], -1)
     obj = jnp.asarray(self.default_object_qpos()).at[self.link_obj].set(rows)
-    arm_q = jnp.asarray(self.home_q) + cfg.home_q_noise * jax.random.uniform(k_q, (2, 6), jnp.float32, -1, 1)
-    return base.Init(arm_q=arm_q, object_qpos=obj, grip_deg=jnp.full((2,), cfg.open_deg, jnp.float32),
-                     params=centres[0])
+    return self.make_init(k_q, obj, params=centres[0])
 
   def reset_from_init(self, init, key):
     s, ts = super().reset_from_init(init, key)
@@ -265,8 +258,16 @@ class KnotTying(base.Task):
     g = jnp.arctan2(ax[1], ax[0]) + np.pi / 2
     return jnp.arctan2(jnp.sin(2 * g), jnp.cos(2 * g)) / 2  # the gripper is symmetric under 180 deg yaw
 
-  def _grasp_point(self, env_state, geom):
+  def _grasp_point(self, env_state, geom, away_from=None):
     p = self.link_pos(env_state, geom)
+    if away_from is not None:
+      cfg = self.config
+      ax = self.link_axis(env_state, geom)
+      rel = p - self.link_pos(env_state, away_from)
+      d = rel @ ax  # along this link, from the other link's centre
+      perp = jnp.linalg.norm(rel - d * ax)
+      off = jnp.where(perp < cfg.end_near, jnp.clip(cfg.end_clear - jnp.abs(d), 0.0, cfg.end_max_offset), 0.0)
+      p = p + jnp.where(d >= 0, 1.0, -1.0) * off * ax
     return jnp.stack([p[0], p[1], jnp.maximum(p[2] - self.radius + self.config.grasp_z, C.TABLE_Z + self.config.grasp_z)])
 
   def release_now(self, env_state, ts):
@@ -284,8 +285,8 @@ class KnotTying(base.Task):
     miss = K.gripper_angle_from_travel(self.radius, jnp) - 6.0
     missed = g < miss
     knot_g = self._grasp_point(env_state, self.knot)
-    a_g = self._grasp_point(env_state, self.end_a)
-    b_g = self._grasp_point(env_state, self.end_b)
+    a_g = self._grasp_point(env_state, self.end_a, away_from=self.end_b)
+    b_g = self._grasp_point(env_state, self.end_b, away_from=self.knot)
     knot_held = self.held_link(env_state, 1, self.knot)
     a_held = self.held_link(env_state, 0, self.end_a)
     up = jnp.array([0.0, 0.0, cfg.approach_dz])
@@ -328,7 +329,23 @@ class KnotTying(base.Task):
                     & ~force_open, R_CLOSE_B, nxt)
     nxt = jnp.where((ph == R_DESCEND_B) & (xy(1, b_g) > 0.02), R_APPROACH_B, nxt)
     b_held = self.held_link(env_state, 1, self.end_b)
-    nxt = jnp.where((ph == R_CLOSE_B) & (n >= cfg.close_steps - 1), jnp.where(b_held, STRETCH, R_APPROACH_B), nxt)
+    # after the release the left hand re-grasps end A on its own if it lost it (a perturbation, the
+    # rope's weight once the knot is let go) while the right goes on to end B; the right, holding end
+    # B, waits for it: release_and_pick needs both ends held at once, and the stretch too.
+    post = (ph >= R_RELEASE) & (ph < DONE)
+    ls, ln = ts.memory[MEM_L_SUB].astype(jnp.int32), ts.memory[MEM_L_STEPS].astype(jnp.int32)
+    nls = ls
+    nls = jnp.where((ls == L_HOLD) & ~a_held, L_SUB_APPROACH, nls)
+    nls = jnp.where((ls == L_SUB_APPROACH) & arrived(0, a_g + up_a, self._grasp_yaw(env_state, self.end_a)),
+                    L_SUB_DESCEND, nls)
+    nls = jnp.where((ls == L_SUB_DESCEND) & ((jnp.linalg.norm(pos[0] - a_g) < 0.006) | (ln >= cfg.descend_timeout)),
+                    L_SUB_CLOSE, nls)
+    nls = jnp.where((ls == L_SUB_DESCEND) & (xy(0, a_g) > 0.02), L_SUB_APPROACH, nls)
+    nls = jnp.where((ls == L_SUB_CLOSE) & (ln >= cfg.close_steps - 1), jnp.where(a_held, L_HOLD, L_SUB_APPROACH), nls)
+    nls = jnp.where(post, nls, L_HOLD)
+    a_ok = a_held & (nls == L_HOLD)
+    nxt = jnp.where((ph == R_CLOSE_B) & (n >= cfg.close_steps - 1),
+                    jnp.where(b_held, jnp.where(a_ok, STRETCH, R_CLOSE_B), R_APPROACH_B), nxt)
     nxt = jnp.where((ph == STRETCH) & (n >= STRETCH_STEPS - 1), DONE, nxt).astype(jnp.int32)
 
     mem = ts.memory
@@ -336,6 +353,8 @@ class KnotTying(base.Task):
     mem = jnp.where((nxt == STRETCH) & (ph == R_CLOSE_B),
                     mem.at[MEM_STRETCH].set(jnp.stack([pos[0, 1] + cfg.stretch_dy, pos[1, 1] - cfg.stretch_dy])), mem)
     mem = mem.at[MEM_FIRED].set(fired.astype(jnp.float32)).at[MEM_HOLD_LEFT].set(hold_left.astype(jnp.float32))
+    mem = mem.at[MEM_L_SUB].set(nls.astype(jnp.float32))
+    mem = mem.at[MEM_L_STEPS].set(jnp.where(nls == ls, ln + 1, 0).astype(jnp.float32))
     return nxt, mem
 
   def expert(self, env_state, ts, key):
@@ -346,8 +365,8 @@ class KnotTying(base.Task):
     home = jnp.asarray(np.stack([C.HOME_TCP_POS[a] for a in C.ARMS]), jnp.float32)
     up = jnp.array([0.0, 0.0, cfg.approach_dz])
     knot_g = self._grasp_point(env_state, self.knot)
-    a_g = self._grasp_point(env_state, self.end_a)
-    b_g = self._grasp_point(env_state, self.end_b)
+    a_g = self._grasp_point(env_state, self.end_a, away_from=self.end_b)
+    b_g = self._grasp_point(env_state, self.end_b, away_from=self.knot)
     down = lambda yaw: jnp.stack([jnp.float32(np.pi), 0.0, yaw])
     k_eul, a_eul, b_eul = (down(self._grasp_yaw(env_state, x)) for x in (self.knot, self.end_a, self.end_b))
     r_hold = ts.memory[MEM_R_HOLD]
@@ -366,6 +385,11 @@ class KnotTying(base.Task):
     l_e = jnp.asarray(C.HOME_EULER, jnp.float32)
     l_eul = sel(l_e, l_e, l_e, l_e, a_eul, a_eul, a_eul, a_eul, a_eul, a_eul, a_eul, a_eul, a_eul, a_eul)
     l_close = sel(*[jnp.float32(v) for v in (0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1, 1, 1)])
+    # re-grasping a lost end A after the release (MEM_L_SUB): above it, down, close
+    ls = ts.memory[MEM_L_SUB].astype(jnp.int32)
+    regrasp = (ph >= R_RELEASE) & (ls != L_HOLD)
+    l_pos = jnp.where(regrasp, jnp.where(ls == L_SUB_APPROACH, a_g + up_a, a_g), l_pos)
+    l_close = jnp.where(regrasp, (ls == L_SUB_CLOSE).astype(jnp.float32), l_close)
     up_b = jnp.array([0.0, 0.0, cfg.approach_b_dz])
     r_pos = sel(knot_g + up, knot_g, knot_g, r_lift, r_lift, r_lift, r_lift, r_lift, r_rise, b_g + up_b, b_g, b_g,
                 r_st, r_st)
@@ -379,7 +403,10 @@ class KnotTying(base.Task):
     open_deg = jnp.stack([jnp.where(ph < L_APPROACH, cfg.open_deg, cfg.rope_open_deg), jnp.float32(cfg.rope_open_deg)])
     grip = jnp.where(close > 0.5, C.GRIPPER_CLOSE_CMD_DEG, open_deg)
     descending = (ph == R_DESCEND) | (ph == R_DESCEND_B)
-    speed = jnp.stack([jnp.where((ph == L_DESCEND) | (ph == L_PULL), cfg.descend_speed, cfg.max_dpos),
+    # the left moves end A slowly from its grasp until the stretch (a 2.5 cm/step jerk right after
+    # the release, when the whole rope's weight comes onto end A, shook it out of the pads)
+    l_slow = (ph == L_DESCEND) | ((ph >= L_PULL) & (ph < STRETCH) & (~regrasp | (ls == L_SUB_DESCEND)))
+    speed = jnp.stack([jnp.where(l_slow, cfg.descend_speed, cfg.max_dpos),
                        jnp.where(descending, cfg.descend_speed, cfg.max_dpos)])
     return self.move_action(env_state, jnp.stack([l_pos, r_pos]), jnp.stack([l_eul, r_eul]), grip, close, speed)
 
