@@ -18,10 +18,15 @@ green line drawn in assets/box_push.xml.
 
 Expert: each arm moves above a point behind the box (``behind`` + ``contact_dy``
 either side of the centre, box frame), descends to the push height with the
-gripper closed, then pushes: every step each pad tip moves from its current
-contact point toward its contact point at the goal pose (speed-limited). A box
-that is turned pushes harder on its trailing side, which turns it back; all
-targets are recomputed from the current box pose.
+gripper closed, then pushes, closing the loop on the box pose every control
+step: from the current lateral and yaw errors (goal frame) it sets a desired
+heading toward the goal line (pure pursuit, at most ``max_heading_deg``), a
+turn rate that removes the heading error (the two pads are steered
+differentially: each moves by the rigid-body displacement of its contact point)
+and a forward speed that slows down near the goal and while the box still has
+to turn; both pads also move sideways against the lateral error (``drag_gain``,
+at most ``drag_ratio`` of the forward motion), so pad friction shifts the
+sliding box without turning it. Targets are recomputed from the current box pose.
 """
 
 from __future__ import annotations
@@ -69,12 +74,14 @@ def default_config() -> ml_collections.ConfigDict:
   c.lateral_gain = 1.5  # heading toward the goal line: atan(lateral_gain * lateral / max(along, lookahead))
   c.lookahead = 0.06  # m
   c.steer_fade = 0.06  # m before the goal the steering fades out (arrive straight)
-  c.max_heading_deg = 20.0
+  c.max_heading_deg = 12.0
   c.turn_first_deg = 10.0  # forward speed falls linearly to 0 at this heading error
   c.yaw_gain = 0.5  # turn per step = -yaw_gain * yaw error (rad), clipped to max_turn
   c.max_turn = 0.05  # rad per step
   c.turn_fade = 0.015  # m before the goal the turn rate starts to fall ...
   c.min_turn_scale = 0.3  # ... to this fraction at the goal
+  c.drag_gain = 1.0  # lateral pad motion per step = -drag_gain * lateral error (world, goal frame) ...
+  c.drag_ratio = 0.6  # ... at most this fraction of the forward pad motion (pad-box friction 0.6)
   c.press = 0.004  # how far past the current face the pad target sits (keeps contact)
   c.retreat = 0.02  # after the push the pads back off this far from the face
   # impratio 1 (the XML's): at 10 (Pick's grasp setting) the first push contact launched the box.
@@ -214,10 +221,12 @@ class BoxPush(base.Task):
     c, yaw = self.box_pose(env_state)
     behind = self._contact_points(c[:2], yaw, cfg.behind)
     ph = ts.phase
-    # push: the pads push along the box's own forward axis u (a pushed box moves along the
-    # normal of the pushed face, friction cannot drag it sideways), so a lateral error is removed
-    # by steering: the desired heading turns toward the goal line like pure pursuit, the turn rate
-    # removes the heading error by pushing harder on one side, and the speed drops near the goal.
+    # push: the pads push along the box's own forward axis u (a pushed box mostly moves along the
+    # normal of the pushed face), so a lateral error is removed by steering: the desired heading
+    # turns toward the goal line like pure pursuit, the turn rate removes the heading error by
+    # pushing harder on one side, and the speed drops near the goal. Steering alone (headings up
+    # to 20 deg) left 2-4 cm lateral errors at the largest sampled yaws (turning the box shifts
+    # it sideways); the sideways pad drag below removes most of that while the box slides.
     pad_back = 0.016 + 0.004  # pad thickness + closed half gap: TCP axis to the front pad face
     u, _ = self._frame(yaw)
     ug, wg = self._frame(ts.params[2])
@@ -239,6 +248,11 @@ class BoxPush(base.Task):
     fwd = v - omega * side * cfg.contact_dy  # per pad: forward displacement of its contact point
     fwd = fwd + jnp.where(fwd > 1e-3, cfg.press, 0.0)  # press into the face only while pushing
     push_xy = cur + fwd[:, None] * direction[None]
+    # drag: the pads also move sideways (goal frame) against the lateral error; while the box slides
+    # forward, pad friction moves it sideways without turning it
+    fmin = jnp.maximum(jnp.min(fwd) - cfg.press, 0.0)
+    drag = jnp.clip(-cfg.drag_gain * lateral, -cfg.drag_ratio * fmin, cfg.drag_ratio * fmin)
+    push_xy = push_xy + drag * wg[None]
     retreat = self._contact_points(c[:2], yaw, pad_back + cfg.retreat)
     # TCP xy = tip xy for a vertical gripper
     z_app = jnp.full((2, 1), cfg.approach_z)
