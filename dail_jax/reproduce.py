@@ -597,7 +597,7 @@ def build_report(scale: Scale, out: str, task_names, stage_log: list, json_name:
       L += ["One dataset and one model per subtask (as the paper recorded them); each subtask is evaluated in its "
             "own episodes, started from the scripted expert's pre-rolled state at the start of that subtask (the "
             "paper ran the subtask models one after another in one trial), so there is no 'all' rate. Programmed "
-            f"on top of the policy: {', '.join(sw) or 'nothing'} (the paper's release and final tie).", ""]
+            f"actions applied on top of the policy (the paper's release and final tie): {', '.join(sw) or 'none'}.", ""]
     if figures and t in figures:
       L += [f"![{t} success]({figures[t]})", ""]
     L += ["Success rate (95% Wilson interval):", "",

@@ -1,7 +1,6 @@
 """experiments.reproduce at smoke scale: every artifact, resumability, and a report whose tables
 and verdicts follow from the numbers written beside them (perturbing the numbers changes them)."""
 
-import dataclasses
 import json
 import os
 import re
@@ -150,9 +149,21 @@ def test_report_is_derived_from_the_numbers(smoke, tmp_path):
   with open(os.path.join(ev, "episodes.jsonl"), "w") as f:
     f.write("".join(json.dumps(r) + "\n" for r in big))
   _rewrite_eval(ev, success)
-  md, data = rp.build_report(dataclasses.replace(rp.SCALES["full"], eval_groups="shared"), cp, ["pick"], [])
+  # the full scale evaluates one model per stage (eval/pick/<model>/): split the files that way
+  res = json.load(open(os.path.join(ev, "results.json")))
+  recs = [json.loads(x) for x in open(os.path.join(ev, "episodes.jsonl"))]
+  for g, labels in rp.eval_groups(rp.SCALES["full"], "pick"):
+    d = rp.Paths(cp, rp.Unit("pick")).eval(g)
+    os.makedirs(d)
+    keep = {lb for _, _, lb in labels}
+    json.dump(dict(res, models=[m for m in res["models"] if m["label"] in keep]), open(os.path.join(d, "results.json"), "w"))
+    with open(os.path.join(d, "episodes.jsonl"), "w") as f:
+      f.write("".join(json.dumps(r) + "\n" for r in recs if r["model"] in keep))
+  shutil.rmtree(ev)
+  md, data = rp.build_report(rp.SCALES["full"], cp, ["pick"], [])
   assert data["claims"]["a"]["verdict"] == "reproduced" and "**Claim (a) reproduced**" in md
   assert "8 of 8 paired comparisons" in md and "Full scale" in md
+  assert "| baseline_gap_s1 | 0.0% [" in md and "| transformer_s1 | 100.0% [" in md
 
 
 def _fake_unit_eval(ev_dir, labels, sub, success, n):
