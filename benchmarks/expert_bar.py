@@ -3,6 +3,8 @@
     python benchmarks/expert_bar.py --task pick --num 1000              # the bar: >= 95% per subtask
     python benchmarks/expert_bar.py --task box_push --num 128 --batch-size 64   # 2-core CPU: a few minutes
     python benchmarks/expert_bar.py --task pick --num 256 --noise-prob 0.05     # with the demo noise
+    python benchmarks/expert_bar.py --task knot_tying --num 32 --batch-size 16 \
+        --set init_subtask=pull_out --set last_subtask=pull_out                 # one KnotTying subtask
 
 Initial positions come from the task's sampler with the same per-episode seeds
 as generate_demos (seed 0 = the demo seeds). The subtask detectors are the
@@ -16,6 +18,7 @@ call on the 2-core machine).
 from __future__ import annotations
 
 import argparse
+import ast
 import os
 import sys
 import time
@@ -39,6 +42,8 @@ def main(argv=None) -> int:
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--noise-prob", type=float, default=0.0, help="injected perturbations (default 0: clean expert)")
   p.add_argument("--bar", type=float, default=0.95)
+  p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                 help="override a top-level task config field (as generate_demos --set)")
   args = p.parse_args(argv)
   if args.task not in tasks.task_names():
     print(f"error: unknown task '{args.task}'; choose one of {', '.join(tasks.task_names())}", file=sys.stderr)
@@ -46,7 +51,27 @@ def main(argv=None) -> int:
   if args.num < 1 or args.batch_size < 1:
     print("error: --num and --batch-size must be >= 1", file=sys.stderr)
     return 2
-  task = tasks.get_task(args.task)
+  cfg = tasks.default_config(args.task)
+  for kv in args.set:
+    k, sep, v = kv.partition("=")
+    if not sep or k not in cfg or isinstance(cfg[k], type(cfg)):
+      print(f"error: --set expects KEY=VALUE with KEY a top-level {args.task} config field, got '{kv}'",
+            file=sys.stderr)
+      return 2
+    try:
+      val = ast.literal_eval(v)
+    except (ValueError, SyntaxError):
+      val = v  # a bare string such as pull_out
+    try:
+      cfg[k] = val
+    except TypeError as e:
+      print(f"error: --set {kv}: {str(e).splitlines()[0]}", file=sys.stderr)
+      return 2
+  try:
+    task = tasks.get_task(args.task, cfg)
+  except ValueError as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
   noise = rollout.default_noise_config()
   noise.prob = args.noise_prob
   r = rollout.Rollout(task, image_size=None, noise=noise)
