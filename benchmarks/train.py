@@ -262,6 +262,14 @@ def bench_torch(cfg, args, inputs):
 
 # ----------------------------------------------------------------------------- main
 
+HEADER = f"{'framework':<24} {'device':<28} {'model':<13} {'step':<7} {'batch':>5} {'ms/step':>9} {'samples/s':>10}"
+
+
+def _format_row(row) -> str:
+    fw, d, name, what, bs, dt = row
+    return f"{fw:<24} {d:<28} {name:<13} {what:<7} {bs:>5} {dt * 1e3:>9.2f} {bs / dt:>10.1f}"
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", default="pick", choices=["pick", "box_push", "change_hands", "knot_tying"])
@@ -278,6 +286,15 @@ def main(argv=None):
     args = p.parse_args(argv)
 
     rows = []
+
+    def emit(row):  # print each row as soon as it is measured: a time limit then loses only the rest
+        if not rows:
+            print(f"\ntrain-step throughput: task {args.task}, {args.dtype}, per-device batch {args.batch}, "
+                  f"{args.steps} timed steps after {args.warmup} warm-up")
+            print(HEADER)
+        rows.append(row)
+        print(_format_row(row), flush=True)
+
     dev = jax.devices()[0]
     jax_dev = f"{dev.platform}:{dev.device_kind}"
     models = [m for m in args.models.split(",") if m]
@@ -286,9 +303,9 @@ def main(argv=None):
         inputs = policy_inputs(cfg, args.batch)
         if not args.no_full:
             gbs, dt = bench_jax_full(cfg, args)
-            rows.append(("jax " + jax.__version__, f"{jax_dev} x{jax.device_count()}", name, "full", gbs, dt))
+            emit(("jax " + jax.__version__, f"{jax_dev} x{jax.device_count()}", name, "full", gbs, dt))
         dt = bench_jax_policy(cfg, args, inputs)
-        rows.append(("jax " + jax.__version__, jax_dev, name, "policy", args.batch, dt))
+        emit(("jax " + jax.__version__, jax_dev, name, "policy", args.batch, dt))
     torch_note = None
     if not args.no_torch:
         try:
@@ -299,13 +316,8 @@ def main(argv=None):
             cfg = make_config(args, "transformer")
             dt, tdev, tver = bench_torch(cfg, args, policy_inputs(cfg, args.batch))
             name = torch.cuda.get_device_name() if tdev == "cuda" else "cpu"
-            rows.append((f"torch {tver} (compile)", f"{tdev}:{name}", "transformer", "policy", args.batch, dt))
+            emit((f"torch {tver} (compile)", f"{tdev}:{name}", "transformer", "policy", args.batch, dt))
 
-    print(f"\ntrain-step throughput: task {args.task}, {args.dtype}, per-device batch {args.batch}, "
-          f"{args.steps} timed steps after {args.warmup} warm-up")
-    print(f"{'framework':<24} {'device':<28} {'model':<13} {'step':<7} {'batch':>5} {'ms/step':>9} {'samples/s':>10}")
-    for fw, d, name, what, bs, dt in rows:
-        print(f"{fw:<24} {d:<28} {name:<13} {what:<7} {bs:>5} {dt * 1e3:>9.2f} {bs / dt:>10.1f}")
     jt = [r for r in rows if r[0].startswith("jax") and r[2] == "transformer" and r[3] == "policy"]
     tt = [r for r in rows if r[0].startswith("torch")]
     if jt and tt:
