@@ -187,67 +187,15 @@ class Paths:
 
 # ------------------------------------------------------------------------ tasks and evaluation
 
-def knot_tie_override_cls():
-  """The paper's programmed final tie as an evaluation override (imports JAX lazily)."""
-  import jax.numpy as jnp
-  from dail_jax.evaluation import core
-  from dail_jax.sim import constants as C
-
-  @dataclasses.dataclass(frozen=True)
-  class KnotTieOverride(core.ActionOverride):
-    """Once ``release_and_pick`` is achieved (both rope ends held), both hands stretch apart for
-    ``steps`` steps, whatever the policy outputs: the left to +y, the right to -y by the task's
-    ``stretch_dy`` at ``stretch_z``, grippers closed, orientation kept. The same motion as the
-    expert's ``stretch`` phase; it comes after the last scored subtask, so it changes no success
-    rate, only the tie metrics (rope_end_distance_m, hand_distance_m)."""
-
-    task: Any = None
-    steps: int = 15
-    switch: str = "final_tie"
-
-    @property
-    def switches(self):
-      return (self.switch,)
-
-    def init(self, env_state, task_state):
-      return {"fired": jnp.full((), -1, jnp.int32), "target": jnp.zeros((2, 3), jnp.float32)}
-
-    def apply(self, on, env_state, task_state, carry, action, close):
-      cfg = self.task.config
-      pos, eul, _, _ = self.task.tcp(env_state)
-      start = on[self.switch] & (carry["fired"] < 0) & task_state.achieved[-1]
-      dy = jnp.asarray([cfg.stretch_dy, -cfg.stretch_dy], jnp.float32)
-      tgt_new = jnp.stack([pos[:, 0], pos[:, 1] + dy, jnp.full((2,), cfg.stretch_z, jnp.float32)], axis=-1)
-      target = jnp.where(start, tgt_new, carry["target"])
-      fired = jnp.where(start, env_state.step, carry["fired"]).astype(jnp.int32)
-      active = (fired >= 0) & (env_state.step - fired < self.steps)
-      a, c = self.task.move_action(env_state, target, eul, jnp.full((2,), C.GRIPPER_CLOSE_CMD_DEG, jnp.float32),
-                                   jnp.ones((2,), jnp.float32))
-      return jnp.where(active, a, action), jnp.where(active, c, close), {"fired": fired, "target": target}
-
-    def events(self, carry):
-      return {self.switch: carry["fired"]}
-
-  return KnotTieOverride
-
-
 def unit_task(unit: Unit):
-  """The task object a unit's demos and evaluation use (KnotTying: its subtask range, plus the
-  paper's programmed release and final tie when the task does not provide them itself)."""
+  """The task object a unit's demos and evaluation use (KnotTying: its subtask range; the task's
+  ``programmed_override`` adds the paper's programmed release, and the final tie when the range
+  ends with release_and_pick)."""
   from dail_jax import tasks
-  from dail_jax.evaluation import core
   cfg = tasks.default_config(unit.task)
   for k, v in unit.task_overrides.items():
     setattr(cfg, k, v)
-  task = tasks.get_task(unit.task, cfg)
-  if unit.task == "knot_tying" and core.task_override(task) is None:
-    parts = [core.ReleaseOverride(env=task.env, margin_m=float(cfg.release_margin),
-                                  closed_deg=float(cfg.release_closed_deg), hold_steps=int(cfg.release_hold_steps))]
-    if unit.subtask in (None, KNOT_SUBTASKS[-1]):  # the tie follows release_and_pick
-      from dail_jax.tasks import knot_tying
-      parts.append(knot_tie_override_cls()(task=task, steps=knot_tying.STRETCH_STEPS))
-    task.programmed_override = lambda: core.ComposedOverride(tuple(parts))
-  return task
+  return tasks.get_task(unit.task, cfg)
 
 
 def shared_evaluator(task, configs: list, **kw):

@@ -144,3 +144,18 @@ def test_knot_tying_starts_at_a_later_subtask():
     cfg2 = tasks.default_config("knot_tying")
     cfg2.init_subtask = "tie"
     tasks.get_task("knot_tying", cfg2)
+
+
+def test_knot_tying_programmed_override_by_range():
+  """The evaluator's default for KnotTying is the paper's release + final tie; a range that stops
+  before release_and_pick gets the release only (the tie waits on the range's LAST subtask)."""
+  from dail_jax import tasks
+  from dail_jax.evaluation import core
+
+  full = core.task_override(tasks.get_task("knot_tying"))
+  assert full.switches == ("release", "final_tie")
+  cfg = tasks.default_config("knot_tying")
+  cfg.last_subtask = "grasp"
+  early = core.task_override(tasks.get_task("knot_tying", cfg))
+  assert early.switches == ("release",)
+  assert core.task_override(tasks.get_task("pick")) is None

@@ -155,6 +155,42 @@ class ComposedOverride(ActionOverride):
     return out
 
 
+@dataclasses.dataclass(frozen=True)
+class StretchTieOverride(ActionOverride):
+  """The paper's programmed final tie: once the task's last subtask is achieved (KnotTying: both
+  rope ends held), both hands stretch apart for ``steps`` steps, whatever the policy outputs: the
+  left to +y, the right to -y by the task's ``stretch_dy`` at ``stretch_z``, grippers closed,
+  orientation kept. The same motion as the expert's ``stretch`` phase; it comes after the last
+  scored subtask, so it changes no success rate, only the tie metrics."""
+
+  task: Any = None  # needs .config.stretch_dy/.stretch_z, .tcp(env_state), .move_action(...)
+  steps: int = 15
+  switch: str = "final_tie"
+
+  @property
+  def switches(self):
+    return (self.switch,)
+
+  def init(self, env_state, task_state):
+    return {"fired": jnp.full((), -1, jnp.int32), "target": jnp.zeros((2, 3), jnp.float32)}
+
+  def apply(self, on, env_state, task_state, carry, action, close):
+    cfg = self.task.config
+    pos, eul, _, _ = self.task.tcp(env_state)
+    start = on[self.switch] & (carry["fired"] < 0) & task_state.achieved[-1]
+    dy = jnp.asarray([cfg.stretch_dy, -cfg.stretch_dy], jnp.float32)
+    tgt_new = jnp.stack([pos[:, 0], pos[:, 1] + dy, jnp.full((2,), cfg.stretch_z, jnp.float32)], axis=-1)
+    target = jnp.where(start, tgt_new, carry["target"])
+    fired = jnp.where(start, env_state.step, carry["fired"]).astype(jnp.int32)
+    active = (fired >= 0) & (env_state.step - fired < self.steps)
+    a, c = self.task.move_action(env_state, target, eul, jnp.full((2,), C.GRIPPER_CLOSE_CMD_DEG, jnp.float32),
+                                 jnp.ones((2,), jnp.float32))
+    return jnp.where(active, a, action), jnp.where(active, c, close), {"fired": fired, "target": target}
+
+  def events(self, carry):
+    return {self.switch: carry["fired"]}
+
+
 def task_override(task) -> ActionOverride | None:
   hook = getattr(task, "programmed_override", None)
   return hook() if callable(hook) else None

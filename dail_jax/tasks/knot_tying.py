@@ -172,6 +172,19 @@ class KnotTying(base.Task):
     self.end_a, self.end_b, self.knot = int(self.links[0]), int(self.links[-1]), int(self.links[KNOT_LINK])
     self.preroll_steps = int(sum(SUBTASK_STEPS[s] for s in ALL_SUBTASKS[:i0]))
 
+  def programmed_override(self):
+    """The paper's programmed behaviours, applied by the evaluator on top of any action source
+    (switched off with ``--no-programmed-release`` / ``--no-programmed-tie``): the right-hand
+    release, and the final tie when this episode's range ends with release_and_pick (the tie waits
+    on the range's last subtask, so it must not run for an earlier one)."""
+    from dail_jax.evaluation import core  # lazy: the evaluation package imports the tasks
+    cfg = self.config
+    parts = [core.ReleaseOverride(env=self.env, margin_m=float(cfg.release_margin),
+                                  closed_deg=float(cfg.release_closed_deg), hold_steps=int(cfg.release_hold_steps))]
+    if self.sub_range[1] == len(ALL_SUBTASKS):
+      parts.append(core.StretchTieOverride(task=self, steps=STRETCH_STEPS))
+    return core.ComposedOverride(tuple(parts))
+
   # ------------------------------------------------------------- sampler
   def sample_init(self, key):
     cfg = self.config
