@@ -20,25 +20,27 @@ python3 -c "import jax, mujoco; print('jax', jax.__version__, 'mujoco', mujoco._
 case "${1:-core}" in
   core)
     run sim 200 python3 benchmarks/sim.py --batch 1,256,4096 --control-steps 5 --cpu-worlds 4096 --threads 16
-    run render 120 python3 benchmarks/render.py --res 64,256 --batch 1,256,1024
+    run render 150 python3 benchmarks/render.py --res 64,256 --batch 1,64,256,1024 --worlds-per-call 64
     run train 150 python3 benchmarks/train.py --batch 64 --steps 30
+    run train_tf32 120 python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --matmul-precision tf32
     run latency 90 python3 benchmarks/latency.py --formats stablehlo
     ;;
   tasks)
     run expert_bar 150 python3 benchmarks/expert_bar.py --task pick --num 1000 --batch-size 1000
-    run generate 200 python3 benchmarks/generate.py --task pick --num 1030 --image-size 256 --batch-size 256
+    # batch 64: the demo rollout vmaps the camera over the whole batch, whose GPU compile grows with it
+    run generate 200 python3 benchmarks/generate.py --task pick --num 1030 --image-size 256 --batch-size 64
     run evaluate 200 python3 benchmarks/evaluate.py --sizes 64,1024,4096 --cpu-worlds 256 --workers 16
     ;;
   all)  # everything once, trimmed to fit one 10-minute call
     run sim 110 python3 benchmarks/sim.py --batch 1,4096 --control-steps 5 --cpu-worlds 4096 --threads 16
-    run render 60 python3 benchmarks/render.py --res 256 --batch 1,1024
+    run render 90 python3 benchmarks/render.py --res 256 --batch 64,1024 --worlds-per-call 64
     run train 100 python3 benchmarks/train.py --batch 64 --steps 30 --models transformer,baseline
     run evaluate 110 python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds 256 --workers 16 --no-components
     run expert_bar 90 python3 benchmarks/expert_bar.py --task pick --num 1000 --batch-size 1000
     run latency 60 python3 benchmarks/latency.py --formats stablehlo
     ;;
   mini)  # the three headline tables, for a short device budget
-    run render 50 python3 benchmarks/render.py --res 256 --batch 1,1024
+    run render 90 python3 benchmarks/render.py --res 256 --batch 64,1024 --worlds-per-call 64
     run sim 90 python3 benchmarks/sim.py --batch 4096 --control-steps 5 --cpu-worlds 4096 --threads 16
     run train 80 python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --no-full
     ;;

@@ -110,6 +110,9 @@ def main():
     p.add_argument("--res", default="64,256", help="square resolutions, comma-separated")
     p.add_argument("--batch", default=None, help="batch sizes (default: 1,8,32 on CPU, 1,64,256,1024 on GPU)")
     p.add_argument("--block-size", type=int, default=4096, help="rays per lax.map block (0 = all pixels)")
+    p.add_argument("--worlds-per-call", type=int, default=0,
+                   help="render.render_batch: lax.map over chunks of this many worlds (0 = one vmap; "
+                        "the evaluator uses 64)")
     p.add_argument("--shadows", action="store_true", help="shadow rays for lights with castshadow")
     p.add_argument("--seg-only", action="store_true", help="time render_seg (no shading) instead")
     p.add_argument("--iters", type=int, default=3)
@@ -137,7 +140,7 @@ def main():
     print(f"device: {dev.device_kind} ({dev.platform}), jax {jax.__version__}, {os.cpu_count()} CPU cores")
     print(f"scene: {scene_name}; camera {cam_name!r}; {scene.ngeom} visible geoms "
           f"{[(render._TYPE_NAMES[t], n) for t, _, n in scene.groups]}; lights {scene.light_kind}; "
-          f"shadows {'on' if a.shadows else 'off'}; block {block}; {'seg only' if a.seg_only else 'rgb+seg'}")
+          f"shadows {'on' if a.shadows else 'off'}; block {block}; worlds/call {a.worlds_per_call or 'all'}; {'seg only' if a.seg_only else 'rgb+seg'}")
     worlds = random_worlds(m, max(batches))
     poses = [render.Poses.from_data(d) for d in worlds]
 
@@ -153,7 +156,10 @@ def main():
                 rows.append((r, b, None, None, None))
                 continue
             batch = stack(poses[:b])
-            fn = jax.jit(jax.vmap(one, in_axes=(None, 0)))
+            if a.worlds_per_call and not a.seg_only:
+                fn = jax.jit(lambda c, pz: render.render_batch(c, scene, pz, block, a.worlds_per_call))
+            else:
+                fn = jax.jit(jax.vmap(one, in_axes=(None, 0)))
             try:
                 t0 = time.perf_counter()
                 compiled = fn.lower(cam, batch).compile()

@@ -226,6 +226,7 @@ def bench_torch(cfg, args, inputs):
     from dail_jax.models import count_model_params
 
     dev = "cuda" if torch.cuda.is_available() else "cpu"
+    torch.set_float32_matmul_precision("high" if args.matmul_precision == "tf32" else "highest")
     torch.manual_seed(0)
     model = torch_twin(cfg).to(dev)
     n_torch = sum(p.numel() for p in model.parameters())
@@ -278,6 +279,9 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=20, help="timed steps per row")
     p.add_argument("--warmup", type=int, default=3, help="untimed steps (compile) per row")
     p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
+    p.add_argument("--matmul-precision", default="float32", choices=["float32", "tf32"],
+                   help="float32 matmuls for BOTH frameworks (like for like; JAX's GPU default is TF32, "
+                        "torch's is full float32) or TF32 for both")
     p.add_argument("--no-torch", action="store_true", help="skip the PyTorch twin")
     p.add_argument("--no-full", action="store_true", help="skip the full (gaze + policy) jax rows")
     p.add_argument("--torch-eager-opt", action="store_true", help="don't torch.compile the optimizer step")
@@ -285,11 +289,13 @@ def main(argv=None):
                    help="config override, e.g. --override model.dropout=0.0 (repeatable)")
     args = p.parse_args(argv)
 
+    jax.config.update("jax_default_matmul_precision", "tensorfloat32" if args.matmul_precision == "tf32" else "float32")
     rows = []
 
     def emit(row):  # print each row as soon as it is measured: a time limit then loses only the rest
         if not rows:
-            print(f"\ntrain-step throughput: task {args.task}, {args.dtype}, per-device batch {args.batch}, "
+            print(f"\ntrain-step throughput: task {args.task}, {args.dtype}, matmul {args.matmul_precision}, "
+                  f"per-device batch {args.batch}, "
                   f"{args.steps} timed steps after {args.warmup} warm-up")
             print(HEADER)
         rows.append(row)

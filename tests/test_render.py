@@ -259,6 +259,11 @@ def test_vmap_jit_matches_single(model):
         rgb_k, seg_k = one_jit(jax.tree.map(lambda x: x[k], dx))
         np.testing.assert_array_equal(np.asarray(seg_b[k]), np.asarray(seg_k))
         assert np.abs(np.asarray(rgb_b[k], int) - np.asarray(rgb_k, int)).max() <= 1
+    # render_batch (lax.map over padded world chunks) gives the vmapped images exactly
+    for w in (3, 4, 0):  # 4 worlds in chunks of 3 (padded), one chunk, plain vmap
+        rgb_c, seg_c = jax.jit(lambda d: render.render_batch(cam, scene, d, 128, worlds_per_call=w))(dx)
+        np.testing.assert_array_equal(np.asarray(rgb_c), np.asarray(rgb_b))
+        np.testing.assert_array_equal(np.asarray(seg_c), np.asarray(seg_b))
     # the worlds differ (the camera moves), and the seg matches mj_ray on the mjx state
     assert np.any(np.asarray(seg_b[0]) != np.asarray(seg_b[1]))
     d = random_state(m, np.random.default_rng(1))  # same first state as qpos[0]

@@ -217,7 +217,8 @@ class Evaluator:
 
   def __init__(self, task, source: str = "model", *, model_config=None, steps: int | None = None,
                video: int = 0, video_size: int = 128, devices: Sequence | None = None,
-               block_size: int | None = 4096, override: ActionOverride | None | bool = True):
+               block_size: int | None = 4096, render_worlds: int | None = 64,
+               override: ActionOverride | None | bool = True):
     if source not in SOURCES:
       raise EvalError(f"unknown policy {source!r}; valid: {', '.join(SOURCES)}")
     if source == "model" and model_config is None:
@@ -233,6 +234,7 @@ class Evaluator:
     cam_name = task.config.gaze.camera
     self.scene = render_lib.Scene.create(m)
     self.block_size = block_size
+    self.render_worlds = render_worlds  # worlds per camera call (render.render_batch: bounds its compile)
     self.model_config = model_config
     if source == "model":
       from dail_jax.models.pipeline import make_infer
@@ -257,7 +259,8 @@ class Evaluator:
 
   # ---------------------------------------------------------------------------- program
   def _render(self, data):
-    rgb, _ = render_lib.render(self.camera, self.scene, data, block_size=self.block_size)
+    """RGB of a batch of worlds (leading axis)."""
+    rgb, _ = render_lib.render_batch(self.camera, self.scene, data, self.block_size, self.render_worlds)
     return rgb
 
   def _program(self, params, norm, starts: Starts, switches, which):
@@ -279,7 +282,7 @@ class Evaluator:
       ts = ts.replace(gaze=gs)
       rec = {}
       if self.source == "model":
-        rgb = v(self._render)(s.data)
+        rgb = self._render(s.data)
         arm = v(env.arm_states)(s.data)
         out = self.infer(params, rgb, arm[:, :10], arm[:, 10:], norm)
         action = out["action"].astype(jnp.float32)
@@ -298,7 +301,7 @@ class Evaluator:
         ], s, ts, k_t)
         gaze = g_synth
         if K:
-          rec["frames"] = v(self._render)(jax.tree.map(lambda x: x[:K], s.data))
+          rec["frames"] = self._render(jax.tree.map(lambda x: x[:K], s.data))
       if K:
         rec["gaze"] = gaze[:K]
       if ov:

@@ -565,3 +565,37 @@ def render_seg(cam: Camera, scene: Scene, data, block_size: int | None = 4096):
     """Geom-id segmentation (H, W) int32 and ray distance (H, W) float32 without shading."""
     seg, depth = _run(cam, scene, data, block_size, False)
     return seg, depth
+
+
+def render_batch(cam: Camera, scene: Scene, data, block_size: int | None = 4096,
+                 worlds_per_call: int | None = 64):
+    """``jax.vmap(render)`` over a leading world axis, in ``lax.map`` steps of ``worlds_per_call``
+    worlds (the batch is padded with copies of world 0 and the padding dropped).
+
+    Why: on an H100 the XLA compile of the vmapped caster grew with the batch (256x256 RGB:
+    2.9 s at 8 worlds, 6.1 s at 32, 35.5 s at 64, not done in 110 s at 256), while frames/s
+    was already 24k at 64 worlds (docs/BENCHMARKS.md). Mapping over fixed-size world chunks keeps
+    the compiled body that of ``worlds_per_call`` worlds for any batch. ``None``/0 = plain vmap.
+    Returns (rgb (N, H, W, 3) uint8, seg (N, H, W) int32).
+    """
+    one = jax.vmap(lambda d: render(cam, scene, d, block_size))
+    n = jax.tree.leaves(data)[0].shape[0]
+    w = int(worlds_per_call or 0)
+    if not w or n <= w:
+        return one(data)
+    nc = -(-n // w)
+
+    # Strided chunks (chunk j = worlds j, j + nc, ...): the world axis stays the minor one, so a
+    # world-sharded batch (evaluation over several devices) keeps its sharding inside each step.
+    def chunked(x):
+        if nc * w != n:
+            x = jnp.concatenate([x, jnp.broadcast_to(x[:1], (nc * w - n,) + x.shape[1:])])
+        return jnp.swapaxes(x.reshape((w, nc) + x.shape[1:]), 0, 1)
+
+    def unchunked(y):
+        return jnp.swapaxes(y, 0, 1).reshape((nc * w,) + y.shape[2:])[:n]
+
+    poses = Poses(geom_xpos=data.geom_xpos, geom_xmat=data.geom_xmat, cam_xpos=data.cam_xpos,
+                  cam_xmat=data.cam_xmat, xpos=data.xpos, xmat=data.xmat)  # only what the camera reads
+    rgb, seg = jax.lax.map(one, jax.tree.map(chunked, poses))
+    return unchunked(rgb), unchunked(seg)
