@@ -210,7 +210,6 @@ def shared_evaluator(task, configs: list, **kw):
   sizes = {int(c.dataset.image_size) for c in configs}
   if len(sizes) != 1:
     raise ReproduceError(f"models of one evaluation stage need one image size, got {sorted(sizes)}")
-  ev = core.Evaluator(task, "model", model_config=configs[0], **kw)
   infers = [make_infer(c) for c in configs]
 
   def infer(params, image, left, right, norm):
@@ -223,8 +222,7 @@ def shared_evaluator(task, configs: list, **kw):
       return branch(0)()
     return jax.lax.switch(params["which"], [branch(i) for i in range(len(infers))])
 
-  ev.infer = infer  # read when the program is traced (first compile), after this assignment
-  return ev
+  return core.Evaluator(task, "model", model_config=configs[0], infer=infer, **kw)
 
 
 def evaluate_checkpoints(task, ckpts: list, labels: list, starts, seeds, *, steps=None, video=0, progress=True,

@@ -218,7 +218,7 @@ class Evaluator:
   def __init__(self, task, source: str = "model", *, model_config=None, steps: int | None = None,
                video: int = 0, video_size: int = 128, devices: Sequence | None = None,
                block_size: int | None = 4096, render_worlds: int | None = 64,
-               override: ActionOverride | None | bool = True):
+               override: ActionOverride | None | bool = True, infer: Callable | None = None):
     if source not in SOURCES:
       raise EvalError(f"unknown policy {source!r}; valid: {', '.join(SOURCES)}")
     if source == "model" and model_config is None:
@@ -239,7 +239,9 @@ class Evaluator:
     if source == "model":
       from dail_jax.models.pipeline import make_infer
       self.image_size = int(model_config.dataset.image_size)
-      self.infer = make_infer(model_config)
+      # ``infer`` replaces the model's own step (same signature as make_infer's), e.g. a
+      # lax.switch over several models so one compiled program serves them all (reproduce)
+      self.infer = infer or make_infer(model_config)
     else:
       self.image_size = int(video_size)
       self.infer = None
