@@ -89,7 +89,7 @@ class AttentionEvaluator(Evaluator):
       _, gs = v(lambda d, st, tg: gaze_lib.step(gcfg, env, d, st, tg))(s.data, ts.gaze, target)
       ts = ts.replace(gaze=gs)
       label = v(task.current_subtask)(ts)
-      rgb = v(self._render)(s.data)
+      rgb = self._render(s.data)
       arm = v(env.arm_states)(s.data)
       out = self.infer(params, rgb, arm[:, :10], arm[:, 10:], norm, return_attention=True)
       action = out["action"].astype(jnp.float32)
