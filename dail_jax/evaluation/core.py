@@ -112,16 +112,16 @@ class ReleaseOverride(ActionOverride):
     return {"fired": jnp.full((), -1, jnp.int32), "hold": jnp.zeros((), jnp.int32)}
 
   def apply(self, on, env_state, task_state, carry, action, close):
+    from dail_jax.tasks.knot_tying import programmed_release  # the one JAX copy of the rule
+
     arm = self.env.arm_states(env_state.data)
-    left, right = arm[:10], arm[10:]
-    both_closed = (left[9] < self.closed_deg) & (right[9] < self.closed_deg)
-    fire = on[self.switch] & (carry["fired"] < 0) & both_closed & ((left[1] - right[1]) > self.margin_m)
-    hold = jnp.where(fire, self.hold_steps, carry["hold"])
-    active = hold > 0
+    blocked = (carry["fired"] >= 0) | ~on[self.switch]  # fired already, or switched off
+    active, fired, hold = programmed_release(arm[:10], arm[10:], blocked, carry["hold"], self.margin_m,
+                                             self.closed_deg, self.hold_steps)
     action = jnp.where(active, action.at[13].set(C.GRIPPER_OPEN_DEG), action)
     close = jnp.where(active, close.at[1].set(0.0), close)
-    carry = {"fired": jnp.where(fire, env_state.step, carry["fired"]).astype(jnp.int32),
-             "hold": jnp.maximum(hold - 1, 0).astype(jnp.int32)}
+    carry = {"fired": jnp.where(fired & ~blocked, env_state.step, carry["fired"]).astype(jnp.int32),
+             "hold": hold}
     return action, close, carry
 
   def events(self, carry):

@@ -579,10 +579,12 @@ def render_batch(cam: Camera, scene: Scene, data, block_size: int | None = 4096,
     Returns (rgb (N, H, W, 3) uint8, seg (N, H, W) int32).
     """
     one = jax.vmap(lambda d: render(cam, scene, d, block_size))
-    n = jax.tree.leaves(data)[0].shape[0]
+    poses = Poses(geom_xpos=data.geom_xpos, geom_xmat=data.geom_xmat, cam_xpos=data.cam_xpos,
+                  cam_xmat=data.cam_xmat, xpos=data.xpos, xmat=data.xmat)  # only what the camera reads
+    n = poses.geom_xpos.shape[0]
     w = int(worlds_per_call or 0)
     if not w or n <= w:
-        return one(data)
+        return one(poses)
     nc = -(-n // w)
 
     # Strided chunks (chunk j = worlds j, j + nc, ...): the world axis stays the minor one, so a
@@ -595,7 +597,5 @@ def render_batch(cam: Camera, scene: Scene, data, block_size: int | None = 4096,
     def unchunked(y):
         return jnp.swapaxes(y, 0, 1).reshape((nc * w,) + y.shape[2:])[:n]
 
-    poses = Poses(geom_xpos=data.geom_xpos, geom_xmat=data.geom_xmat, cam_xpos=data.cam_xpos,
-                  cam_xmat=data.cam_xmat, xpos=data.xpos, xmat=data.xmat)  # only what the camera reads
     rgb, seg = jax.lax.map(one, jax.tree.map(chunked, poses))
     return unchunked(rgb), unchunked(seg)
