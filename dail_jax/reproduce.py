@@ -24,7 +24,6 @@ import math
 import os
 import tempfile
 import time
-from typing import Any
 
 import numpy as np
 

@@ -31,7 +31,7 @@ import math
 import os
 import sys
 import time
-from typing import Any, Iterator
+from typing import Iterator
 
 import jax
 import jax.numpy as jnp
@@ -46,7 +46,7 @@ from dail_jax.data.loader import prefetch
 from dail_jax.models import get_model
 from dail_jax.models.foveation import foveate
 from dail_jax.models.pipeline import gaze_inputs, normalize_action, normalize_state, to_float_image
-from dail_jax.train_data import TRAIN_KEYS, TrainData, epoch_order, open_train_data
+from dail_jax.train_data import TrainData, epoch_order, open_train_data
 
 METRIC_KEYS = ("loss", "gaze_nll", "policy", "l2", "l1", "angular", "bce")
 

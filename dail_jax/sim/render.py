@@ -420,7 +420,7 @@ def _normals(scene: Scene, idx, p, gpos, gmat):
     zero = jnp.zeros_like(q[:, 0])
     one = jnp.ones_like(zero)
     qx, qy, qz = q[:, 0], q[:, 1], q[:, 2]
-    s0, s1, s2 = size[:, 0], size[:, 1], size[:, 2]
+    s0, s1 = size[:, 0], size[:, 1]
     n_plane = jnp.stack([zero, zero, one], -1)
     n_sphere = q
     n_ell = q / jnp.maximum(size * size, _MINVAL)

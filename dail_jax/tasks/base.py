@@ -258,7 +258,6 @@ class Task:
 
   def current_subtask(self, ts: TaskState) -> jax.Array:
     """Index of the subtask the operator is working on: the first not yet achieved; -1 when all are."""
-    S = self.num_subtasks
     idx = jnp.argmin(ts.achieved.astype(jnp.int32))  # first False
     return jnp.where(jnp.all(ts.achieved), NO_SUBTASK, idx).astype(jnp.int32)
 

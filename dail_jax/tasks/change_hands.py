@@ -46,7 +46,6 @@ import os
 import jax
 import jax.numpy as jnp
 import ml_collections
-import mujoco
 import numpy as np
 
 from dail_jax.sim import constants as C
