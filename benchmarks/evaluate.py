@@ -8,8 +8,8 @@ JAX rows (the device JAX picks; random-init params: throughput does not depend o
             foveate -> Transformer -> Cartesian controller -> physics -> detectors, one jitted
             lax.scan over ``--steps`` control steps, N worlds in one chunk.
   physics   the same scan with only ``vmap(env.step)`` (IK + 20 MJX substeps), zero actions.
-  camera    the same scan with only ``vmap(render)`` of head_left (poses nudged per step so the
-            render cannot be hoisted out of the loop).
+  camera    the same scan with only ``render_batch`` of head_left, in the evaluator's chunks of
+            worlds (poses nudged per step so the render cannot be hoisted out of the loop).
   policy    the same scan with only ``make_infer`` on N images (nudged per step likewise).
 episodes/min = N * 60 / (run time of one episode), compile excluded; ``full+compile`` includes
 the first lower+compile (persistent cache OFF unless --cache, so it is the cold number).
@@ -41,7 +41,7 @@ def ints(s: str) -> list[int]:
     out = [int(x) for x in s.split(",") if x]
   except ValueError:
     raise argparse.ArgumentTypeError(f"expected comma-separated integers like 64,256, got {s!r}") from None
-  if not out or min(out) < 1:
+  if out and min(out) < 1:
     raise argparse.ArgumentTypeError(f"sizes must be >= 1, got {s!r}")
   return out
 
@@ -140,7 +140,7 @@ def cpu_peer(task, infer, params, norm, qpos0, steps, workers, image_size):
   cam = render_lib.Camera.create(m, task.config.gaze.camera, image_size, image_size)
   scene = render_lib.Scene.create(m)
   with jax.default_device(cpu):
-    render_b = jax.jit(jax.vmap(lambda p: render_lib.render(cam, scene, p)[0]))
+    render_b = jax.jit(lambda p: render_lib.render_batch(cam, scene, p, worlds_per_call=64)[0])
     infer_j = jax.jit(infer)
     params_c, norm_c = jax.device_put(params, cpu), jax.device_put(norm, cpu)
   n = len(qpos0)
@@ -274,7 +274,7 @@ def main(argv=None) -> int:
       def cam_step(c):
         d, acc = c
         d = d.replace(geom_xpos=d.geom_xpos + 1e-7)
-        img = jax.vmap(lambda dd: render_lib.render(cam, scene, dd)[0])(d)
+        img = render_lib.render_batch(cam, scene, d, ev.block_size, ev.render_worlds)[0]
         return d, acc + img[:, 0, 0, 0].astype(jnp.float32).sum()
       comp["camera"], _ = _scan_time(cam_step, (d0, jnp.zeros(())), args.steps, args.reps)
       img0 = jax.random.uniform(jax.random.PRNGKey(2), (n, S, S, 3))

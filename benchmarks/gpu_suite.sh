@@ -39,10 +39,24 @@ case "${1:-core}" in
     run expert_bar 90 python3 benchmarks/expert_bar.py --task pick --num 1000 --batch-size 1000
     run latency 60 python3 benchmarks/latency.py --formats stablehlo
     ;;
+  s3)  # what issues 2, 3, 5, 6 still lacked after session 2 (one call): the 1,024-world camera with
+       # render_batch, like-for-like train precision, both latency formats, 1,024 closed-loop episodes
+    python3 -c "import onnxruntime as o; print('onnxruntime', o.__version__, o.get_available_providers())" | tee -a "$out/device.txt"
+    run render 80 python3 benchmarks/render.py --res 256 --batch 64,1024 --worlds-per-call 64
+    run train_fp32 90 python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --matmul-precision float32
+    run train_tf32 70 python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --matmul-precision tf32
+    run latency 50 python3 benchmarks/latency.py --artifacts "${ARTIFACTS:-out/lat_art/stablehlo,out/lat_art/onnx}"
+    run evaluate 220 python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds 256 --workers 16 --no-components
+    ;;
+  s3tasks)  # issue 4's demo-generation target and the KnotTying expert bar at 1,000 positions
+    run generate 200 python3 benchmarks/generate.py --task pick --num 1030 --image-size 256 --batch-size 256
+    run kt_bar 330 python3 -m experiments.evaluate --task knot_tying --policy expert --initial-positions random \
+        --seed 1000 --num-episodes 1000 --out "$out/kt_bar"
+    ;;
   mini)  # the three headline tables, for a short device budget
     run render 90 python3 benchmarks/render.py --res 256 --batch 64,1024 --worlds-per-call 64
     run sim 90 python3 benchmarks/sim.py --batch 4096 --control-steps 5 --cpu-worlds 4096 --threads 16
     run train 80 python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --no-full
     ;;
-  *) echo "unknown section $1 (core|tasks|all)"; exit 2;;
+  *) echo "unknown section $1 (core|tasks|all|s3|s3tasks|mini)"; exit 2;;
 esac

@@ -83,7 +83,7 @@ class Rollout:
   """Builds the jitted batched rollout for one task. ``run(seeds) -> dict of numpy arrays``."""
 
   def __init__(self, task: base.Task, image_size: int | None = 256, noise=None, steps: int | None = None,
-               block_size: int | None = 4096):
+               block_size: int | None = 4096, render_worlds: int | None = 64):
     self.task = task
     self.steps = int(steps or task.episode_steps)
     self.image_size = image_size
@@ -93,44 +93,61 @@ class Rollout:
       self.camera = render_lib.Camera.create(m, task.config.gaze.camera, image_size, image_size)
       self.scene = render_lib.Scene.create(m)
     self.block_size = block_size
-    self._fn = jax.jit(jax.vmap(self.episode))
+    self.render_worlds = render_worlds
+    self._fn = jax.jit(self.batch)
 
-  def episode(self, key):
-    """One world: sample, reset, scan. Returns a dict of per-step arrays and episode-end values."""
-    task, env = self.task, self.task.env
+  def _start(self, key):
+    """One world: sample the initial position and reset; also its per-step expert keys."""
     k_init, k_reset, k_noise, k_exp = jax.random.split(key, 4)
-    init = task.sample_init(k_init)
-    s0, ts0 = task.reset_from_init(init, k_reset)
+    s0, ts0 = self.task.reset_from_init(self.task.sample_init(k_init), k_reset)
     ns0 = NoiseState(key=k_noise, remaining=jnp.zeros((), jnp.int32), offset=jnp.zeros((14,), jnp.float32))
-    gcfg = task.config.gaze
+    return (s0, ts0, ns0), jax.random.split(k_exp, self.steps)
+
+  def _world_step(self, carry, k):
+    """One world, one control step: gaze, expert label, noisy executed action, physics, detectors."""
+    task, env = self.task, self.task.env
+    s, ts, ns = carry
+    target = task.gaze_target(s, ts)
+    g, gs = gaze_lib.step(task.config.gaze, env, s.data, ts.gaze, target)
+    ts = ts.replace(gaze=gs)
+    arm = env.arm_states(s.data)
+    action, close = task.expert(s, ts, k)
+    off, ns = noise_step(self.noise, ns)
+    executed = action + off * jnp.repeat(task.noise_mask(s, ts), 7)
+    out = dict(state=jnp.concatenate([g, arm]), gaze=g, action=action, close=close, executed=executed,
+               subtask=task.current_subtask(ts), phase=ts.phase)
+    s = env.step(s, executed, close)
+    ts = task.update(s, ts)
+    out["achieved"] = ts.achieved
+    out["object_pos"] = s.data.qpos[env.object_qadr[:, None] + np.arange(3)[None]] if len(env.object_qadr) else jnp.zeros((0, 3))
+    return (s, ts, ns), out
+
+  def batch(self, keys):
+    """All worlds (one per key) through one ``lax.scan``; per-step arrays come out world-major.
+
+    The camera runs on the whole batch each step through ``render.render_batch`` (fixed-size
+    world chunks) rather than inside a per-world vmap: on a GPU the vmapped camera's compile
+    grew with the batch and did not finish at 256 worlds (docs/BENCHMARKS.md).
+    """
+    task = self.task
+    carry, step_keys = jax.vmap(self._start)(keys)
+    s0 = carry[0]
 
     def body(carry, k):
-      s, ts, ns = carry
-      target = task.gaze_target(s, ts)
-      g, gs = gaze_lib.step(gcfg, env, s.data, ts.gaze, target)
-      ts = ts.replace(gaze=gs)
       out = {}
       if self.image_size:
-        rgb, _ = render_lib.render(self.camera, self.scene, s.data, block_size=self.block_size)
-        out["images"] = rgb
-      arm = env.arm_states(s.data)
-      action, close = task.expert(s, ts, k)
-      off, ns = noise_step(self.noise, ns)
-      executed = action + off * jnp.repeat(task.noise_mask(s, ts), 7)
-      out.update(state=jnp.concatenate([g, arm]), gaze=g, action=action, close=close, executed=executed,
-                 subtask=task.current_subtask(ts), phase=ts.phase)
-      s = env.step(s, executed, close)
-      ts = task.update(s, ts)
-      out["achieved"] = ts.achieved
-      out["object_pos"] = s.data.qpos[env.object_qadr[:, None] + np.arange(3)[None]] if len(env.object_qadr) else jnp.zeros((0, 3))
-      return (s, ts, ns), out
+        out["images"], _ = render_lib.render_batch(self.camera, self.scene, carry[0].data, self.block_size,
+                                                   self.render_worlds)
+      carry, o = jax.vmap(self._world_step)(carry, k)
+      out.update(o)
+      return carry, out
 
-    keys = jax.random.split(k_exp, self.steps)
-    (s, ts, _), traj = jax.lax.scan(body, (s0, ts0, ns0), keys)
-    traj["success"] = task.success(ts)
+    (s, ts, _), traj = jax.lax.scan(body, carry, jnp.swapaxes(step_keys, 0, 1))
+    traj = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), traj)
+    traj["success"] = jax.vmap(task.success)(ts)
     traj["first_step"] = ts.first_step
     traj["failed"] = s.failed
-    traj["metrics"] = task.metrics(s, ts)
+    traj["metrics"] = jax.vmap(task.metrics)(s, ts)
     traj["qpos0"] = s0.data.qpos
     traj["qvel0"] = s0.data.qvel
     return traj
