@@ -27,8 +27,7 @@ case "${1:-core}" in
     ;;
   tasks)
     run expert_bar 150 python3 benchmarks/expert_bar.py --task pick --num 1000 --batch-size 1000
-    # batch 64: the demo rollout vmaps the camera over the whole batch, whose GPU compile grows with it
-    run generate 200 python3 benchmarks/generate.py --task pick --num 1030 --image-size 256 --batch-size 64
+    run generate 200 python3 benchmarks/generate.py --task pick --num 1030 --image-size 256 --batch-size 256
     run evaluate 200 python3 benchmarks/evaluate.py --sizes 64,1024,4096 --cpu-worlds 256 --workers 16
     ;;
   all)  # everything once, trimmed to fit one 10-minute call

@@ -22,10 +22,8 @@ The format itself (names, version, hash check) is defined in ``dail_jax.deploy``
 
 from __future__ import annotations
 
-import contextlib
 import datetime
 import json
-import logging
 import os
 import shutil
 import tempfile
@@ -36,6 +34,7 @@ import numpy as np
 
 import dail_jax
 from dail_jax import deploy
+from dail_jax.logs import quiet_loggers
 from dail_jax.models.pipeline import make_infer
 from dail_jax.models.transformer import ACTION_DIM, GRIPPER_DIM
 
@@ -140,24 +139,12 @@ def serialize_stablehlo(step, config, platforms=("cpu", "cuda")) -> tuple[bytes,
     return bytes(exp.serialize()), info
 
 
-@contextlib.contextmanager
-def _quiet_loggers(names=("onnx_ir", "onnx_ir.serde", "jax2onnx")):
-    old = [(n, logging.getLogger(n).level) for n in names]
-    for n in names:
-        logging.getLogger(n).setLevel(logging.ERROR)
-    try:
-        yield
-    finally:
-        for n, lvl in old:
-            logging.getLogger(n).setLevel(lvl)
-
-
 def serialize_onnx(step, config, attention: bool, opset: int = ONNX_OPSET) -> tuple[bytes, dict]:
     try:
         import jax2onnx
     except ImportError:
         raise ExportError("--format onnx needs jax2onnx and onnxruntime: pip install -e '.[export]'") from None
-    with _quiet_loggers():
+    with quiet_loggers("onnx_ir", "onnx_ir.serde", "jax2onnx"):
         model = jax2onnx.to_onnx(step, inputs=list(_arg_specs(config, BATCH_DIM)), model_name="dail_jax_policy",
                                  opset=opset, input_names=list(deploy.INPUT_NAMES),
                                  output_names=list(output_names(attention)))

@@ -43,6 +43,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from dail_jax import losses
 from dail_jax.data.loader import prefetch
+from dail_jax.logs import quiet_loggers
 from dail_jax.models import get_model
 from dail_jax.models.foveation import foveate
 from dail_jax.models.pipeline import gaze_inputs, normalize_action, normalize_state, to_float_image
@@ -280,9 +281,10 @@ def restore_checkpoint(path: str, cfg=None, which: str = "best"):
 
     Returns host numpy arrays. ``which`` = "best" or "latest".
     """
-    mgr = ocp.CheckpointManager(os.path.join(os.path.abspath(path), "checkpoints", which),
-                                item_names=("state", "meta"),
-                                options=ocp.CheckpointManagerOptions(read_only=True))
+    with quiet_loggers("absl"):  # orbax's read-only notice on every restore
+        mgr = ocp.CheckpointManager(os.path.join(os.path.abspath(path), "checkpoints", which),
+                                    item_names=("state", "meta"),
+                                    options=ocp.CheckpointManagerOptions(read_only=True))
     step = mgr.best_step() if which == "best" else mgr.latest_step()
     if step is None:
         raise FileNotFoundError(f"no {which} checkpoint under {path}/checkpoints/{which}")
