@@ -52,10 +52,21 @@ case "${1:-core}" in
     run kt_bar 330 python3 -m experiments.evaluate --task knot_tying --policy expert --initial-positions random \
         --seed 1000 --num-episodes 1000 --out "$out/kt_bar"
     ;;
+  short)  # issue 4's 1,030-demo generation timed through the CLI, then reproduce --scale short (Pick,
+          # one seed, 2,000 steps) in the same call; results (no data, no checkpoints) under $out/short
+    w=${SHORT_WORK:-/tmp/repro_short}
+    run short_demos 200 python3 -m experiments.generate_demos --task pick --out "$w/data/pick.h5" \
+        --batch-size 256 --compression none --no-progress
+    run short 380 python3 -m experiments.reproduce --scale short --out "$w" --results "$out/short/RESULTS.md" \
+        --max-seconds 240 --no-progress
+    mkdir -p "$out/short/work"
+    (cd "$w" && find eval attention runs \( -name '*.json' -o -name '*.png' -o -name '*.md' -o -name '*.jsonl' \) \
+        -not -path '*/checkpoints/*' | tar cf - -T - | tar xf - -C "$out/short/work")
+    ;;
   mini)  # the three headline tables, for a short device budget
     run render 90 python3 benchmarks/render.py --res 256 --batch 64,1024 --worlds-per-call 64
     run sim 90 python3 benchmarks/sim.py --batch 4096 --control-steps 5 --cpu-worlds 4096 --threads 16
     run train 80 python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --no-full
     ;;
-  *) echo "unknown section $1 (core|tasks|all|s3|s3tasks|mini)"; exit 2;;
+  *) echo "unknown section $1 (core|tasks|all|s3|s3tasks|short|mini)"; exit 2;;
 esac

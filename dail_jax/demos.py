@@ -52,13 +52,19 @@ def _check(cond, msg):
 
 def generate(task: str, num: int, out: str, *, batch_size: int = 64, image_size: int = 256, seed: int = 0,
              keep_failures: bool = False, noise_prob: float | None = None, video: int = 0,
-             max_attempts: int | None = None, progress: bool = True, config_overrides: dict | None = None) -> Summary:
-  """Roll out experts until `num` episodes are kept and write them to `out` (atomically)."""
+             max_attempts: int | None = None, progress: bool = True, config_overrides: dict | None = None,
+             compression: str = "gzip") -> Summary:
+  """Roll out experts until `num` episodes are kept and write them to `out` (atomically).
+
+  ``compression`` of the image chunks: "gzip" (smallest, the default), "lzf" (several times
+  faster to inflate), "none" (fastest to read when the file fits the page cache).
+  """
   _check(task in tasks_lib.task_names(), f"unknown task '{task}'; choose one of {', '.join(tasks_lib.task_names())}")
   _check(num >= 1, f"--num must be >= 1, got {num}")
   _check(batch_size >= 1, f"--batch-size must be >= 1, got {batch_size}")
   _check(image_size >= 8, f"--image-size must be >= 8 pixels, got {image_size}")
   _check(video >= 0, f"--video must be >= 0, got {video}")
+  _check(compression in ("gzip", "lzf", "none"), f"--compression must be gzip, lzf or none, got '{compression}'")
   out_dir = os.path.dirname(os.path.abspath(out))
   _check(not os.path.isdir(out), f"--out {out} is a directory; give a file path such as data/{task}.h5")
   try:
@@ -97,7 +103,7 @@ def generate(task: str, num: int, out: str, *, batch_size: int = 64, image_size:
   videos = []
   vid_dir = os.path.splitext(out)[0] + "_videos"
   try:
-    with DatasetWriter(out, meta, timestamp=False) as writer:
+    with DatasetWriter(out, meta, timestamp=False, compression=compression) as writer:
       while kept < num:
         _check(attempted < max_attempts,
                f"only {kept} of {num} episodes succeeded in {attempted} attempts; raise --max-attempts or use --keep-failures")

@@ -87,6 +87,9 @@ class Scale:
   # model (both seeds), so each stays inside a 10-minute GPU call.
   eval_groups: str = "shared"
   fast_compile: bool = False  # the CLI sets FAST_COMPILE_XLA_FLAGS before JAX starts
+  demo_compression: str = "gzip"  # image chunks of the demo files (see demos.generate)
+  seeds: tuple = SEEDS  # training seeds of every model (the paper: 0 and 1)
+  note: str = ""  # what this scale is and is not evidence of (printed at the top of RESULTS.md)
 
 
 SCALES = {
@@ -96,8 +99,17 @@ SCALES = {
                    "smoke", {"train.max_steps": 4, "train.progress": False}, 4, None, 2, True,
                    eval_groups="shared", fast_compile=True),
     # GPU: the paper's demo counts, 256 px, paper configs (RAdam lr 1e-5, 100 epochs), 1024 worlds.
-    "full": Scale("full", ("pick", "box_push", "change_hands", "knot_tying"), None, 256, 64, "", {}, 1024, None,
+    "full": Scale("full", ("pick", "box_push", "change_hands", "knot_tying"), None, 256, 256, "", {}, 1024, None,
                   256, False, eval_groups="per_model"),
+    # GPU, ONE 10-minute call, Pick only: the paper's 1,030 demos at 256 px (uncompressed: the
+    # loader then reads from the page cache instead of inflating gzip) and its three models, but
+    # 2,000 steps (~1.5 epochs; paper 100) at lr 3e-4 (paper 1e-5), one seed, 1,024 evaluation
+    # worlds, attention on 128 validation episodes (offline, as the paper's figures).
+    "short": Scale("short", ("pick",), None, 256, 256, "", {"train.max_steps": 2000, "optim.lr": 3e-4}, 1024,
+                   None, 128, True, eval_groups="shared", demo_compression="none", seeds=(0,),
+                   note="**Short scale: the paper's data and models, but about 1.5% of its training budget (2,000 "
+                        "steps at lr 3e-4; paper: 100 epochs at 1e-5) and one seed.** The verdicts are about "
+                        "these under-trained models, not about the paper's claims at its budget."),
 }
 
 
@@ -105,8 +117,8 @@ def models_for(task: str) -> tuple:
   return ("transformer", "baseline", "baseline_gap") if task == "pick" else ("transformer", "baseline")
 
 
-def labels_for(task: str):
-  return [(m, s, f"{m}_s{s}") for m in models_for(task) for s in SEEDS]
+def labels_for(task: str, seeds=SEEDS):
+  return [(m, s, f"{m}_s{s}") for m in models_for(task) for s in seeds]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -131,7 +143,7 @@ def units_for(task: str) -> list:
 
 def eval_groups(scale: Scale, task: str) -> list:
   """(group name, [(model, seed, label)]) evaluated together in one stage."""
-  labels = labels_for(task)
+  labels = labels_for(task, scale.seeds)
   if scale.eval_groups == "shared":
     return [("all", labels)]
   return [(m, [x for x in labels if x[0] == m]) for m in models_for(task)]
@@ -283,7 +295,7 @@ def stage_demos(scale: Scale, p: Paths, progress: bool) -> dict:
   from dail_jax import demos
   s = demos.generate(p.unit.task, demo_count(scale, p.unit), p.data, batch_size=scale.demo_batch,
                      image_size=scale.image_size, seed=0, progress=progress,
-                     config_overrides=p.unit.task_overrides or None)
+                     config_overrides=p.unit.task_overrides or None, compression=scale.demo_compression)
   return {"line": s.line()}
 
 
@@ -397,7 +409,7 @@ def unit_numbers(scale: Scale, out: str, unit: Unit) -> dict:
   metric_names = list(first["models"][0]["metrics"])  # the task's report metrics (BoxPush errors)
   comps = []
   for opp in models_for(unit.task)[1:]:
-    for seed in SEEDS:
+    for seed in scale.seeds:
       a, b = eps[f"transformer_s{seed}"], eps[f"{opp}_s{seed}"]
       if unit.task == "box_push":  # claim (b) is about errors; lower is better: baseline - transformer > 0
         for m in metric_names:
@@ -440,9 +452,9 @@ def task_numbers(scale: Scale, out: str, task_name: str) -> dict:
           "comparisons": [c for s in parts for c in parts[s]["comparisons"]], "metric_names": []}
 
 
-def attention_numbers(out: str, task_name: str) -> list:
+def attention_numbers(out: str, task_name: str, seeds=SEEDS) -> list:
   comps = []
-  for seed in SEEDS:
+  for seed in seeds:
     path = os.path.join(Paths(out, Unit(task_name)).attention(seed), "attention.json")
     if not os.path.exists(path):
       continue
@@ -504,9 +516,9 @@ def build_report(scale: Scale, out: str, task_names, stage_log: list, json_name:
   train_info = {}
   for t in task_names:
     for u in units_for(t):
-      for m, s, label in labels_for(t):
+      for m, s, label in labels_for(t, scale.seeds):
         train_info[f"{u.key}/{label}"] = json.load(open(Paths(out, u).train_done(m, s)))
-  att = [c for t in task_names if t != "knot_tying" for c in attention_numbers(out, t)]
+  att = [c for t in task_names if t != "knot_tying" for c in attention_numbers(out, t, scale.seeds)]
   claims = {}
   for key, (task, _) in CLAIMS.items():
     comps = att if key == "d" else (numbers[task]["comparisons"] if task in numbers else [])
@@ -519,6 +531,8 @@ def build_report(scale: Scale, out: str, task_names, stage_log: list, json_name:
   if scale.name == "smoke":
     L += ["**Smoke scale: this exercises the pipeline, it is not evidence about the paper.** The models are "
           f"{_train_budget(scale)}, so near-zero success and 'not reproduced' verdicts are expected.", ""]
+  if scale.note:
+    L += [scale.note, ""]
   if scale.name == "full":
     L += ["Full scale: paper demonstration counts, 256-px images, the paper's training configs, "
           f"{scale.eval_episodes} evaluation initial positions per task.", ""]
@@ -618,7 +632,7 @@ def stages(scale: Scale, out: str, task_names, progress: bool, video: int = 0):
     for u in units_for(t):
       p = Paths(out, u)
       yield f"{u.key}/demos", p.data, (lambda p=p: stage_demos(scale, p, progress))
-      for m, s, label in labels_for(t):
+      for m, s, label in labels_for(t, scale.seeds):
         yield (f"{u.key}/train/{label}", p.train_done(m, s),
                (lambda p=p, m=m, s=s: stage_train(scale, p, m, s, progress)))
       for g, labels in eval_groups(scale, t):
@@ -626,7 +640,7 @@ def stages(scale: Scale, out: str, task_names, progress: bool, video: int = 0):
                (lambda p=p, g=g, labels=labels: stage_evaluate(scale, p, g, labels, progress, video)))
       if t == "knot_tying":  # claim (d) is about Pick and BoxPush; no attention stage here
         continue
-      for s in SEEDS:
+      for s in scale.seeds:
         yield (f"{u.key}/attention/transformer_s{s}", os.path.join(p.attention(s), "attention.json"),
                (lambda p=p, s=s: stage_attention(scale, p, s, progress)))
 

@@ -38,6 +38,9 @@ def parse_args(argv=None):
   p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                  help="override a top-level task config field, e.g. --set episode_steps=100 "
                       "(KnotTying per subtask: --set init_subtask=pull_out --set last_subtask=pull_out)")
+  p.add_argument("--compression", default="gzip", choices=("gzip", "lzf", "none"),
+                 help="image chunk compression: gzip (smallest, default), lzf (faster to read), none "
+                      "(fastest when the file fits in RAM; 1,030 Pick demos at 256 px are ~16 GB)")
   p.add_argument("--no-progress", action="store_true", help="no progress bar")
   return p.parse_args(argv)
 
@@ -60,7 +63,7 @@ def main(argv=None) -> int:
     s = demos.generate(args.task, num, args.out, batch_size=args.batch_size, image_size=args.image_size,
                        seed=args.seed, keep_failures=args.keep_failures, noise_prob=args.noise_prob,
                        video=args.video, max_attempts=args.max_attempts, progress=not args.no_progress,
-                       config_overrides=overrides)
+                       config_overrides=overrides, compression=args.compression)
   except (demos.GenerateError, ValueError, OSError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2

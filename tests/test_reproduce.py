@@ -220,6 +220,25 @@ def test_knot_tying_subtask_units_merge_into_one_table(tmp_path):
     rp.task_numbers(scale, out, "knot_tying")
 
 
+def test_short_scale_runs_one_seed_and_compares_it(tmp_path):
+  """The one-call GPU scale trains seed 0 only: its stages, paired comparisons and the note that
+  says what it is not evidence of all follow scale.seeds."""
+  sc = rp.SCALES["short"]
+  assert sc.seeds == (0,) and sc.demo_compression == "none" and sc.attention_offline
+  names = [n for n, _, _ in rp.stages(sc, str(tmp_path), ["pick"], False)]
+  assert names == ["pick/demos", "pick/train/transformer_s0", "pick/train/baseline_s0",
+                   "pick/train/baseline_gap_s0", "pick/evaluate/all", "pick/attention/transformer_s0"]
+  n, rng = 30, np.random.default_rng(2)
+  labels = [lb for _, _, lb in rp.labels_for("pick", sc.seeds)]
+  truth = {lb: rng.random(n) < (0.7 if lb.startswith("transformer") else 0.4) for lb in labels}
+  _fake_unit_eval(rp.Paths(str(tmp_path), rp.Unit("pick")).eval("all"), labels, "apple", truth, n)
+  nb = rp.task_numbers(sc, str(tmp_path), "pick")
+  assert sorted((c["vs"], c["seed"]) for c in nb["comparisons"]) == [("baseline", 0), ("baseline_gap", 0)]
+  ref = stats.paired_difference(truth["transformer_s0"], truth["baseline_gap_s0"])
+  got = [c for c in nb["comparisons"] if c["vs"] == "baseline_gap"][0]
+  assert got["diff"] == pytest.approx(ref["diff"])
+
+
 def test_rerun_skips_completed_stages(smoke):
   out, _, _ = smoke
   before = _mtimes(out)
