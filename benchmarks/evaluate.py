@@ -223,6 +223,8 @@ def main(argv=None) -> int:
   p.add_argument("--no-components", action="store_true", help="skip the physics/camera/policy-alone rows")
   p.add_argument("--reps", type=int, default=2)
   p.add_argument("--cache", action="store_true", help="keep JAX's persistent compile cache on")
+  p.add_argument("--render-block", type=int, default=4096, help="camera rays per lax.map block (Evaluator block_size)")
+  p.add_argument("--render-worlds", type=int, default=64, help="worlds per camera call (Evaluator render_worlds)")
   args = p.parse_args(argv)
 
   import jax
@@ -249,11 +251,13 @@ def main(argv=None) -> int:
   dev = core.device_info()
   print(f"device: {dev['platform']} x{dev['count']} ({', '.join(dev['kinds'])}); host cores {os.cpu_count()}; "
         f"model {cfg.model.name} ({'smoke' if args.smoke else 'paper'} config, {S} px image, "
-        f"{cfg.model.crop_size} px crop); {args.steps} control steps/episode; cache {'on' if args.cache else 'off'}")
+        f"{cfg.model.crop_size} px crop); {args.steps} control steps/episode; cache {'on' if args.cache else 'off'}; "
+        f"camera {args.render_worlds} worlds x {args.render_block} rays per call")
   print()
   hdr = f"{'path':<30}{'N':>6}{'compile s':>11}{'s/episode-batch':>17}{'episodes/min':>14}{'phys %':>8}{'cam %':>7}{'pol %':>7}"
   print(hdr, flush=True)
-  ev = core.Evaluator(task, "model", model_config=cfg, steps=args.steps)
+  ev = core.Evaluator(task, "model", model_config=cfg, steps=args.steps, block_size=args.render_block,
+                      render_worlds=args.render_worlds)
   cam = render_lib.Camera.create(env.mj_model, task.config.gaze.camera, S, S)
   scene = render_lib.Scene.create(env.mj_model)
   for n in args.sizes:

@@ -41,11 +41,11 @@ case "${1:-core}" in
   s3)  # what issues 2, 3, 5, 6 still lacked after session 2 (one call): the 1,024-world camera with
        # render_batch, like-for-like train precision, both latency formats, 1,024 closed-loop episodes
     python3 -c "import onnxruntime as o; print('onnxruntime', o.__version__, o.get_available_providers())" | tee -a "$out/device.txt"
-    run render 80 python3 benchmarks/render.py --res 256 --batch 64,1024 --worlds-per-call 64
-    run train_fp32 90 python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --matmul-precision float32
-    run train_tf32 70 python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --matmul-precision tf32
-    run latency 50 python3 benchmarks/latency.py --artifacts "${ARTIFACTS:-out/lat_art/stablehlo,out/lat_art/onnx}"
-    run evaluate 220 python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds 256 --workers 16 --no-components
+    run evaluate 270 python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds 256 --workers 16 --reps 1
+    run render 75 python3 benchmarks/render.py --res 256 --batch 1024 --worlds-per-call 64
+    run train_fp32 80 python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --matmul-precision float32
+    run latency 45 python3 benchmarks/latency.py --artifacts "${ARTIFACTS:-out/lat_art/stablehlo,out/lat_art/onnx}"
+    run train_tf32 60 python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --matmul-precision tf32
     ;;
   s3tasks)  # issue 4's demo-generation target and the KnotTying expert bar at 1,000 positions
     run generate 200 python3 benchmarks/generate.py --task pick --num 1030 --image-size 256 --batch-size 256
@@ -63,10 +63,34 @@ case "${1:-core}" in
     (cd "$w" && find eval attention runs \( -name '*.json' -o -name '*.png' -o -name '*.md' -o -name '*.jsonl' \) \
         -not -path '*/checkpoints/*' | tar cf - -T - | tar xf - -C "$out/short/work")
     ;;
+  s4)  # session 3: the camera's GPU compile grew with worlds x rays per call (35.5 s at 64 x 4096, not
+       # done at 1024 with 64-world chunks in 75 s): sweep smaller calls, then evaluate with the best
+    for cfg in 32:4096 64:2048 128:1024 64:1024; do
+      run "render_${cfg/:/x}" 45 python3 benchmarks/render.py --res 256 --batch 1024 --iters 2 \
+          --worlds-per-call "${cfg%%:*}" --block-size "${cfg##*:}"
+    done
+    best=$(python3 - "$out" <<'PY'
+import glob, re, sys
+rows = []
+for f in glob.glob(sys.argv[1] + "/render_*x*.txt"):
+    m = re.search(r"batch 1024: compile ([0-9.]+)s, .*?([0-9,]+) frames/s", open(f).read())
+    if m:
+        w, b = re.search(r"render_(\d+)x(\d+)", f).groups()
+        rows.append((float(m.group(2).replace(",", "")), w, b, float(m.group(1))))
+print(f"{max(rows)[1]} {max(rows)[2]}" if rows else "32 4096")
+PY
+)
+    echo "best camera call (worlds rays): $best" | tee -a "$out/device.txt"
+    run train_fp32 110 python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --no-full \
+        --matmul-precision float32
+    left=$(( ${S4_BUDGET:-500} - SECONDS ))
+    run evaluate "$left" python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds 256 --workers 16 --reps 1 \
+        --no-components --render-worlds "${best% *}" --render-block "${best#* }"
+    ;;
   mini)  # the three headline tables, for a short device budget
     run render 90 python3 benchmarks/render.py --res 256 --batch 64,1024 --worlds-per-call 64
     run sim 90 python3 benchmarks/sim.py --batch 4096 --control-steps 5 --cpu-worlds 4096 --threads 16
     run train 80 python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --no-full
     ;;
-  *) echo "unknown section $1 (core|tasks|all|s3|s3tasks|short|mini)"; exit 2;;
+  *) echo "unknown section $1 (core|tasks|all|s3|s3tasks|short|s4|mini)"; exit 2;;
 esac
