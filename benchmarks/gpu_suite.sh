@@ -14,6 +14,8 @@ run() {  # run NAME SECONDS CMD...
   echo "=== $name ($(date -u +%FT%TZ)): $*" | tee -a "$out/$name.txt"
   timeout "$secs" "$@" 2>&1 | grep -v -E "Failed to import (warp|mujoco_warp)" | tee -a "$out/$name.txt"
   echo "=== $name exit ${PIPESTATUS[0]}" | tee -a "$out/$name.txt"
+  # torch.compile's inductor workers can outlive a timed-out row and load the host for the next
+  pkill -9 -f "_inductor/compile_worker" 2>/dev/null || true
 }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/device.txt"
 python3 -c "import jax, mujoco; print('jax', jax.__version__, 'mujoco', mujoco.__version__, jax.devices())" | tee -a "$out/device.txt"
@@ -65,8 +67,8 @@ case "${1:-core}" in
     ;;
   s4)  # session 3: the camera's GPU compile grew with worlds x rays per call (35.5 s at 64 x 4096, not
        # done at 1024 with 64-world chunks in 75 s): sweep smaller calls, then evaluate with the best
-    for cfg in 32:4096 64:2048 128:1024 64:1024; do
-      run "render_${cfg/:/x}" 45 python3 benchmarks/render.py --res 256 --batch 1024 --iters 2 \
+    for cfg in ${S4_CFGS:-32:4096 64:2048 128:1024}; do
+      run "render_${cfg/:/x}" "${S4_RENDER_S:-40}" python3 benchmarks/render.py --res 256 --batch 1024 --iters 2 \
           --worlds-per-call "${cfg%%:*}" --block-size "${cfg##*:}"
     done
     best=$(python3 - "$out" <<'PY'
@@ -81,7 +83,7 @@ print(f"{max(rows)[1]} {max(rows)[2]}" if rows else "32 4096")
 PY
 )
     echo "best camera call (worlds rays): $best" | tee -a "$out/device.txt"
-    run train_fp32 110 python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --no-full \
+    run train_fp32 "${S4_TRAIN_S:-100}" python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --no-full \
         --matmul-precision float32
     left=$(( ${S4_BUDGET:-500} - SECONDS ))
     run evaluate "$left" python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds 256 --workers 16 --reps 1 \
