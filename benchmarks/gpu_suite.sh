@@ -86,7 +86,7 @@ PY
     run train_fp32 "${S4_TRAIN_S:-100}" python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --no-full \
         --matmul-precision float32
     left=$(( ${S4_BUDGET:-500} - SECONDS ))
-    run evaluate "$left" python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds 256 --workers 16 --reps 1 \
+    [ "$left" -gt 20 ] && run evaluate "$left" python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds 256 --workers 16 --reps 1 \
         --no-components --render-worlds "${best% *}" --render-block "${best#* }"
     ;;
   mini)  # the three headline tables, for a short device budget
