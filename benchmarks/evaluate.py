@@ -224,7 +224,7 @@ def main(argv=None) -> int:
   p.add_argument("--reps", type=int, default=2)
   p.add_argument("--cache", action="store_true", help="keep JAX's persistent compile cache on")
   p.add_argument("--render-block", type=int, default=4096, help="camera rays per lax.map block (Evaluator block_size)")
-  p.add_argument("--render-worlds", type=int, default=64, help="worlds per camera call (Evaluator render_worlds)")
+  p.add_argument("--render-worlds", type=int, default=32, help="worlds per camera call (Evaluator render_worlds)")
   args = p.parse_args(argv)
 
   import jax

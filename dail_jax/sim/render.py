@@ -568,14 +568,16 @@ def render_seg(cam: Camera, scene: Scene, data, block_size: int | None = 4096):
 
 
 def render_batch(cam: Camera, scene: Scene, data, block_size: int | None = 4096,
-                 worlds_per_call: int | None = 64):
+                 worlds_per_call: int | None = 32):
     """``jax.vmap(render)`` over a leading world axis, in ``lax.map`` steps of ``worlds_per_call``
     worlds (the batch is padded with copies of world 0 and the padding dropped).
 
     Why: on an H100 the XLA compile of the vmapped caster grew with the batch (256x256 RGB:
     2.9 s at 8 worlds, 6.1 s at 32, 35.5 s at 64, not done in 110 s at 256), while frames/s
     was already 24k at 64 worlds (docs/BENCHMARKS.md). Mapping over fixed-size world chunks keeps
-    the compiled body that of ``worlds_per_call`` worlds for any batch. ``None``/0 = plain vmap.
+    the compiled body that of ``worlds_per_call`` worlds for any batch. The default is 32, the
+    largest measured body that compiled fast (6.1 s, 18.5k frames/s); 64-world chunks at 1,024
+    worlds did not compile within 75 s. ``None``/0 = plain vmap.
     Returns (rgb (N, H, W, 3) uint8, seg (N, H, W) int32).
     """
     one = jax.vmap(lambda d: render(cam, scene, d, block_size))

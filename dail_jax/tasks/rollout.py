@@ -83,7 +83,7 @@ class Rollout:
   """Builds the jitted batched rollout for one task. ``run(seeds) -> dict of numpy arrays``."""
 
   def __init__(self, task: base.Task, image_size: int | None = 256, noise=None, steps: int | None = None,
-               block_size: int | None = 4096, render_worlds: int | None = 64):
+               block_size: int | None = 4096, render_worlds: int | None = 32):
     self.task = task
     self.steps = int(steps or task.episode_steps)
     self.image_size = image_size
