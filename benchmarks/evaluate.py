@@ -140,7 +140,7 @@ def cpu_peer(task, infer, params, norm, qpos0, steps, workers, image_size):
   cam = render_lib.Camera.create(m, task.config.gaze.camera, image_size, image_size)
   scene = render_lib.Scene.create(m)
   with jax.default_device(cpu):
-    render_b = jax.jit(lambda p: render_lib.render_batch(cam, scene, p, worlds_per_call=64)[0])
+    render_b = jax.jit(lambda p: render_lib.render_batch(cam, scene, p)[0])
     infer_j = jax.jit(infer)
     params_c, norm_c = jax.device_put(params, cpu), jax.device_put(norm, cpu)
   n = len(qpos0)

@@ -49,11 +49,6 @@ case "${1:-core}" in
     run latency 45 python3 benchmarks/latency.py --artifacts "${ARTIFACTS:-out/lat_art/stablehlo,out/lat_art/onnx}"
     run train_tf32 60 python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --matmul-precision tf32
     ;;
-  s3tasks)  # issue 4's demo-generation target and the KnotTying expert bar at 1,000 positions
-    run generate 200 python3 benchmarks/generate.py --task pick --num 1030 --image-size 256 --batch-size 256
-    run kt_bar 330 python3 -m experiments.evaluate --task knot_tying --policy expert --initial-positions random \
-        --seed 1000 --num-episodes 1000 --out "$out/kt_bar"
-    ;;
   short)  # issue 4's 1,030-demo generation timed through the CLI, then reproduce --scale short (Pick,
           # one seed, 2,000 steps) in the same call; results (no data, no checkpoints) under $out/short
     w=${SHORT_WORK:-/tmp/repro_short}
@@ -94,5 +89,5 @@ PY
     run sim 90 python3 benchmarks/sim.py --batch 4096 --control-steps 5 --cpu-worlds 4096 --threads 16
     run train 80 python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --no-full
     ;;
-  *) echo "unknown section $1 (core|tasks|all|s3|s3tasks|short|s4|mini)"; exit 2;;
+  *) echo "unknown section $1 (core|tasks|all|s3|short|s4|mini)"; exit 2;;
 esac

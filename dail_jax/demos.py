@@ -21,6 +21,7 @@ import numpy as np
 from dail_jax import tasks as tasks_lib
 from dail_jax import video
 from dail_jax.data import DatasetMeta, DatasetWriter, Episode
+from dail_jax.data.hdf5 import COMPRESSIONS
 from dail_jax.tasks import rollout as rollout_lib
 
 
@@ -64,7 +65,8 @@ def generate(task: str, num: int, out: str, *, batch_size: int = 64, image_size:
   _check(batch_size >= 1, f"--batch-size must be >= 1, got {batch_size}")
   _check(image_size >= 8, f"--image-size must be >= 8 pixels, got {image_size}")
   _check(video >= 0, f"--video must be >= 0, got {video}")
-  _check(compression in ("gzip", "lzf", "none"), f"--compression must be gzip, lzf or none, got '{compression}'")
+  # checked here, not only by DatasetWriter: that opens after the rollout's compile
+  _check(compression in COMPRESSIONS, f"--compression must be one of {', '.join(COMPRESSIONS)}, got '{compression}'")
   out_dir = os.path.dirname(os.path.abspath(out))
   _check(not os.path.isdir(out), f"--out {out} is a directory; give a file path such as data/{task}.h5")
   try:

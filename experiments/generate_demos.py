@@ -19,6 +19,7 @@ import ast
 import sys
 
 from dail_jax import tasks
+from dail_jax.data.hdf5 import COMPRESSIONS
 
 
 def parse_args(argv=None):
@@ -38,9 +39,9 @@ def parse_args(argv=None):
   p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                  help="override a top-level task config field, e.g. --set episode_steps=100 "
                       "(KnotTying per subtask: --set init_subtask=pull_out --set last_subtask=pull_out)")
-  p.add_argument("--compression", default="gzip", choices=("gzip", "lzf", "none"),
+  p.add_argument("--compression", default="gzip", choices=COMPRESSIONS,
                  help="image chunk compression: gzip (smallest, default), lzf (faster to read), none "
-                      "(fastest when the file fits in RAM; 1,030 Pick demos at 256 px are ~16 GB)")
+                      "(fastest when the file fits in RAM; 1,030 Pick demos at 256 px: up to 1,030 x 80 frames x 192 KiB = 16 GB)")
   p.add_argument("--no-progress", action="store_true", help="no progress bar")
   return p.parse_args(argv)
 

@@ -84,6 +84,9 @@ def _str_array(items: Iterable[str]) -> np.ndarray:
     return np.array(list(items), dtype=h5py.string_dtype())
 
 
+COMPRESSIONS = ("gzip", "lzf", "none")  # image-chunk codecs DatasetWriter accepts
+
+
 class DatasetWriter:
     """Streams episodes into ``path`` atomically.
 
@@ -104,7 +107,7 @@ class DatasetWriter:
         self.path = os.fspath(path)
         if os.path.exists(self.path) and not overwrite:
             raise DatasetError(f"{self.path}: already exists (pass overwrite=True to replace it)")
-        if compression not in ("gzip", "lzf", "none"):
+        if compression not in COMPRESSIONS:
             raise DatasetError(f"compression must be 'gzip', 'lzf' or 'none', got '{compression}'")
         if timestamp and not meta.created_utc:
             meta = DatasetMeta.from_dict({**meta.to_dict(), "created_utc": now_utc()})
