@@ -267,6 +267,13 @@ def main(argv=None) -> int:
     out, _, timing = ev.run(params, norm, starts, chunk=n, progress=False)
     wall = time.perf_counter() - t0
     run_s = timing["run_s"]
+    # The full rows print before the components run, so a time limit that cuts the components
+    # (three more compiles) still leaves the headline numbers.
+    print(f"{'JAX full (' + dev['platform'] + ')':<30}{n:>6}{timing['compile_s']:>11.1f}{run_s:>17.2f}"
+          f"{n * 60 / run_s:>14,.0f}", flush=True)
+    print(f"{'JAX full+compile':<30}{n:>6}{'':>11}{wall:>17.2f}{n * 60 / wall:>14,.0f}", flush=True)
+    if out["failed"].any():
+      print(f"  note: {int(out['failed'].sum())} worlds went non-finite")
     comp = {}
     if not args.no_components:
       s0, _ = jax.jit(jax.vmap(task.reset_from_init))(jax.tree.map(jnp.asarray, starts.init),
@@ -290,14 +297,9 @@ def main(argv=None) -> int:
         return jnp.clip(img + 1e-3 * o["action"][:, :1, None, None], 0, 1), acc + o["action"].sum()
       comp["policy"], _ = _scan_time(pol_step, (img0, jnp.zeros(())), args.steps, args.reps)
     tot = sum(comp.values()) or np.nan
-    pct = lambda k: f"{100 * comp[k] / tot:>6.0f}%" if comp else f"{'-':>7}"
-    print(f"{'JAX full (' + dev['platform'] + ')':<30}{n:>6}{timing['compile_s']:>11.1f}{run_s:>17.2f}"
-          f"{n * 60 / run_s:>14,.0f}{pct('physics'):>8}{pct('camera'):>7}{pct('policy'):>7}", flush=True)
-    print(f"{'JAX full+compile':<30}{n:>6}{'':>11}{wall:>17.2f}{n * 60 / wall:>14,.0f}", flush=True)
     for k, v in comp.items():
-      print(f"{'  ' + k + ' alone':<30}{n:>6}{'':>11}{v:>17.2f}{n * 60 / v:>14,.0f}", flush=True)
-    if out["failed"].any():
-      print(f"  note: {int(out['failed'].sum())} worlds went non-finite")
+      print(f"{'  ' + k + ' alone':<30}{n:>6}{'':>11}{v:>17.2f}{n * 60 / v:>14,.0f}{100 * v / tot:>7.0f}% of the three",
+            flush=True)
   for n in (args.cpu_worlds or []):
     starts, _ = inputs.random_starts(task, 0, n)
     s0, _ = jax.jit(jax.vmap(task.reset_from_init))(jax.tree.map(jnp.asarray, starts.init),
@@ -309,8 +311,8 @@ def main(argv=None) -> int:
     print(f"{'CPU MuJoCo peer (' + str(min(args.workers, n)) + ' proc)':<30}{n:>6}{'-':>11}{ep_s:>17.2f}"
           f"{n * 60 / ep_s:>14,.0f}{100 * f[0]:>7.0f}%{100 * f[1]:>6.0f}%{100 * f[2]:>6.0f}%", flush=True)
   print()
-  print("phys/cam/pol %: JAX rows = share of the sum of the three components timed alone; "
-        "CPU peer = share of its measured step time (camera + policy on the JAX CPU backend, "
+  print("JAX '... alone' rows: % = share of the sum of the three components timed alone. "
+        "phys/cam/pol % of the CPU peer = share of its measured step time (camera + policy on the JAX CPU backend, "
         "physics in worker processes); CPU peer times scaled from --cpu-steps to --steps.")
   return 0
 

@@ -17,6 +17,24 @@ run() {  # run NAME SECONDS CMD...
   # torch.compile's inductor workers can outlive a timed-out row and load the host for the next
   pkill -9 -f "_inductor/compile_worker" 2>/dev/null || true
 }
+render_sweep() {  # render_sweep "W:B W:B ..." SECONDS -> prints "W B" of the fastest 1,024-world camera call
+  local cfg
+  for cfg in $1; do
+    run "render_${cfg/:/x}" "$2" python3 benchmarks/render.py --res 256 --batch 1024 --iters 2 \
+        --worlds-per-call "${cfg%%:*}" --block-size "${cfg##*:}" >&2
+  done
+  python3 - "$out" <<'PY'
+import glob, re, sys
+rows = []
+for f in glob.glob(sys.argv[1] + "/render_*x*.txt"):
+    m = re.search(r"batch 1024: compile ([0-9.]+)s, .*?([0-9,]+) frames/s", open(f).read())
+    if m:
+        w, b = re.search(r"render_(\d+)x(\d+)", f).groups()
+        rows.append((float(m.group(2).replace(",", "")), w, b, float(m.group(1))))
+print(f"{max(rows)[1]} {max(rows)[2]}" if rows else "32 4096")
+PY
+  echo "best camera call (worlds rays) of $1: see render_*.txt" >> "$out/device.txt"
+}
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/device.txt"
 python3 -c "import jax, mujoco; print('jax', jax.__version__, 'mujoco', mujoco.__version__, jax.devices())" | tee -a "$out/device.txt"
 case "${1:-core}" in
@@ -62,32 +80,30 @@ case "${1:-core}" in
     ;;
   s4)  # session 3: the camera's GPU compile grew with worlds x rays per call (35.5 s at 64 x 4096, not
        # done at 1024 with 64-world chunks in 75 s): sweep smaller calls, then evaluate with the best
-    for cfg in ${S4_CFGS:-32:4096 64:2048 128:1024}; do
-      run "render_${cfg/:/x}" "${S4_RENDER_S:-40}" python3 benchmarks/render.py --res 256 --batch 1024 --iters 2 \
-          --worlds-per-call "${cfg%%:*}" --block-size "${cfg##*:}"
-    done
-    best=$(python3 - "$out" <<'PY'
-import glob, re, sys
-rows = []
-for f in glob.glob(sys.argv[1] + "/render_*x*.txt"):
-    m = re.search(r"batch 1024: compile ([0-9.]+)s, .*?([0-9,]+) frames/s", open(f).read())
-    if m:
-        w, b = re.search(r"render_(\d+)x(\d+)", f).groups()
-        rows.append((float(m.group(2).replace(",", "")), w, b, float(m.group(1))))
-print(f"{max(rows)[1]} {max(rows)[2]}" if rows else "32 4096")
-PY
-)
-    echo "best camera call (worlds rays): $best" | tee -a "$out/device.txt"
+    best=$(render_sweep "${S4_CFGS:-32:4096 64:2048 128:1024}" "${S4_RENDER_S:-40}")
     run train_fp32 "${S4_TRAIN_S:-100}" python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --no-full \
         --matmul-precision float32
     left=$(( ${S4_BUDGET:-500} - SECONDS ))
     [ "$left" -gt 20 ] && run evaluate "$left" python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds 256 --workers 16 --reps 1 \
         --no-components --render-worlds "${best% *}" --render-block "${best#* }"
     ;;
+  s5)  # session 4, one call for what issues 2-5 still lack, most needed first: the camera at 1,024
+       # worlds (two call shapes), 1,024 closed-loop episodes with components and the CPU peer, the
+       # 1,030-demo generation through the CLI, the like-for-like fp32 train ratio
+    best=$(render_sweep "${S5_CFGS:-32:4096 128:1024}" 35)
+    echo "best camera call (worlds rays): $best" | tee -a "$out/device.txt"
+    run evaluate 240 python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds 256 --workers 16 --reps 1 \
+        --render-worlds "${best% *}" --render-block "${best#* }"
+    run short_demos 130 python3 -m experiments.generate_demos --task pick --out /tmp/demos/pick.h5 \
+        --batch-size 256 --compression none --no-progress
+    rm -rf /tmp/demos
+    run train_fp32 90 python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --no-full \
+        --matmul-precision float32
+    ;;
   mini)  # the three headline tables, for a short device budget
     run render 90 python3 benchmarks/render.py --res 256 --batch 64,1024 --worlds-per-call 64
     run sim 90 python3 benchmarks/sim.py --batch 4096 --control-steps 5 --cpu-worlds 4096 --threads 16
     run train 80 python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --no-full
     ;;
-  *) echo "unknown section $1 (core|tasks|all|s3|short|s4|mini)"; exit 2;;
+  *) echo "unknown section $1 (core|tasks|all|s3|short|s4|s5|mini)"; exit 2;;
 esac
