@@ -90,14 +90,14 @@ case "${1:-core}" in
   s5)  # session 4, one call for what issues 2-5 still lack, most needed first: the camera at 1,024
        # worlds (two call shapes), 1,024 closed-loop episodes with components and the CPU peer, the
        # 1,030-demo generation through the CLI, the like-for-like fp32 train ratio
-    best=$(render_sweep "${S5_CFGS:-32:4096 128:1024}" 35)
+    best=$(render_sweep "${S5_CFGS:-32:4096 128:1024}" "${S5_RENDER_S:-35}")
     echo "best camera call (worlds rays): $best" | tee -a "$out/device.txt"
-    run evaluate 240 python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds 256 --workers 16 --reps 1 \
+    run evaluate "${S5_EVAL_S:-240}" python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds 256 --workers 16 --reps 1 \
         --render-worlds "${best% *}" --render-block "${best#* }"
-    run short_demos 130 python3 -m experiments.generate_demos --task pick --out /tmp/demos/pick.h5 \
+    run short_demos "${S5_DEMO_S:-130}" python3 -m experiments.generate_demos --task pick --out /tmp/demos/pick.h5 \
         --batch-size 256 --compression none --no-progress
     rm -rf /tmp/demos
-    run train_fp32 90 python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --no-full \
+    run train_fp32 "${S5_TRAIN_S:-90}" python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --no-full \
         --matmul-precision float32
     ;;
   mini)  # the three headline tables, for a short device budget
