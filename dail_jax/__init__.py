@@ -1,3 +1,15 @@
 """dail_jax: Transformer-based deep imitation learning for dual-arm manipulation in JAX/MJX."""
 
+import os
+
 __version__ = "0.1.0"
+
+# Why: with jaxlib 0.10.2 on the 2-core CPU, XLA:CPU's concurrency-optimized scheduler (on by
+# default) gave MJX step programs a schedule whose thunks never completed: jit(vmap(env.step))
+# of the Pick scene at >= 32 worlds waited forever with every thread idle (16 worlds ran).
+# With the scheduler off the same call ran at 32 and a 128-world, 3-control-step scan ran in
+# 1.2 s (docs/BENCHMARKS.md, "CPU hang"). XLA reads XLA_FLAGS once, when JAX creates its CPU
+# client, so this must run before the first JAX computation; an explicit setting wins.
+CPU_SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler"
+if CPU_SCHEDULER_FLAG not in os.environ.get("XLA_FLAGS", ""):
+  os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {CPU_SCHEDULER_FLAG}=false").strip()

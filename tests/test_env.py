@@ -109,3 +109,34 @@ def test_targets_from_action(env):
   np.testing.assert_allclose(p[0], pos[0] + jnp.array([0.02, 0, 0]), atol=1e-6)
   np.testing.assert_allclose(r, rot, atol=1e-5)
   np.testing.assert_allclose(g, [C.GRIPPER_CLOSE_CMD_DEG, C.GRIPPER_OPEN_DEG - 10.0], atol=1e-4)
+
+
+_STEP_32 = """
+import jax, jax.numpy as jnp, numpy as np
+from dail_jax import tasks
+from dail_jax.evaluation import inputs
+task = tasks.get_task("pick")
+starts, _ = inputs.random_starts(task, 0, 32)
+s0, _ = jax.jit(jax.vmap(task.reset_from_init))(jax.tree.map(jnp.asarray, starts.init),
+                                                 jax.random.split(jax.random.PRNGKey(0), 32))
+s1 = jax.jit(jax.vmap(task.env.step))(s0, jnp.zeros((32, 14)), jnp.zeros((32, 2)))
+print("FINITE", bool(np.isfinite(np.asarray(s1.data.qpos)).all()))
+"""
+
+
+def test_step_at_32_worlds_returns_on_cpu():
+  # jaxlib 0.10.2's XLA:CPU concurrency-optimized scheduler left this exact call waiting forever
+  # (every thread idle) at >= 32 worlds; importing dail_jax turns the scheduler off. A subprocess
+  # without XLA_FLAGS, so the package's own setting is what is tested; the timeout is the assertion.
+  import os
+  import subprocess
+  import sys
+  from _helpers import ROOT, cpu_env
+  env = cpu_env()
+  env.pop("XLA_FLAGS", None)
+  r = subprocess.run([sys.executable, "-c", _STEP_32], cwd=ROOT, capture_output=True, text=True,
+                     timeout=300, env=env)
+  assert r.returncode == 0, r.stderr[-3000:]
+  assert "FINITE True" in r.stdout
+  import dail_jax
+  assert f"{dail_jax.CPU_SCHEDULER_FLAG}=false" in os.environ["XLA_FLAGS"]
