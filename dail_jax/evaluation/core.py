@@ -37,7 +37,7 @@ from dail_jax.tasks import gaze as gaze_lib
 
 SOURCES = ("model", "expert", "random", "zero")
 SCRIPTED = ("expert", "random", "zero")  # one compiled program; the source is a runtime switch
-CPU_CHUNK = 64  # CPU MJX batches stay <= 128 (implicitfast at >= 256 hung on the 2-core CPU)
+CPU_CHUNK = 64  # CPU MJX batches stay small; hangs seen at >= 32 were XLA:CPU's scheduler (dail_jax/__init__.py)
 MAX_CHUNK_PER_DEVICE = 4096
 MEMORY_FRACTION = 0.6  # of the device's bytes_limit a chunk may plan to use
 
