@@ -33,7 +33,6 @@ for f in glob.glob(sys.argv[1] + "/render_*x*.txt"):
         rows.append((float(m.group(2).replace(",", "")), w, b, float(m.group(1))))
 print(f"{max(rows)[1]} {max(rows)[2]}" if rows else "32 4096")
 PY
-  echo "best camera call (worlds rays) of $1: see render_*.txt" >> "$out/device.txt"
 }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/device.txt"
 python3 -c "import jax, mujoco; print('jax', jax.__version__, 'mujoco', mujoco.__version__, jax.devices())" | tee -a "$out/device.txt"
@@ -81,6 +80,7 @@ case "${1:-core}" in
   s4)  # session 3: the camera's GPU compile grew with worlds x rays per call (35.5 s at 64 x 4096, not
        # done at 1024 with 64-world chunks in 75 s): sweep smaller calls, then evaluate with the best
     best=$(render_sweep "${S4_CFGS:-32:4096 64:2048 128:1024}" "${S4_RENDER_S:-40}")
+    echo "best camera call (worlds rays): $best" | tee -a "$out/device.txt"
     run train_fp32 "${S4_TRAIN_S:-100}" python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --no-full \
         --matmul-precision float32
     left=$(( ${S4_BUDGET:-500} - SECONDS ))

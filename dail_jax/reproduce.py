@@ -27,7 +27,7 @@ import time
 
 import numpy as np
 
-from dail_jax import stats
+from dail_jax import add_xla_flags, stats
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SEEDS = (0, 1)
@@ -724,10 +724,8 @@ def main(argv=None) -> int:
                  help="smoke: keep XLA's backend optimisation on (slower compiles, faster physics)")
   p.add_argument("--no-progress", action="store_true")
   a = p.parse_args(sys.argv[1:] if argv is None else argv)
-  if SCALES[a.scale].fast_compile and not a.no_fast_compile and "xla_backend_optimization_level" not in \
-      os.environ.get("XLA_FLAGS", ""):
-    # before JAX creates its CPU client (it reads XLA_FLAGS once); a no-op if it already has
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + FAST_COMPILE_XLA_FLAGS).strip()
+  if SCALES[a.scale].fast_compile and not a.no_fast_compile:
+    add_xla_flags(FAST_COMPILE_XLA_FLAGS, unless="xla_backend_optimization_level")
   out = a.out or os.path.join("out", f"reproduce_{a.scale}")
   results = a.results or (os.path.join("docs", "RESULTS.md") if a.scale == "full" else None)
   task_names = [t for t in (a.tasks or "").split(",") if t] or None

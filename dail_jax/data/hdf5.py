@@ -108,7 +108,7 @@ class DatasetWriter:
         if os.path.exists(self.path) and not overwrite:
             raise DatasetError(f"{self.path}: already exists (pass overwrite=True to replace it)")
         if compression not in COMPRESSIONS:
-            raise DatasetError(f"compression must be 'gzip', 'lzf' or 'none', got '{compression}'")
+            raise DatasetError(f"compression must be one of {', '.join(COMPRESSIONS)}, got '{compression}'")
         if timestamp and not meta.created_utc:
             meta = DatasetMeta.from_dict({**meta.to_dict(), "created_utc": now_utc()})
         self.meta = meta
