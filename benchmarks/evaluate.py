@@ -225,6 +225,8 @@ def main(argv=None) -> int:
   p.add_argument("--cache", action="store_true", help="keep JAX's persistent compile cache on")
   p.add_argument("--render-block", type=int, default=4096, help="camera rays per lax.map block (Evaluator block_size)")
   p.add_argument("--render-worlds", type=int, default=32, help="worlds per camera call (Evaluator render_worlds)")
+  p.add_argument("--render-split", action="store_true",
+                 help="camera with render.Scene.split_groups (one kernel per geom type) for the JAX rows")
   args = p.parse_args(argv)
 
   import jax
@@ -252,14 +254,16 @@ def main(argv=None) -> int:
   print(f"device: {dev['platform']} x{dev['count']} ({', '.join(dev['kinds'])}); host cores {os.cpu_count()}; "
         f"model {cfg.model.name} ({'smoke' if args.smoke else 'paper'} config, {S} px image, "
         f"{cfg.model.crop_size} px crop); {args.steps} control steps/episode; cache {'on' if args.cache else 'off'}; "
-        f"camera {args.render_worlds} worlds x {args.render_block} rays per call")
+        f"camera {args.render_worlds} worlds x {args.render_block} rays per call, "
+        f"geom groups {'split' if args.render_split else 'fused'}")
   print()
   hdr = f"{'path':<30}{'N':>6}{'compile s':>11}{'s/episode-batch':>17}{'episodes/min':>14}{'phys %':>8}{'cam %':>7}{'pol %':>7}"
   print(hdr, flush=True)
   ev = core.Evaluator(task, "model", model_config=cfg, steps=args.steps, block_size=args.render_block,
                       render_worlds=args.render_worlds)
-  cam = render_lib.Camera.create(env.mj_model, task.config.gaze.camera, S, S)
-  scene = render_lib.Scene.create(env.mj_model)
+  # a compile-time camera choice: set before the first run traces the program
+  ev.scene = ev.scene.replace(split_groups=args.render_split)
+  cam, scene = ev.camera, ev.scene
   for n in args.sizes:
     starts, _ = inputs.random_starts(task, 0, n)
     t0 = time.perf_counter()

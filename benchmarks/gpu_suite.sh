@@ -17,11 +17,12 @@ run() {  # run NAME SECONDS CMD...
   # torch.compile's inductor workers can outlive a timed-out row and load the host for the next
   pkill -9 -f "_inductor/compile_worker" 2>/dev/null || true
 }
-render_sweep() {  # render_sweep "W:B W:B ..." SECONDS -> prints "W B" of the fastest 1,024-world camera call
-  local cfg
+render_sweep() {  # render_sweep "W:B[:split] ..." SECONDS -> prints "W B fused|split" of the fastest 1,024-world camera call
+  local cfg w b g
   for cfg in $1; do
-    run "render_${cfg/:/x}" "$2" python3 benchmarks/render.py --res 256 --batch 1024 --iters 2 \
-        --worlds-per-call "${cfg%%:*}" --block-size "${cfg##*:}" >&2
+    IFS=: read -r w b g <<< "$cfg"
+    run "render_${w}x${b}${g:+_$g}" "$2" python3 benchmarks/render.py --res 256 --batch 1024 --iters 2 \
+        --worlds-per-call "$w" --block-size "$b" ${g:+--split-groups} >&2
   done
   python3 - "$out" <<'PY'
 import glob, re, sys
@@ -29,9 +30,9 @@ rows = []
 for f in glob.glob(sys.argv[1] + "/render_*x*.txt"):
     m = re.search(r"batch 1024: compile ([0-9.]+)s, .*?([0-9,]+) frames/s", open(f).read())
     if m:
-        w, b = re.search(r"render_(\d+)x(\d+)", f).groups()
-        rows.append((float(m.group(2).replace(",", "")), w, b, float(m.group(1))))
-print(f"{max(rows)[1]} {max(rows)[2]}" if rows else "32 4096")
+        w, b, g = re.search(r"render_(\d+)x(\d+)(_split)?", f).groups()
+        rows.append((float(m.group(2).replace(",", "")), w, b, "split" if g else "fused"))
+print(" ".join(max(rows)[1:]) if rows else "32 4096 fused")
 PY
 }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/device.txt"
@@ -80,20 +81,22 @@ case "${1:-core}" in
   s4)  # session 3: the camera's GPU compile grew with worlds x rays per call (35.5 s at 64 x 4096, not
        # done at 1024 with 64-world chunks in 75 s): sweep smaller calls, then evaluate with the best
     best=$(render_sweep "${S4_CFGS:-32:4096 64:2048 128:1024}" "${S4_RENDER_S:-40}")
-    echo "best camera call (worlds rays): $best" | tee -a "$out/device.txt"
+    echo "best camera call (worlds rays groups): $best" | tee -a "$out/device.txt"
+    read -r bw bb bg <<< "$best"
     run train_fp32 "${S4_TRAIN_S:-100}" python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --no-full \
         --matmul-precision float32
     left=$(( ${S4_BUDGET:-500} - SECONDS ))
     [ "$left" -gt 20 ] && run evaluate "$left" python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds 256 --workers 16 --reps 1 \
-        --no-components --render-worlds "${best% *}" --render-block "${best#* }"
+        --no-components --render-worlds "$bw" --render-block "$bb" $([ "$bg" = split ] && echo --render-split)
     ;;
   s5)  # session 4, one call for what issues 2-5 still lack, most needed first: the camera at 1,024
        # worlds (two call shapes), 1,024 closed-loop episodes with components and the CPU peer, the
        # 1,030-demo generation through the CLI, the like-for-like fp32 train ratio
-    best=$(render_sweep "${S5_CFGS:-32:4096 128:1024}" "${S5_RENDER_S:-35}")
-    echo "best camera call (worlds rays): $best" | tee -a "$out/device.txt"
+    best=$(render_sweep "${S5_CFGS:-32:4096 32:4096:split 128:1024}" "${S5_RENDER_S:-35}")
+    echo "best camera call (worlds rays groups): $best" | tee -a "$out/device.txt"
+    read -r bw bb bg <<< "$best"
     run evaluate "${S5_EVAL_S:-240}" python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds 256 --workers 16 --reps 1 \
-        --render-worlds "${best% *}" --render-block "${best#* }"
+        --render-worlds "$bw" --render-block "$bb" $([ "$bg" = split ] && echo --render-split)
     run short_demos "${S5_DEMO_S:-130}" python3 -m experiments.generate_demos --task pick --out /tmp/demos/pick.h5 \
         --batch-size 256 --compression none --no-progress
     rm -rf /tmp/demos

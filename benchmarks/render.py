@@ -112,8 +112,10 @@ def main():
     p.add_argument("--block-size", type=int, default=4096, help="rays per lax.map block (0 = all pixels)")
     p.add_argument("--worlds-per-call", type=int, default=0,
                    help="render.render_batch: lax.map over chunks of this many worlds (0 = one vmap; "
-                        "the evaluator uses 64)")
+                        "the evaluator uses 32)")
     p.add_argument("--shadows", action="store_true", help="shadow rays for lights with castshadow")
+    p.add_argument("--split-groups", action="store_true",
+                   help="render.Scene.split_groups: one fused kernel per geom type (a compile-time choice)")
     p.add_argument("--seg-only", action="store_true", help="time render_seg (no shading) instead")
     p.add_argument("--iters", type=int, default=3)
     p.add_argument("--max-pixels", type=float, default=None,
@@ -131,7 +133,7 @@ def main():
     m, scene_name = load(a.scene)
     cam_name = a.camera or ("head_left" if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "head_left") >= 0 else 0)
     try:
-        scene = render.Scene.create(m, shadows=a.shadows)
+        scene = render.Scene.create(m, shadows=a.shadows, split_groups=a.split_groups)
         cams = {r: render.Camera.create(m, cam_name, r, r) for r in res}
     except ValueError as e:
         raise SystemExit(f"error: {e}")
@@ -140,7 +142,7 @@ def main():
     print(f"device: {dev.device_kind} ({dev.platform}), jax {jax.__version__}, {os.cpu_count()} CPU cores")
     print(f"scene: {scene_name}; camera {cam_name!r}; {scene.ngeom} visible geoms "
           f"{[(render._TYPE_NAMES[t], n) for t, _, n in scene.groups]}; lights {scene.light_kind}; "
-          f"shadows {'on' if a.shadows else 'off'}; block {block}; worlds/call {a.worlds_per_call or 'all'}; {'seg only' if a.seg_only else 'rgb+seg'}")
+          f"shadows {'on' if a.shadows else 'off'}; groups {'split' if a.split_groups else 'fused'}; block {block}; worlds/call {a.worlds_per_call or 'all'}; {'seg only' if a.seg_only else 'rgb+seg'}")
     worlds = random_worlds(m, max(batches))
     poses = [render.Poses.from_data(d) for d in worlds]
 

@@ -89,7 +89,9 @@ class Scale:
   fast_compile: bool = False  # the CLI sets FAST_COMPILE_XLA_FLAGS before JAX starts
   demo_compression: str = "gzip"  # image chunks of the demo files (see demos.generate)
   seeds: tuple = SEEDS  # training seeds of every model (the paper: 0 and 1)
-  note: str = ""  # what this scale is and is not evidence of (printed at the top of RESULTS.md)
+  # What this scale is and is not evidence of, printed at the top of RESULTS.md; formatted with
+  # ``scale=`` this Scale, so the text cannot drift from the numbers it describes.
+  note: str = ""
 
 
 SCALES = {
@@ -97,18 +99,24 @@ SCALES = {
     # 4 worlds, offline attention.
     "smoke": Scale("smoke", ("pick",), {"pick": 8, "box_push": 8, "change_hands": 8, "knot_tying": 4}, 64, 8,
                    "smoke", {"train.max_steps": 4, "train.progress": False}, 4, None, 2, True,
-                   eval_groups="shared", fast_compile=True),
+                   eval_groups="shared", fast_compile=True,
+                   note="**Smoke scale: this exercises the pipeline, it is not evidence about the paper.** The models "
+                        "are trained for {scale.train_overrides[train.max_steps]} steps on {scale.image_size}-px images "
+                        "of a handful of demonstrations, so near-zero success and 'not reproduced' verdicts are "
+                        "expected."),
     # GPU: the paper's demo counts, 256 px, paper configs (RAdam lr 1e-5, 100 epochs), 1024 worlds.
     "full": Scale("full", ("pick", "box_push", "change_hands", "knot_tying"), None, 256, 256, "", {}, 1024, None,
-                  256, False, eval_groups="per_model"),
+                  256, False, eval_groups="per_model",
+                  note="Full scale: paper demonstration counts, {scale.image_size}-px images, the paper's training "
+                       "configs, {scale.eval_episodes} evaluation initial positions per task."),
     # GPU, ONE 10-minute call, Pick only: the paper's 1,030 demos at 256 px (uncompressed: the
     # loader then reads from the page cache instead of inflating gzip) and its three models, but
     # 2,000 steps (~1.5 epochs; paper 100) at lr 3e-4 (paper 1e-5), one seed, 1,024 evaluation
     # worlds, attention on 128 validation episodes (offline, as the paper's figures).
     "short": Scale("short", ("pick",), None, 256, 256, "", {"train.max_steps": 2000, "optim.lr": 3e-4}, 1024,
                    None, 128, True, eval_groups="shared", demo_compression="none", seeds=(0,),
-                   note="**Short scale: the paper's data and models, but about 1.5% of its training budget (2,000 "
-                        "steps at lr 3e-4; paper: 100 epochs at 1e-5) and one seed.** The verdicts are about "
+                   note="**Short scale: the paper's data and models, but about 1.5% of its training budget "
+                        "({scale.train_overrides[train.max_steps]:,} steps at lr {scale.train_overrides[optim.lr]:g}; paper: 100 epochs at 1e-5) and one seed.** The verdicts are about "
                         "these under-trained models, not about the paper's claims at its budget."),
 }
 
@@ -501,13 +509,6 @@ def claim_sentence(key: str, comps: list) -> str:
           f"(largest {desc(best)}: {_ci_str(best, pct)}; smallest {desc(worst)}: {_ci_str(worst, pct)}).")
 
 
-def _train_budget(scale: Scale) -> str:
-  if scale.name == "smoke":
-    return (f"trained for {scale.train_overrides.get('train.max_steps')} steps on {scale.image_size}-px images of "
-            "a handful of demonstrations")
-  return "trained with the budgets in the table below"
-
-
 def build_report(scale: Scale, out: str, task_names, stage_log: list, json_name: str = "RESULTS.json",
                  figures: dict | None = None) -> tuple[str, dict]:
   """RESULTS.md text and the JSON it is computed from: every number in the tables and every
@@ -528,14 +529,8 @@ def build_report(scale: Scale, out: str, task_names, stage_log: list, json_name:
        f"numbers in `{json_name}` beside this file; the verdicts are computed, not written by hand (rule: a paired "
        "comparison counts as a win when its 95% CI is above 0 in the paper's direction; a claim is *reproduced* "
        "when all its comparisons are wins, *not reproduced* when none is, *mixed* otherwise).", ""]
-  if scale.name == "smoke":
-    L += ["**Smoke scale: this exercises the pipeline, it is not evidence about the paper.** The models are "
-          f"{_train_budget(scale)}, so near-zero success and 'not reproduced' verdicts are expected.", ""]
   if scale.note:
-    L += [scale.note, ""]
-  if scale.name == "full":
-    L += ["Full scale: paper demonstration counts, 256-px images, the paper's training configs, "
-          f"{scale.eval_episodes} evaluation initial positions per task.", ""]
+    L += [scale.note.format(scale=scale), ""]
   L += ["## Claims", ""] + [claims[k]["sentence"] for k in CLAIMS] + [""]
   L += ["## Training budgets", "", "| task/model | optimizer | lr | batch/device | epochs | max steps | steps run | val loss |",
         "|---|---|---|---|---|---|---|---|"]

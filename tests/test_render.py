@@ -271,6 +271,24 @@ def test_vmap_jit_matches_single(model):
     assert agreement(m, d, seg_b[0], ref, ref_dist, rays)[0] >= 0.99
 
 
+def test_split_groups_gives_the_same_pixels(model):
+    """One fusion per geom type (Scene.split_groups) is a compile-time choice: rgb, seg and
+    depth are bit-identical to the fused caster, shadow rays included."""
+    d = random_state(model, np.random.default_rng(3))
+    cam = render.Camera.create(model, "head", 24, 32)
+    poses = render.Poses.from_data(d)
+    fused = render.Scene.create(model, shadows=True)
+    split = render.Scene.create(model, shadows=True, split_groups=True)
+    assert len(fused.groups) >= 5 and split.split_groups and not fused.split_groups
+    text = jax.jit(lambda p: render.render(cam, split, p)).lower(poses).as_text()
+    assert text.count("optimization_barrier") >= len(split.groups)
+    a = render_jit(cam, fused, poses, with_depth=True)
+    b = render_jit(cam, split, poses, with_depth=True)
+    assert np.any(np.asarray(a[1]) >= 0)
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
 def test_bad_input(model):
     with pytest.raises(ValueError, match="no camera named"):
         render.Camera.create(model, "nope", 8, 8)

@@ -135,12 +135,18 @@ class Scene:
     headlight: bool = struct.field(pytree_node=False)
     index_bits: int = struct.field(pytree_node=False)
     shadow_bias: float = struct.field(pytree_node=False)
+    # One fusion per geom type instead of one for all (an optimization barrier on each type's
+    # nearest hit). Why: on an H100 XLA reported a "very slow compile" of the fused nearest-hit
+    # reduction and the camera's compile grew with the work per call (docs/RENDER.md); splitting
+    # makes each kernel one type's intersection. Same pixels either way (integer min).
+    split_groups: bool = struct.field(pytree_node=False, default=False)
 
     @classmethod
     def create(cls, mj_model: mujoco.MjModel, geomgroup: Sequence[int] | None = VISUAL_GEOMGROUP,
                flg_static: bool = True, shadows: bool = False,
-               background: Sequence[float] = (0.0, 0.0, 0.0)) -> "Scene":
-        """``geomgroup``: 6 flags as in ``mj_ray``/``mjvOption`` (None = all groups)."""
+               background: Sequence[float] = (0.0, 0.0, 0.0), split_groups: bool = False) -> "Scene":
+        """``geomgroup``: 6 flags as in ``mj_ray``/``mjvOption`` (None = all groups);
+        ``split_groups``: see the field."""
         m = mj_model
         if geomgroup is not None and len(geomgroup) != mujoco.mjNGROUP:
             raise ValueError(f"geomgroup needs {mujoco.mjNGROUP} flags, got {len(geomgroup)}")
@@ -213,7 +219,7 @@ class Scene:
             background=f32(background),
             groups=tuple(groups), light_kind=tuple(kinds), light_shadow=tuple(shadow),
             headlight=bool(hl.active), index_bits=max(1, int(len(ids)).bit_length()),
-            shadow_bias=float(5e-4 * max(m.stat.extent, 1e-3)),
+            shadow_bias=float(5e-4 * max(m.stat.extent, 1e-3)), split_groups=bool(split_groups),
         )
 
     @property
@@ -379,6 +385,8 @@ def _nearest(scene: Scene, gpos, gmat, origin, dirs):
         bits = jax.lax.bitcast_convert_type(dist.astype(jnp.float32), jnp.int32)
         key = (bits & keep) | (start + jnp.arange(n, dtype=jnp.int32))
         k = jnp.min(key, axis=-1)
+        if scene.split_groups:
+            k = jax.lax.optimization_barrier(k)
         best = k if best is None else jnp.minimum(best, k)
     if best is None:
         b = dirs.shape[0]
@@ -393,6 +401,8 @@ def _occluded(scene: Scene, gpos, gmat, origin, dirs, max_t):
     tmin = None
     for _, _, dist in _group_dists(scene, gpos, gmat, origin, dirs):
         m = jnp.min(dist, axis=-1)
+        if scene.split_groups:
+            m = jax.lax.optimization_barrier(m)
         tmin = m if tmin is None else jnp.minimum(tmin, m)
     return jnp.zeros(dirs.shape[:1], bool) if tmin is None else tmin < max_t
 
