@@ -11,6 +11,7 @@ export PYTHONUNBUFFERED=1
 export NCCL_NVLS_ENABLE=0
 run() {  # run NAME SECONDS CMD...
   local name=$1 secs=$2; shift 2
+  if [ "$secs" -le 0 ]; then echo "=== $name skipped (0 s)"; return; fi
   echo "=== $name ($(date -u +%FT%TZ)): $*" | tee -a "$out/$name.txt"
   timeout "$secs" "$@" 2>&1 | grep -v -E "Failed to import (warp|mujoco_warp)" | tee -a "$out/$name.txt"
   echo "=== $name exit ${PIPESTATUS[0]}" | tee -a "$out/$name.txt"
@@ -90,7 +91,7 @@ case "${1:-core}" in
         --no-components --render-worlds "$bw" --render-block "$bb" $([ "$bg" = split ] && echo --render-split)
     ;;
   s5)  # session 4, one call for what issues 2-5 still lack, most needed first: the camera at 1,024
-       # worlds (two call shapes), 1,024 closed-loop episodes with components and the CPU peer, the
+       # worlds (three call shapes; S5_*_S=0 skips a row), 1,024 closed-loop episodes with components and the CPU peer, the
        # 1,030-demo generation through the CLI, the like-for-like fp32 train ratio
     best=$(render_sweep "${S5_CFGS:-32:4096 32:4096:split 128:1024}" "${S5_RENDER_S:-35}")
     echo "best camera call (worlds rays groups): $best" | tee -a "$out/device.txt"
