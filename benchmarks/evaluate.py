@@ -260,9 +260,7 @@ def main(argv=None) -> int:
   hdr = f"{'path':<30}{'N':>6}{'compile s':>11}{'s/episode-batch':>17}{'episodes/min':>14}{'phys %':>8}{'cam %':>7}{'pol %':>7}"
   print(hdr, flush=True)
   ev = core.Evaluator(task, "model", model_config=cfg, steps=args.steps, block_size=args.render_block,
-                      render_worlds=args.render_worlds)
-  # a compile-time camera choice: set before the first run traces the program
-  ev.scene = ev.scene.replace(split_groups=args.render_split)
+                      render_worlds=args.render_worlds, render_split=args.render_split)
   cam, scene = ev.camera, ev.scene
   for n in args.sizes:
     starts, _ = inputs.random_starts(task, 0, n)

@@ -18,14 +18,15 @@ run() {  # run NAME SECONDS CMD...
   # torch.compile's inductor workers can outlive a timed-out row and load the host for the next
   pkill -9 -f "_inductor/compile_worker" 2>/dev/null || true
 }
-render_sweep() {  # render_sweep "W:B[:split] ..." SECONDS -> prints "W B fused|split" of the fastest 1,024-world camera call
-  local cfg w b g
+render_sweep() {  # render_sweep "W:B[:split] ..." SECONDS: times each 1,024-world camera call and sets
+                  # $camera_args to the benchmarks/evaluate.py flags of the fastest
+  local cfg w b g best
   for cfg in $1; do
     IFS=: read -r w b g <<< "$cfg"
     run "render_${w}x${b}${g:+_$g}" "$2" python3 benchmarks/render.py --res 256 --batch 1024 --iters 2 \
-        --worlds-per-call "$w" --block-size "$b" ${g:+--split-groups} >&2
+        --worlds-per-call "$w" --block-size "$b" ${g:+--split-groups}
   done
-  python3 - "$out" <<'PY'
+  best=$(python3 - "$out" <<'PY'
 import glob, re, sys
 rows = []
 for f in glob.glob(sys.argv[1] + "/render_*x*.txt"):
@@ -35,6 +36,10 @@ for f in glob.glob(sys.argv[1] + "/render_*x*.txt"):
         rows.append((float(m.group(2).replace(",", "")), w, b, "split" if g else "fused"))
 print(" ".join(max(rows)[1:]) if rows else "32 4096 fused")
 PY
+)
+  echo "best camera call (worlds rays groups): $best" | tee -a "$out/device.txt"
+  read -r w b g <<< "$best"
+  camera_args="--render-worlds $w --render-block $b $([ "$g" = split ] && echo --render-split)"
 }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/device.txt"
 python3 -c "import jax, mujoco; print('jax', jax.__version__, 'mujoco', mujoco.__version__, jax.devices())" | tee -a "$out/device.txt"
@@ -81,23 +86,19 @@ case "${1:-core}" in
     ;;
   s4)  # session 3: the camera's GPU compile grew with worlds x rays per call (35.5 s at 64 x 4096, not
        # done at 1024 with 64-world chunks in 75 s): sweep smaller calls, then evaluate with the best
-    best=$(render_sweep "${S4_CFGS:-32:4096 64:2048 128:1024}" "${S4_RENDER_S:-40}")
-    echo "best camera call (worlds rays groups): $best" | tee -a "$out/device.txt"
-    read -r bw bb bg <<< "$best"
+    render_sweep "${S4_CFGS:-32:4096 64:2048 128:1024}" "${S4_RENDER_S:-40}"
     run train_fp32 "${S4_TRAIN_S:-100}" python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --no-full \
         --matmul-precision float32
     left=$(( ${S4_BUDGET:-500} - SECONDS ))
     [ "$left" -gt 20 ] && run evaluate "$left" python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds 256 --workers 16 --reps 1 \
-        --no-components --render-worlds "$bw" --render-block "$bb" $([ "$bg" = split ] && echo --render-split)
+        --no-components $camera_args
     ;;
   s5)  # session 4, one call for what issues 2-5 still lack, most needed first: the camera at 1,024
-       # worlds (three call shapes; S5_*_S=0 skips a row), 1,024 closed-loop episodes with components and the CPU peer, the
-       # 1,030-demo generation through the CLI, the like-for-like fp32 train ratio
-    best=$(render_sweep "${S5_CFGS:-32:4096 32:4096:split 128:1024}" "${S5_RENDER_S:-35}")
-    echo "best camera call (worlds rays groups): $best" | tee -a "$out/device.txt"
-    read -r bw bb bg <<< "$best"
+       # worlds (three call shapes; S5_*_S=0 skips a row), 1,024 closed-loop episodes with components
+       # and the CPU peer, the 1,030-demo generation through the CLI, the like-for-like fp32 train ratio
+    render_sweep "${S5_CFGS:-32:4096 32:4096:split 128:1024}" "${S5_RENDER_S:-35}"
     run evaluate "${S5_EVAL_S:-240}" python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds 256 --workers 16 --reps 1 \
-        --render-worlds "$bw" --render-block "$bb" $([ "$bg" = split ] && echo --render-split)
+        $camera_args
     run short_demos "${S5_DEMO_S:-130}" python3 -m experiments.generate_demos --task pick --out /tmp/demos/pick.h5 \
         --batch-size 256 --compression none --no-progress
     rm -rf /tmp/demos

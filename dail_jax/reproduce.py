@@ -116,8 +116,9 @@ SCALES = {
     "short": Scale("short", ("pick",), None, 256, 256, "", {"train.max_steps": 2000, "optim.lr": 3e-4}, 1024,
                    None, 128, True, eval_groups="shared", demo_compression="none", seeds=(0,),
                    note="**Short scale: the paper's data and models, but about 1.5% of its training budget "
-                        "({scale.train_overrides[train.max_steps]:,} steps at lr {scale.train_overrides[optim.lr]:g}; paper: 100 epochs at 1e-5) and one seed.** The verdicts are about "
-                        "these under-trained models, not about the paper's claims at its budget."),
+                        "({scale.train_overrides[train.max_steps]:,} steps at lr {scale.train_overrides[optim.lr]:g}; "
+                        "paper: 100 epochs at 1e-5) and one seed.** The verdicts are about these under-trained "
+                        "models, not about the paper's claims at its budget."),
 }
 
 

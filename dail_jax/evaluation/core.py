@@ -217,7 +217,7 @@ class Evaluator:
 
   def __init__(self, task, source: str = "model", *, model_config=None, steps: int | None = None,
                video: int = 0, video_size: int = 128, devices: Sequence | None = None,
-               block_size: int | None = 4096, render_worlds: int | None = 32,
+               block_size: int | None = 4096, render_worlds: int | None = 32, render_split: bool = False,
                override: ActionOverride | None | bool = True, infer: Callable | None = None):
     if source not in SOURCES:
       raise EvalError(f"unknown policy {source!r}; valid: {', '.join(SOURCES)}")
@@ -232,7 +232,7 @@ class Evaluator:
     self.switch_names = tuple(self.override.switches) if self.override else ()
     m = task.env.mj_model
     cam_name = task.config.gaze.camera
-    self.scene = render_lib.Scene.create(m)
+    self.scene = render_lib.Scene.create(m, split_groups=render_split)  # render.Scene.split_groups
     self.block_size = block_size
     self.render_worlds = render_worlds  # worlds per camera call (render.render_batch: bounds its compile)
     self.model_config = model_config

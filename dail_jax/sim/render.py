@@ -369,6 +369,17 @@ def _group_dists(scene: Scene, gpos, gmat, origin, dirs):
         yield start, n, _HIT[t](o, d, size)
 
 
+def _min_over_groups(scene: Scene, per_group):
+    """Elementwise min of the per-type reductions in ``per_group`` (None if there are none); with
+    ``scene.split_groups`` each is behind an optimization barrier, so no fusion spans two types."""
+    out = None
+    for m in per_group:
+        if scene.split_groups:
+            m = jax.lax.optimization_barrier(m)
+        out = m if out is None else jnp.minimum(out, m)
+    return out
+
+
 def _nearest(scene: Scene, gpos, gmat, origin, dirs):
     """Nearest hit per ray: (t (B,), compact geom index (B,), hit (B,)).
 
@@ -380,14 +391,13 @@ def _nearest(scene: Scene, gpos, gmat, origin, dirs):
     mask = (1 << nbits) - 1
     keep = jnp.int32(0x7FFFFFFF & ~mask)
     miss = jnp.int32(0x7F800000 & ~mask)  # bits of +inf with the index bits cleared
-    best = None
-    for start, n, dist in _group_dists(scene, gpos, gmat, origin, dirs):
-        bits = jax.lax.bitcast_convert_type(dist.astype(jnp.float32), jnp.int32)
-        key = (bits & keep) | (start + jnp.arange(n, dtype=jnp.int32))
-        k = jnp.min(key, axis=-1)
-        if scene.split_groups:
-            k = jax.lax.optimization_barrier(k)
-        best = k if best is None else jnp.minimum(best, k)
+
+    def keys():
+        for start, n, dist in _group_dists(scene, gpos, gmat, origin, dirs):
+            bits = jax.lax.bitcast_convert_type(dist.astype(jnp.float32), jnp.int32)
+            yield jnp.min((bits & keep) | (start + jnp.arange(n, dtype=jnp.int32)), axis=-1)
+
+    best = _min_over_groups(scene, keys())
     if best is None:
         b = dirs.shape[0]
         return jnp.full((b,), _INF), jnp.zeros((b,), jnp.int32), jnp.zeros((b,), bool)
@@ -398,12 +408,8 @@ def _nearest(scene: Scene, gpos, gmat, origin, dirs):
 
 def _occluded(scene: Scene, gpos, gmat, origin, dirs, max_t):
     """Any geom hit strictly before max_t along each ray (shadow rays)."""
-    tmin = None
-    for _, _, dist in _group_dists(scene, gpos, gmat, origin, dirs):
-        m = jnp.min(dist, axis=-1)
-        if scene.split_groups:
-            m = jax.lax.optimization_barrier(m)
-        tmin = m if tmin is None else jnp.minimum(tmin, m)
+    tmin = _min_over_groups(scene, (jnp.min(dist, axis=-1)
+                                    for _, _, dist in _group_dists(scene, gpos, gmat, origin, dirs)))
     return jnp.zeros(dirs.shape[:1], bool) if tmin is None else tmin < max_t
 
 
