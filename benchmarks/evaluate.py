@@ -221,6 +221,9 @@ def main(argv=None) -> int:
   p.add_argument("--cpu-steps", type=int, default=10, help="timed control steps of the CPU peer")
   p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="CPU peer worker processes")
   p.add_argument("--no-components", action="store_true", help="skip the physics/camera/policy-alone rows")
+  p.add_argument("--no-full", action="store_true",
+                 help="skip the closed-loop rows (components and CPU peer only: a separate call under its own "
+                      "time limit still gives where the time goes when the full program compiles slowly)")
   p.add_argument("--reps", type=int, default=2)
   p.add_argument("--cache", action="store_true", help="keep JAX's persistent compile cache on")
   p.add_argument("--render-block", type=int, default=4096, help="camera rays per lax.map block (Evaluator block_size)")
@@ -264,24 +267,26 @@ def main(argv=None) -> int:
   cam, scene = ev.camera, ev.scene
   for n in args.sizes:
     starts, _ = inputs.random_starts(task, 0, n)
-    t0 = time.perf_counter()
-    ev._compiled.clear()
-    out, _, timing = ev.run(params, norm, starts, chunk=n, progress=False)
-    wall = time.perf_counter() - t0
-    run_s = timing["run_s"]
-    # The full rows print before the components run, so a time limit that cuts the components
-    # (three more compiles) still leaves the headline numbers.
-    print(f"{'JAX full (' + dev['platform'] + ')':<30}{n:>6}{timing['compile_s']:>11.1f}{run_s:>17.2f}"
-          f"{n * 60 / run_s:>14,.0f}", flush=True)
-    print(f"{'JAX full+compile':<30}{n:>6}{'':>11}{wall:>17.2f}{n * 60 / wall:>14,.0f}", flush=True)
-    if out["failed"].any():
-      print(f"  note: {int(out['failed'].sum())} worlds went non-finite")
-    comp = {}
+    if not args.no_full:
+      t0 = time.perf_counter()
+      ev._compiled.clear()
+      out, _, timing = ev.run(params, norm, starts, chunk=n, progress=False)
+      wall = time.perf_counter() - t0
+      run_s = timing["run_s"]
+      # The full rows print before the components run, so a time limit that cuts the components
+      # (three more compiles) still leaves the headline numbers.
+      print(f"{'JAX full (' + dev['platform'] + ')':<30}{n:>6}{timing['compile_s']:>11.1f}{run_s:>17.2f}"
+            f"{n * 60 / run_s:>14,.0f}", flush=True)
+      print(f"{'JAX full+compile':<30}{n:>6}{'':>11}{wall:>17.2f}{n * 60 / wall:>14,.0f}", flush=True)
+      if out["failed"].any():
+        print(f"  note: {int(out['failed'].sum())} worlds went non-finite")
+    comp, comp_s = {}, {}
     if not args.no_components:
       s0, _ = jax.jit(jax.vmap(task.reset_from_init))(jax.tree.map(jnp.asarray, starts.init),
                                                        jax.random.split(jax.random.PRNGKey(0), n))
       zero_a, zero_c = jnp.zeros((n, 14)), jnp.zeros((n, 2))
-      comp["physics"], _ = _scan_time(lambda s: jax.vmap(env.step)(s, zero_a, zero_c), s0, args.steps, args.reps)
+      comp["physics"], comp_s["physics"] = _scan_time(lambda s: jax.vmap(env.step)(s, zero_a, zero_c), s0,
+                                                      args.steps, args.reps)
       d0 = s0.data
 
       def cam_step(c):
@@ -289,7 +294,7 @@ def main(argv=None) -> int:
         d = d.replace(geom_xpos=d.geom_xpos + 1e-7)
         img = render_lib.render_batch(cam, scene, d, ev.block_size, ev.render_worlds)[0]
         return d, acc + img[:, 0, 0, 0].astype(jnp.float32).sum()
-      comp["camera"], _ = _scan_time(cam_step, (d0, jnp.zeros(())), args.steps, args.reps)
+      comp["camera"], comp_s["camera"] = _scan_time(cam_step, (d0, jnp.zeros(())), args.steps, args.reps)
       img0 = jax.random.uniform(jax.random.PRNGKey(2), (n, S, S, 3))
       arm0 = jax.vmap(env.arm_states)(d0)
 
@@ -297,10 +302,10 @@ def main(argv=None) -> int:
         img, acc = c
         o = infer(params, img, arm0[:, :10], arm0[:, 10:], norm)
         return jnp.clip(img + 1e-3 * o["action"][:, :1, None, None], 0, 1), acc + o["action"].sum()
-      comp["policy"], _ = _scan_time(pol_step, (img0, jnp.zeros(())), args.steps, args.reps)
+      comp["policy"], comp_s["policy"] = _scan_time(pol_step, (img0, jnp.zeros(())), args.steps, args.reps)
     tot = sum(comp.values()) or np.nan
     for k, v in comp.items():
-      print(f"{'  ' + k + ' alone':<30}{n:>6}{'':>11}{v:>17.2f}{n * 60 / v:>14,.0f}{100 * v / tot:>7.0f}% of the three",
+      print(f"{'  ' + k + ' alone':<30}{n:>6}{comp_s[k]:>11.1f}{v:>17.2f}{n * 60 / v:>14,.0f}{100 * v / tot:>7.0f}% of the three",
             flush=True)
   for n in (args.cpu_worlds or []):
     starts, _ = inputs.random_starts(task, 0, n)

@@ -94,11 +94,15 @@ case "${1:-core}" in
         --no-components $camera_args
     ;;
   s5)  # session 4, one call for what issues 2-5 still lack, most needed first: the camera at 1,024
-       # worlds (three call shapes; S5_*_S=0 skips a row), 1,024 closed-loop episodes with components
-       # and the CPU peer, the 1,030-demo generation through the CLI, the like-for-like fp32 train ratio
+       # worlds (three call shapes; S5_*_S=0 skips a row), 1,024 closed-loop episodes, then the
+       # components and the CPU peer, the 1,030-demo generation through the CLI, the fp32 train ratio
     render_sweep "${S5_CFGS:-32:4096 32:4096:split 128:1024}" "${S5_RENDER_S:-35}"
-    run evaluate "${S5_EVAL_S:-240}" python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds 256 --workers 16 --reps 1 \
-        $camera_args
+    # the closed loop and its parts in separate rows, so a slow full compile cannot also take the
+    # components and the CPU peer (session 3's full row did not compile in 270 s)
+    run evaluate "${S5_EVAL_S:-110}" python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds '' --reps 1 \
+        --no-components $camera_args
+    run evaluate_parts "${S5_PARTS_S:-110}" python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds 256 --workers 16 \
+        --reps 1 --no-full $camera_args
     run short_demos "${S5_DEMO_S:-130}" python3 -m experiments.generate_demos --task pick --out /tmp/demos/pick.h5 \
         --batch-size 256 --compression none --no-progress
     rm -rf /tmp/demos
