@@ -99,8 +99,9 @@ case "${1:-core}" in
     render_sweep "${S5_CFGS:-32:4096 32:4096:split 128:1024}" "${S5_RENDER_S:-35}"
     # the closed loop and its parts in separate rows, so a slow full compile cannot also take the
     # components and the CPU peer (session 3's full row did not compile in 270 s)
-    run evaluate "${S5_EVAL_S:-110}" python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds '' --reps 1 \
-        --no-components $camera_args
+    # (JAX_LOG_COMPILES: trace, lowering and XLA compile times are printed as each ends)
+    run evaluate "${S5_EVAL_S:-110}" env JAX_LOG_COMPILES=1 python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds '' \
+        --reps 1 --no-components $camera_args
     run evaluate_parts "${S5_PARTS_S:-110}" python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds 256 --workers 16 \
         --reps 1 --no-full $camera_args
     run short_demos "${S5_DEMO_S:-130}" python3 -m experiments.generate_demos --task pick --out /tmp/demos/pick.h5 \
