@@ -26,7 +26,8 @@ render_sweep() {  # render_sweep "W:B[:split] ..." SECONDS: times each 1,024-wor
     run "render_${w}x${b}${g:+_$g}" "$2" python3 benchmarks/render.py --res 256 --batch 1024 --iters 2 \
         --worlds-per-call "$w" --block-size "$b" ${g:+--split-groups}
   done
-  best=$(python3 - "$out" <<'PY'
+  # CAMERA_BEST="W B fused|split" skips the parsing (a later call on the same machine, rows given 0 s)
+  best=${CAMERA_BEST:-$(python3 - "$out" <<'PY'
 import glob, re, sys
 rows = []
 for f in glob.glob(sys.argv[1] + "/render_*x*.txt"):
@@ -36,7 +37,7 @@ for f in glob.glob(sys.argv[1] + "/render_*x*.txt"):
         rows.append((float(m.group(2).replace(",", "")), w, b, "split" if g else "fused"))
 print(" ".join(max(rows)[1:]) if rows else "32 4096 fused")
 PY
-)
+)}
   echo "best camera call (worlds rays groups): $best" | tee -a "$out/device.txt"
   read -r w b g <<< "$best"
   camera_args="--render-worlds $w --render-block $b $([ "$g" = split ] && echo --render-split)"
