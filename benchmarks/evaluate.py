@@ -228,8 +228,9 @@ def main(argv=None) -> int:
   p.add_argument("--cache", action="store_true", help="keep JAX's persistent compile cache on")
   p.add_argument("--render-block", type=int, default=4096, help="camera rays per lax.map block (Evaluator block_size)")
   p.add_argument("--render-worlds", type=int, default=32, help="worlds per camera call (Evaluator render_worlds)")
-  p.add_argument("--render-split", action="store_true",
-                 help="camera with render.Scene.split_groups (one kernel per geom type) for the JAX rows")
+  p.add_argument("--render-split", action=argparse.BooleanOptionalAction, default=True,
+                 help="camera with render.Scene.split_groups (one kernel per geom type, the default) for the "
+                      "JAX rows; --no-render-split fuses all geom types into one kernel")
   args = p.parse_args(argv)
 
   import jax

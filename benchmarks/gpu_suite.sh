@@ -24,7 +24,7 @@ render_sweep() {  # render_sweep "W:B[:split] ..." SECONDS: times each 1,024-wor
   for cfg in $1; do
     IFS=: read -r w b g <<< "$cfg"
     run "render_${w}x${b}${g:+_$g}" "$2" python3 benchmarks/render.py --res 256 --batch 1024 --iters 2 \
-        --worlds-per-call "$w" --block-size "$b" ${g:+--split-groups}
+        --worlds-per-call "$w" --block-size "$b" "$([ "$g" = split ] && echo --split-groups || echo --no-split-groups)"
   done
   # CAMERA_BEST="W B fused|split" skips the parsing (a later call on the same machine, rows given 0 s)
   best=${CAMERA_BEST:-$(python3 - "$out" <<'PY'
@@ -40,7 +40,7 @@ PY
 )}
   echo "best camera call (worlds rays groups): $best" | tee -a "$out/device.txt"
   read -r w b g <<< "$best"
-  camera_args="--render-worlds $w --render-block $b $([ "$g" = split ] && echo --render-split)"
+  camera_args="--render-worlds $w --render-block $b $([ "$g" = split ] && echo --render-split || echo --no-render-split)"
 }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/device.txt"
 python3 -c "import jax, mujoco; print('jax', jax.__version__, 'mujoco', mujoco.__version__, jax.devices())" | tee -a "$out/device.txt"

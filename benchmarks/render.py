@@ -114,8 +114,9 @@ def main():
                    help="render.render_batch: lax.map over chunks of this many worlds (0 = one vmap; "
                         "the evaluator uses 32)")
     p.add_argument("--shadows", action="store_true", help="shadow rays for lights with castshadow")
-    p.add_argument("--split-groups", action="store_true",
-                   help="render.Scene.split_groups: one fused kernel per geom type (a compile-time choice)")
+    p.add_argument("--split-groups", action=argparse.BooleanOptionalAction, default=True,
+                   help="render.Scene.split_groups: one fused kernel per geom type (the default; "
+                        "--no-split-groups fuses all types into one kernel)")
     p.add_argument("--seg-only", action="store_true", help="time render_seg (no shading) instead")
     p.add_argument("--iters", type=int, default=3)
     p.add_argument("--max-pixels", type=float, default=None,

@@ -272,16 +272,17 @@ def test_vmap_jit_matches_single(model):
 
 
 def test_split_groups_gives_the_same_pixels(model):
-    """One fusion per geom type (Scene.split_groups) is a compile-time choice: rgb, seg and
-    depth are bit-identical to the fused caster, shadow rays included."""
+    """One fusion per geom type (Scene.split_groups, the default) is a compile-time choice: rgb,
+    seg and depth are bit-identical to the fused caster, shadow rays included."""
     d = random_state(model, np.random.default_rng(3))
     cam = render.Camera.create(model, "head", 24, 32)
     poses = render.Poses.from_data(d)
-    fused = render.Scene.create(model, shadows=True)
-    split = render.Scene.create(model, shadows=True, split_groups=True)
+    fused = render.Scene.create(model, shadows=True, split_groups=False)
+    split = render.Scene.create(model, shadows=True)
     assert len(fused.groups) >= 5 and split.split_groups and not fused.split_groups
-    text = jax.jit(lambda p: render.render(cam, split, p)).lower(poses).as_text()
-    assert text.count("optimization_barrier") >= len(split.groups)
+    lowered = lambda sc: jax.jit(lambda p: render.render(cam, sc, p)).lower(poses).as_text()
+    assert lowered(split).count("optimization_barrier") >= len(split.groups)
+    assert "optimization_barrier" not in lowered(fused)
     a = render_jit(cam, fused, poses, with_depth=True)
     b = render_jit(cam, split, poses, with_depth=True)
     assert np.any(np.asarray(a[1]) >= 0)

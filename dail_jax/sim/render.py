@@ -137,14 +137,14 @@ class Scene:
     shadow_bias: float = struct.field(pytree_node=False)
     # One fusion per geom type instead of one for all (an optimization barrier on each type's
     # nearest hit). Why: on an H100 XLA reported a "very slow compile" of the fused nearest-hit
-    # reduction and the camera's compile grew with the work per call (docs/RENDER.md); splitting
-    # makes each kernel one type's intersection. Same pixels either way (integer min).
-    split_groups: bool = struct.field(pytree_node=False, default=False)
+    # reduction; on an H200 the 1,024-world camera compiled in 1.9 s split vs 6.2 s fused at the
+    # same frames/s (docs/RENDER.md). Same pixels either way (integer min).
+    split_groups: bool = struct.field(pytree_node=False, default=True)
 
     @classmethod
     def create(cls, mj_model: mujoco.MjModel, geomgroup: Sequence[int] | None = VISUAL_GEOMGROUP,
                flg_static: bool = True, shadows: bool = False,
-               background: Sequence[float] = (0.0, 0.0, 0.0), split_groups: bool = False) -> "Scene":
+               background: Sequence[float] = (0.0, 0.0, 0.0), split_groups: bool = True) -> "Scene":
         """``geomgroup``: 6 flags as in ``mj_ray``/``mjvOption`` (None = all groups);
         ``split_groups``: see the field."""
         m = mj_model
