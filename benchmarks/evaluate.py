@@ -225,7 +225,8 @@ def main(argv=None) -> int:
                  help="skip the closed-loop rows (components and CPU peer only: a separate call under its own "
                       "time limit still gives where the time goes when the full program compiles slowly)")
   p.add_argument("--reps", type=int, default=2)
-  p.add_argument("--cache", action="store_true", help="keep JAX's persistent compile cache on")
+  p.add_argument("--cache", action="store_true", help="use JAX's persistent compile cache (the CLIs' directory, "
+                 "README Notes): run twice to time a warm start")
   p.add_argument("--render-block", type=int, default=4096, help="camera rays per lax.map block (Evaluator block_size)")
   p.add_argument("--render-worlds", type=int, default=32, help="worlds per camera call (Evaluator render_worlds)")
   p.add_argument("--render-split", action=argparse.BooleanOptionalAction, default=True,
@@ -233,6 +234,9 @@ def main(argv=None) -> int:
                       "JAX rows; --no-render-split fuses all geom types into one kernel")
   args = p.parse_args(argv)
 
+  if args.cache:  # before JAX is imported: the CLIs' cache directory unless JAX_COMPILATION_CACHE_DIR is set
+    from dail_jax.cli import use_compile_cache
+    use_compile_cache()
   import jax
   import jax.numpy as jnp
   if not args.cache:

@@ -111,10 +111,21 @@ case "${1:-core}" in
     run train_fp32 "${S5_TRAIN_S:-90}" python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --no-full \
         --matmul-precision float32
     ;;
+  s6)  # session 6, what issue 5 still lacks: the 1,024-world closed loop cold with the split camera
+       # (the default since 8a336cd), then in a second process from the persistent cache it wrote;
+       # then the camera and the 1,030 demos again (session 6 measured them on an H200, not an H100)
+    export XDG_CACHE_HOME=/tmp/s6_cache; rm -rf "$XDG_CACHE_HOME"
+    run evaluate_cold "${S6_EVAL_S:-120}" python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds '' --reps 1 --no-components --cache
+    run evaluate_warm "${S6_WARM_S:-90}" python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds '' --reps 1 --no-components --cache
+    run render "${S6_RENDER_S:-45}" python3 benchmarks/render.py --res 256 --batch 1024 --iters 2 --worlds-per-call 32 --block-size 4096
+    run short_demos "${S6_DEMO_S:-130}" python3 -m experiments.generate_demos --task pick --out /tmp/demos/pick.h5 \
+        --batch-size 256 --compression none --no-progress
+    rm -rf /tmp/demos
+    ;;
   mini)  # the three headline tables, for a short device budget
     run render 90 python3 benchmarks/render.py --res 256 --batch 64,1024 --worlds-per-call 64
     run sim 90 python3 benchmarks/sim.py --batch 4096 --control-steps 5 --cpu-worlds 4096 --threads 16
     run train 80 python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --no-full
     ;;
-  *) echo "unknown section $1 (core|tasks|all|s3|short|s4|s5|mini)"; exit 2;;
+  *) echo "unknown section $1 (core|tasks|all|s3|short|s4|s5|s6|mini)"; exit 2;;
 esac

@@ -7,6 +7,12 @@ lines are noise, and they land in front of a one-line error or a ``--json`` summ
 drops exactly those two lines, only while that one module executes, and passes any other output
 through; warnings and logging are untouched. It is lazy: nothing is imported until a CLI itself
 imports MJX (the deploy runtime and dataset tools never do).
+
+``use_compile_cache()``: JAX's persistent compilation cache for every CLI, so a second run with
+the same config and shapes loads its compiled programs instead of compiling them again (the
+closed-loop evaluator's 1,024-world program took 48 s to trace and compile on an H200,
+docs/EVALUATION.md). It only sets environment variables, which JAX reads when it is imported,
+so a CLI that never imports JAX pays nothing.
 """
 
 from __future__ import annotations
@@ -15,6 +21,7 @@ import contextlib
 import importlib.abc
 import importlib.machinery
 import io
+import os
 import sys
 
 WARP_MODULE = "mujoco.mjx.warp"
@@ -61,3 +68,21 @@ def quiet_mjx_warp() -> None:
   if WARP_MODULE in sys.modules or any(isinstance(f, _QuietFinder) for f in sys.meta_path):
     return
   sys.meta_path.insert(0, _QuietFinder())
+
+
+CACHE_SWITCH = "DAIL_JAX_COMPILE_CACHE"  # 0 / false / off: no persistent cache
+
+
+def use_compile_cache(environ=os.environ) -> str | None:
+  """Point JAX's persistent compilation cache at ``$XDG_CACHE_HOME/dail_jax/jax`` (default
+  ``~/.cache``) unless ``JAX_COMPILATION_CACHE_DIR`` is already set (it wins) or
+  ``DAIL_JAX_COMPILE_CACHE=0``. Returns the directory in use, or None. Call it before JAX is
+  imported; after that it changes nothing."""
+  if environ.get(CACHE_SWITCH, "1").strip().lower() in ("0", "false", "off", "no"):
+    return None
+  if "JAX_COMPILATION_CACHE_DIR" in environ:
+    return environ["JAX_COMPILATION_CACHE_DIR"] or None
+  base = environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+  path = os.path.join(base, "dail_jax", "jax")
+  environ["JAX_COMPILATION_CACHE_DIR"] = path  # JAX keeps programs that took >= 1 s to compile
+  return path

@@ -53,3 +53,26 @@ def test_hook_targets_only_mjx_warp(monkeypatch):
     cli.quiet_mjx_warp()  # idempotent
     assert sum(isinstance(f, cli._QuietFinder) for f in sys.meta_path) == 1
     assert isinstance(sys.meta_path[0], cli._QuietFinder)
+
+
+def test_compile_cache_defaults_and_switches(tmp_path):
+    """The CLIs' persistent cache: under XDG_CACHE_HOME by default; the user's directory wins;
+    DAIL_JAX_COMPILE_CACHE=0 leaves JAX's default (no persistent cache)."""
+    env = {"XDG_CACHE_HOME": str(tmp_path)}
+    assert cli.use_compile_cache(env) == str(tmp_path / "dail_jax" / "jax")
+    assert env["JAX_COMPILATION_CACHE_DIR"] == str(tmp_path / "dail_jax" / "jax")
+    mine = {"JAX_COMPILATION_CACHE_DIR": "/somewhere", "XDG_CACHE_HOME": str(tmp_path)}
+    assert cli.use_compile_cache(mine) == "/somewhere" and mine["JAX_COMPILATION_CACHE_DIR"] == "/somewhere"
+    off = {"DAIL_JAX_COMPILE_CACHE": "0", "XDG_CACHE_HOME": str(tmp_path)}
+    assert cli.use_compile_cache(off) is None and "JAX_COMPILATION_CACHE_DIR" not in off
+
+
+def test_importing_experiments_turns_the_cache_on(tmp_path):
+    """End to end: a CLI process (``import experiments`` before JAX) sees the directory in jax.config."""
+    env = cpu_env(XDG_CACHE_HOME=str(tmp_path))
+    env.pop("JAX_COMPILATION_CACHE_DIR")
+    code = "import experiments, jax; print(jax.config.jax_compilation_cache_dir)"
+    out = subprocess.run([sys.executable, "-c", code], env=env, cwd=ROOT, capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == str(tmp_path / "dail_jax" / "jax")
