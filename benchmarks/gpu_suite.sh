@@ -112,11 +112,15 @@ case "${1:-core}" in
         --matmul-precision float32
     ;;
   s6)  # session 6, what issue 5 still lacks: the 1,024-world closed loop cold with the split camera
-       # (the default since 8a336cd), then in a second process from the persistent cache it wrote;
-       # then the camera and the 1,030 demos again (session 6 measured them on an H200, not an H100)
+       # (the default since 8a336cd), then in a second process from the persistent cache it wrote,
+       # then cold without XLA autotuning; then the camera and the 1,030 demos again (session 6
+       # measured them on an H200, not an H100). About 520 s: `timeout 575 bash ... s6`
     export XDG_CACHE_HOME=/tmp/s6_cache; rm -rf "$XDG_CACHE_HOME"
     run evaluate_cold "${S6_EVAL_S:-120}" python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds '' --reps 1 --no-components --cache
     run evaluate_warm "${S6_WARM_S:-90}" python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds '' --reps 1 --no-components --cache
+    # XLA's GEMM/conv autotuning is part of the cold compile (the policy alone compiled in 9.1 s)
+    run evaluate_noautotune "${S6_NOAT_S:-120}" env XLA_FLAGS=--xla_gpu_autotune_level=0 python3 benchmarks/evaluate.py \
+        --sizes 1024 --cpu-worlds '' --reps 1 --no-components
     run render "${S6_RENDER_S:-45}" python3 benchmarks/render.py --res 256 --batch 1024 --iters 2 --worlds-per-call 32 --block-size 4096
     run short_demos "${S6_DEMO_S:-130}" python3 -m experiments.generate_demos --task pick --out /tmp/demos/pick.h5 \
         --batch-size 256 --compression none --no-progress
