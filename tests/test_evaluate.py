@@ -262,3 +262,34 @@ def test_smoke_checkpoints_end_to_end(ckpts, tmp_path, capsys):
   frames = imageio.mimread(os.path.join(out, "videos", "transformer_ep0000.mp4"))
   assert len(frames) == 6 and frames[0].shape == (64, 64, 3)
   assert "transformer (model)" in capsys.readouterr().out
+
+
+def test_choose_chunk_halves_until_the_program_fits(monkeypatch):
+  """The accelerator path of choose_chunk (no GPU here, so devices and memory are faked): start
+  at the next power of two >= N, halve while the compiled program's bytes exceed MEMORY_FRACTION
+  of the device limit, drop the programs that did not fit, keep the one that does."""
+  class Dev:
+    platform = "gpu"
+
+  class Compiled:
+    def __init__(self, c):
+      self.c = c
+
+  ev = object.__new__(core.Evaluator)  # only the chunk logic: no task, no compile
+  ev.devices, ev._compiled, asked = [Dev()], {}, []
+
+  def fake_compile(params, norm, starts, c):
+    asked.append(c)
+    ev._compiled[c] = Compiled(c)
+    return ev._compiled[c]
+
+  ev.compile = fake_compile
+  monkeypatch.setattr(core, "_bytes_limit", lambda devices: 100.0)
+  monkeypatch.setattr(core, "_program_bytes", lambda compiled: 10.0 * compiled.c)  # 10 bytes a world
+  assert ev.choose_chunk({}, {}, None, 20) == 4  # 32 -> 320 B, 16 -> 160, 8 -> 80 > 60, 4 -> 40 fits
+  assert asked == [32, 16, 8, 4] and list(ev._compiled) == [4]
+  asked.clear()
+  assert ev.choose_chunk({}, {}, None, 5, chunk=3) == 3 and asked == []  # a given chunk is used as is
+  monkeypatch.setattr(core, "_bytes_limit", lambda devices: None)  # no memory stats: the first try
+  ev._compiled.clear()
+  assert ev.choose_chunk({}, {}, None, 3000) == 4096 and asked == [4096]
