@@ -47,7 +47,7 @@ python3 -c "import jax, mujoco; print('jax', jax.__version__, 'mujoco', mujoco._
 case "${1:-core}" in
   core)
     run sim 200 python3 benchmarks/sim.py --batch 1,256,4096 --control-steps 5 --cpu-worlds 4096 --threads 16
-    run render 150 python3 benchmarks/render.py --res 64,256 --batch 1,64,256,1024 --worlds-per-call 64
+    run render 150 python3 benchmarks/render.py --res 64,256 --batch 1,64,256,1024 --worlds-per-call 32
     run train 150 python3 benchmarks/train.py --batch 64 --steps 30
     run train_tf32 120 python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --matmul-precision tf32
     run latency 90 python3 benchmarks/latency.py --formats stablehlo
@@ -59,7 +59,7 @@ case "${1:-core}" in
     ;;
   all)  # everything once, trimmed to fit one 10-minute call
     run sim 110 python3 benchmarks/sim.py --batch 1,4096 --control-steps 5 --cpu-worlds 4096 --threads 16
-    run render 90 python3 benchmarks/render.py --res 256 --batch 64,1024 --worlds-per-call 64
+    run render 90 python3 benchmarks/render.py --res 256 --batch 64,1024 --worlds-per-call 32
     run train 100 python3 benchmarks/train.py --batch 64 --steps 30 --models transformer,baseline
     run evaluate 110 python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds 256 --workers 16 --no-components
     run expert_bar 90 python3 benchmarks/expert_bar.py --task pick --num 1000 --batch-size 1000
@@ -127,7 +127,7 @@ case "${1:-core}" in
     rm -rf /tmp/demos
     ;;
   mini)  # the three headline tables, for a short device budget
-    run render 90 python3 benchmarks/render.py --res 256 --batch 64,1024 --worlds-per-call 64
+    run render 90 python3 benchmarks/render.py --res 256 --batch 64,1024 --worlds-per-call 32
     run sim 90 python3 benchmarks/sim.py --batch 4096 --control-steps 5 --cpu-worlds 4096 --threads 16
     run train 80 python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --no-full
     ;;
