@@ -229,7 +229,7 @@ def main(argv=None) -> int:
                  "README Notes): run twice to time a warm start")
   p.add_argument("--render-block", type=int, default=4096, help="camera rays per lax.map block (Evaluator block_size)")
   p.add_argument("--render-worlds", type=int, default=32, help="worlds per camera call (Evaluator render_worlds)")
-  p.add_argument("--render-split", action=argparse.BooleanOptionalAction, default=True,
+  p.add_argument("--render-split", action=argparse.BooleanOptionalAction, default=None,
                  help="camera with render.Scene.split_groups (one kernel per geom type, the default) for the "
                       "JAX rows; --no-render-split fuses all geom types into one kernel")
   args = p.parse_args(argv)
@@ -257,18 +257,19 @@ def main(argv=None) -> int:
   norm = {"state_mean": np.zeros(22, np.float32), "state_std": np.ones(22, np.float32),
           "action_mean": np.zeros(14, np.float32), "action_std": np.full(14, 0.01, np.float32)}
   S = int(cfg.dataset.image_size)
+  split = render_lib.SPLIT_GROUPS if args.render_split is None else args.render_split
   infer = make_infer(cfg)
   dev = core.device_info()
   print(f"device: {dev['platform']} x{dev['count']} ({', '.join(dev['kinds'])}); host cores {os.cpu_count()}; "
         f"model {cfg.model.name} ({'smoke' if args.smoke else 'paper'} config, {S} px image, "
         f"{cfg.model.crop_size} px crop); {args.steps} control steps/episode; cache {'on' if args.cache else 'off'}; "
         f"camera {args.render_worlds} worlds x {args.render_block} rays per call, "
-        f"geom groups {'split' if args.render_split else 'fused'}")
+        f"geom groups {'split' if split else 'fused'}")
   print()
   hdr = f"{'path':<30}{'N':>6}{'compile s':>11}{'s/episode-batch':>17}{'episodes/min':>14}{'phys %':>8}{'cam %':>7}{'pol %':>7}"
   print(hdr, flush=True)
   ev = core.Evaluator(task, "model", model_config=cfg, steps=args.steps, block_size=args.render_block,
-                      render_worlds=args.render_worlds, render_split=args.render_split)
+                      render_worlds=args.render_worlds, render_split=split)
   cam, scene = ev.camera, ev.scene
   for n in args.sizes:
     starts, _ = inputs.random_starts(task, 0, n)
@@ -285,13 +286,12 @@ def main(argv=None) -> int:
       print(f"{'JAX full+compile':<30}{n:>6}{'':>11}{wall:>17.2f}{n * 60 / wall:>14,.0f}", flush=True)
       if out["failed"].any():
         print(f"  note: {int(out['failed'].sum())} worlds went non-finite")
-    comp, comp_s = {}, {}
+    comp = {}  # part -> (run s, compile s)
     if not args.no_components:
       s0, _ = jax.jit(jax.vmap(task.reset_from_init))(jax.tree.map(jnp.asarray, starts.init),
                                                        jax.random.split(jax.random.PRNGKey(0), n))
       zero_a, zero_c = jnp.zeros((n, 14)), jnp.zeros((n, 2))
-      comp["physics"], comp_s["physics"] = _scan_time(lambda s: jax.vmap(env.step)(s, zero_a, zero_c), s0,
-                                                      args.steps, args.reps)
+      comp["physics"] = _scan_time(lambda s: jax.vmap(env.step)(s, zero_a, zero_c), s0, args.steps, args.reps)
       d0 = s0.data
 
       def cam_step(c):
@@ -299,7 +299,7 @@ def main(argv=None) -> int:
         d = d.replace(geom_xpos=d.geom_xpos + 1e-7)
         img = render_lib.render_batch(cam, scene, d, ev.block_size, ev.render_worlds)[0]
         return d, acc + img[:, 0, 0, 0].astype(jnp.float32).sum()
-      comp["camera"], comp_s["camera"] = _scan_time(cam_step, (d0, jnp.zeros(())), args.steps, args.reps)
+      comp["camera"] = _scan_time(cam_step, (d0, jnp.zeros(())), args.steps, args.reps)
       img0 = jax.random.uniform(jax.random.PRNGKey(2), (n, S, S, 3))
       arm0 = jax.vmap(env.arm_states)(d0)
 
@@ -307,10 +307,10 @@ def main(argv=None) -> int:
         img, acc = c
         o = infer(params, img, arm0[:, :10], arm0[:, 10:], norm)
         return jnp.clip(img + 1e-3 * o["action"][:, :1, None, None], 0, 1), acc + o["action"].sum()
-      comp["policy"], comp_s["policy"] = _scan_time(pol_step, (img0, jnp.zeros(())), args.steps, args.reps)
-    tot = sum(comp.values()) or np.nan
-    for k, v in comp.items():
-      print(f"{'  ' + k + ' alone':<30}{n:>6}{comp_s[k]:>11.1f}{v:>17.2f}{n * 60 / v:>14,.0f}{100 * v / tot:>7.0f}% of the three",
+      comp["policy"] = _scan_time(pol_step, (img0, jnp.zeros(())), args.steps, args.reps)
+    tot = sum(v for v, _ in comp.values()) or np.nan
+    for k, (v, c_s) in comp.items():
+      print(f"{'  ' + k + ' alone':<30}{n:>6}{c_s:>11.1f}{v:>17.2f}{n * 60 / v:>14,.0f}{100 * v / tot:>7.0f}% of the three",
             flush=True)
   for n in (args.cpu_worlds or []):
     starts, _ = inputs.random_starts(task, 0, n)

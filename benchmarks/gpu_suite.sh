@@ -114,7 +114,7 @@ case "${1:-core}" in
   s6)  # session 6, what issue 5 still lacks: the 1,024-world closed loop cold with the split camera
        # (the default since 8a336cd), then in a second process from the persistent cache it wrote,
        # then cold without XLA autotuning; then the camera and the 1,030 demos again (session 6
-       # measured them on an H200, not an H100). About 520 s: `timeout 575 bash ... s6`
+       # measured them on an H200, not an H100). Row limits add up to 505 s: `timeout 575 bash ... s6`
     export XDG_CACHE_HOME=/tmp/s6_cache; rm -rf "$XDG_CACHE_HOME"
     run evaluate_cold "${S6_EVAL_S:-120}" python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds '' --reps 1 --no-components --cache
     run evaluate_warm "${S6_WARM_S:-90}" python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds '' --reps 1 --no-components --cache

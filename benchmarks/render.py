@@ -114,7 +114,7 @@ def main():
                    help="render.render_batch: lax.map over chunks of this many worlds (0 = one vmap; "
                         "the evaluator uses 32)")
     p.add_argument("--shadows", action="store_true", help="shadow rays for lights with castshadow")
-    p.add_argument("--split-groups", action=argparse.BooleanOptionalAction, default=True,
+    p.add_argument("--split-groups", action=argparse.BooleanOptionalAction, default=render.SPLIT_GROUPS,
                    help="render.Scene.split_groups: one fused kernel per geom type (the default; "
                         "--no-split-groups fuses all types into one kernel)")
     p.add_argument("--seg-only", action="store_true", help="time render_seg (no shading) instead")

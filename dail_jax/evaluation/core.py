@@ -217,7 +217,7 @@ class Evaluator:
 
   def __init__(self, task, source: str = "model", *, model_config=None, steps: int | None = None,
                video: int = 0, video_size: int = 128, devices: Sequence | None = None,
-               block_size: int | None = 4096, render_worlds: int | None = 32, render_split: bool = True,
+               block_size: int | None = 4096, render_worlds: int | None = 32, render_split: bool = render_lib.SPLIT_GROUPS,
                override: ActionOverride | None | bool = True, infer: Callable | None = None):
     if source not in SOURCES:
       raise EvalError(f"unknown policy {source!r}; valid: {', '.join(SOURCES)}")

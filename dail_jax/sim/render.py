@@ -48,6 +48,9 @@ _DEFAULT_RGBA = np.array([0.5, 0.5, 0.5, 1.0], np.float32)
 _INF = jnp.inf
 # MuJoCo's default visual geom groups (mjvOption.geomgroup): groups 0-2 drawn, 3-5 hidden.
 VISUAL_GEOMGROUP = (1, 1, 1, 0, 0, 0)
+# Scene.split_groups' default, the one place every caller (evaluator, benchmarks) reads it from:
+# on an H200 the 1,024-world camera compiled in 1.9 s split vs 6.2 s fused at the same frames/s
+SPLIT_GROUPS = True
 
 
 def _name_or_id(mj_model, obj: int, key, what: str) -> int:
@@ -137,14 +140,14 @@ class Scene:
     shadow_bias: float = struct.field(pytree_node=False)
     # One fusion per geom type instead of one for all (an optimization barrier on each type's
     # nearest hit). Why: on an H100 XLA reported a "very slow compile" of the fused nearest-hit
-    # reduction; on an H200 the 1,024-world camera compiled in 1.9 s split vs 6.2 s fused at the
-    # same frames/s (docs/RENDER.md). Same pixels either way (integer min).
-    split_groups: bool = struct.field(pytree_node=False, default=True)
+    # reduction; split compiles faster at the same speed (SPLIT_GROUPS, docs/RENDER.md). Same
+    # pixels either way (integer min).
+    split_groups: bool = struct.field(pytree_node=False, default=SPLIT_GROUPS)
 
     @classmethod
     def create(cls, mj_model: mujoco.MjModel, geomgroup: Sequence[int] | None = VISUAL_GEOMGROUP,
                flg_static: bool = True, shadows: bool = False,
-               background: Sequence[float] = (0.0, 0.0, 0.0), split_groups: bool = True) -> "Scene":
+               background: Sequence[float] = (0.0, 0.0, 0.0), split_groups: bool = SPLIT_GROUPS) -> "Scene":
         """``geomgroup``: 6 flags as in ``mj_ray``/``mjvOption`` (None = all groups);
         ``split_groups``: see the field."""
         m = mj_model
