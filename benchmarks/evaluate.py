@@ -46,6 +46,21 @@ def ints(s: str) -> list[int]:
   return out
 
 
+def xla_option(s: str) -> tuple[str, object]:
+  """KEY=VALUE -> (key, bool | int | float | str), as jax.stages.Lowered.compile's compiler_options take them."""
+  key, sep, val = s.partition("=")
+  if not sep or not key:
+    raise argparse.ArgumentTypeError(f"expected KEY=VALUE like xla_gpu_autotune_level=0, got {s!r}")
+  if val.lower() in ("true", "false"):
+    return key, val.lower() == "true"
+  for cast in (int, float):
+    try:
+      return key, cast(val)
+    except ValueError:
+      pass
+  return key, val
+
+
 # ----------------------------------------------------------------------------- CPU peer worker
 
 _W = {}
@@ -197,11 +212,11 @@ def cpu_peer(task, infer, params, norm, qpos0, steps, workers, image_size):
 
 # ------------------------------------------------------------------------------ JAX components
 
-def _scan_time(fn, carry, steps, reps=2):
+def _scan_time(fn, carry, steps, reps=2, options=None):
   import jax
   f = jax.jit(lambda c: jax.lax.scan(lambda c, _: (fn(c), None), c, None, length=steps)[0])
   t0 = time.perf_counter()
-  comp = f.lower(carry).compile()
+  comp = f.lower(carry).compile(options or None)
   c_s = time.perf_counter() - t0
   jax.block_until_ready(comp(carry))
   best = np.inf
@@ -232,6 +247,10 @@ def main(argv=None) -> int:
   p.add_argument("--render-split", action=argparse.BooleanOptionalAction, default=None,
                  help="camera with render.Scene.split_groups (one kernel per geom type, the default) for the "
                       "JAX rows; --no-render-split fuses all geom types into one kernel")
+  p.add_argument("--xla-option", type=xla_option, action="append", default=None, metavar="KEY=VALUE",
+                 help="XLA compiler option for every JAX row (repeatable), e.g. xla_gpu_autotune_level=0; "
+                      "given at least once, replaces core.COMPILER_OPTIONS (the evaluator's per-platform "
+                      "default); --xla-option none=0 compiles with no options at all")
   args = p.parse_args(argv)
 
   if args.cache:  # before JAX is imported: the CLIs' cache directory unless JAX_COMPILATION_CACHE_DIR is set
@@ -260,16 +279,20 @@ def main(argv=None) -> int:
   split = render_lib.SPLIT_GROUPS if args.render_split is None else args.render_split
   infer = make_infer(cfg)
   dev = core.device_info()
+  if args.xla_option is None:
+    options = dict(core.COMPILER_OPTIONS.get(dev["platform"], {}))
+  else:
+    options = {k: v for k, v in args.xla_option if k != "none"}
   print(f"device: {dev['platform']} x{dev['count']} ({', '.join(dev['kinds'])}); host cores {os.cpu_count()}; "
         f"model {cfg.model.name} ({'smoke' if args.smoke else 'paper'} config, {S} px image, "
         f"{cfg.model.crop_size} px crop); {args.steps} control steps/episode; cache {'on' if args.cache else 'off'}; "
         f"camera {args.render_worlds} worlds x {args.render_block} rays per call, "
-        f"geom groups {'split' if split else 'fused'}")
+        f"geom groups {'split' if split else 'fused'}; XLA options {options or 'none'}")
   print()
   hdr = f"{'path':<30}{'N':>6}{'compile s':>11}{'s/episode-batch':>17}{'episodes/min':>14}{'phys %':>8}{'cam %':>7}{'pol %':>7}"
   print(hdr, flush=True)
   ev = core.Evaluator(task, "model", model_config=cfg, steps=args.steps, block_size=args.render_block,
-                      render_worlds=args.render_worlds, render_split=split)
+                      render_worlds=args.render_worlds, render_split=split, compiler_options=options)
   cam, scene = ev.camera, ev.scene
   for n in args.sizes:
     starts, _ = inputs.random_starts(task, 0, n)
@@ -291,7 +314,7 @@ def main(argv=None) -> int:
       s0, _ = jax.jit(jax.vmap(task.reset_from_init))(jax.tree.map(jnp.asarray, starts.init),
                                                        jax.random.split(jax.random.PRNGKey(0), n))
       zero_a, zero_c = jnp.zeros((n, 14)), jnp.zeros((n, 2))
-      comp["physics"] = _scan_time(lambda s: jax.vmap(env.step)(s, zero_a, zero_c), s0, args.steps, args.reps)
+      comp["physics"] = _scan_time(lambda s: jax.vmap(env.step)(s, zero_a, zero_c), s0, args.steps, args.reps, options)
       d0 = s0.data
 
       def cam_step(c):
@@ -299,7 +322,7 @@ def main(argv=None) -> int:
         d = d.replace(geom_xpos=d.geom_xpos + 1e-7)
         img = render_lib.render_batch(cam, scene, d, ev.block_size, ev.render_worlds)[0]
         return d, acc + img[:, 0, 0, 0].astype(jnp.float32).sum()
-      comp["camera"] = _scan_time(cam_step, (d0, jnp.zeros(())), args.steps, args.reps)
+      comp["camera"] = _scan_time(cam_step, (d0, jnp.zeros(())), args.steps, args.reps, options)
       img0 = jax.random.uniform(jax.random.PRNGKey(2), (n, S, S, 3))
       arm0 = jax.vmap(env.arm_states)(d0)
 
@@ -307,7 +330,7 @@ def main(argv=None) -> int:
         img, acc = c
         o = infer(params, img, arm0[:, :10], arm0[:, 10:], norm)
         return jnp.clip(img + 1e-3 * o["action"][:, :1, None, None], 0, 1), acc + o["action"].sum()
-      comp["policy"] = _scan_time(pol_step, (img0, jnp.zeros(())), args.steps, args.reps)
+      comp["policy"] = _scan_time(pol_step, (img0, jnp.zeros(())), args.steps, args.reps, options)
     tot = sum(v for v, _ in comp.values()) or np.nan
     for k, (v, c_s) in comp.items():
       print(f"{'  ' + k + ' alone':<30}{n:>6}{c_s:>11.1f}{v:>17.2f}{n * 60 / v:>14,.0f}{100 * v / tot:>7.0f}% of the three",
@@ -330,4 +353,11 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-  sys.exit(main())
+  try:
+    sys.exit(main())
+  except ValueError as e:  # EvalError (a ValueError): one line, exit 2, as the CLIs do
+    core = sys.modules.get("dail_jax.evaluation.core")
+    if core is None or not isinstance(e, core.EvalError):
+      raise
+    print(f"evaluate.py: error: {e}", file=sys.stderr)
+    sys.exit(2)

@@ -126,10 +126,23 @@ case "${1:-core}" in
         --batch-size 256 --compression none --no-progress
     rm -rf /tmp/demos
     ;;
+  s7)  # session 7: XLA compile options for the 1,024-world closed loop (issue 5's cold <= 60 s).
+       # One cold process per row: S7_ROWS="NAME:KEY=VALUE/KEY=VALUE ..." (none=0 = no options);
+       # a NAME with "cache" uses the persistent cache in a fresh directory shared by such rows (so a
+       # second one is the warm start). Row limit S7_ROW_S (130 s) each.
+    export XDG_CACHE_HOME=/tmp/s7_cache; rm -rf "$XDG_CACHE_HOME"
+    for row in ${S7_ROWS:-cold_cache:none=0 warm_cache:none=0 autotune0:xla_gpu_autotune_level=0 notriton:xla_gpu_enable_triton_gemm=false}; do
+      name=${row%%:*}; opts=()
+      IFS=/ read -ra kvs <<< "${row#*:}"
+      for kv in "${kvs[@]}"; do opts+=(--xla-option "$kv"); done
+      run "evaluate_$name" "${S7_ROW_S:-130}" env JAX_LOG_COMPILES=1 python3 benchmarks/evaluate.py --sizes 1024 \
+          --cpu-worlds '' --reps 1 --no-components "${opts[@]}" $([[ $name == *cache* ]] && echo --cache)
+    done
+    ;;
   mini)  # the three headline tables, for a short device budget
     run render 90 python3 benchmarks/render.py --res 256 --batch 64,1024 --worlds-per-call 32
     run sim 90 python3 benchmarks/sim.py --batch 4096 --control-steps 5 --cpu-worlds 4096 --threads 16
     run train 80 python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --no-full
     ;;
-  *) echo "unknown section $1 (core|tasks|all|s3|short|s4|s5|s6|mini)"; exit 2;;
+  *) echo "unknown section $1 (core|tasks|all|s3|short|s4|s5|s6|s7|mini)"; exit 2;;
 esac

@@ -40,6 +40,10 @@ SCRIPTED = ("expert", "random", "zero")  # one compiled program; the source is a
 CPU_CHUNK = 64  # CPU MJX batches stay small; hangs seen at >= 32 were XLA:CPU's scheduler (dail_jax/__init__.py)
 MAX_CHUNK_PER_DEVICE = 4096
 MEMORY_FRACTION = 0.6  # of the device's bytes_limit a chunk may plan to use
+# XLA options for the closed-loop program per platform (``jax.stages.Lowered.compile``'s
+# compiler_options: DebugOptions fields by name); ``Evaluator(compiler_options=...)`` replaces them.
+# Empty until a GPU measurement shows an option pays (docs/EVALUATION.md, "Compile time").
+COMPILER_OPTIONS: dict[str, dict[str, Any]] = {"cpu": {}, "gpu": {}}
 
 
 class EvalError(ValueError):
@@ -218,7 +222,8 @@ class Evaluator:
   def __init__(self, task, source: str = "model", *, model_config=None, steps: int | None = None,
                video: int = 0, video_size: int = 128, devices: Sequence | None = None,
                block_size: int | None = 4096, render_worlds: int | None = 32, render_split: bool = render_lib.SPLIT_GROUPS,
-               override: ActionOverride | None | bool = True, infer: Callable | None = None):
+               override: ActionOverride | None | bool = True, infer: Callable | None = None,
+               compiler_options: dict[str, Any] | None = None):
     if source not in SOURCES:
       raise EvalError(f"unknown policy {source!r}; valid: {', '.join(SOURCES)}")
     if source == "model" and model_config is None:
@@ -247,6 +252,8 @@ class Evaluator:
       self.infer = None
     self.camera = render_lib.Camera.create(m, cam_name, self.image_size, self.image_size)
     self.devices = list(devices) if devices is not None else jax.local_devices()
+    platform = self.devices[0].platform
+    self.compiler_options = dict(COMPILER_OPTIONS.get(platform, {}) if compiler_options is None else compiler_options)
     self.mesh = Mesh(np.asarray(self.devices), ("world",))
     self.replicated = NamedSharding(self.mesh, P())
     self.sharded = NamedSharding(self.mesh, P("world"))
@@ -332,7 +339,13 @@ class Evaluator:
     """Lower + compile for ``chunk`` worlds (a multiple of the device count); cached per chunk."""
     if chunk not in self._compiled:
       t0 = time.perf_counter()
-      self._compiled[chunk] = self._jit.lower(*self._abstract(params, norm, chunk, starts)).compile()
+      lowered = self._jit.lower(*self._abstract(params, norm, chunk, starts))
+      try:
+        self._compiled[chunk] = lowered.compile(self.compiler_options or None)
+      except jax.errors.JaxRuntimeError as e:
+        if self.compiler_options and "INVALID_ARGUMENT" in str(e) and "option" in str(e):
+          raise EvalError(f"bad XLA compiler option in {self.compiler_options}: {str(e).splitlines()[0]}") from None
+        raise
       self.compile_s += time.perf_counter() - t0
     return self._compiled[chunk]
 
