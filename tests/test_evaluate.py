@@ -293,3 +293,28 @@ def test_choose_chunk_halves_until_the_program_fits(monkeypatch):
   monkeypatch.setattr(core, "_bytes_limit", lambda devices: None)  # no memory stats: the first try
   ev._compiled.clear()
   assert ev.choose_chunk({}, {}, None, 3000) == 4096 and asked == [4096]
+
+
+def test_bad_compiler_option_is_a_one_line_eval_error(pick):
+  """compiler_options reach XLA (a misspelt one fails at compile, before anything runs) and the
+  failure is one actionable line; the default is the platform's entry of COMPILER_OPTIONS."""
+  assert core.Evaluator(pick, "zero", steps=1).compiler_options == core.COMPILER_OPTIONS["cpu"]
+  ev = core.Evaluator(pick, "zero", steps=1, compiler_options={"xla_no_such_option": 1})
+  st, _ = inputs.random_starts(pick, SEED, 1)
+  with pytest.raises(core.EvalError) as err:
+    ev.run(None, None, st, progress=False)
+  msg = str(err.value)
+  assert "\n" not in msg and "xla_no_such_option" in msg and "compiler option" in msg
+
+
+def test_benchmark_xla_option_parsing():
+  import importlib.util
+  spec = importlib.util.spec_from_file_location("bench_evaluate", os.path.join(ROOT, "benchmarks", "evaluate.py"))
+  bench = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(bench)
+  assert bench.xla_option("xla_gpu_autotune_level=0") == ("xla_gpu_autotune_level", 0)
+  assert bench.xla_option("a=true") == ("a", True) and bench.xla_option("a=False") == ("a", False)
+  assert bench.xla_option("a=-1.5") == ("a", -1.5)
+  assert bench.xla_option("a=FUSION,WHILE") == ("a", "FUSION,WHILE")
+  with pytest.raises(Exception, match="KEY=VALUE"):
+    bench.xla_option("no_equals_sign")
