@@ -42,8 +42,11 @@ MAX_CHUNK_PER_DEVICE = 4096
 MEMORY_FRACTION = 0.6  # of the device's bytes_limit a chunk may plan to use
 # XLA options for the closed-loop program per platform (``jax.stages.Lowered.compile``'s
 # compiler_options: DebugOptions fields by name); ``Evaluator(compiler_options=...)`` replaces them.
-# Empty until a GPU measurement shows an option pays (docs/EVALUATION.md, "Compile time").
-COMPILER_OPTIONS: dict[str, dict[str, Any]] = {"cpu": {}, "gpu": {}}
+# GPU: skipping LLVM's expensive passes cut XLA's compile of the 1,024-world Pick program by 8-10 %
+# on two H100 hosts (37.3 -> 33.4 s, 75.4 -> 69.1 s) at the same run time (31.2 vs 31.3 s); the
+# other options tried (no autotuning, no Triton GEMMs, CUDA-graph while loops) gained less or ran
+# slower (docs/EVALUATION.md, "Compile time").
+COMPILER_OPTIONS: dict[str, dict[str, Any]] = {"cpu": {}, "gpu": {"xla_llvm_disable_expensive_passes": True}}
 
 
 class EvalError(ValueError):
