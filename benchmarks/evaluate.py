@@ -11,6 +11,8 @@ JAX rows (the device JAX picks; random-init params: throughput does not depend o
   camera    the same scan with only ``render_batch`` of head_left, in the evaluator's chunks of
             worlds (poses nudged per step so the render cannot be hoisted out of the loop).
   policy    the same scan with only ``make_infer`` on N images (nudged per step likewise).
+"XLA temp MiB/world" = the compiled program's memory_analysis().temp_size_in_bytes / N (its scratch
+memory; the 4,096-world program needed 148 GiB on an H200, so this says which part to chunk).
 episodes/min = N * 60 / (run time of one episode), compile excluded; ``full+compile`` includes
 the first lower+compile (persistent cache OFF unless --cache, so it is the cold number).
 
@@ -212,7 +214,16 @@ def cpu_peer(task, infer, params, norm, qpos0, steps, workers, image_size):
 
 # ------------------------------------------------------------------------------ JAX components
 
+def _temp_bytes(compiled) -> float:
+  """XLA's planned scratch memory of a compiled program (NaN where the backend has no analysis)."""
+  try:
+    return float(compiled.memory_analysis().temp_size_in_bytes)
+  except Exception:
+    return float("nan")
+
+
 def _scan_time(fn, carry, steps, reps=2, options=None):
+  """(best run s, compile s, temp bytes) of ``fn`` scanned ``steps`` times."""
   import jax
   f = jax.jit(lambda c: jax.lax.scan(lambda c, _: (fn(c), None), c, None, length=steps)[0])
   t0 = time.perf_counter()
@@ -224,7 +235,7 @@ def _scan_time(fn, carry, steps, reps=2, options=None):
     t0 = time.perf_counter()
     jax.block_until_ready(comp(carry))
     best = min(best, time.perf_counter() - t0)
-  return best, c_s
+  return best, c_s, _temp_bytes(comp)
 
 
 def main(argv=None) -> int:
@@ -304,12 +315,13 @@ def main(argv=None) -> int:
       run_s = timing["run_s"]
       # The full rows print before the components run, so a time limit that cuts the components
       # (three more compiles) still leaves the headline numbers.
+      temp = _temp_bytes(ev._compiled[timing["chunk_size"]])
       print(f"{'JAX full (' + dev['platform'] + ')':<30}{n:>6}{timing['compile_s']:>11.1f}{run_s:>17.2f}"
-            f"{n * 60 / run_s:>14,.0f}", flush=True)
+            f"{n * 60 / run_s:>14,.0f}   XLA temp {temp / n / 2**20:.2f} MiB/world", flush=True)
       print(f"{'JAX full+compile':<30}{n:>6}{'':>11}{wall:>17.2f}{n * 60 / wall:>14,.0f}", flush=True)
       if out["failed"].any():
         print(f"  note: {int(out['failed'].sum())} worlds went non-finite")
-    comp = {}  # part -> (run s, compile s)
+    comp = {}  # part -> (run s, compile s, temp bytes)
     if not args.no_components:
       s0, _ = jax.jit(jax.vmap(task.reset_from_init))(jax.tree.map(jnp.asarray, starts.init),
                                                        jax.random.split(jax.random.PRNGKey(0), n))
@@ -331,10 +343,10 @@ def main(argv=None) -> int:
         o = infer(params, img, arm0[:, :10], arm0[:, 10:], norm)
         return jnp.clip(img + 1e-3 * o["action"][:, :1, None, None], 0, 1), acc + o["action"].sum()
       comp["policy"] = _scan_time(pol_step, (img0, jnp.zeros(())), args.steps, args.reps, options)
-    tot = sum(v for v, _ in comp.values()) or np.nan
-    for k, (v, c_s) in comp.items():
-      print(f"{'  ' + k + ' alone':<30}{n:>6}{c_s:>11.1f}{v:>17.2f}{n * 60 / v:>14,.0f}{100 * v / tot:>7.0f}% of the three",
-            flush=True)
+    tot = sum(v[0] for v in comp.values()) or np.nan
+    for k, (v, c_s, temp) in comp.items():
+      print(f"{'  ' + k + ' alone':<30}{n:>6}{c_s:>11.1f}{v:>17.2f}{n * 60 / v:>14,.0f}{100 * v / tot:>7.0f}% of the three"
+            f"; XLA temp {temp / n / 2**20:.2f} MiB/world", flush=True)
   for n in (args.cpu_worlds or []):
     starts, _ = inputs.random_starts(task, 0, n)
     s0, _ = jax.jit(jax.vmap(task.reset_from_init))(jax.tree.map(jnp.asarray, starts.init),
