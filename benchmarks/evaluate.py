@@ -290,10 +290,11 @@ def main(argv=None) -> int:
   split = render_lib.SPLIT_GROUPS if args.render_split is None else args.render_split
   infer = make_infer(cfg)
   dev = core.device_info()
-  if args.xla_option is None:
-    options = dict(core.COMPILER_OPTIONS.get(dev["platform"], {}))
-  else:
-    options = {k: v for k, v in args.xla_option if k != "none"}
+  ev = core.Evaluator(task, "model", model_config=cfg, steps=args.steps, block_size=args.render_block,
+                      render_worlds=args.render_worlds, render_split=split,
+                      compiler_options=None if args.xla_option is None else
+                      {k: v for k, v in args.xla_option if k != "none"})
+  options = ev.compiler_options  # the evaluator's platform default unless --xla-option was given
   print(f"device: {dev['platform']} x{dev['count']} ({', '.join(dev['kinds'])}); host cores {os.cpu_count()}; "
         f"model {cfg.model.name} ({'smoke' if args.smoke else 'paper'} config, {S} px image, "
         f"{cfg.model.crop_size} px crop); {args.steps} control steps/episode; cache {'on' if args.cache else 'off'}; "
@@ -302,8 +303,6 @@ def main(argv=None) -> int:
   print()
   hdr = f"{'path':<30}{'N':>6}{'compile s':>11}{'s/episode-batch':>17}{'episodes/min':>14}{'phys %':>8}{'cam %':>7}{'pol %':>7}"
   print(hdr, flush=True)
-  ev = core.Evaluator(task, "model", model_config=cfg, steps=args.steps, block_size=args.render_block,
-                      render_worlds=args.render_worlds, render_split=split, compiler_options=options)
   cam, scene = ev.camera, ev.scene
   for n in args.sizes:
     starts, _ = inputs.random_starts(task, 0, n)

@@ -111,16 +111,8 @@ case "${1:-core}" in
     run train_fp32 "${S5_TRAIN_S:-90}" python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --no-full \
         --matmul-precision float32
     ;;
-  s6)  # session 6, what issue 5 still lacks: the 1,024-world closed loop cold with the split camera
-       # (the default since 8a336cd), then in a second process from the persistent cache it wrote,
-       # then cold without XLA autotuning; then the camera and the 1,030 demos again (session 6
-       # measured them on an H200, not an H100). Row limits add up to 505 s: `timeout 575 bash ... s6`
-    export XDG_CACHE_HOME=/tmp/s6_cache; rm -rf "$XDG_CACHE_HOME"
-    run evaluate_cold "${S6_EVAL_S:-120}" python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds '' --reps 1 --no-components --cache
-    run evaluate_warm "${S6_WARM_S:-90}" python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds '' --reps 1 --no-components --cache
-    # XLA's GEMM/conv autotuning is part of the cold compile (the policy alone compiled in 9.1 s)
-    run evaluate_noautotune "${S6_NOAT_S:-120}" env XLA_FLAGS=--xla_gpu_autotune_level=0 python3 benchmarks/evaluate.py \
-        --sizes 1024 --cpu-worlds '' --reps 1 --no-components
+  s6)  # the camera and the 1,030 demos again, for an H100 (session 6 measured them on an H200); the
+       # closed-loop rows s6 had (cold, warm, no autotuning) are s7's default rows, run in session 7
     run render "${S6_RENDER_S:-45}" python3 benchmarks/render.py --res 256 --batch 1024 --iters 2 --worlds-per-call 32 --block-size 4096
     run short_demos "${S6_DEMO_S:-130}" python3 -m experiments.generate_demos --task pick --out /tmp/demos/pick.h5 \
         --batch-size 256 --compression none --no-progress
