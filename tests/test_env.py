@@ -101,6 +101,29 @@ def test_arm_state_matches_mjx_sites(env, fns):
   np.testing.assert_allclose(arm[..., 9], C.GRIPPER_OPEN_DEG, atol=1e-4)
 
 
+def test_substeps_physics_is_n_steps_and_poses_are_the_final_states(env):
+  # Env.substeps runs one extra mjx.step for its position-derived fields and puts the n-th
+  # step's state back: the physics must be that of n plain steps, and the poses those of the
+  # final qpos (one substep stale would be off by ~velocity x 5 ms, far above the tolerance).
+  from mujoco import mjx
+  m, n = env.mjx_model, env.config.substeps
+  s = env.reset(jax.random.PRNGKey(4))
+  ctrl = env.control(s.data, jnp.asarray([0.02, -0.02, 0.01, 0, 0, 0.05, -20.0] * 2, jnp.float32), jnp.zeros(2))
+
+  def plain(d, ctrl):
+    return jax.lax.scan(lambda d, _: (mjx.step(m, d), None), d.replace(ctrl=ctrl), None, length=n)[0]
+
+  d_ours = jax.jit(env.substeps)(s.data, ctrl)
+  d_plain = jax.jit(plain)(s.data, ctrl)
+  for f in ("qpos", "qvel", "qacc_warmstart", "time"):
+    np.testing.assert_allclose(getattr(d_ours, f), getattr(d_plain, f), atol=1e-5, err_msg=f)
+  d_kin = jax.jit(lambda d: mjx.kinematics(m, d))(d_ours)
+  for f in ("xpos", "xmat", "geom_xpos", "geom_xmat", "site_xpos", "site_xmat"):
+    np.testing.assert_allclose(getattr(d_ours, f), getattr(d_kin, f), atol=1e-5, err_msg=f)
+  moved = np.abs(np.asarray(d_ours.site_xpos) - np.asarray(d_plain.site_xpos)).max()
+  assert moved > 1e-4, moved  # the plain steps' poses ARE one substep old: the test can fail
+
+
 def test_targets_from_action(env):
   s = env.reset(jax.random.PRNGKey(0))
   pos, rot = env.tcp_poses(s.data)

@@ -275,58 +275,86 @@ class Evaluator:
     rgb, _ = render_lib.render_batch(self.camera, self.scene, data, self.block_size, self.render_worlds)
     return rgb
 
-  def _program(self, params, norm, starts: Starts, switches, which):
-    task, env = self.task, self.env
-    gcfg = task.config.gaze
-    T, K = self.steps, self.video
-    v = jax.vmap
+  # The control step in pieces, composed by the scan body (one XLA program: compiling the pieces
+  # as separate programs at once did not shorten the compile on an H200, docs/EVALUATION.md).
+  def _begin(self, starts: Starts):
+    """Worlds at their initial positions; (carry, per-step keys (B, T, 2))."""
+    task, v = self.task, jax.vmap
     ks = v(lambda k: jax.random.split(k, 4))(starts.key)  # (B, 4, 2): init, reset, noise, policy
     s, ts = v(task.reset_from_init)(starts.init, ks[:, 1])
     s = s.replace(data=s.data.replace(qvel=starts.qvel.astype(s.data.qvel.dtype)))
-    ov = self.override
-    oc = v(ov.init)(s, ts) if ov else ()
-    step_keys = jnp.swapaxes(v(lambda k: jax.random.split(k, T))(ks[:, 3]), 0, 1)  # (T, B, 2)
+    oc = v(self.override.init)(s, ts) if self.override else ()
+    return (s, ts, oc), v(lambda k: jax.random.split(k, self.steps))(ks[:, 3])
 
-    def body(carry, k_t):
+  def _sense(self, s, ts):
+    """The task's synthetic gaze advances; the model source also renders head_left and reads the
+    arm states; a scripted source renders only the recorded worlds. -> (ts, gaze, image, arm)."""
+    task, env, v = self.task, self.env, jax.vmap
+    gcfg = task.config.gaze
+    target = v(task.gaze_target)(s, ts)
+    g_synth, gs = v(lambda d, st, tg: gaze_lib.step(gcfg, env, d, st, tg))(s.data, ts.gaze, target)
+    ts = ts.replace(gaze=gs)
+    if self.source == "model":
+      return ts, g_synth, self._render(s.data), v(env.arm_states)(s.data)
+    frames = self._render(jax.tree.map(lambda x: x[:self.video], s.data)) if self.video else ()
+    return ts, g_synth, frames, ()
+
+  def _act_model(self, params, norm, rgb, arm):
+    out = self.infer(params, rgb, arm[:, :10], arm[:, 10:], norm)
+    return (out["action"].astype(jnp.float32), (out["gripper_logit"] > 0.0).astype(jnp.float32),
+            out["gaze"].astype(jnp.float32))
+
+  def _act_scripted(self, s, ts, keys, t, which, g_synth):
+    task, v = self.task, jax.vmap
+    k_t = keys[:, t]
+    b = k_t.shape[0]
+    # `which` is one replicated scalar (not per world), so this is a real conditional: only the
+    # chosen source runs.
+    action, close = jax.lax.switch(which, [
+        lambda s, ts, k: v(task.expert)(s, ts, k),
+        lambda s, ts, k: v(lambda kk: random_action(task, kk))(k),
+        lambda s, ts, k: (jnp.zeros((b, 14), jnp.float32), jnp.zeros((b, 2), jnp.float32)),
+    ], s, ts, k_t)
+    return action, close, g_synth
+
+  def _control(self, switches, s, ts, oc, action, close):
+    """Programmed override, then the Cartesian controller: -> (override carry, ctrl (B, nu))."""
+    if self.override:
+      action, close, oc = jax.vmap(self.override.apply, in_axes=(None, 0, 0, 0, 0, 0))(
+          switches, s, ts, oc, action, close)
+    return oc, jax.vmap(self.env.control)(s.data, action, close)
+
+  def _substeps(self, data, ctrl):
+    return jax.vmap(self.env.substeps)(data, ctrl)
+
+  def _settle(self, s, ts, d1):
+    s = jax.vmap(self.env.settle)(s, d1)
+    return s, jax.vmap(self.task.update)(s, ts)
+
+  def _finish(self, s, ts, oc):
+    v = jax.vmap
+    return {"achieved": ts.achieved, "first_step": ts.first_step, "failed": s.failed,
+            "fail_reason": s.fail_reason, "steps_run": s.step,
+            "metrics": v(self.task.metrics)(s, ts), "events": v(self.override.events)(oc) if self.override else {}}
+
+  def _program(self, params, norm, starts: Starts, switches, which):
+    K = self.video
+    (s, ts, oc), keys = self._begin(starts)
+
+    def body(carry, t):
       s, ts, oc = carry
-      target = v(task.gaze_target)(s, ts)
-      g_synth, gs = v(lambda d, st, tg: gaze_lib.step(gcfg, env, d, st, tg))(s.data, ts.gaze, target)
-      ts = ts.replace(gaze=gs)
-      rec = {}
+      ts, g_synth, img, arm = self._sense(s, ts)
       if self.source == "model":
-        rgb = self._render(s.data)
-        arm = v(env.arm_states)(s.data)
-        out = self.infer(params, rgb, arm[:, :10], arm[:, 10:], norm)
-        action = out["action"].astype(jnp.float32)
-        close = (out["gripper_logit"] > 0.0).astype(jnp.float32)
-        gaze = out["gaze"]
-        if K:
-          rec["frames"] = rgb[:K]
+        action, close, gaze = self._act_model(params, norm, img, arm)
       else:
-        b = k_t.shape[0]
-        # `which` is one replicated scalar (not per world), so this is a real conditional:
-        # only the chosen source runs.
-        action, close = jax.lax.switch(which, [
-            lambda s, ts, k: v(task.expert)(s, ts, k),
-            lambda s, ts, k: v(lambda kk: random_action(task, kk))(k),
-            lambda s, ts, k: (jnp.zeros((b, 14), jnp.float32), jnp.zeros((b, 2), jnp.float32)),
-        ], s, ts, k_t)
-        gaze = g_synth
-        if K:
-          rec["frames"] = self._render(jax.tree.map(lambda x: x[:K], s.data))
-      if K:
-        rec["gaze"] = gaze[:K]
-      if ov:
-        action, close, oc = v(ov.apply, in_axes=(None, 0, 0, 0, 0, 0))(switches, s, ts, oc, action, close)
-      s = v(env.step)(s, action, close)
-      ts = v(task.update)(s, ts)
+        action, close, gaze = self._act_scripted(s, ts, keys, t, which, g_synth)
+      rec = {"frames": img[:K], "gaze": gaze[:K]} if K else {}
+      oc, ctrl = self._control(switches, s, ts, oc, action, close)
+      s, ts = self._settle(s, ts, self._substeps(s.data, ctrl))
       return (s, ts, oc), rec
 
-    (s, ts, oc), rec = jax.lax.scan(body, (s, ts, oc), step_keys)
-    out = {"achieved": ts.achieved, "first_step": ts.first_step, "failed": s.failed,
-           "fail_reason": s.fail_reason, "steps_run": s.step,
-           "metrics": v(task.metrics)(s, ts), "events": v(ov.events)(oc) if ov else {}}
-    return out, rec
+    (s, ts, oc), rec = jax.lax.scan(body, (s, ts, oc), jnp.arange(self.steps, dtype=jnp.int32))
+    return self._finish(s, ts, oc), rec
 
   # ---------------------------------------------------------------------------- compile
   def _abstract(self, params, norm, chunk: int, starts: Starts):
@@ -342,15 +370,17 @@ class Evaluator:
     """Lower + compile for ``chunk`` worlds (a multiple of the device count); cached per chunk."""
     if chunk not in self._compiled:
       t0 = time.perf_counter()
-      lowered = self._jit.lower(*self._abstract(params, norm, chunk, starts))
-      try:
-        self._compiled[chunk] = lowered.compile(self.compiler_options or None)
-      except jax.errors.JaxRuntimeError as e:
-        if self.compiler_options and "INVALID_ARGUMENT" in str(e) and "option" in str(e):
-          raise EvalError(f"bad XLA compiler option in {self.compiler_options}: {str(e).splitlines()[0]}") from None
-        raise
+      self._compiled[chunk] = self._compile_lowered(self._jit.lower(*self._abstract(params, norm, chunk, starts)))
       self.compile_s += time.perf_counter() - t0
     return self._compiled[chunk]
+
+  def _compile_lowered(self, lowered):
+    try:
+      return lowered.compile(self.compiler_options or None)
+    except jax.errors.JaxRuntimeError as e:
+      if self.compiler_options and "INVALID_ARGUMENT" in str(e) and "option" in str(e):
+        raise EvalError(f"bad XLA compiler option in {self.compiler_options}: {str(e).splitlines()[0]}") from None
+      raise
 
   def choose_chunk(self, params, norm, starts: Starts, n: int, chunk: int | None = None) -> int:
     """Worlds per call. Given: rounded up to the device count. Auto: CPU -> CPU_CHUNK per

@@ -49,6 +49,16 @@ class EnvConfig:
   iterations: int = 0
 
 
+# What mjx.step reads and does not recompute (MuJoCo's state and inputs): Env.substeps restores
+# these after its extra step, so the physics is exactly the n substeps'.
+STATE_FIELDS = ("time", "qpos", "qvel", "act", "history", "qacc_warmstart", "plugin_state", "plastic", "ctrl",
+                "qfrc_applied", "xfrc_applied", "eq_active", "mocap_pos", "mocap_quat", "userdata")
+
+
+def _state(d: mjx.Data) -> dict:
+  return {f: getattr(d, f) for f in STATE_FIELDS if hasattr(d, f)}
+
+
 def _concrete(tree):
   """Strong-typed copies of every leaf (mujoco #2306: weak types compile mjx.step twice)."""
   return jax.tree.map(lambda x: jnp.asarray(x, dtype=jnp.asarray(x).dtype), tree)
@@ -71,6 +81,7 @@ class Env:
     self.mjx_model = mjx.put_model(m)
     joint = mujoco.mjtObj.mjOBJ_JOINT
     act = mujoco.mjtObj.mjOBJ_ACTUATOR
+    self._bases = np.stack([K.base_to_world(a) for a in C.ARMS]).astype(np.float32)  # (2, 4, 4) world
     self.arm_qadr = np.stack([mujoco_cpu.arm_qpos_adr(m, a) for a in C.ARMS])  # (2, 6)
     self.finger_qadr = np.stack([mujoco_cpu.finger_qpos_adr(m, a) for a in C.ARMS])  # (2, 2)
     self.arm_act = np.stack([mujoco_cpu.ids(m, act, C.arm_joints(a)) for a in C.ARMS])
@@ -124,15 +135,13 @@ class Env:
 
   def tcp_poses(self, data: mjx.Data):
     """World TCP positions (2, 3) and rotations (2, 3, 3) from qpos via the DH FK (== MJCF by contract)."""
-    q = self.arm_q(data)
-    out = [K.tcp_pose_and_jacobian(a, q[i], jnp)[:2] for i, a in enumerate(C.ARMS)]
-    return jnp.stack([o[0] for o in out]), jnp.stack([o[1] for o in out])
+    return jax.vmap(lambda tb, q: K.tcp_pose_and_jacobian(tb, q, jnp)[:2])(self._bases, self.arm_q(data))
 
   def arm_states(self, data: mjx.Data) -> jax.Array:
     """(20,) = [left 10, right 10] per docs/ARCHITECTURE.md (world frame, degrees for g)."""
     pos, rot = self.tcp_poses(data)
     g = self.gripper_deg(data)
-    return jnp.concatenate([K.pose_to_arm_state(pos[i], rot[i], g[i], jnp) for i in range(2)])
+    return K.pose_to_arm_state(pos, rot, g, jnp).reshape(20)  # both arms at once (batched)
 
   def observation(self, state: EnvState) -> jax.Array:
     """The 20 arm-state entries of the 22-d policy state (gaze is prepended by the task)."""
@@ -146,7 +155,11 @@ class Env:
     *measured* arm state (the action is a difference of recorded states);
     close (2,): 1 = close, the gripper command goes to GRIPPER_CLOSE_CMD_DEG.
     """
-    return self.step_to_rot(state, *self.targets_from_action(state.data, action, close))
+    return self.physics(state, self.control(state.data, action, close))
+
+  def control(self, data: mjx.Data, action, close) -> jax.Array:
+    """The actuator command (nu,) of one control step: paper action -> targets -> IK."""
+    return self.ctrl_to_rot(data, *self.targets_from_action(data, action, close))
 
   def targets_from_action(self, data: mjx.Data, action, close):
     """Paper action -> absolute targets (pos (2, 3), rot (2, 3, 3), gripper command (2,) deg)."""
@@ -165,26 +178,47 @@ class Env:
     return self.step_to_rot(state, tcp_pos, rot, grip_cmd_deg)
 
   def step_to_rot(self, state: EnvState, tcp_pos, tcp_rot, grip_cmd_deg) -> EnvState:
-    d = state.data
-    q = self.arm_q(d)
+    return self.physics(state, self.ctrl_to_rot(state.data, tcp_pos, tcp_rot, grip_cmd_deg))
+
+  def ctrl_to_rot(self, data: mjx.Data, tcp_pos, tcp_rot, grip_cmd_deg) -> jax.Array:
+    """Actuator command (nu,) for absolute TCP targets: IK for the arms, travel for the fingers."""
+    q = self.arm_q(data)
     tcp_pos = jnp.asarray(tcp_pos, jnp.float32)
-    q_cmd = jnp.stack([controller.solve_ik(a, q[i], tcp_pos[i], tcp_rot[i], iters=self.config.ik_iters)
-                       for i, a in enumerate(C.ARMS)])
+    q_cmd = jax.vmap(lambda tb, q, p, r: controller.solve_ik(tb, q, p, r, iters=self.config.ik_iters))(
+        self._bases, q, tcp_pos, jnp.asarray(tcp_rot, jnp.float32))
     travel = K.travel_from_gripper_angle(jnp.clip(jnp.asarray(grip_cmd_deg, jnp.float32), 0.0, C.GRIPPER_OPEN_DEG), jnp)
-    ctrl = d.ctrl.at[self.arm_act.reshape(-1)].set(q_cmd.reshape(-1))
+    ctrl = data.ctrl.at[self.arm_act.reshape(-1)].set(q_cmd.reshape(-1))
     ctrl = ctrl.at[self.finger_act].set(jnp.broadcast_to(travel[:, None], (2, 2)))
-    ctrl = jnp.clip(ctrl, self.mjx_model.actuator_ctrlrange[:, 0], self.mjx_model.actuator_ctrlrange[:, 1])
-    return self.physics(state, ctrl)
+    return jnp.clip(ctrl, self.mjx_model.actuator_ctrlrange[:, 0], self.mjx_model.actuator_ctrlrange[:, 1])
 
   def physics(self, state: EnvState, ctrl: jax.Array) -> EnvState:
     """Hold ctrl for one control period of substeps; freeze + flag the world if it goes non-finite."""
-    m = self.mjx_model
+    return self.settle(state, self.substeps(state.data, ctrl))
 
-    def sub(d, _):
-      return mjx.step(m, d), None
+  def substeps(self, data: mjx.Data, ctrl: jax.Array) -> mjx.Data:
+    """The MJX substeps of one control period with ``ctrl`` held, and everything derived from
+    positions (body/geom/site poses, contacts, ...) computed at the final state.
 
-    d1, _ = jax.lax.scan(sub, state.data.replace(ctrl=ctrl), None, length=self.config.substeps)
-    d1 = mjx.kinematics(m, d1)
+    mjx.step derives those from the state it starts from, so after n steps they are one substep
+    old. Rather than trace mjx.kinematics as well (about as many ops again as half of mjx.step,
+    which the compile pays for), the scan runs one more step and then puts back the n-th step's
+    state (STATE_FIELDS): the physics is the n steps', the derived fields the final state's, for
+    1/n more physics work.
+    """
+    m, n = self.mjx_model, self.config.substeps
+
+    def sub(carry, i):
+      d, saved = carry
+      saved = jax.tree.map(lambda new, old: jnp.where(i == n, new, old), _state(d), saved)
+      return (mjx.step(m, d), saved), None
+
+    d0 = data.replace(ctrl=ctrl)
+    (d1, saved), _ = jax.lax.scan(sub, (d0, _state(d0)), jnp.arange(n + 1, dtype=jnp.int32))
+    return d1.replace(**saved)
+
+  def settle(self, state: EnvState, d1: mjx.Data) -> EnvState:
+    """``state`` advanced to ``d1`` (the substeps' result); a world that went non-finite keeps
+    its old data and is flagged failed."""
     ok = jnp.all(jnp.isfinite(d1.qpos)) & jnp.all(jnp.isfinite(d1.qvel))
     bad_now = ~ok & ~state.failed
     keep_old = state.failed | ~ok

@@ -128,17 +128,23 @@ def ur5_frames(q, xp=np):
   return frames
 
 
-def tcp_pose_and_jacobian(arm: str, q, xp=np):
+def base_frame(arm, xp=np):
+  """``arm``'s base pose (4x4, world): by name, or already a matrix (e.g. one row of a vmap over
+  ``base_to_world`` of both arms, so one traced copy of the arm code serves both)."""
+  return base_to_world(arm, xp) if isinstance(arm, str) else arm
+
+
+def tcp_pose_and_jacobian(arm, q, xp=np):
   """World TCP position (3,), rotation (3,3) and geometric Jacobian (6,6).
 
-  Jacobian rows: linear velocity (world), angular velocity (world). Closed form
-  from the DH frames (z_{i-1} x (p - p_{i-1}); z_{i-1}): no autodiff, no MJX
-  kinematics pass, so it is cheap to re-evaluate inside an IK loop.
+  ``arm``: a name or its base pose (``base_frame``). Jacobian rows: linear velocity (world),
+  angular velocity (world). Closed form from the DH frames (z_{i-1} x (p - p_{i-1}); z_{i-1}):
+  no autodiff, no MJX kinematics pass, so it is cheap to re-evaluate inside an IK loop.
   """
   fr = ur5_frames(q, xp)
   off = np.eye(4)
   off[2, 3] = C.TCP_OFFSET
-  tb = base_to_world(arm, xp)
+  tb = base_frame(arm, xp)
   t_tcp = fr[6] @ xp.asarray(off)
   p = t_tcp[:3, 3]
   zs = xp.stack([f[:3, 2] for f in fr[:6]])
