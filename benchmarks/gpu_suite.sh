@@ -131,10 +131,23 @@ case "${1:-core}" in
           --cpu-worlds '' --reps 1 --no-components "${opts[@]}" $([[ $name == *cache* ]] && echo --cache)
     done
     ;;
+  s8)  # session 8: this tree's 1,024-world program against the commit before the op cut, tarred by the caller
+       # (git archive HEAD~ dail_jax benchmarks experiments assets pyproject.toml | gzip > .whl/base.tgz), on
+       # one machine; then forced parallel LLVM compilation, with XLA's compile-phase timers logged.
+    eval_args=(--sizes 1024 --cpu-worlds '' --reps 1 --no-components)
+    run evaluate_new "${S8_ROW_S:-125}" python3 benchmarks/evaluate.py "${eval_args[@]}"
+    if [ -f .whl/base.tgz ]; then
+      rm -rf /tmp/base && mkdir -p /tmp/base && tar xzf .whl/base.tgz -C /tmp/base
+      (cd /tmp/base && PYTHONPATH="/tmp/site:/tmp/base" run evaluate_base "${S8_ROW_S:-125}" python3 benchmarks/evaluate.py "${eval_args[@]}")
+    fi
+    TF_CPP_MIN_LOG_LEVEL=0 TF_CPP_VMODULE=gpu_compiler=1,nvptx_compiler=1 run evaluate_new_par "${S8_ROW_S:-125}" \
+        python3 benchmarks/evaluate.py "${eval_args[@]}" --xla-option xla_llvm_disable_expensive_passes=true \
+        --xla-option "xla_gpu_force_compilation_parallelism=$(nproc)"
+    ;;
   mini)  # the three headline tables, for a short device budget
     run render 90 python3 benchmarks/render.py --res 256 --batch 64,1024 --worlds-per-call 32
     run sim 90 python3 benchmarks/sim.py --batch 4096 --control-steps 5 --cpu-worlds 4096 --threads 16
     run train 80 python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --no-full
     ;;
-  *) echo "unknown section $1 (core|tasks|all|s3|short|s4|s5|s6|s7|mini)"; exit 2;;
+  *) echo "unknown section $1 (core|tasks|all|s3|short|s4|s5|s6|s7|s8|mini)"; exit 2;;
 esac

@@ -30,7 +30,6 @@ import numpy as np
 
 from dail_jax import attention as att
 from dail_jax.evaluation.core import EvalError, Evaluator, Starts, num_worlds, take
-from dail_jax.tasks import gaze as gaze_lib
 
 DOMAINS = tuple(att.DOMAINS)
 # The paper's comparisons (claim d): which domain should dominate in which subtask.
@@ -74,32 +73,21 @@ class AttentionEvaluator(Evaluator):
     super().__init__(task, "model", model_config=model_config, steps=steps, devices=devices)
 
   def _program(self, params, norm, starts: Starts, switches, which):
-    task, env = self.task, self.env
-    gcfg = task.config.gaze
-    v = jax.vmap
-    ks = v(lambda k: jax.random.split(k, 4))(starts.key)
-    s, ts = v(task.reset_from_init)(starts.init, ks[:, 1])
-    s = s.replace(data=s.data.replace(qvel=starts.qvel.astype(s.data.qvel.dtype)))
-    ov = self.override
-    oc = v(ov.init)(s, ts) if ov else ()
+    """Evaluator._program's step pieces, with the Transformer's attention and the subtask label
+    recorded at every step instead of video."""
+    (s, ts, oc), _ = self._begin(starts)
 
     def body(carry, _):
       s, ts, oc = carry
-      target = v(task.gaze_target)(s, ts)
-      _, gs = v(lambda d, st, tg: gaze_lib.step(gcfg, env, d, st, tg))(s.data, ts.gaze, target)
-      ts = ts.replace(gaze=gs)
-      label = v(task.current_subtask)(ts)
-      rgb = self._render(s.data)
-      arm = v(env.arm_states)(s.data)
+      ts, _, rgb, arm = self._sense(s, ts)
+      label = jax.vmap(self.task.current_subtask)(ts)
       out = self.infer(params, rgb, arm[:, :10], arm[:, 10:], norm, return_attention=True)
       action = out["action"].astype(jnp.float32)
       close = (out["gripper_logit"] > 0.0).astype(jnp.float32)
       attn = jnp.swapaxes(out["attention"].astype(jnp.float32).mean(axis=2), 0, 1)  # (B, L, 23, 23)
       alive = ~s.failed
-      if ov:
-        action, close, oc = v(ov.apply, in_axes=(None, 0, 0, 0, 0, 0))(switches, s, ts, oc, action, close)
-      s = v(env.step)(s, action, close)
-      ts = v(task.update)(s, ts)
+      oc, ctrl = self._control(switches, s, ts, oc, action, close)
+      s, ts = self._settle(s, ts, self._substeps(s.data, ctrl))
       return (s, ts, oc), {"attn": attn, "label": jnp.where(alive, label, -1)}
 
     (s, ts, oc), rec = jax.lax.scan(body, (s, ts, oc), None, length=self.steps)
