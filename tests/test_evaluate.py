@@ -307,6 +307,17 @@ def test_bad_compiler_option_is_a_one_line_eval_error(pick):
   assert "\n" not in msg and "xla_no_such_option" in msg and "compiler option" in msg
 
 
+def test_unknown_default_compiler_option_is_dropped_with_a_warning(pick, monkeypatch):
+  # XLA renames and removes options between jax versions: a platform default it does not know
+  # must not stop an evaluation (an option the caller passed still does, above).
+  monkeypatch.setitem(core.COMPILER_OPTIONS, "cpu", {"xla_no_such_option": 1})
+  ev = core.Evaluator(pick, "zero", steps=1)
+  assert ev.compiler_options == {"xla_no_such_option": 1}
+  with pytest.warns(UserWarning, match="xla_no_such_option"):
+    compiled = ev._compile_lowered(jax.jit(lambda x: x + 1.0).lower(1.0))
+  assert float(compiled(1.0)) == 2.0 and ev.compiler_options == {}
+
+
 def test_benchmark_xla_option_parsing():
   import importlib.util
   spec = importlib.util.spec_from_file_location("bench_evaluate", os.path.join(ROOT, "benchmarks", "evaluate.py"))

@@ -21,7 +21,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import re
 import time
+import warnings
 from typing import Any, Callable, Sequence
 
 import jax
@@ -45,8 +48,15 @@ MEMORY_FRACTION = 0.6  # of the device's bytes_limit a chunk may plan to use
 # GPU: skipping LLVM's expensive passes cut XLA's compile of the 1,024-world Pick program by 8-10 %
 # on two H100 hosts (37.3 -> 33.4 s, 75.4 -> 69.1 s) at the same run time (31.2 vs 31.3 s); the
 # other options tried (no autotuning, no Triton GEMMs, CUDA-graph while loops) gained less or ran
-# slower (docs/EVALUATION.md, "Compile time").
-COMPILER_OPTIONS: dict[str, dict[str, Any]] = {"cpu": {}, "gpu": {"xla_llvm_disable_expensive_passes": True}}
+# slower. Compiling the LLVM modules on one thread per host core cut it by 14 % more on an H200 host
+# (58.2 -> 50.2 s, run 27.7 s both; one run each). docs/EVALUATION.md, "Compile time". A default
+# this jax's XLA does not know is dropped with a warning (options get renamed and removed).
+COMPILER_OPTIONS: dict[str, dict[str, Any]] = {
+    "cpu": {},
+    "gpu": {"xla_llvm_disable_expensive_passes": True,
+            "xla_gpu_force_compilation_parallelism": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+            else (os.cpu_count() or 1)},
+}
 
 
 class EvalError(ValueError):
@@ -257,6 +267,7 @@ class Evaluator:
     self.devices = list(devices) if devices is not None else jax.local_devices()
     platform = self.devices[0].platform
     self.compiler_options = dict(COMPILER_OPTIONS.get(platform, {}) if compiler_options is None else compiler_options)
+    self._default_options = compiler_options is None
     self.mesh = Mesh(np.asarray(self.devices), ("world",))
     self.replicated = NamedSharding(self.mesh, P())
     self.sharded = NamedSharding(self.mesh, P("world"))
@@ -366,11 +377,15 @@ class Evaluator:
             {k: jax.ShapeDtypeStruct((), np.bool_, sharding=self.replicated) for k in self.switch_names},
             jax.ShapeDtypeStruct((), np.int32, sharding=self.replicated))
 
+  def lower(self, params, norm, starts: Starts, chunk: int):
+    """The program for ``chunk`` worlds, traced and lowered (``jax.stages.Lowered``)."""
+    return self._jit.lower(*self._abstract(params, norm, chunk, starts))
+
   def compile(self, params, norm, starts: Starts, chunk: int):
     """Lower + compile for ``chunk`` worlds (a multiple of the device count); cached per chunk."""
     if chunk not in self._compiled:
       t0 = time.perf_counter()
-      self._compiled[chunk] = self._compile_lowered(self._jit.lower(*self._abstract(params, norm, chunk, starts)))
+      self._compiled[chunk] = self._compile_lowered(self.lower(params, norm, starts, chunk))
       self.compile_s += time.perf_counter() - t0
     return self._compiled[chunk]
 
@@ -378,6 +393,11 @@ class Evaluator:
     try:
       return lowered.compile(self.compiler_options or None)
     except jax.errors.JaxRuntimeError as e:
+      unknown = re.search(r"No such compile option: '([^']+)'", str(e))
+      if unknown and self._default_options and unknown.group(1) in self.compiler_options:
+        warnings.warn(f"this jax's XLA has no compile option {unknown.group(1)!r}; compiling without it")
+        self.compiler_options.pop(unknown.group(1))
+        return self._compile_lowered(lowered)
       if self.compiler_options and "INVALID_ARGUMENT" in str(e) and "option" in str(e):
         raise EvalError(f"bad XLA compiler option in {self.compiler_options}: {str(e).splitlines()[0]}") from None
       raise
