@@ -132,17 +132,16 @@ case "${1:-core}" in
     done
     ;;
   s8)  # session 8: this tree's 1,024-world program against the commit before the op cut, tarred by the caller
-       # (git archive HEAD~ dail_jax benchmarks experiments assets pyproject.toml | gzip > .whl/base.tgz), on
-       # one machine; then forced parallel LLVM compilation, with XLA's compile-phase timers logged.
+       # (git archive 2d32f00 dail_jax benchmarks experiments assets pyproject.toml | gzip > .whl/base.tgz), on
+       # one machine; then this tree without forced parallel LLVM compilation (the rest of its GPU default).
     eval_args=(--sizes 1024 --cpu-worlds '' --reps 1 --no-components)
     run evaluate_new "${S8_ROW_S:-125}" python3 benchmarks/evaluate.py "${eval_args[@]}"
     if [ -f .whl/base.tgz ]; then
       rm -rf /tmp/base && mkdir -p /tmp/base && tar xzf .whl/base.tgz -C /tmp/base
       (cd /tmp/base && PYTHONPATH="/tmp/site:/tmp/base" run evaluate_base "${S8_ROW_S:-125}" python3 benchmarks/evaluate.py "${eval_args[@]}")
     fi
-    TF_CPP_MIN_LOG_LEVEL=0 TF_CPP_VMODULE=gpu_compiler=1,nvptx_compiler=1 run evaluate_new_par "${S8_ROW_S:-125}" \
-        python3 benchmarks/evaluate.py "${eval_args[@]}" --xla-option xla_llvm_disable_expensive_passes=true \
-        --xla-option "xla_gpu_force_compilation_parallelism=$(nproc)"
+    run evaluate_new_nopar "${S8_ROW_S:-125}" python3 benchmarks/evaluate.py "${eval_args[@]}" \
+        --xla-option xla_llvm_disable_expensive_passes=true
     ;;
   mini)  # the three headline tables, for a short device budget
     run render 90 python3 benchmarks/render.py --res 256 --batch 64,1024 --worlds-per-call 32
