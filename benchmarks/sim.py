@@ -6,9 +6,9 @@
 MJX rows time ``jit(vmap(env.physics))`` (one 10 Hz control step = SUBSTEPS
 ``mjx.step`` calls in a ``lax.scan``, ctrl held at the home pose) and, with
 ``--with-controller``, the full ``env.step`` (IK + physics). physics steps/s =
-batch * control steps * SUBSTEPS / wall time: simulated substeps, although ``Env.substeps`` runs
-SUBSTEPS + 1 ``mjx.step`` calls per control step since 5c795cb (the last one only derives the
-final poses, docs/SIM.md), so rows from before that commit did 1/20 less work for the same count. Compile time is the first
+batch * control steps * SUBSTEPS / wall time: simulated substeps. Since 5c795cb ``Env.substeps``
+makes SUBSTEPS + 1 ``mjx.step`` calls per control step (the last only derives the final poses,
+docs/SIM.md), so older rows did 1/20 less work for the same count. Compile time is the first
 ``lower().compile()`` per batch size with JAX's persistent cache switched OFF,
 so it is the cold number. The CPU MuJoCo row steps the same scene from the
 same start (one MjData per thread, ``mujoco.rollout`` over all cores).

@@ -115,7 +115,7 @@ def test_substeps_physics_is_n_steps_and_poses_are_the_final_states(env):
 
   d_ours = jax.jit(env.substeps)(s.data, ctrl)
   d_plain = jax.jit(plain)(s.data, ctrl)
-  for f in ("qpos", "qvel", "qacc_warmstart", "time"):
+  for f in ("qpos", "qvel", "qacc_warmstart", "time", "ctrl"):
     np.testing.assert_allclose(getattr(d_ours, f), getattr(d_plain, f), atol=1e-5, err_msg=f)
   d_kin = jax.jit(lambda d: mjx.kinematics(m, d))(d_ours)
   for f in ("xpos", "xmat", "geom_xpos", "geom_xmat", "site_xpos", "site_xmat"):

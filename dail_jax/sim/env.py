@@ -49,10 +49,10 @@ class EnvConfig:
   iterations: int = 0
 
 
-# What mjx.step reads and does not recompute (MuJoCo's state and inputs): Env.substeps restores
-# these after its extra step, so the physics is exactly the n substeps'.
-STATE_FIELDS = ("time", "qpos", "qvel", "act", "history", "qacc_warmstart", "plugin_state", "plastic", "ctrl",
-                "qfrc_applied", "xfrc_applied", "eq_active", "mocap_pos", "mocap_quat", "userdata")
+# What mjx.step both reads and writes (MuJoCo's integrated state; its inputs -- ctrl, applied
+# forces, mocap, eq_active -- it only reads): Env.substeps restores these after its extra step, so
+# the physics is exactly the n substeps'. Fields an mjx version lacks are skipped.
+STATE_FIELDS = ("time", "qpos", "qvel", "act", "history", "qacc_warmstart", "plugin_state", "plastic")
 
 
 def _state(d: mjx.Data) -> dict:
