@@ -143,10 +143,28 @@ case "${1:-core}" in
     run evaluate_new_nopar "${S8_ROW_S:-125}" python3 benchmarks/evaluate.py "${eval_args[@]}" \
         --xla-option xla_llvm_disable_expensive_passes=true
     ;;
+  s9)  # session 9: this tree cold (persistent cache on, empty: the headline row) and warm from that
+       # cache; 2d32f00, tarred by the caller as for s8; this tree with --xla_gpu_triton_gemm_any;
+       # this tree without forced parallel LLVM compilation. Row limit S9_ROW_S (110 s) each.
+    eval_args=(--sizes 1024 --cpu-worlds '' --reps 1 --no-components)
+    export JAX_LOG_COMPILES=1 XDG_CACHE_HOME=/tmp/s9_cache; rm -rf "$XDG_CACHE_HOME"
+    run evaluate_new_cold "${S9_ROW_S:-110}" python3 benchmarks/evaluate.py "${eval_args[@]}" --cache
+    run evaluate_new_warm "${S9_ROW_S:-110}" python3 benchmarks/evaluate.py "${eval_args[@]}" --cache
+    if [ -f .whl/base.tgz ]; then
+      rm -rf /tmp/base && mkdir -p /tmp/base && tar xzf .whl/base.tgz -C /tmp/base
+      (cd /tmp/base && PYTHONPATH="/tmp/site:/tmp/base" run evaluate_base "${S9_ROW_S:-110}" python3 benchmarks/evaluate.py "${eval_args[@]}")
+    fi
+    par=$(nproc)
+    run evaluate_new_gemm_any "${S9_ROW_S:-110}" python3 benchmarks/evaluate.py "${eval_args[@]}" \
+        --xla-option xla_llvm_disable_expensive_passes=true --xla-option xla_gpu_force_compilation_parallelism="$par" \
+        --xla-option xla_gpu_triton_gemm_any=true
+    run evaluate_new_nopar "${S9_ROW_S:-110}" python3 benchmarks/evaluate.py "${eval_args[@]}" \
+        --xla-option xla_llvm_disable_expensive_passes=true
+    ;;
   mini)  # the three headline tables, for a short device budget
     run render 90 python3 benchmarks/render.py --res 256 --batch 64,1024 --worlds-per-call 32
     run sim 90 python3 benchmarks/sim.py --batch 4096 --control-steps 5 --cpu-worlds 4096 --threads 16
     run train 80 python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --no-full
     ;;
-  *) echo "unknown section $1 (core|tasks|all|s3|short|s4|s5|s6|s7|s8|mini)"; exit 2;;
+  *) echo "unknown section $1 (core|tasks|all|s3|short|s4|s5|s6|s7|s8|s9|mini)"; exit 2;;
 esac
