@@ -148,7 +148,10 @@ case "${1:-core}" in
        # this tree without forced parallel LLVM compilation. Row limit S9_ROW_S (110 s) each.
     eval_args=(--sizes 1024 --cpu-worlds '' --reps 1 --no-components)
     export JAX_LOG_COMPILES=1 XDG_CACHE_HOME=/tmp/s9_cache; rm -rf "$XDG_CACHE_HOME"
-    run evaluate_new_cold "${S9_ROW_S:-110}" python3 benchmarks/evaluate.py "${eval_args[@]}" --cache
+    # XLA's scoped timers (VLOG 1 in these files) say where the cold compile's time goes
+    run evaluate_new_cold "${S9_ROW_S:-110}" env TF_CPP_MIN_LOG_LEVEL=0 \
+        TF_CPP_VMODULE=gpu_compiler=1,nvptx_compiler=1,gemm_fusion_autotuner=1,conv_algorithm_picker=1 \
+        python3 benchmarks/evaluate.py "${eval_args[@]}" --cache
     run evaluate_new_warm "${S9_ROW_S:-110}" python3 benchmarks/evaluate.py "${eval_args[@]}" --cache
     if [ -f .whl/base.tgz ]; then
       rm -rf /tmp/base && mkdir -p /tmp/base && tar xzf .whl/base.tgz -C /tmp/base
