@@ -315,8 +315,8 @@ def main(argv=None) -> int:
     starts, _ = inputs.random_starts(task, 0, n)
     if not args.no_full:
       t0, cpu0 = time.perf_counter(), time.process_time()
-      lowered = ev.lower(params, norm, starts, n)
-      ev._compiled[n] = compiled = ev._compile_lowered(lowered)  # what ev.compile does, keeping `lowered`
+      # what ev.compile does, keeping the lowering to count its operations
+      ev._compiled[n], lowered = ev.compile_with_lowering(params, norm, starts, n)
       # process CPU time counts every thread: above the compile wall = XLA used several cores
       compile_s, compile_cpu = time.perf_counter() - t0, time.process_time() - cpu0
       out, _, timing = ev.run(params, norm, starts, chunk=n, progress=False)
@@ -324,12 +324,13 @@ def main(argv=None) -> int:
       run_s = timing["run_s"]
       # The full rows print before the components run, so a time limit that cuts the components
       # (three more compiles) still leaves the headline numbers.
-      temp = _temp_bytes(compiled)
+      temp = _temp_bytes(ev._compiled[n])
       print(f"{'JAX full (' + dev['platform'] + ')':<30}{n:>6}{compile_s:>11.1f}{run_s:>17.2f}"
             f"{n * 60 / run_s:>14,.0f}   XLA temp {temp / n / 2**20:.2f} MiB/world", flush=True)
       print(f"{'JAX full+compile':<30}{n:>6}{'':>11}{wall:>17.2f}{n * 60 / wall:>14,.0f}"
             f"   compile: {compile_s:.1f} s wall, {compile_cpu:.1f} s CPU; "
-            f"{stablehlo_ops(lowered):,} StableHLO ops", flush=True)
+            f"{stablehlo_ops(lowered.loop):,} StableHLO ops in the loop, {stablehlo_ops(lowered.reset):,} in the reset "
+            f"({'host CPU' if ev.reset_on_host else 'devices'})", flush=True)
       if out["failed"].any():
         print(f"  note: {int(out['failed'].sum())} worlds went non-finite")
     comp = {}  # part -> (run s, compile s, temp bytes)

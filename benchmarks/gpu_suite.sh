@@ -143,26 +143,34 @@ case "${1:-core}" in
     run evaluate_new_nopar "${S8_ROW_S:-125}" python3 benchmarks/evaluate.py "${eval_args[@]}" \
         --xla-option xla_llvm_disable_expensive_passes=true
     ;;
-  s9)  # session 9: this tree cold (persistent cache on, empty: the headline row) and warm from that
-       # cache; 2d32f00, tarred by the caller as for s8; this tree with --xla_gpu_triton_gemm_any;
-       # this tree without forced parallel LLVM compilation. Row limit S9_ROW_S (110 s) each.
+  s9)  # session 9: the 1,024-world program of this tree and of older trees, one cold process each, on
+       # one machine. S9_ROWS picks and orders the rows (default all); row limit S9_ROW_S (110 s).
+       #   new_cold   this tree, persistent cache on (empty), XLA's scoped timers on
+       #   new_warm   this tree from new_cold's cache
+       #   tree_NAME  the tree in .whl/NAME.tgz (git archive REV dail_jax benchmarks experiments assets
+       #              pyproject.toml | gzip > .whl/NAME.tgz), no cache
+       #   gemm_any   this tree + xla_gpu_triton_gemm_any;  nopar  this tree without forced parallelism
     eval_args=(--sizes 1024 --cpu-worlds '' --reps 1 --no-components)
     export JAX_LOG_COMPILES=1 XDG_CACHE_HOME=/tmp/s9_cache; rm -rf "$XDG_CACHE_HOME"
-    # XLA's scoped timers (VLOG 1 in these files) say where the cold compile's time goes
-    run evaluate_new_cold "${S9_ROW_S:-110}" env TF_CPP_MIN_LOG_LEVEL=0 \
-        TF_CPP_VMODULE=gpu_compiler=1,nvptx_compiler=1,gemm_fusion_autotuner=1,conv_algorithm_picker=1 \
-        python3 benchmarks/evaluate.py "${eval_args[@]}" --cache
-    run evaluate_new_warm "${S9_ROW_S:-110}" python3 benchmarks/evaluate.py "${eval_args[@]}" --cache
-    if [ -f .whl/base.tgz ]; then
-      rm -rf /tmp/base && mkdir -p /tmp/base && tar xzf .whl/base.tgz -C /tmp/base
-      (cd /tmp/base && PYTHONPATH="/tmp/site:/tmp/base" run evaluate_base "${S9_ROW_S:-110}" python3 benchmarks/evaluate.py "${eval_args[@]}")
-    fi
     par=$(nproc)
-    run evaluate_new_gemm_any "${S9_ROW_S:-110}" python3 benchmarks/evaluate.py "${eval_args[@]}" \
-        --xla-option xla_llvm_disable_expensive_passes=true --xla-option xla_gpu_force_compilation_parallelism="$par" \
-        --xla-option xla_gpu_triton_gemm_any=true
-    run evaluate_new_nopar "${S9_ROW_S:-110}" python3 benchmarks/evaluate.py "${eval_args[@]}" \
-        --xla-option xla_llvm_disable_expensive_passes=true
+    for row in ${S9_ROWS:-new_cold tree_s8 tree_base new_warm gemm_any nopar}; do
+      case $row in
+        new_cold) run evaluate_new_cold "${S9_ROW_S:-110}" env TF_CPP_MIN_LOG_LEVEL=0 \
+            TF_CPP_VMODULE=gpu_compiler=1,nvptx_compiler=1,gemm_fusion_autotuner=1,conv_algorithm_picker=1 \
+            python3 benchmarks/evaluate.py "${eval_args[@]}" --cache;;
+        new_warm) run evaluate_new_warm "${S9_ROW_S:-110}" python3 benchmarks/evaluate.py "${eval_args[@]}" --cache;;
+        tree_*) t=${row#tree_}; [ -f ".whl/$t.tgz" ] || { echo "=== $row: no .whl/$t.tgz"; continue; }
+          rm -rf "/tmp/$t" && mkdir -p "/tmp/$t" && tar xzf ".whl/$t.tgz" -C "/tmp/$t"
+          (cd "/tmp/$t" && PYTHONPATH="/tmp/site:/tmp/$t" run "evaluate_$row" "${S9_ROW_S:-110}" \
+              python3 benchmarks/evaluate.py "${eval_args[@]}");;
+        gemm_any) run evaluate_gemm_any "${S9_ROW_S:-110}" python3 benchmarks/evaluate.py "${eval_args[@]}" \
+            --xla-option xla_llvm_disable_expensive_passes=true --xla-option xla_gpu_force_compilation_parallelism="$par" \
+            --xla-option xla_gpu_triton_gemm_any=true;;
+        nopar) run evaluate_nopar "${S9_ROW_S:-110}" python3 benchmarks/evaluate.py "${eval_args[@]}" \
+            --xla-option xla_llvm_disable_expensive_passes=true;;
+        *) echo "=== unknown s9 row $row";;
+      esac
+    done
     ;;
   mini)  # the three headline tables, for a short device budget
     run render 90 python3 benchmarks/render.py --res 256 --batch 64,1024 --worlds-per-call 32

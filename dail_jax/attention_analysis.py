@@ -72,10 +72,9 @@ class AttentionEvaluator(Evaluator):
       raise EvalError(f"attention analysis needs a 'transformer' checkpoint, got {model_config.model.name!r}")
     super().__init__(task, "model", model_config=model_config, steps=steps, devices=devices)
 
-  def _program(self, params, norm, starts: Starts, switches, which):
+  def _program(self, params, norm, carry, keys, switches, which):
     """Evaluator._program's step pieces, with the Transformer's attention and the subtask label
     recorded at every step instead of video."""
-    (s, ts, oc), _ = self._begin(starts)
 
     def body(carry, _):
       s, ts, oc = carry
@@ -90,7 +89,7 @@ class AttentionEvaluator(Evaluator):
       s, ts = self._settle(s, ts, self._substeps(s.data, ctrl))
       return (s, ts, oc), {"attn": attn, "label": jnp.where(alive, label, -1)}
 
-    (s, ts, oc), rec = jax.lax.scan(body, (s, ts, oc), None, length=self.steps)
+    (s, ts, oc), rec = jax.lax.scan(body, carry, None, length=self.steps)
     return {"achieved": ts.achieved}, rec
 
 
@@ -110,7 +109,7 @@ def collect_closed_loop(task, ckpt: dict, starts: Starts, sources, *, steps=None
     idx = np.arange(i * c, (i + 1) * c)
     valid = int(min(c, n - i * c))
     idx = np.where(idx < n, idx, idx[0])
-    _, rec = compiled(params, norm, jax.device_put(take(starts, idx), ev.sharded), sw, which)
+    _, rec = compiled(params, norm, take(starts, idx), sw, which)
     attn = np.asarray(rec["attn"])  # (T, B, L, 23, 23)
     lab = np.asarray(rec["label"])  # (T, B)
     for b in range(valid):

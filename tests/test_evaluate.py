@@ -20,6 +20,7 @@ from dail_jax import tasks, train
 from dail_jax.data import DatasetMeta, Episode, write_dataset
 from dail_jax.evaluation import core, inputs, report, run
 from dail_jax.sim import constants as C
+from dail_jax.tasks import knot_tying as knot_lib
 from dail_jax.tasks import pick as pick_lib
 
 from _helpers import ROOT, cpu_env, smoke
@@ -293,6 +294,21 @@ def test_choose_chunk_halves_until_the_program_fits(monkeypatch):
   monkeypatch.setattr(core, "_bytes_limit", lambda devices: None)  # no memory stats: the first try
   ev._compiled.clear()
   assert ev.choose_chunk({}, {}, None, 3000) == 4096 and asked == [4096]
+
+
+def test_reset_program_runs_on_the_host_unless_the_reset_steps_the_physics(pick, scripted, starts, expert_out):
+  """The reset is its own program, on the host's CPU by default; on the devices it gives the
+  same episodes (here both are this CPU, so bit for bit). KnotTying's pre-roll to a later
+  subtask steps the physics, so its reset stays on the devices."""
+  assert scripted.reset_on_host and scripted.reset_sharding.device_set == {jax.devices("cpu")[0]}
+  on_devices = core.Evaluator(pick, "expert", steps=scripted.steps, reset_on_host=False)
+  out, _, _ = on_devices.run(None, None, starts[0], progress=False)
+  assert _same(out, expert_out)
+  assert core.Evaluator(tasks.get_task("knot_tying"), "zero", steps=1).reset_on_host
+  cfg = knot_lib.default_config()
+  cfg.init_subtask = "grasp"
+  later = tasks.get_task("knot_tying", cfg)
+  assert later.preroll_steps > 0 and not core.Evaluator(later, "zero", steps=1).reset_on_host
 
 
 def test_bad_compiler_option_is_a_one_line_eval_error(pick):

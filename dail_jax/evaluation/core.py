@@ -11,7 +11,8 @@ The action source is the only thing that differs between ``model`` (the learned 
 the scripted sources render only the worlds recorded for video.
 
 Brax style: ``Evaluator`` is built once per (task, source, model config) and compiled once per
-chunk shape; params, normalisation stats and override switches are call ARGUMENTS, so several
+chunk shape, as two programs: the reset (initial positions -> the scan's first carry), by
+default on the host's CPU, and the scan itself on the devices (see ``Program``); params, normalisation stats and override switches are call ARGUMENTS, so several
 checkpoints with the same config share one compiled program. Worlds are sharded over all local
 devices with a 1-D ``Mesh`` along the world axis; N worlds run as ``ceil(N / chunk)`` calls of
 the same program (the last one padded), so N is not limited by device memory.
@@ -25,6 +26,7 @@ import os
 import re
 import time
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Callable, Sequence
 
 import jax
@@ -215,6 +217,41 @@ def task_override(task) -> ActionOverride | None:
 
 # ------------------------------------------------------------------------------------ evaluator
 
+@dataclasses.dataclass
+class Program:
+  """One chunk size's compiled evaluation: ``reset`` (starts -> the scan's first carry and the
+  per-step keys) and ``loop`` (the ``lax.scan`` over control steps), called as one function.
+
+  Why two: the reset is about a quarter of the closed loop's operations (an ``mjx.kinematics``
+  and the tasks' initialisation) but runs once per episode. As its own program it compiles on
+  the host's CPU in a thread while XLA compiles the loop for the devices, and the devices'
+  compile, which is what a cold evaluation waits for, gets that much smaller (docs/EVALUATION.md,
+  "Compile time"). Its output (~42 KB a world for Pick) is then copied to the devices.
+  """
+
+  reset: Any  # jax.stages.Compiled: starts -> ((env state, task state, override carry), keys (B, T, 2))
+  loop: Any  # jax.stages.Compiled: (params, norm, carry, keys, switches, which) -> (results, recordings)
+  reset_sharding: Any
+  loop_sharding: Any
+
+  def memory_analysis(self):
+    """The loop's (what needs the devices' memory; the reset's is freed before it runs)."""
+    return self.loop.memory_analysis()
+
+  def __call__(self, params, norm, starts: Starts, switches, which):
+    carry, keys = self.reset(jax.device_put(starts, self.reset_sharding))
+    carry, keys = jax.device_put((carry, keys), self.loop_sharding)
+    return self.loop(params, norm, carry, keys, switches, which)
+
+
+@dataclasses.dataclass
+class Lowering:
+  """``Program``'s two lowered halves (``jax.stages.Lowered``), e.g. to count their operations."""
+
+  reset: Any
+  loop: Any
+
+
 def random_action(task, key):
   """Uniform within the experts' per-step limits; close is a fair coin per arm."""
   cfg = task.config
@@ -230,13 +267,17 @@ class Evaluator:
   ``video`` > 0 records frames and gaze of the first ``video`` worlds of every chunk (only the
   first chunk's are fetched): rendered at the model's image size, or ``video_size`` for the
   scripted sources.
+
+  ``reset_on_host``: run the reset program on the host's CPU (default) or on the devices. The
+  default is the devices for a task whose reset steps the physics (KnotTying's pre-roll to a
+  later subtask, ``preroll_steps`` > 0), which the host would be slow at.
   """
 
   def __init__(self, task, source: str = "model", *, model_config=None, steps: int | None = None,
                video: int = 0, video_size: int = 128, devices: Sequence | None = None,
                block_size: int | None = 4096, render_worlds: int | None = 32, render_split: bool = render_lib.SPLIT_GROUPS,
                override: ActionOverride | None | bool = True, infer: Callable | None = None,
-               compiler_options: dict[str, Any] | None = None):
+               compiler_options: dict[str, Any] | None = None, reset_on_host: bool | None = None):
     if source not in SOURCES:
       raise EvalError(f"unknown policy {source!r}; valid: {', '.join(SOURCES)}")
     if source == "model" and model_config is None:
@@ -271,9 +312,15 @@ class Evaluator:
     self.mesh = Mesh(np.asarray(self.devices), ("world",))
     self.replicated = NamedSharding(self.mesh, P())
     self.sharded = NamedSharding(self.mesh, P("world"))
-    self._jit = jax.jit(self._program, in_shardings=(self.replicated, self.replicated, self.sharded,
+    if reset_on_host is None:
+      reset_on_host = not getattr(task, "preroll_steps", 0)
+    self.reset_on_host = bool(reset_on_host)
+    host = jax.devices("cpu")[0]
+    self.reset_sharding = jax.sharding.SingleDeviceSharding(host) if self.reset_on_host else self.sharded
+    self._reset_jit = jax.jit(self._begin)
+    self._jit = jax.jit(self._program, in_shardings=(self.replicated, self.replicated, self.sharded, self.sharded,
                                                      self.replicated, self.replicated))
-    self._compiled: dict[int, Any] = {}
+    self._compiled: dict[int, Program] = {}
     self.compile_s = 0.0
 
   @property
@@ -348,9 +395,8 @@ class Evaluator:
             "fail_reason": s.fail_reason, "steps_run": s.step,
             "metrics": v(self.task.metrics)(s, ts), "events": v(self.override.events)(oc) if self.override else {}}
 
-  def _program(self, params, norm, starts: Starts, switches, which):
+  def _program(self, params, norm, carry, keys, switches, which):
     K = self.video
-    (s, ts, oc), keys = self._begin(starts)
 
     def body(carry, t):
       s, ts, oc = carry
@@ -364,30 +410,51 @@ class Evaluator:
       s, ts = self._settle(s, ts, self._substeps(s.data, ctrl))
       return (s, ts, oc), rec
 
-    (s, ts, oc), rec = jax.lax.scan(body, (s, ts, oc), jnp.arange(self.steps, dtype=jnp.int32))
+    (s, ts, oc), rec = jax.lax.scan(body, carry, jnp.arange(self.steps, dtype=jnp.int32))
     return self._finish(s, ts, oc), rec
 
   # ---------------------------------------------------------------------------- compile
-  def _abstract(self, params, norm, chunk: int, starts: Starts):
+  def lower_reset(self, starts: Starts, chunk: int):
+    """The reset program for ``chunk`` worlds, traced and lowered (``jax.stages.Lowered``)."""
+    return self._reset_jit.lower(jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct((chunk,) + np.shape(x)[1:], np.asarray(x).dtype, sharding=self.reset_sharding),
+        starts))
+
+  def lower_loop(self, params, norm, reset_lowered):
+    """The step loop for the carry that ``reset_lowered`` returns, traced and lowered."""
     sd = lambda x, sh: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype, sharding=sh)
-    a_starts = jax.tree.map(lambda x: jax.ShapeDtypeStruct((chunk,) + np.shape(x)[1:], np.asarray(x).dtype,
-                                                           sharding=self.sharded), starts)
-    return (jax.tree.map(lambda x: sd(x, self.replicated), params),
-            jax.tree.map(lambda x: sd(x, self.replicated), norm), a_starts,
-            {k: jax.ShapeDtypeStruct((), np.bool_, sharding=self.replicated) for k in self.switch_names},
-            jax.ShapeDtypeStruct((), np.int32, sharding=self.replicated))
+    carry, keys = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=self.sharded,
+                                                              weak_type=getattr(x, "weak_type", False)),
+                               reset_lowered.out_info)
+    return self._jit.lower(
+        jax.tree.map(lambda x: sd(x, self.replicated), params), jax.tree.map(lambda x: sd(x, self.replicated), norm),
+        carry, keys, {k: jax.ShapeDtypeStruct((), np.bool_, sharding=self.replicated) for k in self.switch_names},
+        jax.ShapeDtypeStruct((), np.int32, sharding=self.replicated))
 
-  def lower(self, params, norm, starts: Starts, chunk: int):
-    """The program for ``chunk`` worlds, traced and lowered (``jax.stages.Lowered``)."""
-    return self._jit.lower(*self._abstract(params, norm, chunk, starts))
-
-  def compile(self, params, norm, starts: Starts, chunk: int):
+  def compile(self, params, norm, starts: Starts, chunk: int) -> Program:
     """Lower + compile for ``chunk`` worlds (a multiple of the device count); cached per chunk."""
     if chunk not in self._compiled:
       t0 = time.perf_counter()
-      self._compiled[chunk] = self._compile_lowered(self.lower(params, norm, starts, chunk))
+      self._compiled[chunk], _ = self.compile_with_lowering(params, norm, starts, chunk)
       self.compile_s += time.perf_counter() - t0
     return self._compiled[chunk]
+
+  def compile_with_lowering(self, params, norm, starts: Starts, chunk: int) -> tuple[Program, Lowering]:
+    """``Program`` for ``chunk`` worlds (not cached) and what it was compiled from. The reset
+    compiles in a thread (XLA lets go of the GIL) while the loop is traced and compiled."""
+    reset = self.lower_reset(starts, chunk)
+    with ThreadPoolExecutor(1) as pool:
+      reset_compiled = pool.submit(self._compile_reset, reset)
+      loop = self.lower_loop(params, norm, reset)
+      loop_compiled = self._compile_lowered(loop)
+      return self._program_of(reset_compiled.result(), loop_compiled), Lowering(reset, loop)
+
+  def _program_of(self, reset, loop) -> Program:
+    return Program(reset, loop, self.reset_sharding, self.sharded)
+
+  def _compile_reset(self, lowered):
+    # on the host it gets the host's options; on the devices, the loop's
+    return lowered.compile() if self.reset_on_host else self._compile_lowered(lowered)
 
   def _compile_lowered(self, lowered):
     try:
@@ -396,7 +463,7 @@ class Evaluator:
       unknown = re.search(r"No such compile option: '([^']+)'", str(e))
       if unknown and self._default_options and unknown.group(1) in self.compiler_options:
         warnings.warn(f"this jax's XLA has no compile option {unknown.group(1)!r}; compiling without it")
-        self.compiler_options.pop(unknown.group(1))
+        self.compiler_options.pop(unknown.group(1), None)  # (the reset may compile in another thread)
         return self._compile_lowered(lowered)
       if self.compiler_options and "INVALID_ARGUMENT" in str(e) and "option" in str(e):
         raise EvalError(f"bad XLA compiler option in {self.compiler_options}: {str(e).splitlines()[0]}") from None
@@ -452,8 +519,7 @@ class Evaluator:
       idx = np.arange(i * c, (i + 1) * c)
       valid = int(min(c, n - i * c))
       idx = np.where(idx < n, idx, idx[0])  # pad the last chunk with copies of its first world
-      batch = jax.device_put(take(starts, idx), self.sharded)
-      out, rec = compiled(params_d, norm_d, batch, sw_d, which_d)
+      out, rec = compiled(params_d, norm_d, take(starts, idx), sw_d, which_d)
       out = jax.tree.map(lambda x: np.asarray(x)[:valid], jax.device_get(out))
       outs.append(out)
       if i == 0 and self.video:
