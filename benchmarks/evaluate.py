@@ -329,8 +329,9 @@ def main(argv=None) -> int:
             f"{n * 60 / run_s:>14,.0f}   XLA temp {temp / n / 2**20:.2f} MiB/world", flush=True)
       print(f"{'JAX full+compile':<30}{n:>6}{'':>11}{wall:>17.2f}{n * 60 / wall:>14,.0f}"
             f"   compile: {compile_s:.1f} s wall, {compile_cpu:.1f} s CPU; "
-            f"{stablehlo_ops(lowered.loop):,} StableHLO ops in the loop, {stablehlo_ops(lowered.reset):,} in the reset "
-            f"({'host CPU' if ev.reset_on_host else 'devices'})", flush=True)
+            f"{stablehlo_ops(lowered.loop):,} StableHLO ops in the loop, {stablehlo_ops(lowered.reset):,} + "
+            f"{stablehlo_ops(lowered.finish):,} in the reset + finish ({'host CPU' if ev.ends_on_host else 'devices'})",
+            flush=True)
       if out["failed"].any():
         print(f"  note: {int(out['failed'].sum())} worlds went non-finite")
     comp = {}  # part -> (run s, compile s, temp bytes)

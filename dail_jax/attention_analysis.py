@@ -89,8 +89,8 @@ class AttentionEvaluator(Evaluator):
       s, ts = self._settle(s, ts, self._substeps(s.data, ctrl))
       return (s, ts, oc), {"attn": attn, "label": jnp.where(alive, label, -1)}
 
-    (s, ts, oc), rec = jax.lax.scan(body, carry, None, length=self.steps)
-    return {"achieved": ts.achieved}, rec
+    last, rec = jax.lax.scan(body, carry, None, length=self.steps)
+    return [x for x, r in zip(jax.tree.leaves(last), self._finish_reads) if r], rec
 
 
 def collect_closed_loop(task, ckpt: dict, starts: Starts, sources, *, steps=None, chunk=None,

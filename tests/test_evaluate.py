@@ -296,19 +296,19 @@ def test_choose_chunk_halves_until_the_program_fits(monkeypatch):
   assert ev.choose_chunk({}, {}, None, 3000) == 4096 and asked == [4096]
 
 
-def test_reset_program_runs_on_the_host_unless_the_reset_steps_the_physics(pick, scripted, starts, expert_out):
-  """The reset is its own program, on the host's CPU by default; on the devices it gives the
-  same episodes (here both are this CPU, so bit for bit). KnotTying's pre-roll to a later
-  subtask steps the physics, so its reset stays on the devices."""
-  assert scripted.reset_on_host and scripted.reset_sharding.device_set == {jax.devices("cpu")[0]}
-  on_devices = core.Evaluator(pick, "expert", steps=scripted.steps, reset_on_host=False)
+def test_episode_ends_run_on_the_host_unless_the_reset_steps_the_physics(pick, scripted, starts, expert_out):
+  """The reset and the final metrics are programs of their own, on the host's CPU by default;
+  on the devices they give the same episodes (here both are this CPU, so bit for bit).
+  KnotTying's pre-roll to a later subtask steps the physics, so its ends stay on the devices."""
+  assert scripted.ends_on_host and scripted.ends_sharding.device_set == {jax.devices("cpu")[0]}
+  on_devices = core.Evaluator(pick, "expert", steps=scripted.steps, ends_on_host=False)
   out, _, _ = on_devices.run(None, None, starts[0], progress=False)
   assert _same(out, expert_out)
-  assert core.Evaluator(tasks.get_task("knot_tying"), "zero", steps=1).reset_on_host
+  assert core.Evaluator(tasks.get_task("knot_tying"), "zero", steps=1).ends_on_host
   cfg = knot_lib.default_config()
   cfg.init_subtask = "grasp"
   later = tasks.get_task("knot_tying", cfg)
-  assert later.preroll_steps > 0 and not core.Evaluator(later, "zero", steps=1).reset_on_host
+  assert later.preroll_steps > 0 and not core.Evaluator(later, "zero", steps=1).ends_on_host
 
 
 def test_bad_compiler_option_is_a_one_line_eval_error(pick):

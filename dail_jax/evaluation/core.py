@@ -11,8 +11,8 @@ The action source is the only thing that differs between ``model`` (the learned 
 the scripted sources render only the worlds recorded for video.
 
 Brax style: ``Evaluator`` is built once per (task, source, model config) and compiled once per
-chunk shape, as two programs: the reset (initial positions -> the scan's first carry), by
-default on the host's CPU, and the scan itself on the devices (see ``Program``); params, normalisation stats and override switches are call ARGUMENTS, so several
+chunk shape, as three programs: the reset (initial positions -> the scan's first carry) and the
+final metrics, by default on the host's CPU, and the scan itself on the devices (``Program``); params, normalisation stats and override switches are call ARGUMENTS, so several
 checkpoints with the same config share one compiled program. Worlds are sharded over all local
 devices with a 1-D ``Mesh`` along the world axis; N worlds run as ``ceil(N / chunk)`` calls of
 the same program (the last one padded), so N is not limited by device memory.
@@ -30,6 +30,7 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Callable, Sequence
 
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
@@ -219,19 +220,22 @@ def task_override(task) -> ActionOverride | None:
 
 @dataclasses.dataclass
 class Program:
-  """One chunk size's compiled evaluation: ``reset`` (starts -> the scan's first carry and the
-  per-step keys) and ``loop`` (the ``lax.scan`` over control steps), called as one function.
+  """One chunk size's compiled evaluation, called as one function: ``reset`` (starts -> the
+  scan's first carry and the per-step keys), ``loop`` (the ``lax.scan`` over control steps ->
+  the last carry) and ``finish`` (the last carry -> per-episode results).
 
-  Why two: the reset is about a quarter of the closed loop's operations (an ``mjx.kinematics``
-  and the tasks' initialisation) but runs once per episode. As its own program it compiles on
-  the host's CPU in a thread while XLA compiles the loop for the devices, and the devices'
-  compile, which is what a cold evaluation waits for, gets that much smaller (docs/EVALUATION.md,
-  "Compile time"). Its output (~42 KB a world for Pick) is then copied to the devices.
+  Why three: the two ends are about a third of the closed loop's operations (the reset's
+  ``mjx.kinematics`` and the tasks' initialisation, the final metrics) but run once per
+  episode. As their own programs they compile on the host's CPU in threads while XLA compiles
+  the loop for the devices, and the devices' compile, which is what a cold evaluation waits
+  for, gets that much smaller (docs/EVALUATION.md, "Compile time"). The carry (~42 KB a world
+  for Pick) is copied to the devices and back.
   """
 
   reset: Any  # jax.stages.Compiled: starts -> ((env state, task state, override carry), keys (B, T, 2))
-  loop: Any  # jax.stages.Compiled: (params, norm, carry, keys, switches, which) -> (results, recordings)
-  reset_sharding: Any
+  loop: Any  # jax.stages.Compiled: (params, norm, carry, keys, switches, which) -> (last carry*, recordings)
+  finish: Any  # jax.stages.Compiled: last carry* -> results (*: only the leaves the metrics read)
+  ends_sharding: Any
   loop_sharding: Any
 
   def memory_analysis(self):
@@ -239,17 +243,19 @@ class Program:
     return self.loop.memory_analysis()
 
   def __call__(self, params, norm, starts: Starts, switches, which):
-    carry, keys = self.reset(jax.device_put(starts, self.reset_sharding))
+    carry, keys = self.reset(jax.device_put(starts, self.ends_sharding))
     carry, keys = jax.device_put((carry, keys), self.loop_sharding)
-    return self.loop(params, norm, carry, keys, switches, which)
+    last, rec = self.loop(params, norm, carry, keys, switches, which)  # the leaves ``finish`` reads
+    return self.finish(jax.device_put(last, self.ends_sharding)), rec
 
 
 @dataclasses.dataclass
 class Lowering:
-  """``Program``'s two lowered halves (``jax.stages.Lowered``), e.g. to count their operations."""
+  """``Program``'s three lowered parts (``jax.stages.Lowered``), e.g. to count their operations."""
 
   reset: Any
   loop: Any
+  finish: Any
 
 
 def random_action(task, key):
@@ -268,16 +274,16 @@ class Evaluator:
   first chunk's are fetched): rendered at the model's image size, or ``video_size`` for the
   scripted sources.
 
-  ``reset_on_host``: run the reset program on the host's CPU (default) or on the devices. The
-  default is the devices for a task whose reset steps the physics (KnotTying's pre-roll to a
-  later subtask, ``preroll_steps`` > 0), which the host would be slow at.
+  ``ends_on_host``: run the reset and final-metrics programs on the host's CPU (default) or on
+  the devices. The default is the devices for a task whose reset steps the physics (KnotTying's
+  pre-roll to a later subtask, ``preroll_steps`` > 0), which the host would be slow at.
   """
 
   def __init__(self, task, source: str = "model", *, model_config=None, steps: int | None = None,
                video: int = 0, video_size: int = 128, devices: Sequence | None = None,
                block_size: int | None = 4096, render_worlds: int | None = 32, render_split: bool = render_lib.SPLIT_GROUPS,
                override: ActionOverride | None | bool = True, infer: Callable | None = None,
-               compiler_options: dict[str, Any] | None = None, reset_on_host: bool | None = None):
+               compiler_options: dict[str, Any] | None = None, ends_on_host: bool | None = None):
     if source not in SOURCES:
       raise EvalError(f"unknown policy {source!r}; valid: {', '.join(SOURCES)}")
     if source == "model" and model_config is None:
@@ -312,12 +318,13 @@ class Evaluator:
     self.mesh = Mesh(np.asarray(self.devices), ("world",))
     self.replicated = NamedSharding(self.mesh, P())
     self.sharded = NamedSharding(self.mesh, P("world"))
-    if reset_on_host is None:
-      reset_on_host = not getattr(task, "preroll_steps", 0)
-    self.reset_on_host = bool(reset_on_host)
+    if ends_on_host is None:
+      ends_on_host = not getattr(task, "preroll_steps", 0)
+    self.ends_on_host = bool(ends_on_host)
     host = jax.devices("cpu")[0]
-    self.reset_sharding = jax.sharding.SingleDeviceSharding(host) if self.reset_on_host else self.sharded
+    self.ends_sharding = jax.sharding.SingleDeviceSharding(host) if self.ends_on_host else self.sharded
     self._reset_jit = jax.jit(self._begin)
+    self._finish_reads: list[bool] | None = None  # per carry leaf (set when the finish is lowered)
     self._jit = jax.jit(self._program, in_shardings=(self.replicated, self.replicated, self.sharded, self.sharded,
                                                      self.replicated, self.replicated))
     self._compiled: dict[int, Program] = {}
@@ -390,6 +397,7 @@ class Evaluator:
     return s, jax.vmap(self.task.update)(s, ts)
 
   def _finish(self, s, ts, oc):
+    """The last carry -> per-episode results (its own program: ``Program``)."""
     v = jax.vmap
     return {"achieved": ts.achieved, "first_step": ts.first_step, "failed": s.failed,
             "fail_reason": s.fail_reason, "steps_run": s.step,
@@ -410,22 +418,46 @@ class Evaluator:
       s, ts = self._settle(s, ts, self._substeps(s.data, ctrl))
       return (s, ts, oc), rec
 
-    (s, ts, oc), rec = jax.lax.scan(body, carry, jnp.arange(self.steps, dtype=jnp.int32))
-    return self._finish(s, ts, oc), rec
+    last, rec = jax.lax.scan(body, carry, jnp.arange(self.steps, dtype=jnp.int32))
+    # Only what the finish reads leaves the loop: an output keeps its whole computation alive,
+    # and the rest of the carry is otherwise dead code after the last step (1.6k more operations
+    # for Pick when the whole carry was returned).
+    return [x for x, r in zip(jax.tree.leaves(last), self._finish_reads) if r], rec
 
   # ---------------------------------------------------------------------------- compile
   def lower_reset(self, starts: Starts, chunk: int):
     """The reset program for ``chunk`` worlds, traced and lowered (``jax.stages.Lowered``)."""
     return self._reset_jit.lower(jax.tree.map(
-        lambda x: jax.ShapeDtypeStruct((chunk,) + np.shape(x)[1:], np.asarray(x).dtype, sharding=self.reset_sharding),
+        lambda x: jax.ShapeDtypeStruct((chunk,) + np.shape(x)[1:], np.asarray(x).dtype, sharding=self.ends_sharding),
         starts))
+
+  def _carry_like(self, reset_lowered, sharding):
+    """Abstract (carry, keys) as the reset returns them, placed with ``sharding``."""
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding,
+                                                       weak_type=getattr(x, "weak_type", False)),
+                        reset_lowered.out_info)
+
+  def lower_finish(self, reset_lowered):
+    """The final-metrics program for the carry that ``reset_lowered`` returns; it takes the
+    carry's leaves that the metrics read (``_finish_reads``, from its jaxpr), in order."""
+    carry = self._carry_like(reset_lowered, self.ends_sharding)[0]
+    leaves, tree = jax.tree.flatten(carry)
+    jaxpr = jax.make_jaxpr(lambda c: self._finish(*c))(carry).jaxpr
+    read = {v for e in jaxpr.eqns for v in e.invars if isinstance(v, jax.extend.core.Var)}
+    read |= {v for v in jaxpr.outvars if isinstance(v, jax.extend.core.Var)}
+    self._finish_reads = [v in read for v in jaxpr.invars]
+
+    def finish(used):
+      it = iter(used)  # the leaves it does not read are never looked at: zeros stand in
+      return self._finish(*tree.unflatten([next(it) if r else jnp.zeros(x.shape, x.dtype)
+                                           for x, r in zip(leaves, self._finish_reads)]))
+
+    return jax.jit(finish).lower([x for x, r in zip(leaves, self._finish_reads) if r])
 
   def lower_loop(self, params, norm, reset_lowered):
     """The step loop for the carry that ``reset_lowered`` returns, traced and lowered."""
     sd = lambda x, sh: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype, sharding=sh)
-    carry, keys = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=self.sharded,
-                                                              weak_type=getattr(x, "weak_type", False)),
-                               reset_lowered.out_info)
+    carry, keys = self._carry_like(reset_lowered, self.sharded)
     return self._jit.lower(
         jax.tree.map(lambda x: sd(x, self.replicated), params), jax.tree.map(lambda x: sd(x, self.replicated), norm),
         carry, keys, {k: jax.ShapeDtypeStruct((), np.bool_, sharding=self.replicated) for k in self.switch_names},
@@ -440,21 +472,21 @@ class Evaluator:
     return self._compiled[chunk]
 
   def compile_with_lowering(self, params, norm, starts: Starts, chunk: int) -> tuple[Program, Lowering]:
-    """``Program`` for ``chunk`` worlds (not cached) and what it was compiled from. The reset
-    compiles in a thread (XLA lets go of the GIL) while the loop is traced and compiled."""
+    """``Program`` for ``chunk`` worlds (not cached) and what it was compiled from. The two ends
+    compile in threads (XLA lets go of the GIL) while the loop is traced and compiled."""
     reset = self.lower_reset(starts, chunk)
-    with ThreadPoolExecutor(1) as pool:
-      reset_compiled = pool.submit(self._compile_reset, reset)
+    finish = self.lower_finish(reset)  # before the loop: it sets which leaves the loop returns
+    with ThreadPoolExecutor(2) as pool:
+      ends = [pool.submit(self._compile_end, low) for low in (reset, finish)]
       loop = self.lower_loop(params, norm, reset)
       loop_compiled = self._compile_lowered(loop)
-      return self._program_of(reset_compiled.result(), loop_compiled), Lowering(reset, loop)
+      reset_compiled, finish_compiled = (f.result() for f in ends)
+    return (Program(reset_compiled, loop_compiled, finish_compiled, self.ends_sharding, self.sharded),
+            Lowering(reset, loop, finish))
 
-  def _program_of(self, reset, loop) -> Program:
-    return Program(reset, loop, self.reset_sharding, self.sharded)
-
-  def _compile_reset(self, lowered):
+  def _compile_end(self, lowered):
     # on the host it gets the host's options; on the devices, the loop's
-    return lowered.compile() if self.reset_on_host else self._compile_lowered(lowered)
+    return lowered.compile() if self.ends_on_host else self._compile_lowered(lowered)
 
   def _compile_lowered(self, lowered):
     try:
