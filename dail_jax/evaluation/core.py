@@ -12,10 +12,11 @@ the scripted sources render only the worlds recorded for video.
 
 Brax style: ``Evaluator`` is built once per (task, source, model config) and compiled once per
 chunk shape, as three programs: the reset (initial positions -> the scan's first carry) and the
-final metrics, by default on the host's CPU, and the scan itself on the devices (``Program``); params, normalisation stats and override switches are call ARGUMENTS, so several
-checkpoints with the same config share one compiled program. Worlds are sharded over all local
-devices with a 1-D ``Mesh`` along the world axis; N worlds run as ``ceil(N / chunk)`` calls of
-the same program (the last one padded), so N is not limited by device memory.
+final metrics, by default on the host's CPU, and the scan itself on the devices (``Program``).
+Params, normalisation stats and override switches are call ARGUMENTS, so several checkpoints
+with the same config share one compiled program. Worlds are sharded over all local devices with
+a 1-D ``Mesh`` along the world axis; N worlds run as ``ceil(N / chunk)`` calls of the same
+program (the last one padded), so N is not limited by device memory.
 """
 
 from __future__ import annotations
@@ -30,7 +31,6 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Callable, Sequence
 
 import jax
-import jax.extend
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
@@ -40,6 +40,11 @@ from dail_jax.sim import constants as C
 from dail_jax.sim import render as render_lib
 from dail_jax.tasks import base
 from dail_jax.tasks import gaze as gaze_lib
+
+try:
+  from jax.extend.core import Var as _JaxprVar
+except ImportError:  # jax before jax.extend.core
+  from jax.core import Var as _JaxprVar
 
 SOURCES = ("model", "expert", "random", "zero")
 SCRIPTED = ("expert", "random", "zero")  # one compiled program; the source is a runtime switch
@@ -443,8 +448,8 @@ class Evaluator:
     carry = self._carry_like(reset_lowered, self.ends_sharding)[0]
     leaves, tree = jax.tree.flatten(carry)
     jaxpr = jax.make_jaxpr(lambda c: self._finish(*c))(carry).jaxpr
-    read = {v for e in jaxpr.eqns for v in e.invars if isinstance(v, jax.extend.core.Var)}
-    read |= {v for v in jaxpr.outvars if isinstance(v, jax.extend.core.Var)}
+    read = {v for e in jaxpr.eqns for v in e.invars if isinstance(v, _JaxprVar)}  # (not literals)
+    read |= {v for v in jaxpr.outvars if isinstance(v, _JaxprVar)}
     self._finish_reads = [v in read for v in jaxpr.invars]
 
     def finish(used):
@@ -457,6 +462,8 @@ class Evaluator:
   def lower_loop(self, params, norm, reset_lowered):
     """The step loop for the carry that ``reset_lowered`` returns, traced and lowered."""
     sd = lambda x, sh: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype, sharding=sh)
+    if self._finish_reads is None:  # the loop returns what the finish reads
+      self.lower_finish(reset_lowered)
     carry, keys = self._carry_like(reset_lowered, self.sharded)
     return self._jit.lower(
         jax.tree.map(lambda x: sd(x, self.replicated), params), jax.tree.map(lambda x: sd(x, self.replicated), norm),
