@@ -425,7 +425,7 @@ class Evaluator:
 
     last, rec = jax.lax.scan(body, carry, jnp.arange(self.steps, dtype=jnp.int32))
     # Only what the finish reads leaves the loop: an output keeps its whole computation alive,
-    # and the rest of the carry is otherwise dead code after the last step (1.6k more operations
+    # and the rest of the carry is otherwise dead code after the last step (2.8k more operations
     # for Pick when the whole carry was returned).
     return [x for x, r in zip(jax.tree.leaves(last), self._finish_reads) if r], rec
 
