@@ -311,6 +311,30 @@ def test_episode_ends_run_on_the_host_unless_the_reset_steps_the_physics(pick, s
   assert later.preroll_steps > 0 and not core.Evaluator(later, "zero", steps=1).ends_on_host
 
 
+_ELSEWHERE = """
+import jax
+host, other = jax.devices("cpu")
+jax.config.update("jax_default_device", other)  # like a GPU host: the env's arrays are not on the host's device
+from dail_jax import tasks
+from dail_jax.evaluation import core, inputs
+task = tasks.get_task("pick")
+out, _, _ = core.Evaluator(task, "zero", steps=2).run(None, None, inputs.random_starts(task, 1, 2)[0], progress=False)
+print("RESULT", out["steps_run"].tolist(), out["failed"].tolist())
+"""
+
+
+def test_evaluates_with_the_scene_on_another_device_and_simplified_constants():
+  # mjx.put_model commits the scene's arrays to a device; with jax's simplified jaxpr constants
+  # (constants passed as arguments) a program elsewhere -- the host-side reset on a GPU machine,
+  # a mesh of several devices -- refused them ("incompatible devices") until Env made them
+  # uncommitted. Two forced CPU devices stand in for host + accelerator here.
+  r = subprocess.run([sys.executable, "-c", _ELSEWHERE], cwd=ROOT, capture_output=True, text=True, timeout=600,
+                     env=cpu_env(XLA_FLAGS="--xla_force_host_platform_device_count=2",
+                                 JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS="1"))
+  assert r.returncode == 0, r.stderr[-3000:]
+  assert "RESULT [2, 2] [False, False]" in r.stdout
+
+
 def test_bad_compiler_option_is_a_one_line_eval_error(pick):
   """compiler_options reach XLA (a misspelt one fails at compile, before anything runs) and the
   failure is one actionable line; the default is the platform's entry of COMPILER_OPTIONS."""

@@ -59,6 +59,19 @@ def _state(d: mjx.Data) -> dict:
   return {f: getattr(d, f) for f in STATE_FIELDS if hasattr(d, f)}
 
 
+def put_model(m: mujoco.MjModel) -> mjx.Model:
+  """``mjx.put_model`` with its arrays *uncommitted* (see ``uncommitted``)."""
+  return uncommitted(mjx.put_model(m))
+
+
+def uncommitted(tree):
+  """The tree's jax arrays as uncommitted copies, so that a program for any device may close
+  over them. ``mjx.put_model``/``put_data`` commit them to the first device; with jax's
+  simplified jaxpr constants, a program placed elsewhere (the evaluator's host-side reset, a
+  mesh of several devices) then refuses them as "incompatible devices"."""
+  return jax.tree.map(lambda x: jnp.asarray(np.asarray(x)) if isinstance(x, jax.Array) else x, tree)
+
+
 def _concrete(tree):
   """Strong-typed copies of every leaf (mujoco #2306: weak types compile mjx.step twice)."""
   return jax.tree.map(lambda x: jnp.asarray(x, dtype=jnp.asarray(x).dtype), tree)
@@ -78,7 +91,7 @@ class Env:
     if cfg.iterations:
       m.opt.iterations = cfg.iterations
     self.mj_model = m
-    self.mjx_model = mjx.put_model(m)
+    self.mjx_model = put_model(m)
     joint = mujoco.mjtObj.mjOBJ_JOINT
     act = mujoco.mjtObj.mjOBJ_ACTUATOR
     self._bases = np.stack([K.base_to_world(a) for a in C.ARMS]).astype(np.float32)  # (2, 4, 4) world
@@ -91,7 +104,7 @@ class Env:
     self.object_qadr = np.array([m.jnt_qposadr[j] for j in free], dtype=np.int32).reshape(-1)
     self.object_dadr = np.array([m.jnt_dofadr[j] for j in free], dtype=np.int32).reshape(-1)
     d0 = mujoco_cpu.home_data(m)
-    self._data0 = _concrete(mjx.put_data(m, d0))
+    self._data0 = uncommitted(_concrete(mjx.put_data(m, d0)))
     self._object_qpos0 = np.stack([d0.qpos[a:a + 7] for a in self.object_qadr]) if free else np.zeros((0, 7))
 
   # ------------------------------------------------------------------ reset

@@ -36,11 +36,10 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from flax import struct
-from mujoco import mjx
 
 from dail_jax.sim import constants as C
 from dail_jax.sim import kinematics as K
-from dail_jax.sim.env import Env, EnvConfig, EnvState
+from dail_jax.sim.env import Env, EnvConfig, EnvState, put_model
 from dail_jax.tasks import gaze as gaze_lib
 
 NO_SUBTASK = -1  # same value as dail_jax.data.NO_SUBTASK
@@ -133,7 +132,7 @@ class Task:
     m = self.env.mj_model
     if cfg.impratio:
       m.opt.impratio = float(cfg.impratio)
-      self.env.mjx_model = mjx.put_model(m)
+      self.env.mjx_model = put_model(m)
     self.mj_model = m
     self.pad_geoms = np.array([[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"{a}_pad_{s}") for s in "ab"]
                                for a in C.ARMS], np.int32)  # (2 arms, 2 pads)
