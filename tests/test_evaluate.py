@@ -311,6 +311,19 @@ def test_episode_ends_run_on_the_host_unless_the_reset_steps_the_physics(pick, s
   assert later.preroll_steps > 0 and not core.Evaluator(later, "zero", steps=1).ends_on_host
 
 
+def test_episode_ends_stay_on_the_devices_without_a_cpu_backend(pick, monkeypatch):
+  devices = jax.devices
+
+  def no_cpu(backend=None):  # as with JAX_PLATFORMS=cuda
+    if backend == "cpu":
+      raise RuntimeError("Unknown backend cpu")
+    return devices(backend)
+
+  monkeypatch.setattr(jax, "devices", no_cpu)
+  ev = core.Evaluator(pick, "zero", steps=1)
+  assert not ev.ends_on_host and ev.ends_sharding == ev.sharded
+
+
 _ELSEWHERE = """
 import jax
 host, other = jax.devices("cpu")

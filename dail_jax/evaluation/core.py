@@ -325,8 +325,11 @@ class Evaluator:
     self.sharded = NamedSharding(self.mesh, P("world"))
     if ends_on_host is None:
       ends_on_host = not getattr(task, "preroll_steps", 0)
+    try:
+      host = jax.devices("cpu")[0]
+    except RuntimeError:  # JAX_PLATFORMS without cpu: the ends stay on the devices
+      host, ends_on_host = None, False
     self.ends_on_host = bool(ends_on_host)
-    host = jax.devices("cpu")[0]
     self.ends_sharding = jax.sharding.SingleDeviceSharding(host) if self.ends_on_host else self.sharded
     self._reset_jit = jax.jit(self._begin)
     self._finish_reads: list[bool] | None = None  # per carry leaf (set when the finish is lowered)
