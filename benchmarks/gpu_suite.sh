@@ -131,18 +131,6 @@ case "${1:-core}" in
           --cpu-worlds '' --reps 1 --no-components "${opts[@]}" $([[ $name == *cache* ]] && echo --cache)
     done
     ;;
-  s8)  # session 8: this tree's 1,024-world program against the commit before the op cut, tarred by the caller
-       # (git archive 2d32f00 dail_jax benchmarks experiments assets pyproject.toml | gzip > .whl/base.tgz), on
-       # one machine; then this tree without forced parallel LLVM compilation (the rest of its GPU default).
-    eval_args=(--sizes 1024 --cpu-worlds '' --reps 1 --no-components)
-    run evaluate_new "${S8_ROW_S:-125}" python3 benchmarks/evaluate.py "${eval_args[@]}"
-    if [ -f .whl/base.tgz ]; then
-      rm -rf /tmp/base && mkdir -p /tmp/base && tar xzf .whl/base.tgz -C /tmp/base
-      (cd /tmp/base && PYTHONPATH="/tmp/site:/tmp/base" run evaluate_base "${S8_ROW_S:-125}" python3 benchmarks/evaluate.py "${eval_args[@]}")
-    fi
-    run evaluate_new_nopar "${S8_ROW_S:-125}" python3 benchmarks/evaluate.py "${eval_args[@]}" \
-        --xla-option xla_llvm_disable_expensive_passes=true
-    ;;
   s9)  # session 9: the 1,024-world program of this tree and of older trees, one cold process each, on
        # one machine. S9_ROWS picks and orders the rows (default all); row limit S9_ROW_S (110 s).
        #   new_cold   this tree, persistent cache on (empty), XLA's scoped timers on
@@ -177,5 +165,5 @@ case "${1:-core}" in
     run sim 90 python3 benchmarks/sim.py --batch 4096 --control-steps 5 --cpu-worlds 4096 --threads 16
     run train 80 python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --no-full
     ;;
-  *) echo "unknown section $1 (core|tasks|all|s3|short|s4|s5|s6|s7|s8|s9|mini)"; exit 2;;
+  *) echo "unknown section $1 (core|tasks|all|s3|short|s4|s5|s6|s7|s9|mini)"; exit 2;;
 esac

@@ -90,7 +90,7 @@ class AttentionEvaluator(Evaluator):
       return (s, ts, oc), {"attn": attn, "label": jnp.where(alive, label, -1)}
 
     last, rec = jax.lax.scan(body, carry, None, length=self.steps)
-    return [x for x, r in zip(jax.tree.leaves(last), self._finish_reads) if r], rec
+    return self._for_finish(last), rec
 
 
 def collect_closed_loop(task, ckpt: dict, starts: Starts, sources, *, steps=None, chunk=None,

@@ -427,10 +427,13 @@ class Evaluator:
       return (s, ts, oc), rec
 
     last, rec = jax.lax.scan(body, carry, jnp.arange(self.steps, dtype=jnp.int32))
-    # Only what the finish reads leaves the loop: an output keeps its whole computation alive,
-    # and the rest of the carry is otherwise dead code after the last step (2.8k more operations
-    # for Pick when the whole carry was returned).
-    return [x for x, r in zip(jax.tree.leaves(last), self._finish_reads) if r], rec
+    return self._for_finish(last), rec
+
+  def _for_finish(self, last):
+    """The loop's last carry, cut to the leaves the finish reads. An output keeps its whole
+    computation alive, and the rest of the carry is otherwise dead code after the last step
+    (2.8k more operations for Pick when the whole carry was returned)."""
+    return [x for x, r in zip(jax.tree.leaves(last), self._finish_reads) if r]
 
   # ---------------------------------------------------------------------------- compile
   def lower_reset(self, starts: Starts, chunk: int):

@@ -65,16 +65,14 @@ def put_model(m: mujoco.MjModel) -> mjx.Model:
 
 
 def uncommitted(tree):
-  """The tree's jax arrays as uncommitted copies, so that a program for any device may close
-  over them. ``mjx.put_model``/``put_data`` commit them to the first device; with jax's
-  simplified jaxpr constants, a program placed elsewhere (the evaluator's host-side reset, a
-  mesh of several devices) then refuses them as "incompatible devices"."""
+  """The tree's jax arrays as uncommitted, strongly typed copies (made from numpy).
+
+  Uncommitted, so that a program for any device may close over them: ``mjx.put_model``/
+  ``put_data`` commit them to the first device, and with jax's simplified jaxpr constants a
+  program placed elsewhere (the evaluator's host-side reset, a mesh of several devices) refuses
+  them as "incompatible devices". Strong types, because weak ones compile mjx.step twice
+  (mujoco #2306)."""
   return jax.tree.map(lambda x: jnp.asarray(np.asarray(x)) if isinstance(x, jax.Array) else x, tree)
-
-
-def _concrete(tree):
-  """Strong-typed copies of every leaf (mujoco #2306: weak types compile mjx.step twice)."""
-  return jax.tree.map(lambda x: jnp.asarray(x, dtype=jnp.asarray(x).dtype), tree)
 
 
 class Env:
@@ -104,7 +102,7 @@ class Env:
     self.object_qadr = np.array([m.jnt_qposadr[j] for j in free], dtype=np.int32).reshape(-1)
     self.object_dadr = np.array([m.jnt_dofadr[j] for j in free], dtype=np.int32).reshape(-1)
     d0 = mujoco_cpu.home_data(m)
-    self._data0 = uncommitted(_concrete(mjx.put_data(m, d0)))
+    self._data0 = uncommitted(mjx.put_data(m, d0))
     self._object_qpos0 = np.stack([d0.qpos[a:a + 7] for a in self.object_qadr]) if free else np.zeros((0, 7))
 
   # ------------------------------------------------------------------ reset
