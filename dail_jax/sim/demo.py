@@ -70,7 +70,7 @@ def render_qpos_frames(env, qpos_traj, height: int, width: int, camera: str = C.
   d0 = env._data0
 
   def frame(q):
-    d = mjx.kinematics(env.mjx_model, d0.replace(qpos=q))
+    d = env.kinematics(env.mjx_model, d0.replace(qpos=q))
     return render.render(cam, scene, d)[0]
 
   return jax.jit(lambda qs: jax.lax.map(frame, qs))(qpos_traj)

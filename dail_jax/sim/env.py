@@ -20,6 +20,7 @@ from mujoco import mjx
 
 from dail_jax.sim import constants as C
 from dail_jax.sim import controller
+from dail_jax.sim import fast_kinematics
 from dail_jax.sim import kinematics as K
 from dail_jax.sim import mujoco_cpu
 
@@ -47,6 +48,9 @@ class EnvConfig:
   # solver overrides for experiments/benchmarks ("" / 0 = as in the XML).
   solver: str = ""  # "newton" | "cg"
   iterations: int = 0
+  # MJX's kinematics in a quarter of the operations (sim/fast_kinematics.py): a third
+  # less of mjx.step to compile, the same poses up to float32 rounding. False: MJX's own.
+  fast_kinematics: bool = True
 
 
 # What mjx.step both reads and writes (MuJoCo's integrated state; its inputs -- ctrl, applied
@@ -90,6 +94,9 @@ class Env:
       m.opt.iterations = cfg.iterations
     self.mj_model = m
     self.mjx_model = put_model(m)
+    fast = cfg.fast_kinematics
+    self.kinematics = fast_kinematics.kinematics if fast else mjx.kinematics
+    self.mjx_step = fast_kinematics.step if fast else mjx.step
     joint = mujoco.mjtObj.mjOBJ_JOINT
     act = mujoco.mjtObj.mjOBJ_ACTUATOR
     self._bases = np.stack([K.base_to_world(a) for a in C.ARMS]).astype(np.float32)  # (2, 4, 4) world
@@ -133,7 +140,7 @@ class Env:
       qpos = qpos.at[idx].set(jnp.asarray(object_qpos, jnp.float32).reshape(-1))
     ctrl = qpos[self.mj_model.jnt_qposadr[self.mj_model.actuator_trnid[:, 0]]]
     d = d.replace(qpos=qpos, qvel=jnp.zeros_like(d.qvel), ctrl=ctrl)
-    d = mjx.kinematics(self.mjx_model, d)
+    d = self.kinematics(self.mjx_model, d)
     return EnvState(data=d, step=jnp.zeros((), jnp.int32), key=jnp.asarray(key),
                     failed=jnp.zeros((), bool), fail_reason=jnp.zeros((), jnp.int32))
 
@@ -221,7 +228,7 @@ class Env:
     def sub(carry, i):
       d, saved = carry
       saved = jax.tree.map(lambda new, old: jnp.where(i == n, new, old), _state(d), saved)
-      return (mjx.step(m, d), saved), None
+      return (self.mjx_step(m, d), saved), None
 
     d0 = data.replace(ctrl=ctrl)
     (d1, saved), _ = jax.lax.scan(sub, (d0, _state(d0)), jnp.arange(n + 1, dtype=jnp.int32))

@@ -84,6 +84,9 @@ def default_base_config() -> ml_collections.ConfigDict:
   # physics overrides (see EnvConfig; "" / 0 = as in the XML)
   c.solver = ""
   c.iterations = 0
+  # sim/fast_kinematics.py in place of MJX's kinematics (a third less of mjx.step to compile,
+  # the same poses up to float32 rounding); False = MJX's own
+  c.fast_kinematics = True
   # Friction-to-normal impedance ratio. The XML default (1) lets a pinched object creep out of
   # the pads (soft-contact slip, measured ~0.9 mm per control step for the apple); a higher
   # impratio makes friction stiffer (docs/TASKS.md has the measurements). 0 = as in the XML.
@@ -128,7 +131,8 @@ class Task:
   def __init__(self, config: ml_collections.ConfigDict | None = None):
     self.config = config if config is not None else self.default_config()
     cfg = self.config
-    self.env = Env(EnvConfig(xml_path=self.XML, solver=cfg.solver, iterations=cfg.iterations))
+    self.env = Env(EnvConfig(xml_path=self.XML, solver=cfg.solver, iterations=cfg.iterations,
+                             fast_kinematics=bool(cfg.get("fast_kinematics", True))))
     m = self.env.mj_model
     if cfg.impratio:
       m.opt.impratio = float(cfg.impratio)

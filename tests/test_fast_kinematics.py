@@ -1,0 +1,122 @@
+"""sim.fast_kinematics against MJX's own kinematics: same poses, fewer operations, no leaks."""
+
+import re
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from dail_jax.sim import constants as C
+from dail_jax.sim import env as E
+from dail_jax.sim import fast_kinematics as FK
+
+FIELDS = ("qpos", "xanchor", "xaxis", "xpos", "xquat", "xmat", "xipos", "ximat",
+          "geom_xpos", "geom_xmat", "site_xpos", "site_xmat")
+
+# every joint type, mixed at one depth (hinge + ball + slide under "arm"), a free body whose
+# quaternion is not normalised in qpos, a mocap body and a site
+MIXED_XML = """
+<mujoco>
+  <worldbody>
+    <body name="arm" pos="0.1 0.2 0.3" quat="0.9 0.1 0.3 0.2">
+      <joint name="h0" type="hinge" axis="0 1 0" pos="0.05 0 0"/>
+      <geom type="capsule" size="0.02 0.1" pos="0 0 0.1"/>
+      <body name="hinge_child" pos="0 0.1 0.2" quat="0.7 0.7 0 0">
+        <joint name="h1" type="hinge" axis="1 0 1" pos="0 0.02 0.03"/>
+        <geom type="box" size="0.02 0.03 0.04" pos="0.01 0 0" quat="0.5 0.5 0.5 0.5"/>
+        <site name="tip" pos="0 0 0.05" quat="0.9 0 0.4 0"/>
+      </body>
+      <body name="ball_child" pos="0.1 0 0.2">
+        <joint name="b" type="ball" pos="0.01 0.02 0"/>
+        <geom type="sphere" size="0.03" pos="0 0.05 0"/>
+      </body>
+      <body name="slide_child" pos="-0.1 0 0.2" quat="0.8 0 0 0.6">
+        <joint name="s" type="slide" axis="0.3 0 1"/>
+        <geom type="sphere" size="0.02"/>
+      </body>
+    </body>
+    <body name="box" pos="0.5 0 0.1">
+      <freejoint/>
+      <geom type="box" size="0.03 0.03 0.03" pos="0.01 0 0"/>
+    </body>
+    <body name="target" mocap="true" pos="0 0.5 0.5">
+      <geom type="sphere" size="0.01" contype="0" conaffinity="0"/>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+def _worlds(mj_model, n, seed):
+  """n worlds of random joint positions (quaternions in qpos left unnormalised) and mocaps."""
+  m = E.put_model(mj_model)
+  d0 = mjx.put_data(mj_model, mujoco.MjData(mj_model))
+  k = jax.random.split(jax.random.PRNGKey(seed), 3)
+  qpos = d0.qpos + 0.5 * jax.random.normal(k[0], (n, mj_model.nq))
+  mocap_pos = d0.mocap_pos + 0.1 * jax.random.normal(k[1], (n,) + d0.mocap_pos.shape)
+  mocap_quat = d0.mocap_quat + 0.3 * jax.random.normal(k[2], (n,) + d0.mocap_quat.shape)
+  return m, jax.vmap(lambda q, p, r: d0.replace(qpos=q, mocap_pos=p, mocap_quat=r))(qpos, mocap_pos, mocap_quat)
+
+
+def _ops(fn, d):
+  return len(re.findall(r'= "?[a-z_]+\.[a-z_]+', jax.jit(jax.vmap(fn)).lower(d).as_text()))
+
+
+def _assert_same_poses(m, d, atol):
+  ref = jax.jit(jax.vmap(lambda x: mjx.kinematics(m, x)))(d)
+  new = jax.jit(jax.vmap(lambda x: FK.kinematics(m, x)))(d)
+  for f in FIELDS:
+    np.testing.assert_allclose(getattr(new, f), getattr(ref, f), atol=atol, rtol=0, err_msg=f)
+
+
+@pytest.mark.parametrize("xml", [C.PICK_XML, "assets/knot_tying.xml"])
+def test_matches_mjx_on_the_task_scenes_in_a_quarter_of_the_ops(xml):
+  env = E.Env(xml_path=xml)
+  assert FK.supported(env.mjx_model)
+  m, d = _worlds(env.mj_model, 8, seed=0)
+  _assert_same_poses(m, d, atol=2e-6)
+  ours, theirs = _ops(lambda x: FK.kinematics(m, x), d), _ops(lambda x: mjx.kinematics(m, x), d)
+  assert ours * 3 < theirs, (ours, theirs)
+
+
+def test_matches_mjx_for_every_joint_type_and_mocap():
+  mj = mujoco.MjModel.from_xml_string(MIXED_XML)
+  m, d = _worlds(mj, 16, seed=1)
+  assert FK.supported(m)
+  _assert_same_poses(m, d, atol=2e-6)
+
+
+def test_falls_back_to_mjx_for_a_body_with_two_joints():
+  mj = mujoco.MjModel.from_xml_string("""
+  <mujoco><worldbody><body pos="0 0 1"><joint type="hinge" axis="1 0 0"/><joint type="hinge" axis="0 1 0"/>
+  <geom type="sphere" size="0.1" pos="0 0 0.2"/></body></worldbody></mujoco>""")
+  m, d = _worlds(mj, 4, seed=2)
+  assert not FK.supported(m)
+  ref = jax.jit(jax.vmap(lambda x: mjx.kinematics(m, x)))(d)
+  new = jax.jit(jax.vmap(lambda x: FK.kinematics(m, x)))(d)
+  for f in FIELDS:
+    np.testing.assert_array_equal(getattr(new, f), getattr(ref, f), err_msg=f)
+
+
+def test_step_uses_it_and_plain_mjx_step_is_left_alone():
+  env = E.Env(xml_path=C.PICK_XML)
+  m, d = _worlds(env.mj_model, 2, seed=3)
+  plain_before = _ops(lambda x: mjx.step(m, x), d)
+  fast = _ops(lambda x: FK.step(m, x), d)
+  plain_after = _ops(lambda x: mjx.step(m, x), d)
+  assert plain_after == plain_before  # the switch is off again once FK.step has traced
+  assert fast < plain_before - 3000, (fast, plain_before)
+  one = jax.jit(jax.vmap(lambda x: FK.step(m, x)))(d)
+  ref = jax.jit(jax.vmap(lambda x: mjx.step(m, x)))(d)
+  for f in ("qpos", "qvel", "xpos", "geom_xmat"):
+    np.testing.assert_allclose(getattr(one, f), getattr(ref, f), atol=1e-4, rtol=0, err_msg=f)
+
+
+def test_env_option_switches_back_to_mjx():
+  fast, plain = E.Env(xml_path=C.PICK_XML), E.Env(xml_path=C.PICK_XML, fast_kinematics=False)
+  assert fast.mjx_step is FK.step and plain.mjx_step is mjx.step
+  s_fast, s_plain = fast.reset(jax.random.PRNGKey(0)), plain.reset(jax.random.PRNGKey(0))
+  np.testing.assert_allclose(s_fast.data.site_xpos, s_plain.data.site_xpos, atol=2e-6, rtol=0)
