@@ -61,7 +61,6 @@ def make_pick_rollout(env, worlds: int, steps: int):
 def render_qpos_frames(env, qpos_traj, height: int, width: int, camera: str = C.POLICY_CAMERA):
   """RGB frames (T, H, W, 3) uint8 of one world's qpos trajectory (T, nq) with dail_jax.sim.render."""
   import jax
-  from mujoco import mjx
 
   from dail_jax.sim import render
 

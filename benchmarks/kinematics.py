@@ -1,0 +1,88 @@
+"""What ``vmap(mjx.step)`` costs to compile with MJX's kinematics and with sim/fast_kinematics.py.
+
+    python benchmarks/kinematics.py                        # all four task scenes, 8 worlds
+    python benchmarks/kinematics.py --scenes pick --batch 1024 --steps 20   # on a GPU
+
+Per scene and kinematics: StableHLO operations of the kinematics alone and of one batched
+``mjx.step`` (what XLA compiles, ``benchmarks/evaluate.py``'s count), the cold compile of that
+step (persistent cache off), and the step's time per call (best of ``--reps``, ``--steps`` steps
+in one ``lax.scan``). The largest difference of the poses between the two kinematics is the last
+column: they compute the same quantities, up to float32 rounding.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+from mujoco import mjx  # noqa: E402
+
+from dail_jax.sim import constants as C  # noqa: E402
+from dail_jax.sim import fast_kinematics as FK  # noqa: E402
+from dail_jax.sim.env import Env  # noqa: E402
+
+POSE_FIELDS = ("xpos", "xmat", "xanchor", "xaxis", "geom_xpos", "geom_xmat", "site_xpos", "site_xmat")
+
+
+def stablehlo_ops(lowered) -> int:
+  import re
+  return len(re.findall(r'= "?[a-z_]+\.[a-z_]+', lowered.as_text()))
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                              formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+  p.add_argument("--scenes", default="pick,box_push,change_hands,knot_tying",
+                 help="comma-separated scene names (assets/NAME.xml)")
+  p.add_argument("--batch", type=int, default=8, help="worlds per step (default 8)")
+  p.add_argument("--steps", type=int, default=5, help="mjx.step calls per timed scan (default 5)")
+  p.add_argument("--reps", type=int, default=2, help="timed runs per row, best kept (default 2)")
+  args = p.parse_args(argv)
+  if args.batch < 1 or args.steps < 1 or args.reps < 1:
+    p.error("--batch, --steps and --reps must be >= 1")
+  jax.config.update("jax_enable_compilation_cache", False)
+  dev = jax.devices()[0]
+  print(f"device: {dev.platform} {getattr(dev, 'device_kind', '')}; batch {args.batch}; "
+        f"{args.steps} steps per timed call")
+  print(f"\n{'scene':14s} {'kinematics':10s} {'kin ops':>8s} {'step ops':>9s} {'compile s':>10s} "
+        f"{'ms/step':>8s} {'max |pose diff|':>16s}")
+  for scene in [s for s in args.scenes.split(",") if s]:
+    xml = os.path.join(C.ASSETS_DIR, f"{scene}.xml")
+    if not os.path.exists(xml):
+      print(f"error: no scene {xml}; --scenes takes names of assets/*.xml", file=sys.stderr)
+      return 2
+    env = Env(xml_path=xml)
+    m = env.mjx_model
+    d0 = env.reset(jax.random.PRNGKey(0)).data
+    noise = 0.05 * jax.random.normal(jax.random.PRNGKey(1), (args.batch, m.nq))
+    d = jax.vmap(lambda q: d0.replace(qpos=q))(d0.qpos + noise)
+    poses = {}
+    for name, kin, step in (("mjx", mjx.kinematics, mjx.step), ("fast", FK.kinematics, FK.step)):
+      kin_ops = stablehlo_ops(jax.jit(jax.vmap(lambda x: kin(m, x))).lower(d))
+      poses[name] = jax.jit(jax.vmap(lambda x: kin(m, x)))(d)
+      scan = jax.jit(lambda x: jax.lax.scan(lambda c, _: (jax.vmap(lambda y: step(m, y))(c), None), x, None,
+                                            length=args.steps)[0])
+      lowered = scan.lower(d)
+      t0 = time.perf_counter()
+      compiled = lowered.compile()
+      compile_s = time.perf_counter() - t0
+      step_ops = stablehlo_ops(jax.jit(jax.vmap(lambda x: step(m, x))).lower(d))
+      best = float("inf")
+      for _ in range(args.reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(d))
+        best = min(best, time.perf_counter() - t0)
+      diff = "" if name == "mjx" else f"{max(float(jnp.max(jnp.abs(getattr(poses['mjx'], f) - getattr(poses['fast'], f)))) for f in POSE_FIELDS):.1e}"
+      print(f"{scene:14s} {name:10s} {kin_ops:8,d} {step_ops:9,d} {compile_s:10.1f} "
+            f"{1e3 * best / args.steps:8.2f} {diff:>16s}", flush=True)
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
