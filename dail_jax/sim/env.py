@@ -48,8 +48,8 @@ class EnvConfig:
   # solver overrides for experiments/benchmarks ("" / 0 = as in the XML).
   solver: str = ""  # "newton" | "cg"
   iterations: int = 0
-  # MJX's kinematics in a quarter of the operations (sim/fast_kinematics.py): a third
-  # less of mjx.step to compile, the same poses up to float32 rounding. False: MJX's own.
+  # MJX's kinematics in a seventh of the operations (sim/fast_kinematics.py): mjx.step is a
+  # third smaller to compile, the same poses up to float32 rounding. False: MJX's own.
   fast_kinematics: bool = True
 
 

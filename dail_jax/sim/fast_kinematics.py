@@ -2,11 +2,11 @@
 
 Why: ``mjx.kinematics`` is written a scalar at a time (``u[0] * v[0] - ...``) and traced once per
 group of bodies of each tree depth, so on the dual-UR5 scenes it is 5,487 of ``vmap(mjx.step)``'s
-12,492 StableHLO operations and about half of its compile time (docs/EVALUATION.md, "Compile
-time"). Here each tree depth is one vectorised pass whose quaternion products and rotations are
-small contractions with constant tensors (``precision=HIGHEST``, so GPUs do not round them to
-TF32): a quarter of the operations (5,890 -> 1,492 on Pick) for the same quantities, equal to MJX's up to float32
-rounding (tests/test_fast_kinematics.py).
+12,492 StableHLO operations and about half of its compile time on a 2-core CPU
+(docs/EVALUATION.md, "Compile time"). Here each tree depth is one vectorised pass whose
+quaternion products and rotations are small contractions with constant tensors
+(``precision=HIGHEST``, so GPUs do not round them to TF32): 872 operations instead of 5,890 on
+Pick for the same quantities, equal to MJX's up to float32 rounding (tests/test_fast_kinematics.py).
 
 Covered: JAX-backend models in which every body has at most one joint (hinge, slide, ball or
 free), which is every scene of this project; others fall back to ``mjx.kinematics``.

@@ -84,7 +84,7 @@ def default_base_config() -> ml_collections.ConfigDict:
   # physics overrides (see EnvConfig; "" / 0 = as in the XML)
   c.solver = ""
   c.iterations = 0
-  # sim/fast_kinematics.py in place of MJX's kinematics (a third less of mjx.step to compile,
+  # sim/fast_kinematics.py in place of MJX's kinematics (mjx.step a third smaller to compile,
   # the same poses up to float32 rounding); False = MJX's own
   c.fast_kinematics = True
   # Friction-to-normal impedance ratio. The XML default (1) lets a pinched object creep out of
