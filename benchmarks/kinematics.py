@@ -46,18 +46,19 @@ def main(argv=None) -> int:
   args = p.parse_args(argv)
   if args.batch < 1 or args.steps < 1 or args.reps < 1:
     p.error("--batch, --steps and --reps must be >= 1")
+  scenes = [s for s in args.scenes.split(",") if s]
+  missing = [s for s in scenes if not os.path.exists(os.path.join(C.ASSETS_DIR, f"{s}.xml"))]
+  if missing:
+    print(f"error: no scene assets/{missing[0]}.xml; --scenes takes names of assets/*.xml", file=sys.stderr)
+    return 2
   jax.config.update("jax_enable_compilation_cache", False)
   dev = jax.devices()[0]
   print(f"device: {dev.platform} {getattr(dev, 'device_kind', '')}; batch {args.batch}; "
         f"{args.steps} steps per timed call")
   print(f"\n{'scene':14s} {'kinematics':10s} {'kin ops':>8s} {'step ops':>9s} {'compile s':>10s} "
         f"{'ms/step':>8s} {'max |pose diff|':>16s}")
-  for scene in [s for s in args.scenes.split(",") if s]:
-    xml = os.path.join(C.ASSETS_DIR, f"{scene}.xml")
-    if not os.path.exists(xml):
-      print(f"error: no scene {xml}; --scenes takes names of assets/*.xml", file=sys.stderr)
-      return 2
-    env = Env(xml_path=xml)
+  for scene in scenes:
+    env = Env(xml_path=os.path.join(C.ASSETS_DIR, f"{scene}.xml"))
     m = env.mjx_model
     d0 = env.reset(jax.random.PRNGKey(0)).data
     noise = 0.05 * jax.random.normal(jax.random.PRNGKey(1), (args.batch, m.nq))
