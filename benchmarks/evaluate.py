@@ -222,13 +222,6 @@ def _temp_bytes(compiled) -> float:
     return float("nan")
 
 
-def stablehlo_ops(lowered) -> int:
-  """Operations in a lowered program's StableHLO text: what XLA compiles, as one number (the
-  2-core CPU's compile time followed it: docs/EVALUATION.md, "Compile time")."""
-  import re
-  return len(re.findall(r'= "?[a-z_]+\.[a-z_]+', lowered.as_text()))  # results of ops: "%x = stablehlo.add ..."
-
-
 def _scan_time(fn, carry, steps, reps=2, options=None):
   """(best run s, compile s, temp bytes) of ``fn`` scanned ``steps`` times."""
   import jax
@@ -329,8 +322,8 @@ def main(argv=None) -> int:
             f"{n * 60 / run_s:>14,.0f}   XLA temp {temp / n / 2**20:.2f} MiB/world", flush=True)
       print(f"{'JAX full+compile':<30}{n:>6}{'':>11}{wall:>17.2f}{n * 60 / wall:>14,.0f}"
             f"   compile: {compile_s:.1f} s wall, {compile_cpu:.1f} s CPU; "
-            f"{stablehlo_ops(lowered.loop):,} StableHLO ops in the loop, {stablehlo_ops(lowered.reset):,} + "
-            f"{stablehlo_ops(lowered.finish):,} in the reset + finish ({'host CPU' if ev.ends_on_host else 'devices'})",
+            f"{core.stablehlo_ops(lowered.loop):,} StableHLO ops in the loop, {core.stablehlo_ops(lowered.reset):,} + "
+            f"{core.stablehlo_ops(lowered.finish):,} in the reset + finish ({'host CPU' if ev.ends_on_host else 'devices'})",
             flush=True)
       if out["failed"].any():
         print(f"  note: {int(out['failed'].sum())} worlds went non-finite")

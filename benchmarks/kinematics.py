@@ -23,16 +23,12 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 from mujoco import mjx  # noqa: E402
 
+from dail_jax.evaluation.core import stablehlo_ops  # noqa: E402
 from dail_jax.sim import constants as C  # noqa: E402
 from dail_jax.sim import fast_kinematics as FK  # noqa: E402
 from dail_jax.sim.env import Env  # noqa: E402
 
 POSE_FIELDS = ("xpos", "xmat", "xanchor", "xaxis", "geom_xpos", "geom_xmat", "site_xpos", "site_xmat")
-
-
-def stablehlo_ops(lowered) -> int:
-  import re
-  return len(re.findall(r'= "?[a-z_]+\.[a-z_]+', lowered.as_text()))
 
 
 def main(argv=None) -> int:

@@ -1,13 +1,12 @@
 """sim.fast_kinematics against MJX's own kinematics: same poses, fewer operations, no leaks."""
 
-import re
-
 import jax
 import mujoco
 import numpy as np
 import pytest
 from mujoco import mjx
 
+from dail_jax.evaluation.core import stablehlo_ops
 from dail_jax.sim import constants as C
 from dail_jax.sim import env as E
 from dail_jax.sim import fast_kinematics as FK
@@ -61,7 +60,7 @@ def _worlds(mj_model, n, seed):
 
 
 def _ops(fn, d):
-  return len(re.findall(r'= "?[a-z_]+\.[a-z_]+', jax.jit(jax.vmap(fn)).lower(d).as_text()))
+  return stablehlo_ops(jax.jit(jax.vmap(fn)).lower(d))
 
 
 def _assert_same_poses(m, d, atol):

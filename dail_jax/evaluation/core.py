@@ -599,3 +599,9 @@ def device_info(devices=None) -> dict:
   devices = list(devices) if devices is not None else jax.local_devices()
   return {"platform": devices[0].platform, "count": len(devices),
           "kinds": sorted({d.device_kind for d in devices}), "jax": jax.__version__}
+
+
+def stablehlo_ops(lowered) -> int:
+  """Operations in a lowered program's StableHLO text: what XLA compiles, as one number (the
+  2-core CPU's compile time followed it: docs/EVALUATION.md, "Compile time")."""
+  return len(re.findall(r'= "?[a-z_]+\.[a-z_]+', lowered.as_text()))  # results of ops: "%x = stablehlo.add ..."

@@ -48,6 +48,7 @@ class EnvConfig:
   # solver overrides for experiments/benchmarks ("" / 0 = as in the XML).
   solver: str = ""  # "newton" | "cg"
   iterations: int = 0
+  impratio: float = 0.0  # friction-to-normal impedance ratio; 0 = as in the XML
   # MJX's kinematics in a seventh of the operations (sim/fast_kinematics.py): mjx.step is a
   # third smaller to compile, the same poses up to float32 rounding. False: MJX's own.
   fast_kinematics: bool = True
@@ -92,6 +93,8 @@ class Env:
       m.opt.solver = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG}[cfg.solver]
     if cfg.iterations:
       m.opt.iterations = cfg.iterations
+    if cfg.impratio:
+      m.opt.impratio = float(cfg.impratio)
     self.mj_model = m
     self.mjx_model = put_model(m)
     fast = cfg.fast_kinematics

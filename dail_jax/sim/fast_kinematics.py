@@ -138,6 +138,7 @@ def kinematics(m: mjx.Model, d: mjx.Data) -> mjx.Data:
   quat_adr = qadr[quat_jnt] + np.where(jnt_type[quat_jnt] == _FREE, 3, 0)
   quat_idx = quat_adr[:, None] + np.arange(4)
   qpos = d.qpos
+  unit = None
   if len(quat_jnt):
     unit = jax.vmap(mjx_math.normalize)(_take(qpos, quat_idx))
     qpos = qpos.at[quat_idx.reshape(-1)].set(unit.reshape(-1))
@@ -165,25 +166,23 @@ def kinematics(m: mjx.Model, d: mjx.Data) -> mjx.Data:
       is_free, is_ball = typ == _FREE, typ == _BALL
       is_hinge, is_slide = typ == _HINGE, typ == _SLIDE
       q_scalar = _take(qpos, qadr[j]) - _take(m.qpos0, qadr[j])
-      new_quat, turned = quat, is_hinge | is_ball
-      if is_hinge.any():
-        half = 0.5 * q_scalar
-        local = jnp.concatenate([jnp.cos(half)[:, None], jaxis * jnp.sin(half)[:, None]], axis=-1)
-        if is_ball.any():
-          local = jnp.where(is_ball[:, None], _take(qpos, quat_idx[row_of_quat_jnt[j]]), local)
-        new_quat = jnp.where(turned[:, None], quat_mul(quat, local), quat)
-      elif is_ball.any():
-        new_quat = jnp.where(turned[:, None], quat_mul(quat, _take(qpos, quat_idx[row_of_quat_jnt[j]])), quat)
-      new_pos = pos
+      if (is_ball | is_free).any():  # their unit quaternions, rows of `unit`
+        joint_quat = _take(unit, row_of_quat_jnt[j])
+      new_quat, new_pos, turned = quat, pos, is_hinge | is_ball
       if turned.any():  # rotation about the joint's anchor, not the body's origin
+        local = joint_quat
+        if is_hinge.any():
+          half = 0.5 * q_scalar
+          hinge = jnp.concatenate([jnp.cos(half)[:, None], jaxis * jnp.sin(half)[:, None]], axis=-1)
+          local = jnp.where(is_ball[:, None], joint_quat, hinge) if is_ball.any() else hinge
+        new_quat = jnp.where(turned[:, None], quat_mul(quat, local), quat)
         new_pos = jnp.where(turned[:, None], anchor - _apply(quat_to_mat(new_quat), jpos), pos)
       if is_slide.any():
         new_pos = jnp.where(is_slide[:, None], pos + axis * q_scalar[:, None], new_pos)
       if is_free.any():
         free_pos = _take(qpos, qadr[j][:, None] + np.arange(3))
-        free_quat = _take(qpos, quat_idx[row_of_quat_jnt[j]])
         new_pos = jnp.where(is_free[:, None], free_pos, new_pos)
-        new_quat = jnp.where(is_free[:, None], free_quat, new_quat)
+        new_quat = jnp.where(is_free[:, None], joint_quat, new_quat)
         anchor = jnp.where(is_free[:, None], free_pos, anchor)
         axis = jnp.where(is_free[:, None], jnp.asarray([0.0, 0.0, 1.0], dtype), axis)
       pos, quat = new_pos, new_quat
@@ -235,10 +234,9 @@ _switch = threading.local()
 
 
 def _dispatch(m, d):
-  """What MJX's position stage calls: ours while ``step`` traces on this thread, else MJX's."""
-  if getattr(_switch, "on", False) and supported(m):
-    return kinematics(m, d)
-  return _MJX_KINEMATICS(m, d)
+  """What MJX's position stage calls: ours while ``step`` traces on this thread, else MJX's
+  (``kinematics`` itself hands models it does not cover to MJX's)."""
+  return (kinematics if getattr(_switch, "on", False) else _MJX_KINEMATICS)(m, d)
 
 
 _dispatch.mjx_original = _MJX_KINEMATICS

@@ -39,7 +39,7 @@ from flax import struct
 
 from dail_jax.sim import constants as C
 from dail_jax.sim import kinematics as K
-from dail_jax.sim.env import Env, EnvConfig, EnvState, put_model
+from dail_jax.sim.env import Env, EnvConfig, EnvState
 from dail_jax.tasks import gaze as gaze_lib
 
 NO_SUBTASK = -1  # same value as dail_jax.data.NO_SUBTASK
@@ -132,11 +132,9 @@ class Task:
     self.config = config if config is not None else self.default_config()
     cfg = self.config
     self.env = Env(EnvConfig(xml_path=self.XML, solver=cfg.solver, iterations=cfg.iterations,
+                             impratio=float(cfg.impratio or 0.0),
                              fast_kinematics=bool(cfg.get("fast_kinematics", True))))
     m = self.env.mj_model
-    if cfg.impratio:
-      m.opt.impratio = float(cfg.impratio)
-      self.env.mjx_model = put_model(m)
     self.mj_model = m
     self.pad_geoms = np.array([[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"{a}_pad_{s}") for s in "ab"]
                                for a in C.ARMS], np.int32)  # (2 arms, 2 pads)
