@@ -138,6 +138,7 @@ case "${1:-core}" in
        #   tree_NAME  the tree in .whl/NAME.tgz (git archive REV dail_jax benchmarks experiments assets
        #              pyproject.toml | gzip > .whl/NAME.tgz), no cache
        #   gemm_any   this tree + xla_gpu_triton_gemm_any;  nopar  this tree without forced parallelism
+       #   fast_mjx   benchmarks/fast_mjx.py: MJX's stages vs ours, 1,024 Pick worlds, compile and ms/step
     eval_args=(--sizes 1024 --cpu-worlds '' --reps 1 --no-components)
     export JAX_LOG_COMPILES=1 XDG_CACHE_HOME=/tmp/s9_cache; rm -rf "$XDG_CACHE_HOME"
     par=$(nproc)
@@ -154,6 +155,8 @@ case "${1:-core}" in
         gemm_any) run evaluate_gemm_any "${S9_ROW_S:-110}" python3 benchmarks/evaluate.py "${eval_args[@]}" \
             --xla-option xla_llvm_disable_expensive_passes=true --xla-option xla_gpu_force_compilation_parallelism="$par" \
             --xla-option xla_gpu_triton_gemm_any=true;;
+        fast_mjx) run fast_mjx "${S9_ROW_S:-110}" python3 benchmarks/fast_mjx.py --scenes pick --batch 1024 \
+            --steps 20 --reps 2;;
         nopar) run evaluate_nopar "${S9_ROW_S:-110}" python3 benchmarks/evaluate.py "${eval_args[@]}" \
             --xla-option xla_llvm_disable_expensive_passes=true;;
         *) echo "=== unknown s9 row $row";;

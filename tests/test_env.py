@@ -105,13 +105,15 @@ def test_substeps_physics_is_n_steps_and_poses_are_the_final_states(env):
   # Env.substeps runs one extra mjx.step for its position-derived fields and puts the n-th
   # step's state back: the physics must be that of n plain steps, and the poses those of the
   # final qpos (one substep stale would be off by ~velocity x 5 ms, far above the tolerance).
+  # The plain steps are the env's own step function (sim.fast_mjx's, whose equality with
+  # mjx.step is tests/test_fast_mjx.py's), so this compares the restoring alone.
   from mujoco import mjx
   m, n = env.mjx_model, env.config.substeps
   s = env.reset(jax.random.PRNGKey(4))
   ctrl = env.control(s.data, jnp.asarray([0.02, -0.02, 0.01, 0, 0, 0.05, -20.0] * 2, jnp.float32), jnp.zeros(2))
 
   def plain(d, ctrl):
-    return jax.lax.scan(lambda d, _: (mjx.step(m, d), None), d.replace(ctrl=ctrl), None, length=n)[0]
+    return jax.lax.scan(lambda d, _: (env.mjx_step(m, d), None), d.replace(ctrl=ctrl), None, length=n)[0]
 
   d_ours = jax.jit(env.substeps)(s.data, ctrl)
   d_plain = jax.jit(plain)(s.data, ctrl)

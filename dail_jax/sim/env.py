@@ -20,7 +20,7 @@ from mujoco import mjx
 
 from dail_jax.sim import constants as C
 from dail_jax.sim import controller
-from dail_jax.sim import fast_kinematics
+from dail_jax.sim import fast_mjx
 from dail_jax.sim import kinematics as K
 from dail_jax.sim import mujoco_cpu
 
@@ -49,9 +49,10 @@ class EnvConfig:
   solver: str = ""  # "newton" | "cg"
   iterations: int = 0
   impratio: float = 0.0  # friction-to-normal impedance ratio; 0 = as in the XML
-  # MJX's kinematics in a seventh of the operations (sim/fast_kinematics.py): mjx.step is a
-  # third smaller to compile, the same poses up to float32 rounding. False: MJX's own.
-  fast_kinematics: bool = True
+  # MJX's tree passes (kinematics, com_pos, crb, com_vel, rne, passive, camlight) vectorised
+  # (sim/fast_mjx.py): mjx.step in under half the operations, the same physics up to float32
+  # rounding. False: MJX's own.
+  fast_mjx: bool = True
 
 
 # What mjx.step both reads and writes (MuJoCo's integrated state; its inputs -- ctrl, applied
@@ -97,9 +98,9 @@ class Env:
       m.opt.impratio = float(cfg.impratio)
     self.mj_model = m
     self.mjx_model = put_model(m)
-    fast = cfg.fast_kinematics
-    self.kinematics = fast_kinematics.kinematics if fast else mjx.kinematics
-    self.mjx_step = fast_kinematics.step if fast else mjx.step
+    fast = cfg.fast_mjx
+    self.kinematics = fast_mjx.kinematics if fast else mjx.kinematics
+    self.mjx_step = fast_mjx.step if fast else mjx.step
     joint = mujoco.mjtObj.mjOBJ_JOINT
     act = mujoco.mjtObj.mjOBJ_ACTUATOR
     self._bases = np.stack([K.base_to_world(a) for a in C.ARMS]).astype(np.float32)  # (2, 4, 4) world

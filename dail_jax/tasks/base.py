@@ -84,9 +84,9 @@ def default_base_config() -> ml_collections.ConfigDict:
   # physics overrides (see EnvConfig; "" / 0 = as in the XML)
   c.solver = ""
   c.iterations = 0
-  # sim/fast_kinematics.py in place of MJX's kinematics (mjx.step a third smaller to compile,
-  # the same poses up to float32 rounding); False = MJX's own
-  c.fast_kinematics = True
+  # sim/fast_mjx.py in place of MJX's tree passes (mjx.step in under half the operations, the
+  # same physics up to float32 rounding); False = MJX's own
+  c.fast_mjx = True
   # Friction-to-normal impedance ratio. The XML default (1) lets a pinched object creep out of
   # the pads (soft-contact slip, measured ~0.9 mm per control step for the apple); a higher
   # impratio makes friction stiffer (docs/TASKS.md has the measurements). 0 = as in the XML.
@@ -133,7 +133,7 @@ class Task:
     cfg = self.config
     self.env = Env(EnvConfig(xml_path=self.XML, solver=cfg.solver, iterations=cfg.iterations,
                              impratio=float(cfg.impratio or 0.0),
-                             fast_kinematics=bool(cfg.get("fast_kinematics", True))))
+                             fast_mjx=bool(cfg.get("fast_mjx", True))))
     m = self.env.mj_model
     self.mj_model = m
     self.pad_geoms = np.array([[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"{a}_pad_{s}") for s in "ab"]

@@ -1,0 +1,503 @@
+"""MJX's tree passes -- kinematics, com_pos, camlight, crb, com_vel, passive, rne -- in few
+operations, and ``mjx.step`` with them.
+
+Why: MJX writes these stages a scalar at a time (``u[0] * v[0] - ...``) and traces them once per
+group of bodies of each tree depth (``scan.body_tree``), so on the dual-UR5 scenes they were
+about 8,000 of ``vmap(mjx.step)``'s 12,492 StableHLO operations, and XLA's compile time follows
+the operations (docs/EVALUATION.md, "Compile time"). Here:
+- the kinematics is one vectorised pass per tree depth whose quaternion products and rotations
+  are small contractions with constant tensors;
+- every sum over a subtree or down from the root (subtree centres of mass, composite inertias,
+  velocities, accelerations, forces, gravity compensation) is one product with a constant 0/1
+  matrix of the tree;
+- per-dof and per-body formulas are written over all dofs or bodies at once.
+All contractions run at ``precision=HIGHEST`` (no TF32 on GPUs). The results equal MJX's up to
+float32 rounding (tests/test_fast_mjx.py); Pick's ``vmap(mjx.step)`` is 5,623 operations.
+
+Covered: JAX-backend models in which every body has at most one joint (hinge, slide, ball or
+free), which is every scene of this project; ``passive`` also needs no tendons, no fluid forces
+and no springs on ball or free joints, ``camlight`` only cameras fixed to their bodies. Other
+models go to MJX's own stages. ``step(m, d)`` is ``mjx.step(m, d)`` with these stages in place of
+MJX's: while it traces, MJX's modules call them (through a thread-local switch, so other threads
+tracing plain ``mjx.step`` at the same time are unaffected).
+"""
+
+from __future__ import annotations
+
+import threading
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+from mujoco.mjx._src import math as mjx_math
+from mujoco.mjx._src import passive as mjx_passive
+from mujoco.mjx._src import smooth as mjx_smooth
+from mujoco.mjx._src import support as mjx_support
+from mujoco.mjx._src import types as mjx_types
+
+_HI = jax.lax.Precision.HIGHEST
+_FREE, _BALL, _SLIDE, _HINGE = (int(mujoco.mjtJoint.mjJNT_FREE), int(mujoco.mjtJoint.mjJNT_BALL),
+                                int(mujoco.mjtJoint.mjJNT_SLIDE), int(mujoco.mjtJoint.mjJNT_HINGE))
+
+
+def _quat_mul_np(u, v):
+  """MJX's quaternion product (math.quat_mul), on numpy: bilinear, so its basis products give
+  the constant tensor ``_QMUL``."""
+  return np.array([u[0] * v[0] - u[1] * v[1] - u[2] * v[2] - u[3] * v[3],
+                   u[0] * v[1] + u[1] * v[0] + u[2] * v[3] - u[3] * v[2],
+                   u[0] * v[2] - u[1] * v[3] + u[2] * v[0] + u[3] * v[1],
+                   u[0] * v[3] + u[1] * v[2] - u[2] * v[1] + u[3] * v[0]])
+
+
+def _mat_of_outer_np(q):
+  """MJX's quat_to_mat as a linear map of the outer product ``q`` (4, 4)."""
+  return np.array([
+      [q[0, 0] + q[1, 1] - q[2, 2] - q[3, 3], 2 * (q[1, 2] - q[0, 3]), 2 * (q[1, 3] + q[0, 2])],
+      [2 * (q[1, 2] + q[0, 3]), q[0, 0] - q[1, 1] + q[2, 2] - q[3, 3], 2 * (q[2, 3] - q[0, 1])],
+      [2 * (q[1, 3] - q[0, 2]), 2 * (q[2, 3] + q[0, 1]), q[0, 0] - q[1, 1] - q[2, 2] + q[3, 3]]])
+
+
+_EYE4 = np.eye(4)
+_QMUL = np.stack([_quat_mul_np(a, b) for a in _EYE4 for b in _EYE4])  # (16, 4)
+_QMAT = np.stack([_mat_of_outer_np(np.outer(a, b)) for a in _EYE4 for b in _EYE4]).reshape(16, 9)
+
+
+def _outer(u, v):
+  return (u[..., :, None] * v[..., None, :]).reshape(u.shape[:-1] + (16,))
+
+
+def quat_mul(u, v):
+  """Quaternion products over leading axes, (..., 4) x (..., 4) -> (..., 4)."""
+  return jnp.matmul(_outer(u, v), jnp.asarray(_QMUL, u.dtype), precision=_HI)
+
+
+def quat_to_mat(q):
+  """Rotation matrices of quaternions, (..., 4) -> (..., 3, 3) (MJX's formula, not normalised)."""
+  return jnp.matmul(_outer(q, q), jnp.asarray(_QMAT, q.dtype), precision=_HI).reshape(q.shape[:-1] + (3, 3))
+
+
+def _apply(mat, v):
+  return jnp.einsum("...ij,...j->...i", mat, v, precision=_HI)
+
+
+def _static(x):
+  """``x`` as numpy if it is concrete (the model's arrays, closed over), else None (a tracer)."""
+  try:
+    return np.asarray(x)
+  except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+    return None
+
+
+def _take(x, idx):
+  """``x[idx]`` for static indices: a numpy constant when ``x`` is concrete, else one clipped
+  gather (``x[idx]`` adds index-normalisation ops to every gather)."""
+  x_np = _static(x)
+  if x_np is not None:
+    return x_np[idx]
+  return jnp.take(x, idx, axis=0, mode="clip")
+
+
+def _concat_model(m, names, dtype):
+  """The model arrays ``names`` concatenated along axis 0."""
+  parts = [getattr(m, n) for n in names]
+  statics = [_static(p) for p in parts]
+  if all(p is not None for p in statics):
+    return np.concatenate(statics).astype(dtype)
+  return jnp.concatenate(parts).astype(dtype)
+
+
+def supported(m: mjx.Model) -> bool:
+  """True if ``kinematics`` covers ``m``: the JAX backend, every body with at most one joint."""
+  if getattr(m, "impl", None) not in (None, mjx.Impl.JAX):
+    return False
+  jnt_bodyid = np.asarray(m.jnt_bodyid)
+  return bool(np.all(np.bincount(jnt_bodyid, minlength=m.nbody) <= 1))
+
+
+def _covers(fn):
+  """``fn`` for models ``supported`` covers, MJX's stage of the same name for the others."""
+  def stage(m, d, *args, **kwargs):
+    return (fn if supported(m) else _MJX[fn.__name__])(m, d, *args, **kwargs)
+  stage.__name__, stage.__qualname__, stage.__doc__ = fn.__name__, fn.__qualname__, fn.__doc__
+  return stage
+
+
+def _levels(m):
+  """Bodies by tree depth (static, numpy): [(body ids, index of each one's parent in the
+  previous depth's ids)], the world alone at depth 0."""
+  parent = np.asarray(m.body_parentid)
+  depth = np.zeros(m.nbody, np.int64)
+  for b in range(1, m.nbody):
+    depth[b] = depth[parent[b]] + 1
+  levels, prev = [], None
+  for k in range(int(depth.max()) + 1):
+    ids = np.nonzero(depth == k)[0]
+    where = None if prev is None else np.searchsorted(prev, parent[ids])
+    levels.append((ids, where))
+    prev = ids
+  return levels
+
+
+@_covers
+def kinematics(m: mjx.Model, d: mjx.Data) -> mjx.Data:
+  """``mjx.kinematics(m, d)``."""
+  dtype = d.qpos.dtype
+  jnt_type = np.asarray(m.jnt_type)
+  jnt_bodyid = np.asarray(m.jnt_bodyid)
+  qadr = np.asarray(m.jnt_qposadr)
+  body_jnt = np.full(m.nbody, -1)
+  body_jnt[jnt_bodyid] = np.arange(m.njnt)
+
+  # free and ball joints' quaternions, normalised once with MJX's own function
+  quat_jnt = np.nonzero((jnt_type == _FREE) | (jnt_type == _BALL))[0]
+  quat_adr = qadr[quat_jnt] + np.where(jnt_type[quat_jnt] == _FREE, 3, 0)
+  quat_idx = quat_adr[:, None] + np.arange(4)
+  qpos = d.qpos
+  unit = None
+  if len(quat_jnt):
+    unit = jax.vmap(mjx_math.normalize)(_take(qpos, quat_idx))
+    qpos = qpos.at[quat_idx.reshape(-1)].set(unit.reshape(-1))
+  row_of_quat_jnt = np.full(max(m.njnt, 1), 0)
+  row_of_quat_jnt[quat_jnt] = np.arange(len(quat_jnt))
+
+  order, poss, quats, jnt_order, anchors, axes = [], [], [], [], [], []
+  prev_pos = prev_quat = None
+  for ids, where in _levels(m):
+    if where is None:  # the world
+      pos, quat = _take(m.body_pos, ids).astype(dtype), _take(m.body_quat, ids).astype(dtype)
+    else:
+      pp, pq = _take(prev_pos, where), _take(prev_quat, where)
+      pos = pp + _apply(quat_to_mat(pq), _take(m.body_pos, ids))
+      quat = quat_mul(pq, _take(m.body_quat, ids))
+    jid = body_jnt[ids]
+    has = jid >= 0
+    if has.any():
+      j = np.where(has, jid, 0)
+      typ = np.where(has, jnt_type[j], -1)
+      jpos, jaxis = _take(m.jnt_pos, j), _take(m.jnt_axis, j)
+      rot = quat_to_mat(quat)
+      anchor = _apply(rot, jpos) + pos
+      axis = _apply(rot, jaxis)
+      is_free, is_ball = typ == _FREE, typ == _BALL
+      is_hinge, is_slide = typ == _HINGE, typ == _SLIDE
+      q_scalar = _take(qpos, qadr[j]) - _take(m.qpos0, qadr[j])
+      if (is_ball | is_free).any():  # their unit quaternions, rows of `unit`
+        joint_quat = _take(unit, row_of_quat_jnt[j])
+      new_quat, new_pos, turned = quat, pos, is_hinge | is_ball
+      if turned.any():  # rotation about the joint's anchor, not the body's origin
+        local = joint_quat
+        if is_hinge.any():
+          half = 0.5 * q_scalar
+          hinge = jnp.concatenate([jnp.cos(half)[:, None], jaxis * jnp.sin(half)[:, None]], axis=-1)
+          local = jnp.where(is_ball[:, None], joint_quat, hinge) if is_ball.any() else hinge
+        new_quat = jnp.where(turned[:, None], quat_mul(quat, local), quat)
+        new_pos = jnp.where(turned[:, None], anchor - _apply(quat_to_mat(new_quat), jpos), pos)
+      if is_slide.any():
+        new_pos = jnp.where(is_slide[:, None], pos + axis * q_scalar[:, None], new_pos)
+      if is_free.any():
+        free_pos = _take(qpos, qadr[j][:, None] + np.arange(3))
+        new_pos = jnp.where(is_free[:, None], free_pos, new_pos)
+        new_quat = jnp.where(is_free[:, None], joint_quat, new_quat)
+        anchor = jnp.where(is_free[:, None], free_pos, anchor)
+        axis = jnp.where(is_free[:, None], jnp.asarray([0.0, 0.0, 1.0], dtype), axis)
+      pos, quat = new_pos, new_quat
+      jnt_order.append(jid[has])
+      anchors.append(_take(anchor, np.nonzero(has)[0]))
+      axes.append(_take(axis, np.nonzero(has)[0]))
+    order.append(ids)
+    poss.append(pos)
+    quats.append(quat)
+    prev_pos, prev_quat = pos, quat
+
+  to_body = np.argsort(np.concatenate(order))
+  xpos = _take(jnp.concatenate(poss), to_body)
+  xquat = _take(jnp.concatenate(quats), to_body)
+  if m.njnt:
+    to_jnt = np.argsort(np.concatenate(jnt_order))
+    xanchor, xaxis = _take(jnp.concatenate(anchors), to_jnt), _take(jnp.concatenate(axes), to_jnt)
+  else:
+    xanchor = xaxis = jnp.zeros((0, 3), dtype)
+  if m.nmocap:  # as MJX does: mocap poses replace the tree's afterwards
+    mocap = np.asarray(m.body_mocapid) >= 0
+    xpos = xpos.at[mocap].set(d.mocap_pos)
+    xquat = xquat.at[mocap].set(jax.vmap(mjx_math.normalize)(d.mocap_quat))
+  xmat = quat_to_mat(xquat)
+
+  # inertial frames, geoms and sites: one local-to-global pass over all of them
+  owners = [np.arange(m.nbody), np.asarray(m.geom_bodyid), np.asarray(m.site_bodyid)]
+  owner = np.concatenate(owners)
+  local_pos = _concat_model(m, ("body_ipos", "geom_pos", "site_pos"), dtype)
+  local_quat = _concat_model(m, ("body_iquat", "geom_quat", "site_quat"), dtype)
+  world_quat = _take(xquat, owner)
+  frame_pos = _take(xpos, owner) + _apply(quat_to_mat(world_quat), local_pos)
+  frame_mat = quat_to_mat(quat_mul(world_quat, local_quat))
+  cut = np.cumsum([len(o) for o in owners])[:2]
+  (xipos, geom_xpos, site_xpos), (ximat, geom_xmat, site_xmat) = (
+      jnp.split(frame_pos, cut), jnp.split(frame_mat, cut))
+  d = d.replace(qpos=qpos, xanchor=xanchor, xaxis=xaxis, xpos=xpos, xquat=xquat, xmat=xmat,
+                xipos=xipos, ximat=ximat)
+  if m.ngeom:
+    d = d.replace(geom_xpos=geom_xpos, geom_xmat=geom_xmat)
+  if m.nsite:
+    d = d.replace(site_xpos=site_xpos, site_xmat=site_xmat)
+  return d
+
+
+# ---------------------------------------------- the tree passes after the kinematics
+# MJX walks the body tree once per depth (scan.body_tree) for subtree sums and for sums down
+# from the root. On a fixed tree both are one matrix product with a constant 0/1 matrix:
+# _subtree(m)[i, j] = 1 if body j is in body i's subtree (itself included).
+
+
+def _subtree(m):
+  parent = np.asarray(m.body_parentid)
+  sub = np.eye(m.nbody)
+  for b in range(m.nbody - 1, 0, -1):  # parents come before children in MuJoCo's body order
+    sub[parent[b]] += sub[b]
+  return sub
+
+
+def _tree_sum(mat, x):
+  """``mat @ x`` over the body axis (0) of ``x`` (..., nbody, k)."""
+  return jnp.einsum("ij,j...->i...", mat.astype(x.dtype), x, precision=_HI)
+
+
+def _value(x):
+  """A model array as numpy when it is concrete, else the traced array."""
+  x_np = _static(x)
+  return x if x_np is None else x_np
+
+
+def _cross(a, b):
+  return jnp.cross(a, b)
+
+
+def _motion_cross(u, v):
+  """math.motion_cross over leading axes."""
+  return jnp.concatenate([_cross(u[..., :3], v[..., :3]),
+                          _cross(u[..., 3:], v[..., :3]) + _cross(u[..., :3], v[..., 3:])], axis=-1)
+
+
+def _motion_cross_force(v, f):
+  """math.motion_cross_force over leading axes."""
+  return jnp.concatenate([_cross(v[..., :3], f[..., :3]) + _cross(v[..., 3:], f[..., 3:]),
+                          _cross(v[..., :3], f[..., 3:])], axis=-1)
+
+
+_TRI = np.array([[0, 3, 4], [3, 1, 5], [4, 5, 2]])  # cinert's packed symmetric 3x3 (MJX's order)
+
+
+def _inert_mul(i, v):
+  """math.inert_mul over leading axes: cinert (..., 10) times motion (..., 6)."""
+  inr, pos, mass = i[..., _TRI], i[..., 6:9], i[..., 9:10]
+  ang = jnp.einsum("...ij,...j->...i", inr, v[..., :3], precision=_HI) + _cross(pos, v[..., 3:])
+  return jnp.concatenate([ang, mass * v[..., 3:] - _cross(pos, v[..., :3])], axis=-1)
+
+
+def _dofs(m):
+  """Static per-dof facts: body, joint, and how its motion axis is found (``_dof_axes``)."""
+  jnt_type = np.asarray(m.jnt_type)
+  dof_jnt, dof_body = np.asarray(m.dof_jntid), np.asarray(m.dof_bodyid)
+  typ = jnt_type[dof_jnt]
+  first = np.asarray(m.jnt_dofadr)[dof_jnt]
+  k = np.arange(m.nv) - first  # the dof's place within its joint
+  free_trans = (typ == _FREE) & (k < 3)
+  body_axis = ((typ == _FREE) & (k >= 3)) | (typ == _BALL)  # column of the body's rotation
+  col = np.where((typ == _FREE) & ~free_trans, k - 3, np.where(free_trans | body_axis, k, 0))
+  return dict(jnt=dof_jnt, body=dof_body, free_trans=free_trans, body_axis=body_axis,
+              slide=typ == _SLIDE, col=col)
+
+
+def _dof_axes(m, d, dofs):
+  """(nv, 3) world axis of each dof: the joint axis (hinge, slide), a column of the body's
+  rotation (ball and a free joint's turns), a world axis (a free joint's moves)."""
+  dtype = d.xpos.dtype
+  cols = jnp.swapaxes(d.xmat, -1, -2).reshape(-1, 3)  # row b*3+c: column c of body b
+  table = jnp.concatenate([cols, d.xaxis, jnp.eye(3, dtype=dtype)])
+  nb3, nj = 3 * m.nbody, m.njnt
+  idx = np.where(dofs["body_axis"], dofs["body"] * 3 + dofs["col"],
+                 np.where(dofs["free_trans"], nb3 + nj + dofs["col"], nb3 + dofs["jnt"]))
+  return _take(table, idx)
+
+
+@_covers
+def com_pos(m: mjx.Model, d: mjx.Data) -> mjx.Data:
+  """``smooth.com_pos``: subtree centres of mass, cinert and cdof."""
+  dtype = d.xipos.dtype
+  sub = _subtree(m)
+  mass = _value(m.body_mass)
+  m_col = jnp.asarray(mass, dtype)[:, None]
+  sub_mass = _tree_sum(sub, m_col)[:, 0] if _static(m.body_mass) is None else (sub @ mass).astype(dtype)
+  sub_pos = _tree_sum(sub, d.xipos * m_col)
+  light = (sub_mass < mujoco.mjMINVAL)[:, None]
+  subtree_com = jnp.where(light, d.xipos, sub_pos / jnp.maximum(sub_mass, mujoco.mjMINVAL)[:, None])
+  root_com = _take(subtree_com, np.asarray(m.body_rootid))
+
+  # inertia about the body's offset from its tree's centre of mass (parallel axes), packed
+  off = d.xipos - root_com
+  rot_inert = jnp.einsum("bij,bj,bkj->bik", d.ximat, jnp.asarray(_value(m.body_inertia), dtype), d.ximat,
+                         precision=_HI)
+  shift = (jnp.sum(off * off, -1)[:, None, None] * jnp.eye(3, dtype=dtype) - off[:, :, None] * off[:, None, :])
+  full = rot_inert + shift * m_col[:, :, None]
+  cinert = jnp.concatenate([full[:, [0, 1, 2, 0, 0, 1], [0, 1, 2, 1, 2, 2]], off * m_col, m_col], axis=-1)
+  d = d.tree_replace({"subtree_com": subtree_com, "_impl.cinert": cinert})
+
+  # motion dofs about the tree's centre of mass: [axis, axis x offset] for turns, [0, axis] for moves
+  dofs = _dofs(m)
+  axis = _dof_axes(m, d, dofs)
+  offset = _take(root_com, dofs["body"]) - _take(d.xanchor, dofs["jnt"])
+  moves = dofs["free_trans"] | dofs["slide"]
+  turn = jnp.concatenate([axis, _cross(axis, offset)], axis=-1)
+  move = jnp.concatenate([jnp.zeros_like(axis), axis], axis=-1)
+  cdof = jnp.where(moves[:, None], move, turn) if moves.any() else turn
+  return d.tree_replace({"cdof": cdof})
+
+
+def _body_of_dofs(m, dtype):
+  """(nbody, nv) 0/1: which dofs each body carries."""
+  inc = np.zeros((m.nbody, m.nv))
+  inc[np.asarray(m.dof_bodyid), np.arange(m.nv)] = 1
+  return inc.astype(dtype)
+
+
+def _per_body(m, x):
+  """(nv, k) per-dof rows summed per body -> (nbody, k)."""
+  return jnp.matmul(jnp.asarray(_body_of_dofs(m, x.dtype)), x, precision=_HI)
+
+
+@_covers
+def crb(m: mjx.Model, d: mjx.Data) -> mjx.Data:
+  """``smooth.crb``: composite inertias and the mass matrix (MJX's ``make_m``)."""
+  crb_body = _tree_sum(_subtree(m), d._impl.cinert).at[0].set(0.0)
+  crb_cdof = _inert_mul(_take(crb_body, np.asarray(m.dof_bodyid)), d.cdof)
+  qm = mjx_support.make_m(m, crb_cdof, d.cdof, m.dof_armature)
+  return d.tree_replace({"_impl.crb": crb_body, "_impl.M": qm})
+
+
+@_covers
+def com_vel(m: mjx.Model, d: mjx.Data) -> mjx.Data:
+  """``smooth.com_vel``: body velocities cvel and cdof_dot."""
+  dofs = _dofs(m)
+  moved = d.cdof * d.qvel[:, None]  # (nv, 6)
+  own = _per_body(m, moved)
+  strict = _subtree(m).T - np.eye(m.nbody)  # [i, j] = 1 if j is a proper ancestor of i
+  parent_vel = _tree_sum(strict, own)
+  cvel = parent_vel + own
+  base = _take(parent_vel, dofs["body"])  # what a dof's motion is crossed with
+  ft = dofs["free_trans"]
+  if ft.any():  # a free joint's turns see its own translation too
+    same = (dofs["jnt"][:, None] == dofs["jnt"][None, :]) & ~ft[:, None] & ft[None, :]
+    base = base + jnp.matmul(jnp.asarray(same, moved.dtype), moved, precision=_HI)
+  cdof_dot = _motion_cross(base, d.cdof)
+  if ft.any():
+    cdof_dot = jnp.where(ft[:, None], 0.0, cdof_dot)
+  return d.tree_replace({"cvel": cvel, "cdof_dot": cdof_dot})
+
+
+@_covers
+def rne(m: mjx.Model, d: mjx.Data, flg_acc: bool = False) -> mjx.Data:
+  """``smooth.rne``: qfrc_bias by recursive Newton-Euler (``flg_acc`` adds cdof * qacc)."""
+  dtype = d.qvel.dtype
+  acc = d.cdof_dot * d.qvel[:, None]
+  if flg_acc:
+    acc = acc + d.cdof * d.qacc[:, None]
+  sub = _subtree(m)
+  cacc = _tree_sum(sub.T, _per_body(m, acc))  # sums down from the root, itself included
+  if not m.opt.disableflags & mjx_types.DisableBit.GRAVITY:
+    cacc = cacc + jnp.concatenate([jnp.zeros(3, dtype), -jnp.asarray(_value(m.opt.gravity), dtype)])
+  cinert = d._impl.cinert
+  loc = _inert_mul(cinert, cacc) + _motion_cross_force(d.cvel, _inert_mul(cinert, d.cvel))
+  cfrc = _tree_sum(sub, loc)
+  qfrc_bias = jnp.sum(d.cdof * _take(cfrc, np.asarray(m.dof_bodyid)), axis=-1)
+  return d.replace(qfrc_bias=qfrc_bias)
+
+
+def _passive_supported(m):
+  flags = m.opt.disableflags
+  if m.ntendon or flags & (mjx_types.DisableBit.SPRING | mjx_types.DisableBit.DAMPER):
+    return False
+  if getattr(m.opt._impl, "has_fluid_params", False):
+    return False
+  stiff = _static(m.jnt_stiffness)
+  turned = np.isin(np.asarray(m.jnt_type), (_FREE, _BALL))
+  return stiff is not None and not np.any(stiff[turned])  # quaternion springs: MJX's own
+
+
+@_covers
+def passive(m: mjx.Model, d: mjx.Data) -> mjx.Data:
+  """``passive.passive`` for models without tendons, fluid or quaternion springs (else MJX's):
+  joint springs and dampers, and gravity compensation as one subtree sum."""
+  if not _passive_supported(m):
+    return _MJX["passive"](m, d)
+  dtype = d.qvel.dtype
+  dofs = _dofs(m)
+  jnt_type = np.asarray(m.jnt_type)
+  linear = np.isin(jnt_type[dofs["jnt"]], (_HINGE, _SLIDE))
+  qadr = np.asarray(m.jnt_qposadr)[dofs["jnt"]]  # hinge and slide: one qpos per dof
+  stiff = np.where(linear, _static(m.jnt_stiffness)[dofs["jnt"]], 0.0)
+  qfrc = -jnp.asarray(_value(m.dof_damping), dtype) * d.qvel
+  if np.any(stiff):
+    spring = -stiff * (_take(d.qpos, qadr) - _take(_value(m.qpos_spring), qadr))
+    qfrc = jnp.where(linear, spring, 0.0) + qfrc
+  gravcomp = jnp.zeros(m.nv, dtype)
+  if m.flg_gravcomp and not m.opt.disableflags & mjx_types.DisableBit.GRAVITY:
+    weight = _value(m.body_mass) * _value(m.body_gravcomp)
+    force = -jnp.asarray(_value(m.opt.gravity), dtype)[None, :] * jnp.asarray(weight, dtype)[:, None]
+    arm = d.xipos - _take(d.subtree_com, np.asarray(m.body_rootid))
+    wrench = _tree_sum(_subtree(m), jnp.concatenate([_cross(arm, force), force], axis=-1))
+    gravcomp = jnp.sum(d.cdof * _take(wrench, dofs["body"]), axis=-1)
+    by_actuator = _static(m.jnt_actgravcomp)
+    keep = 1 - (jnp.asarray(m.jnt_actgravcomp)[dofs["jnt"]] if by_actuator is None else by_actuator[dofs["jnt"]])
+    qfrc = qfrc + gravcomp * keep
+  return d.replace(qfrc_passive=qfrc, qfrc_gravcomp=gravcomp)
+
+
+@_covers
+def camlight(m: mjx.Model, d: mjx.Data) -> mjx.Data:
+  """``smooth.camlight`` for cameras fixed to their bodies (else MJX's)."""
+  if m.ncam == 0 or np.any(np.asarray(m.cam_mode) != int(mjx_types.CamLightType.FIXED)):
+    return _MJX["camlight"](m, d)
+  body = np.asarray(m.cam_bodyid)
+  quat = _take(d.xquat, body)
+  dtype = d.xpos.dtype
+  cam_xpos = _take(d.xpos, body) + _apply(quat_to_mat(quat), jnp.asarray(_value(m.cam_pos), dtype))
+  cam_xmat = quat_to_mat(quat_mul(quat, jnp.asarray(_value(m.cam_quat), dtype)))
+  return d.replace(cam_xpos=cam_xpos, cam_xmat=cam_xmat)
+
+
+# ------------------------------------------------------------ mjx.step with them
+# (module, name) of each MJX stage replaced above; forward.fwd_position / fwd_velocity look them
+# up on their modules at call time, so a dispatcher put there is what mjx.step calls.
+_STAGES = {"kinematics": mjx_smooth, "com_pos": mjx_smooth, "camlight": mjx_smooth, "crb": mjx_smooth,
+           "com_vel": mjx_smooth, "rne": mjx_smooth, "passive": mjx_passive}
+_MJX = {name: getattr(getattr(mod, name), "mjx_original", getattr(mod, name)) for name, mod in _STAGES.items()}
+_switch = threading.local()
+
+
+def _install(name, ours):
+  """Put on MJX's module a dispatcher for stage ``name``: ours while ``step`` traces on this
+  thread, else MJX's own (ours hands models it does not cover to MJX's itself)."""
+  theirs = _MJX[name]
+
+  def dispatch(m, d, *args, **kwargs):
+    return (ours if getattr(_switch, "on", False) else theirs)(m, d, *args, **kwargs)
+
+  dispatch.mjx_original = theirs
+  dispatch.__name__ = dispatch.__qualname__ = f"{name}_dispatch"
+  setattr(_STAGES[name], name, dispatch)
+
+
+for _name in _STAGES:
+  _install(_name, globals()[_name])
+
+
+def step(m: mjx.Model, d: mjx.Data) -> mjx.Data:
+  """``mjx.step(m, d)`` with the stages above in place of MJX's (models ``supported`` covers)."""
+  was = getattr(_switch, "on", False)
+  _switch.on = True
+  try:
+    return mjx.step(m, d)
+  finally:
+    _switch.on = was
