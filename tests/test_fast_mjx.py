@@ -135,6 +135,16 @@ def test_dynamics_stages_match_mjx(scene):
     assert ours * 3 < theirs, (ours, theirs)
 
 
+def test_advance_integrates_every_joint_type_as_mjx_does():
+  m, d = _worlds(mujoco.MjModel.from_xml_string(MIXED_XML), 8, seed=6)
+  d = jax.vmap(lambda x: mjx.forward(m, x))(d)
+  ref = jax.jit(jax.vmap(lambda x: FK._MJX["_advance"](m, x, x.act_dot, x.qacc)))(d)
+  new = jax.jit(jax.vmap(lambda x: FK._advance(m, x, x.act_dot, x.qacc)))(d)
+  assert np.abs(np.asarray(new.qpos) - np.asarray(d.qpos)).max() > 1e-3  # it moved
+  for f in ("qpos", "qvel", "qacc_warmstart", "time"):
+    np.testing.assert_allclose(getattr(new, f), getattr(ref, f), atol=1e-6, rtol=0, err_msg=f)
+
+
 def test_falls_back_to_mjx_for_a_body_with_two_joints():
   mj = mujoco.MjModel.from_xml_string("""
   <mujoco><worldbody><body pos="0 0 1" gravcomp="1"><joint type="hinge" axis="1 0 0"/><joint type="hinge" axis="0 1 0"/>

@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from mujoco import mjx
+from mujoco.mjx._src import forward as mjx_forward
 from mujoco.mjx._src import math as mjx_math
 from mujoco.mjx._src import passive as mjx_passive
 from mujoco.mjx._src import smooth as mjx_smooth
@@ -467,11 +468,42 @@ def camlight(m: mjx.Model, d: mjx.Data) -> mjx.Data:
   return d.replace(cam_xpos=cam_xpos, cam_xmat=cam_xmat)
 
 
+@_covers
+def _advance(m: mjx.Model, d: mjx.Data, act_dot, qacc, qvel=None) -> mjx.Data:
+  """``forward._advance`` (what the Euler and implicit integrators end with): positions
+  integrated over all joints at once, quaternions by MJX's own ``quat_integrate``."""
+  act = mjx_forward._next_activation(m, d, act_dot)
+  dt = m.opt.timestep
+  d = d.replace(qvel=d.qvel + qacc * dt)
+  qvel = d.qvel if qvel is None else qvel
+  jnt_type = np.asarray(m.jnt_type)
+  qadr, vadr = np.asarray(m.jnt_qposadr), np.asarray(m.jnt_dofadr)
+  lin_q, lin_v, quat_q, quat_v = [], [], [], []
+  for j, typ in enumerate(jnt_type):
+    moves = 1 if typ in (_HINGE, _SLIDE) else 3 if typ == _FREE else 0  # a free joint moves, then turns
+    lin_q.append(qadr[j] + np.arange(moves))
+    lin_v.append(vadr[j] + np.arange(moves))
+    if typ in (_FREE, _BALL):
+      quat_q.append(qadr[j] + moves + np.arange(4))
+      quat_v.append(vadr[j] + moves + np.arange(3))
+  lin_q = np.concatenate(lin_q) if lin_q else np.zeros(0, int)
+  lin_v = np.concatenate(lin_v) if lin_v else np.zeros(0, int)
+  parts, order = [_take(d.qpos, lin_q) + dt * _take(qvel, lin_v)], [lin_q]
+  if quat_q:
+    quat_q, quat_v = np.stack(quat_q), np.stack(quat_v)
+    turned = jax.vmap(mjx_math.quat_integrate, in_axes=(0, 0, None))(_take(d.qpos, quat_q), _take(qvel, quat_v), dt)
+    parts.append(turned.reshape(-1))
+    order.append(quat_q.reshape(-1))
+  qpos = _take(jnp.concatenate(parts), np.argsort(np.concatenate(order)))
+  return d.replace(qacc_warmstart=d.qacc, act=act, qpos=qpos, time=d.time + dt)
+
+
 # ------------------------------------------------------------ mjx.step with them
-# (module, name) of each MJX stage replaced above; forward.fwd_position / fwd_velocity look them
-# up on their modules at call time, so a dispatcher put there is what mjx.step calls.
+# (module, name) of each MJX stage replaced above; forward.fwd_position / fwd_velocity and the
+# integrators look them up on their modules at call time, so a dispatcher put there is what
+# mjx.step calls.
 _STAGES = {"kinematics": mjx_smooth, "com_pos": mjx_smooth, "camlight": mjx_smooth, "crb": mjx_smooth,
-           "com_vel": mjx_smooth, "rne": mjx_smooth, "passive": mjx_passive}
+           "com_vel": mjx_smooth, "rne": mjx_smooth, "passive": mjx_passive, "_advance": mjx_forward}
 _MJX = {name: getattr(getattr(mod, name), "mjx_original", getattr(mod, name)) for name, mod in _STAGES.items()}
 _switch = threading.local()
 
