@@ -32,23 +32,31 @@ def _rx(t, xp):
 
 
 def dh_transform(theta, d, a, alpha, xp=np):
-  """Standard DH link transform Rz(theta) Tz(d) Tx(a) Rx(alpha) as 4x4."""
+  """Standard DH link transform Rz(theta) Tz(d) Tx(a) Rx(alpha) as 4x4; for arrays of links
+  (theta, d, a, alpha of one shape S) the stacked transforms, shape S + (4, 4)."""
   ct, st = xp.cos(theta), xp.sin(theta)
   ca, sa = np.cos(alpha), np.sin(alpha)
   z, o = xp.zeros_like(theta), xp.ones_like(theta)
-  return xp.stack([
+  t = xp.stack([
       xp.stack([ct, -st * ca, st * sa, a * ct]),
       xp.stack([st, ct * ca, -ct * sa, a * st]),
       xp.stack([z, z + sa, z + ca, z + d]),
       xp.stack([z, z, z, o]),
   ])
+  return xp.moveaxis(t, (0, 1), (-2, -1)) if t.ndim > 2 else t
+
+
+def _links(q, xp):
+  """The six link transforms of joint vector q, (6, 4, 4), computed at once (one trace for all
+  six inside jit rather than one per joint)."""
+  return dh_transform(q[:6], np.asarray(C.UR5_D), np.asarray(C.UR5_A), np.asarray(C.UR5_ALPHA), xp)
 
 
 def ur5_fk(q, xp=np):
   """Flange pose (4x4) in the arm's base frame for joint vector q (6,), UR order."""
   t = xp.eye(4, dtype=q.dtype) if xp is jnp else np.eye(4)
-  for i in range(6):
-    t = t @ dh_transform(q[i], C.UR5_D[i], C.UR5_A[i], C.UR5_ALPHA[i], xp)
+  for link in _links(q, xp):
+    t = t @ link
   return t
 
 
@@ -122,8 +130,8 @@ def ur5_frames(q, xp=np):
   """The 7 DH frames 0..6 (4x4 each, base frame) for joint vector q."""
   t = xp.eye(4, dtype=q.dtype) if xp is jnp else np.eye(4)
   frames = [t]
-  for i in range(6):
-    t = t @ dh_transform(q[i], C.UR5_D[i], C.UR5_A[i], C.UR5_ALPHA[i], xp)
+  for link in _links(q, xp):
+    t = t @ link
     frames.append(t)
   return frames
 
