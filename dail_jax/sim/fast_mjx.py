@@ -5,14 +5,15 @@ Why: MJX writes these stages a scalar at a time (``u[0] * v[0] - ...``) and trac
 group of bodies of each tree depth (``scan.body_tree``), so on the dual-UR5 scenes they were
 about 8,000 of ``vmap(mjx.step)``'s 12,492 StableHLO operations, and XLA's compile time follows
 the operations (docs/EVALUATION.md, "Compile time"). Here:
-- the kinematics is one vectorised pass per tree depth whose quaternion products and rotations
-  are small contractions with constant tensors;
+- the kinematics applies every body's joint in its own frame at once, then composes the poses
+  down the tree with one small pass per depth; quaternion products and rotations are small
+  contractions with constant tensors;
 - every sum over a subtree or down from the root (subtree centres of mass, composite inertias,
   velocities, accelerations, forces, gravity compensation) is one product with a constant 0/1
   matrix of the tree;
 - per-dof and per-body formulas are written over all dofs or bodies at once.
 All contractions run at ``precision=HIGHEST`` (no TF32 on GPUs). The results equal MJX's up to
-float32 rounding (tests/test_fast_mjx.py); Pick's ``vmap(mjx.step)`` is 5,623 operations.
+float32 rounding (tests/test_fast_mjx.py); Pick's ``vmap(mjx.step)`` is 5,431 operations.
 
 Covered: JAX-backend models in which every body has at most one joint (hinge, slide, ball or
 free), which is every scene of this project; ``passive`` also needs no tendons, no fluid forces
@@ -66,7 +67,8 @@ _QMAT = np.stack([_mat_of_outer_np(np.outer(a, b)) for a in _EYE4 for b in _EYE4
 
 
 def _outer(u, v):
-  return (u[..., :, None] * v[..., None, :]).reshape(u.shape[:-1] + (16,))
+  o = u[..., :, None] * v[..., None, :]
+  return o.reshape(o.shape[:-2] + (16,))
 
 
 def quat_mul(u, v):
@@ -98,6 +100,20 @@ def _take(x, idx):
   if x_np is not None:
     return x_np[idx]
   return jnp.take(x, idx, axis=0, mode="clip")
+
+
+def _model_array(x, dtype):
+  """A model array as numpy of ``dtype`` when concrete (constants), else the traced array."""
+  x_np = _static(x)
+  return x.astype(dtype) if x_np is None else x_np.astype(dtype)
+
+
+def _model_rot(quat):
+  """Rotation matrices of model quaternions: numpy when they are constants."""
+  if isinstance(quat, np.ndarray):
+    outer = (quat[..., :, None] * quat[..., None, :]).reshape(quat.shape[:-1] + (16,))
+    return (outer @ _QMAT).reshape(quat.shape[:-1] + (3, 3)).astype(quat.dtype)
+  return quat_to_mat(quat)
 
 
 def _concat_model(m, names, dtype):
@@ -163,61 +179,78 @@ def kinematics(m: mjx.Model, d: mjx.Data) -> mjx.Data:
   row_of_quat_jnt = np.full(max(m.njnt, 1), 0)
   row_of_quat_jnt[quat_jnt] = np.arange(len(quat_jnt))
 
-  order, poss, quats, jnt_order, anchors, axes = [], [], [], [], [], []
+  # each body's transform relative to its parent with its joint applied, for all bodies at once:
+  # a turn (hinge, ball) about the joint's anchor, a move (slide) along its axis
+  nb = m.nbody
+  has = body_jnt >= 0
+  j = np.maximum(body_jnt, 0)
+  typ, qadr_b = np.full(nb, -1), np.zeros(nb, int)
+  typ[has], qadr_b[has] = jnt_type[body_jnt[has]], qadr[body_jnt[has]]
+  is_hinge, is_slide, is_ball, is_free = typ == _HINGE, typ == _SLIDE, typ == _BALL, typ == _FREE
+  body_pos, body_quat = _model_array(m.body_pos, dtype), _model_array(m.body_quat, dtype)
+  jpos = jaxis = np.zeros((nb, 3), dtype)
+  if m.njnt:
+    jpos, jaxis = _model_array(m.jnt_pos, dtype)[j], _model_array(m.jnt_axis, dtype)[j]
+  if (is_hinge | is_slide).any():
+    q_scalar = _take(qpos, qadr_b) - _take(m.qpos0, qadr_b)
+  turn = jnp.broadcast_to(jnp.asarray([1.0, 0.0, 0.0, 0.0], dtype), (nb, 4))
+  if is_hinge.any():
+    half = 0.5 * q_scalar
+    hinge = jnp.concatenate([jnp.cos(half)[:, None], jaxis * jnp.sin(half)[:, None]], axis=-1)
+    turn = jnp.where(is_hinge[:, None], hinge, turn)
+  if (is_ball | is_free).any():  # their unit quaternions, rows of `unit`
+    joint_quat = _take(unit, row_of_quat_jnt[j])
+    if is_ball.any():
+      turn = jnp.where(is_ball[:, None], joint_quat, turn)
+  turned = is_hinge | is_ball
+  shift = jnp.where(turned[:, None], jpos - _apply(quat_to_mat(turn), jpos), 0.0)
+  if is_slide.any():
+    shift = shift + jnp.where(is_slide[:, None], jaxis * q_scalar[:, None], 0.0)
+  local_pos = body_pos + _apply(_model_rot(body_quat), shift)
+  local_quat = quat_mul(jnp.asarray(body_quat), turn)
+  if is_free.any():  # a free body's pose is its qpos (MuJoCo puts free joints on the top level)
+    free_pos = _take(qpos, qadr_b[:, None] + np.arange(3))
+
+  # down the tree one depth at a time; with each body's pose also its frame before the joint
+  # ("pre"), which the joint's anchor and axis are in (as in MJX)
+  order, poss, quats, pre_poss, pre_quats = [], [], [], [], []
   prev_pos = prev_quat = None
   for ids, where in _levels(m):
     if where is None:  # the world
-      pos, quat = _take(m.body_pos, ids).astype(dtype), _take(m.body_quat, ids).astype(dtype)
+      pos, quat = jnp.asarray(body_pos[ids]), jnp.asarray(body_quat[ids])
+      pre_pos, pre_quat = pos, quat
     else:
       pp, pq = _take(prev_pos, where), _take(prev_quat, where)
-      pos = pp + _apply(quat_to_mat(pq), _take(m.body_pos, ids))
-      quat = quat_mul(pq, _take(m.body_quat, ids))
-    jid = body_jnt[ids]
-    has = jid >= 0
-    if has.any():
-      j = np.where(has, jid, 0)
-      typ = np.where(has, jnt_type[j], -1)
-      jpos, jaxis = _take(m.jnt_pos, j), _take(m.jnt_axis, j)
-      rot = quat_to_mat(quat)
-      anchor = _apply(rot, jpos) + pos
-      axis = _apply(rot, jaxis)
-      is_free, is_ball = typ == _FREE, typ == _BALL
-      is_hinge, is_slide = typ == _HINGE, typ == _SLIDE
-      q_scalar = _take(qpos, qadr[j]) - _take(m.qpos0, qadr[j])
-      if (is_ball | is_free).any():  # their unit quaternions, rows of `unit`
-        joint_quat = _take(unit, row_of_quat_jnt[j])
-      new_quat, new_pos, turned = quat, pos, is_hinge | is_ball
-      if turned.any():  # rotation about the joint's anchor, not the body's origin
-        local = joint_quat
-        if is_hinge.any():
-          half = 0.5 * q_scalar
-          hinge = jnp.concatenate([jnp.cos(half)[:, None], jaxis * jnp.sin(half)[:, None]], axis=-1)
-          local = jnp.where(is_ball[:, None], joint_quat, hinge) if is_ball.any() else hinge
-        new_quat = jnp.where(turned[:, None], quat_mul(quat, local), quat)
-        new_pos = jnp.where(turned[:, None], anchor - _apply(quat_to_mat(new_quat), jpos), pos)
-      if is_slide.any():
-        new_pos = jnp.where(is_slide[:, None], pos + axis * q_scalar[:, None], new_pos)
-      if is_free.any():
-        free_pos = _take(qpos, qadr[j][:, None] + np.arange(3))
-        new_pos = jnp.where(is_free[:, None], free_pos, new_pos)
-        new_quat = jnp.where(is_free[:, None], joint_quat, new_quat)
-        anchor = jnp.where(is_free[:, None], free_pos, anchor)
-        axis = jnp.where(is_free[:, None], jnp.asarray([0.0, 0.0, 1.0], dtype), axis)
-      pos, quat = new_pos, new_quat
-      jnt_order.append(jid[has])
-      anchors.append(_take(anchor, np.nonzero(has)[0]))
-      axes.append(_take(axis, np.nonzero(has)[0]))
+      offsets = jnp.stack([jnp.broadcast_to(jnp.asarray(body_pos[ids]), (len(ids), 3)), _take(local_pos, ids)], 1)
+      rots = jnp.stack([jnp.broadcast_to(jnp.asarray(body_quat[ids]), (len(ids), 4)), _take(local_quat, ids)], 1)
+      moved = pp[:, None] + _apply(quat_to_mat(pq)[:, None], offsets)
+      turned_q = quat_mul(pq[:, None], rots)
+      pre_pos, pos, pre_quat, quat = moved[:, 0], moved[:, 1], turned_q[:, 0], turned_q[:, 1]
+      free = is_free[ids]
+      if free.any():
+        pos = jnp.where(free[:, None], _take(free_pos, ids), pos)
+        quat = jnp.where(free[:, None], _take(joint_quat, ids), quat)
     order.append(ids)
     poss.append(pos)
     quats.append(quat)
+    pre_poss.append(pre_pos)
+    pre_quats.append(pre_quat)
     prev_pos, prev_quat = pos, quat
 
   to_body = np.argsort(np.concatenate(order))
   xpos = _take(jnp.concatenate(poss), to_body)
   xquat = _take(jnp.concatenate(quats), to_body)
   if m.njnt:
-    to_jnt = np.argsort(np.concatenate(jnt_order))
-    xanchor, xaxis = _take(jnp.concatenate(anchors), to_jnt), _take(jnp.concatenate(axes), to_jnt)
+    jb = np.concatenate(order)
+    pre_row = np.argsort(jb)[jnt_bodyid]  # each joint's body's row in the per-depth arrays
+    pre_pos_j = _take(jnp.concatenate(pre_poss), pre_row)
+    pre_rot_j = quat_to_mat(_take(jnp.concatenate(pre_quats), pre_row))
+    xanchor = pre_pos_j + _apply(pre_rot_j, _model_array(m.jnt_pos, dtype))
+    xaxis = _apply(pre_rot_j, _model_array(m.jnt_axis, dtype))
+    free_j = jnt_type == _FREE
+    if free_j.any():
+      xanchor = jnp.where(free_j[:, None], _take(xpos, jnt_bodyid), xanchor)
+      xaxis = jnp.where(free_j[:, None], jnp.asarray([0.0, 0.0, 1.0], dtype), xaxis)
   else:
     xanchor = xaxis = jnp.zeros((0, 3), dtype)
   if m.nmocap:  # as MJX does: mocap poses replace the tree's afterwards
