@@ -49,9 +49,9 @@ class EnvConfig:
   solver: str = ""  # "newton" | "cg"
   iterations: int = 0
   impratio: float = 0.0  # friction-to-normal impedance ratio; 0 = as in the XML
-  # MJX's tree passes (kinematics, com_pos, crb, com_vel, rne, passive, camlight) vectorised
-  # (sim/fast_mjx.py): mjx.step in under half the operations, the same physics up to float32
-  # rounding. False: MJX's own.
+  # MJX's tree passes (kinematics, com_pos, crb, com_vel, rne, passive, camlight) and position
+  # integration vectorised (sim/fast_mjx.py): mjx.step in under half the operations, the same
+  # physics up to float32 rounding. False: MJX's own.
   fast_mjx: bool = True
 
 

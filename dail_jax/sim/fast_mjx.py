@@ -1,5 +1,5 @@
-"""MJX's tree passes -- kinematics, com_pos, camlight, crb, com_vel, passive, rne -- in few
-operations, and ``mjx.step`` with them.
+"""MJX's tree passes -- kinematics, com_pos, camlight, crb, com_vel, passive, rne -- and its
+position integration in few operations, and ``mjx.step`` with them.
 
 Why: MJX writes these stages a scalar at a time (``u[0] * v[0] - ...``) and traces them once per
 group of bodies of each tree depth (``scan.body_tree``), so on the dual-UR5 scenes they were
@@ -71,14 +71,21 @@ def _outer(u, v):
   return o.reshape(o.shape[:-2] + (16,))
 
 
+def _contract(outer, table):
+  """``outer @ table``: numpy for numpy inputs (model constants), else at HIGHEST precision."""
+  if isinstance(outer, np.ndarray):
+    return (outer @ table).astype(outer.dtype)
+  return jnp.matmul(outer, jnp.asarray(table, outer.dtype), precision=_HI)
+
+
 def quat_mul(u, v):
   """Quaternion products over leading axes, (..., 4) x (..., 4) -> (..., 4)."""
-  return jnp.matmul(_outer(u, v), jnp.asarray(_QMUL, u.dtype), precision=_HI)
+  return _contract(_outer(u, v), _QMUL)
 
 
 def quat_to_mat(q):
   """Rotation matrices of quaternions, (..., 4) -> (..., 3, 3) (MJX's formula, not normalised)."""
-  return jnp.matmul(_outer(q, q), jnp.asarray(_QMAT, q.dtype), precision=_HI).reshape(q.shape[:-1] + (3, 3))
+  return _contract(_outer(q, q), _QMAT).reshape(q.shape[:-1] + (3, 3))
 
 
 def _apply(mat, v):
@@ -106,14 +113,6 @@ def _model_array(x, dtype):
   """A model array as numpy of ``dtype`` when concrete (constants), else the traced array."""
   x_np = _static(x)
   return x.astype(dtype) if x_np is None else x_np.astype(dtype)
-
-
-def _model_rot(quat):
-  """Rotation matrices of model quaternions: numpy when they are constants."""
-  if isinstance(quat, np.ndarray):
-    outer = (quat[..., :, None] * quat[..., None, :]).reshape(quat.shape[:-1] + (16,))
-    return (outer @ _QMAT).reshape(quat.shape[:-1] + (3, 3)).astype(quat.dtype)
-  return quat_to_mat(quat)
 
 
 def _concat_model(m, names, dtype):
@@ -206,7 +205,7 @@ def kinematics(m: mjx.Model, d: mjx.Data) -> mjx.Data:
   shift = jnp.where(turned[:, None], jpos - _apply(quat_to_mat(turn), jpos), 0.0)
   if is_slide.any():
     shift = shift + jnp.where(is_slide[:, None], jaxis * q_scalar[:, None], 0.0)
-  local_pos = body_pos + _apply(_model_rot(body_quat), shift)
+  local_pos = body_pos + _apply(quat_to_mat(body_quat), shift)
   local_quat = quat_mul(jnp.asarray(body_quat), turn)
   if is_free.any():  # a free body's pose is its qpos (MuJoCo puts free joints on the top level)
     free_pos = _take(qpos, qadr_b[:, None] + np.arange(3))
@@ -298,26 +297,16 @@ def _tree_sum(mat, x):
   return jnp.einsum("ij,j...->i...", mat.astype(x.dtype), x, precision=_HI)
 
 
-def _value(x):
-  """A model array as numpy when it is concrete, else the traced array."""
-  x_np = _static(x)
-  return x if x_np is None else x_np
-
-
-def _cross(a, b):
-  return jnp.cross(a, b)
-
-
 def _motion_cross(u, v):
   """math.motion_cross over leading axes."""
-  return jnp.concatenate([_cross(u[..., :3], v[..., :3]),
-                          _cross(u[..., 3:], v[..., :3]) + _cross(u[..., :3], v[..., 3:])], axis=-1)
+  return jnp.concatenate([jnp.cross(u[..., :3], v[..., :3]),
+                          jnp.cross(u[..., 3:], v[..., :3]) + jnp.cross(u[..., :3], v[..., 3:])], axis=-1)
 
 
 def _motion_cross_force(v, f):
   """math.motion_cross_force over leading axes."""
-  return jnp.concatenate([_cross(v[..., :3], f[..., :3]) + _cross(v[..., 3:], f[..., 3:]),
-                          _cross(v[..., :3], f[..., 3:])], axis=-1)
+  return jnp.concatenate([jnp.cross(v[..., :3], f[..., :3]) + jnp.cross(v[..., 3:], f[..., 3:]),
+                          jnp.cross(v[..., :3], f[..., 3:])], axis=-1)
 
 
 _TRI = np.array([[0, 3, 4], [3, 1, 5], [4, 5, 2]])  # cinert's packed symmetric 3x3 (MJX's order)
@@ -326,8 +315,8 @@ _TRI = np.array([[0, 3, 4], [3, 1, 5], [4, 5, 2]])  # cinert's packed symmetric 
 def _inert_mul(i, v):
   """math.inert_mul over leading axes: cinert (..., 10) times motion (..., 6)."""
   inr, pos, mass = i[..., _TRI], i[..., 6:9], i[..., 9:10]
-  ang = jnp.einsum("...ij,...j->...i", inr, v[..., :3], precision=_HI) + _cross(pos, v[..., 3:])
-  return jnp.concatenate([ang, mass * v[..., 3:] - _cross(pos, v[..., :3])], axis=-1)
+  ang = jnp.einsum("...ij,...j->...i", inr, v[..., :3], precision=_HI) + jnp.cross(pos, v[..., 3:])
+  return jnp.concatenate([ang, mass * v[..., 3:] - jnp.cross(pos, v[..., :3])], axis=-1)
 
 
 def _dofs(m):
@@ -361,9 +350,9 @@ def com_pos(m: mjx.Model, d: mjx.Data) -> mjx.Data:
   """``smooth.com_pos``: subtree centres of mass, cinert and cdof."""
   dtype = d.xipos.dtype
   sub = _subtree(m)
-  mass = _value(m.body_mass)
-  m_col = jnp.asarray(mass, dtype)[:, None]
-  sub_mass = _tree_sum(sub, m_col)[:, 0] if _static(m.body_mass) is None else (sub @ mass).astype(dtype)
+  mass = _model_array(m.body_mass, dtype)
+  m_col = jnp.asarray(mass)[:, None]
+  sub_mass = (sub @ mass).astype(dtype) if isinstance(mass, np.ndarray) else _tree_sum(sub, m_col)[:, 0]
   sub_pos = _tree_sum(sub, d.xipos * m_col)
   light = (sub_mass < mujoco.mjMINVAL)[:, None]
   subtree_com = jnp.where(light, d.xipos, sub_pos / jnp.maximum(sub_mass, mujoco.mjMINVAL)[:, None])
@@ -371,7 +360,7 @@ def com_pos(m: mjx.Model, d: mjx.Data) -> mjx.Data:
 
   # inertia about the body's offset from its tree's centre of mass (parallel axes), packed
   off = d.xipos - root_com
-  rot_inert = jnp.einsum("bij,bj,bkj->bik", d.ximat, jnp.asarray(_value(m.body_inertia), dtype), d.ximat,
+  rot_inert = jnp.einsum("bij,bj,bkj->bik", d.ximat, jnp.asarray(_model_array(m.body_inertia, dtype)), d.ximat,
                          precision=_HI)
   shift = (jnp.sum(off * off, -1)[:, None, None] * jnp.eye(3, dtype=dtype) - off[:, :, None] * off[:, None, :])
   full = rot_inert + shift * m_col[:, :, None]
@@ -383,7 +372,7 @@ def com_pos(m: mjx.Model, d: mjx.Data) -> mjx.Data:
   axis = _dof_axes(m, d, dofs)
   offset = _take(root_com, dofs["body"]) - _take(d.xanchor, dofs["jnt"])
   moves = dofs["free_trans"] | dofs["slide"]
-  turn = jnp.concatenate([axis, _cross(axis, offset)], axis=-1)
+  turn = jnp.concatenate([axis, jnp.cross(axis, offset)], axis=-1)
   move = jnp.concatenate([jnp.zeros_like(axis), axis], axis=-1)
   cdof = jnp.where(moves[:, None], move, turn) if moves.any() else turn
   return d.tree_replace({"cdof": cdof})
@@ -440,7 +429,7 @@ def rne(m: mjx.Model, d: mjx.Data, flg_acc: bool = False) -> mjx.Data:
   sub = _subtree(m)
   cacc = _tree_sum(sub.T, _per_body(m, acc))  # sums down from the root, itself included
   if not m.opt.disableflags & mjx_types.DisableBit.GRAVITY:
-    cacc = cacc + jnp.concatenate([jnp.zeros(3, dtype), -jnp.asarray(_value(m.opt.gravity), dtype)])
+    cacc = cacc + jnp.concatenate([jnp.zeros(3, dtype), -jnp.asarray(_model_array(m.opt.gravity, dtype))])
   cinert = d._impl.cinert
   loc = _inert_mul(cinert, cacc) + _motion_cross_force(d.cvel, _inert_mul(cinert, d.cvel))
   cfrc = _tree_sum(sub, loc)
@@ -471,16 +460,16 @@ def passive(m: mjx.Model, d: mjx.Data) -> mjx.Data:
   linear = np.isin(jnt_type[dofs["jnt"]], (_HINGE, _SLIDE))
   qadr = np.asarray(m.jnt_qposadr)[dofs["jnt"]]  # hinge and slide: one qpos per dof
   stiff = np.where(linear, _static(m.jnt_stiffness)[dofs["jnt"]], 0.0)
-  qfrc = -jnp.asarray(_value(m.dof_damping), dtype) * d.qvel
+  qfrc = -jnp.asarray(_model_array(m.dof_damping, dtype)) * d.qvel
   if np.any(stiff):
-    spring = -stiff * (_take(d.qpos, qadr) - _take(_value(m.qpos_spring), qadr))
+    spring = -stiff * (_take(d.qpos, qadr) - _take(_model_array(m.qpos_spring, dtype), qadr))
     qfrc = jnp.where(linear, spring, 0.0) + qfrc
   gravcomp = jnp.zeros(m.nv, dtype)
   if m.flg_gravcomp and not m.opt.disableflags & mjx_types.DisableBit.GRAVITY:
-    weight = _value(m.body_mass) * _value(m.body_gravcomp)
-    force = -jnp.asarray(_value(m.opt.gravity), dtype)[None, :] * jnp.asarray(weight, dtype)[:, None]
+    weight = _model_array(m.body_mass, dtype) * _model_array(m.body_gravcomp, dtype)
+    force = -jnp.asarray(_model_array(m.opt.gravity, dtype))[None, :] * jnp.asarray(weight)[:, None]
     arm = d.xipos - _take(d.subtree_com, np.asarray(m.body_rootid))
-    wrench = _tree_sum(_subtree(m), jnp.concatenate([_cross(arm, force), force], axis=-1))
+    wrench = _tree_sum(_subtree(m), jnp.concatenate([jnp.cross(arm, force), force], axis=-1))
     gravcomp = jnp.sum(d.cdof * _take(wrench, dofs["body"]), axis=-1)
     by_actuator = _static(m.jnt_actgravcomp)
     keep = 1 - (jnp.asarray(m.jnt_actgravcomp)[dofs["jnt"]] if by_actuator is None else by_actuator[dofs["jnt"]])
@@ -496,15 +485,15 @@ def camlight(m: mjx.Model, d: mjx.Data) -> mjx.Data:
   body = np.asarray(m.cam_bodyid)
   quat = _take(d.xquat, body)
   dtype = d.xpos.dtype
-  cam_xpos = _take(d.xpos, body) + _apply(quat_to_mat(quat), jnp.asarray(_value(m.cam_pos), dtype))
-  cam_xmat = quat_to_mat(quat_mul(quat, jnp.asarray(_value(m.cam_quat), dtype)))
+  cam_xpos = _take(d.xpos, body) + _apply(quat_to_mat(quat), jnp.asarray(_model_array(m.cam_pos, dtype)))
+  cam_xmat = quat_to_mat(quat_mul(quat, jnp.asarray(_model_array(m.cam_quat, dtype))))
   return d.replace(cam_xpos=cam_xpos, cam_xmat=cam_xmat)
 
 
 @_covers
 def _advance(m: mjx.Model, d: mjx.Data, act_dot, qacc, qvel=None) -> mjx.Data:
-  """``forward._advance`` (what the Euler and implicit integrators end with): positions
-  integrated over all joints at once, quaternions by MJX's own ``quat_integrate``."""
+  """``forward._advance`` (what every MJX integrator ends with): positions integrated over all
+  joints at once, quaternions by MJX's own ``quat_integrate``."""
   act = mjx_forward._next_activation(m, d, act_dot)
   dt = m.opt.timestep
   d = d.replace(qvel=d.qvel + qacc * dt)
