@@ -13,7 +13,7 @@ the operations (docs/EVALUATION.md, "Compile time"). Here:
   matrix of the tree;
 - per-dof and per-body formulas are written over all dofs or bodies at once.
 All contractions run at ``precision=HIGHEST`` (no TF32 on GPUs). The results equal MJX's up to
-float32 rounding (tests/test_fast_mjx.py); Pick's ``vmap(mjx.step)`` is 5,431 operations.
+float32 rounding (tests/test_fast_mjx.py); Pick's ``vmap(mjx.step)`` is 5,430 operations.
 
 Covered: JAX-backend models in which every body has at most one joint (hinge, slide, ball or
 free), which is every scene of this project; ``passive`` also needs no tendons, no fluid forces
@@ -132,10 +132,15 @@ def supported(m: mjx.Model) -> bool:
   return bool(np.all(np.bincount(jnt_bodyid, minlength=m.nbody) <= 1))
 
 
-def _covers(fn):
-  """``fn`` for models ``supported`` covers, MJX's stage of the same name for the others."""
+def _covers(fn=None, *, also=None):
+  """``fn`` for models ``supported`` covers (and ``also(m)``, a stage's own condition), MJX's
+  stage of the same name for the others: the one place a stage falls back."""
+  if fn is None:
+    return lambda f: _covers(f, also=also)
+
   def stage(m, d, *args, **kwargs):
-    return (fn if supported(m) else _MJX[fn.__name__])(m, d, *args, **kwargs)
+    ours = supported(m) and (also is None or also(m))
+    return (fn if ours else _MJX[fn.__name__])(m, d, *args, **kwargs)
   stage.__name__, stage.__qualname__, stage.__doc__ = fn.__name__, fn.__qualname__, fn.__doc__
   return stage
 
@@ -448,12 +453,10 @@ def _passive_supported(m):
   return stiff is not None and not np.any(stiff[turned])  # quaternion springs: MJX's own
 
 
-@_covers
+@_covers(also=_passive_supported)
 def passive(m: mjx.Model, d: mjx.Data) -> mjx.Data:
   """``passive.passive`` for models without tendons, fluid or quaternion springs (else MJX's):
   joint springs and dampers, and gravity compensation as one subtree sum."""
-  if not _passive_supported(m):
-    return _MJX["passive"](m, d)
   dtype = d.qvel.dtype
   dofs = _dofs(m)
   jnt_type = np.asarray(m.jnt_type)
@@ -471,17 +474,18 @@ def passive(m: mjx.Model, d: mjx.Data) -> mjx.Data:
     arm = d.xipos - _take(d.subtree_com, np.asarray(m.body_rootid))
     wrench = _tree_sum(_subtree(m), jnp.concatenate([jnp.cross(arm, force), force], axis=-1))
     gravcomp = jnp.sum(d.cdof * _take(wrench, dofs["body"]), axis=-1)
-    by_actuator = _static(m.jnt_actgravcomp)
-    keep = 1 - (jnp.asarray(m.jnt_actgravcomp)[dofs["jnt"]] if by_actuator is None else by_actuator[dofs["jnt"]])
+    keep = 1 - _model_array(m.jnt_actgravcomp, dtype)[dofs["jnt"]]
     qfrc = qfrc + gravcomp * keep
   return d.replace(qfrc_passive=qfrc, qfrc_gravcomp=gravcomp)
 
 
-@_covers
+def _cameras_fixed(m):
+  return m.ncam > 0 and not np.any(np.asarray(m.cam_mode) != int(mjx_types.CamLightType.FIXED))
+
+
+@_covers(also=_cameras_fixed)
 def camlight(m: mjx.Model, d: mjx.Data) -> mjx.Data:
   """``smooth.camlight`` for cameras fixed to their bodies (else MJX's)."""
-  if m.ncam == 0 or np.any(np.asarray(m.cam_mode) != int(mjx_types.CamLightType.FIXED)):
-    return _MJX["camlight"](m, d)
   body = np.asarray(m.cam_bodyid)
   quat = _take(d.xquat, body)
   dtype = d.xpos.dtype
