@@ -320,11 +320,11 @@ def main(argv=None) -> int:
       temp = _temp_bytes(ev._compiled[n])
       print(f"{'JAX full (' + dev['platform'] + ')':<30}{n:>6}{compile_s:>11.1f}{run_s:>17.2f}"
             f"{n * 60 / run_s:>14,.0f}   XLA temp {temp / n / 2**20:.2f} MiB/world", flush=True)
-      loop_text = lowered.loop.as_text()  # printed once, counted twice
+      loop_text = lowered.loop.as_text()  # converted once, counted twice
       print(f"{'JAX full+compile':<30}{n:>6}{'':>11}{wall:>17.2f}{n * 60 / wall:>14,.0f}"
             f"   compile: {compile_s:.1f} s wall, {compile_cpu:.1f} s CPU; "
-            f"{core.stablehlo_ops(loop_text):,} StableHLO ops in the loop, {core.stablehlo_ops(lowered.reset):,} + "
-            f"{core.stablehlo_ops(lowered.finish):,} in the reset + finish ({'host CPU' if ev.ends_on_host else 'devices'}); "
+            f"{core.stablehlo_ops(loop_text):,} StableHLO ops in the loop, {core.stablehlo_ops(lowered.reset.as_text()):,} + "
+            f"{core.stablehlo_ops(lowered.finish.as_text()):,} in the reset + finish ({'host CPU' if ev.ends_on_host else 'devices'}); "
             f"{core.gemm_shaped_dots(loop_text)} GEMM-shaped dots in the loop",
             flush=True)
       if out["failed"].any():

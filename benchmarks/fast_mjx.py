@@ -66,8 +66,8 @@ def main(argv=None) -> int:
     poses, stepped = {}, {}
     for name, stage in (("mjx", FM._MJX.get), ("fast", lambda n: getattr(FM, n))):
       step = mjx.step if name == "mjx" else FM.step
-      kin_ops = stablehlo_ops(jax.jit(jax.vmap(lambda x: stage("kinematics")(m, x))).lower(d))
-      pass_ops = sum(stablehlo_ops(jax.jit(jax.vmap(lambda x, p=p: stage(p)(m, x))).lower(ready)) for p in PASSES)
+      kin_ops = stablehlo_ops(jax.jit(jax.vmap(lambda x: stage("kinematics")(m, x))).lower(d).as_text())
+      pass_ops = sum(stablehlo_ops(jax.jit(jax.vmap(lambda x, p=p: stage(p)(m, x))).lower(ready).as_text()) for p in PASSES)
       poses[name] = jax.jit(jax.vmap(lambda x: stage("kinematics")(m, x)))(d)
       stepped[name] = jax.jit(jax.vmap(lambda x: step(m, x)))(d).qacc
       scan = jax.jit(lambda x: jax.lax.scan(lambda c, _: (jax.vmap(lambda y: step(m, y))(c), None), x, None,
@@ -76,7 +76,7 @@ def main(argv=None) -> int:
       t0 = time.perf_counter()
       compiled = lowered.compile()
       compile_s = time.perf_counter() - t0
-      step_ops = stablehlo_ops(jax.jit(jax.vmap(lambda x: step(m, x))).lower(d))
+      step_ops = stablehlo_ops(jax.jit(jax.vmap(lambda x: step(m, x))).lower(d).as_text())
       best = float("inf")
       for _ in range(args.reps):
         t0 = time.perf_counter()

@@ -704,7 +704,8 @@ def main(argv=None) -> int:
              "  python -m experiments.reproduce --scale smoke --tasks knot_tying       # CPU, long (see docs)\n"
              "  timeout 590 python -m experiments.reproduce --scale full --out runs/reproduce --max-seconds 420\n"
              "      # GPU: repeat until it prints 'results:' (docs/REPRODUCE.md)")
-  p.add_argument("--scale", default="smoke", choices=tuple(SCALES), help="smoke: CPU, minutes; full: the paper's sizes (GPU); short: Pick at the paper's sizes, "
+  p.add_argument("--scale", default="smoke", choices=tuple(SCALES),
+                 help="smoke: CPU, minutes; full: the paper's sizes (GPU); short: Pick at the paper's sizes, "
                       "2,000 train steps, one seed (GPU)")
   p.add_argument("--tasks", default=None,
                  help=f"comma list of {', '.join(ALL_TASKS)} (default: smoke pick; full all four)")

@@ -66,7 +66,7 @@ def _worlds(mj_model, n, seed):
 
 
 def _ops(fn, d):
-  return stablehlo_ops(jax.jit(jax.vmap(fn)).lower(d))
+  return stablehlo_ops(jax.jit(jax.vmap(fn)).lower(d).as_text())
 
 
 def _assert_same_poses(m, d, atol):

@@ -601,11 +601,10 @@ def device_info(devices=None) -> dict:
           "kinds": sorted({d.device_kind for d in devices}), "jax": jax.__version__}
 
 
-def stablehlo_ops(lowered) -> int:
-  """Operations in a lowered program's StableHLO text (a ``jax.stages.Lowered`` or its
-  ``as_text()``): what XLA compiles, as one number (the 2-core CPU's compile time followed it:
-  docs/EVALUATION.md, "Compile time")."""
-  text = lowered if isinstance(lowered, str) else lowered.as_text()
+def stablehlo_ops(text: str) -> int:
+  """Operations in a lowered program's StableHLO text (``jax.stages.Lowered.as_text()``): what XLA
+  compiles, as one number (the 2-core CPU's compile time followed it: docs/EVALUATION.md,
+  "Compile time")."""
   return len(re.findall(r'= "?[a-z_]+\.[a-z_]+', text))  # results of ops: "%x = stablehlo.add ..."
 
 

@@ -67,13 +67,7 @@ def ur5_fk(q, xp=np):
   return ur5_frames(q, xp)[-1]
 
 
-def _flange_to_tcp():
-  t = np.eye(4)
-  t[2, 3] = C.TCP_OFFSET
-  return t
-
-
-FLANGE_TO_TCP = _flange_to_tcp()  # Tz(TCP_OFFSET)
+FLANGE_TO_TCP = np.array([[1.0, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, C.TCP_OFFSET], [0, 0, 0, 1]])  # Tz(TCP_OFFSET)
 
 
 def base_to_world(arm: str, xp=np):
