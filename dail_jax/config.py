@@ -106,6 +106,18 @@ def base_config(task: str, dataset_name: str, mlp_hidden: int = 200) -> ml_colle
     # Compile with XLA's backend optimisation off (xla_backend_optimization_level=0): on CPU
     # ~4x faster compiles and ~2x slower steps. For smoke runs and tests, not for real training.
     c.train.xla_fast_compile = False
+    # Closed-loop learning curve (docs/TRAINING.md): every eval_every steps (0 = off) the run's
+    # policy is evaluated in MJX on eval_episodes fixed initial positions (the task sampler with
+    # eval_seed, which the demos do not use), compiled once; success per subtask goes to
+    # TensorBoard (closed_loop/*), learning_curve.json and learning_curve.png. eval_gaze: model
+    # (the MDN, as deployed) | true (the operator gaze). best_by: val_loss | success (the "best"
+    # checkpoint is the one with the highest mean closed-loop success; needs eval_every > 0).
+    c.train.eval_every = 0
+    c.train.eval_episodes = 32
+    c.train.eval_seed = 1000
+    c.train.eval_gaze = "model"
+    c.train.eval_steps = 0  # control steps per episode (0 = the task's episode_steps)
+    c.train.best_by = "val_loss"
     return c
 
 
@@ -130,6 +142,30 @@ def apply_smoke(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     c.train.log_every = 2
     c.train.checkpoint_every = 4
     c.train.xla_fast_compile = True
+    return c
+
+
+def apply_cpu(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    """The CPU learning scale (``<task>.py:cpu``; ``experiments.reproduce --scale cpu``): a policy
+    that learns the task on two CPU cores in minutes. What changes from the paper and why:
+
+    * 64 px global images and a 16 px crop (paper 256 / 64: the same field of view, a quarter of
+      the resolution): the gaze MDN's convolutions over the whole image are most of a step, and
+      they cost 16x less.
+    * RAdam at lr 1e-3 with a 100-step warm-up and a cosine decay to 0 (paper: lr 1e-5, constant,
+      100 epochs): the paper's rate needs ~100x the steps; the decay lets the last steps settle.
+    * ``max_steps`` bounds the run (paper: epochs); the widths are the paper's.
+    * A closed-loop learning curve every ``eval_every`` steps on ``eval_episodes`` fixed positions.
+    """
+    c.dataset.image_size = 64
+    c.model.crop_size = 16
+    c.optim.lr = 1e-3
+    c.optim.schedule = "cosine"
+    c.optim.warmup_steps = 100
+    c.train.max_steps = 2500
+    c.train.checkpoint_every = 500
+    c.train.eval_every = 500
+    c.train.eval_episodes = 32
     return c
 
 
@@ -274,7 +310,7 @@ def task_config(task: str, arg: str | None, mlp_hidden: int = 200,
     ``arg`` is a comma list of: ``smoke``, a model name (transformer, baseline,
     baseline_gap) and, for knot tying, the subtask dataset (required).
     """
-    allowed = ("smoke",) + MODEL_ARGS + tuple(subtasks)
+    allowed = ("smoke", "cpu") + MODEL_ARGS + tuple(subtasks)
     parts = parse_arg(arg, allowed)
     name = task
     if subtasks:
@@ -291,6 +327,10 @@ def task_config(task: str, arg: str | None, mlp_hidden: int = 200,
         raise ConfigError(f"pick one model, got {', '.join(models)}")
     if models:
         c.model.name = models[0]
+    if "smoke" in parts and "cpu" in parts:
+        raise ConfigError("pick one scale: smoke or cpu")
     if "smoke" in parts:
         apply_smoke(c)
+    if "cpu" in parts:
+        apply_cpu(c)
     return c

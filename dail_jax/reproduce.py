@@ -89,6 +89,7 @@ class Scale:
   fast_compile: bool = False  # the CLI sets FAST_COMPILE_XLA_FLAGS before JAX starts
   demo_compression: str = "gzip"  # image chunks of the demo files (see demos.generate)
   seeds: tuple = SEEDS  # training seeds of every model (the paper: 0 and 1)
+  models: tuple = ()  # the models trained (a subset of the paper's; () = all of them)
   # What this scale is and is not evidence of, printed at the top of RESULTS.md; formatted with
   # ``scale=`` this Scale, so the text cannot drift from the numbers it describes.
   note: str = ""
@@ -109,6 +110,15 @@ SCALES = {
                   256, False, eval_groups="per_model",
                   note="Full scale: paper demonstration counts, {scale.image_size}-px images, the paper's training "
                        "configs, {scale.eval_episodes} evaluation initial positions per task."),
+    # CPU, <= 45 min on 2 cores, Pick only: a policy that learns (experiments/configs/pick.py:cpu
+    # says what is smaller than the paper and why), the Transformer and the baseline, one seed,
+    # closed loop on 256 fresh positions, learning curves inside training.
+    "cpu": Scale("cpu", ("pick",), {"pick": 256}, 64, 64, "cpu", {}, 256, None, 32, True,
+                 eval_groups="shared", seeds=(0,), models=("transformer", "baseline"),
+                 note="**CPU scale: evidence that the pipeline learns, not about the paper's claims.** "
+                      "{scale.num_demos[pick]} Pick demonstrations at {scale.image_size} px (paper 1,030 at 256), "
+                      "the paper's widths trained for the `cpu` config's steps at lr 1e-3 (cosine), one seed, "
+                      "the Transformer and the baseline; closed loop on {scale.eval_episodes} fresh initial positions."),
     # GPU, ONE 10-minute call, Pick only: the paper's 1,030 demos at 256 px (uncompressed: the
     # loader then reads from the page cache instead of inflating gzip) and its three models, but
     # 2,000 steps (~1.5 epochs; paper 100) at lr 3e-4 (paper 1e-5), one seed, 1,024 evaluation
@@ -122,12 +132,16 @@ SCALES = {
 }
 
 
-def models_for(task: str) -> tuple:
-  return ("transformer", "baseline", "baseline_gap") if task == "pick" else ("transformer", "baseline")
+def models_for(task: str, scale: "Scale | None" = None) -> tuple:
+  """The models a scale trains for a task (the paper's by default; the Transformer first)."""
+  paper = ("transformer", "baseline", "baseline_gap") if task == "pick" else ("transformer", "baseline")
+  if scale is not None and scale.models:
+    return tuple(m for m in paper if m in scale.models)
+  return paper
 
 
-def labels_for(task: str, seeds=SEEDS):
-  return [(m, s, f"{m}_s{s}") for m in models_for(task) for s in seeds]
+def labels_for(task: str, seeds=SEEDS, scale: "Scale | None" = None):
+  return [(m, s, f"{m}_s{s}") for m in models_for(task, scale) for s in seeds]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -152,10 +166,10 @@ def units_for(task: str) -> list:
 
 def eval_groups(scale: Scale, task: str) -> list:
   """(group name, [(model, seed, label)]) evaluated together in one stage."""
-  labels = labels_for(task, scale.seeds)
+  labels = labels_for(task, scale.seeds, scale)
   if scale.eval_groups == "shared":
     return [("all", labels)]
-  return [(m, [x for x in labels if x[0] == m]) for m in models_for(task)]
+  return [(m, [x for x in labels if x[0] == m]) for m in models_for(task, scale)]
 
 
 # ------------------------------------------------------------------------------------- utils
@@ -232,10 +246,10 @@ def shared_evaluator(task, configs: list, **kw):
     raise ReproduceError(f"models of one evaluation stage need one image size, got {sorted(sizes)}")
   infers = [make_infer(c) for c in configs]
 
-  def infer(params, image, left, right, norm):
+  def infer(params, image, left, right, norm, gaze=None):
     def branch(i):
       def f():
-        o = infers[i](params["models"][i], image, left, right, norm["models"][i])
+        o = infers[i](params["models"][i], image, left, right, norm["models"][i], gaze=gaze)
         return {k: o[k].astype(jnp.float32) for k in ("action", "gripper_logit", "gaze")}
       return f
     if len(infers) == 1:
@@ -326,7 +340,11 @@ def stage_train(scale: Scale, p: Paths, model: str, seed: int, progress: bool) -
     with cfg.unlocked():
       cfg.train.progress = False
   t0 = time.perf_counter()
-  summary = train.run(cfg, p.run(model, seed))
+  hook = None
+  if int(cfg.train.eval_every) > 0:  # the closed-loop learning curve of the run
+    from dail_jax.evaluation.curve import LearningCurve
+    hook = LearningCurve(cfg, p.run(model, seed), task=unit_task(p.unit), progress=progress)
+  summary = train.run(cfg, p.run(model, seed), closed_loop=hook)
   info = {"model": model, "seed": seed, "step": int(summary["step"]), "seconds": time.perf_counter() - t0,
           "lr": float(cfg.optim.lr), "optimizer": str(cfg.optim.name), "batch_size": int(cfg.train.batch_size_per_device),
           "num_epochs": int(cfg.train.num_epochs), "max_steps": int(cfg.train.max_steps),
@@ -417,7 +435,7 @@ def unit_numbers(scale: Scale, out: str, unit: Unit) -> dict:
   subs = list(first["models"][0]["subtasks"])
   metric_names = list(first["models"][0]["metrics"])  # the task's report metrics (BoxPush errors)
   comps = []
-  for opp in models_for(unit.task)[1:]:
+  for opp in models_for(unit.task, scale)[1:]:
     for seed in scale.seeds:
       a, b = eps[f"transformer_s{seed}"], eps[f"{opp}_s{seed}"]
       if unit.task == "box_push":  # claim (b) is about errors; lower is better: baseline - transformer > 0
@@ -518,7 +536,7 @@ def build_report(scale: Scale, out: str, task_names, stage_log: list, json_name:
   train_info = {}
   for t in task_names:
     for u in units_for(t):
-      for m, s, label in labels_for(t, scale.seeds):
+      for m, s, label in labels_for(t, scale.seeds, scale):
         train_info[f"{u.key}/{label}"] = json.load(open(Paths(out, u).train_done(m, s)))
   att = [c for t in task_names if t != "knot_tying" for c in attention_numbers(out, t, scale.seeds)]
   claims = {}
@@ -628,7 +646,7 @@ def stages(scale: Scale, out: str, task_names, progress: bool, video: int = 0):
     for u in units_for(t):
       p = Paths(out, u)
       yield f"{u.key}/demos", p.data, (lambda p=p: stage_demos(scale, p, progress))
-      for m, s, label in labels_for(t, scale.seeds):
+      for m, s, label in labels_for(t, scale.seeds, scale):
         yield (f"{u.key}/train/{label}", p.train_done(m, s),
                (lambda p=p, m=m, s=s: stage_train(scale, p, m, s, progress)))
       for g, labels in eval_groups(scale, t):

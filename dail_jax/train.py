@@ -241,16 +241,17 @@ class Checkpoints:
     only complete checkpoints.
     """
 
-    def __init__(self, workdir: str, keep_latest: int = 2):
+    def __init__(self, workdir: str, keep_latest: int = 2, best_by: str = "val_loss"):
         root = os.path.join(os.path.abspath(workdir), "checkpoints")
         common = dict(enable_async_checkpointing=False, create=True)
+        self.best_by = best_by
         self.latest = ocp.CheckpointManager(
             os.path.join(root, "latest"), item_names=("state", "meta"),
             options=ocp.CheckpointManagerOptions(max_to_keep=keep_latest, **common))
         self.best = ocp.CheckpointManager(
             os.path.join(root, "best"), item_names=("state", "meta"),
-            options=ocp.CheckpointManagerOptions(max_to_keep=1, best_fn=lambda m: m["val_loss"],
-                                                 best_mode="min", **common))
+            options=ocp.CheckpointManagerOptions(max_to_keep=1, best_fn=lambda m: m[best_by],
+                                                 best_mode="max" if best_by == "success" else "min", **common))
 
     @staticmethod
     def _args(state, meta):
@@ -260,8 +261,9 @@ class Checkpoints:
         if step not in self.latest.all_steps():
             self.latest.save(step, args=self._args(state, meta))
 
-    def save_best(self, step: int, state, meta, val_loss: float) -> None:
-        self.best.save(step, args=self._args(state, meta), metrics={"val_loss": float(val_loss)})
+    def save_best(self, step: int, state, meta, score: float) -> None:
+        """``score``: the validation loss, or the mean closed-loop success (``best_by``)."""
+        self.best.save(step, args=self._args(state, meta), metrics={self.best_by: float(score)})
 
     @staticmethod
     def restore(manager, step, like):
@@ -292,6 +294,63 @@ def restore_checkpoint(path: str, cfg=None, which: str = "best"):
                                                     meta=ocp.args.JsonRestore()))
     mgr.close()
     return jax.tree.map(np.asarray, got["state"]), got["meta"]
+
+
+PRETRAINED_PARAMS = "params.npz"
+PRETRAINED_META = "pretrained.json"
+
+
+def is_pretrained(path: str) -> bool:
+    """A directory written by ``save_pretrained`` (params + meta, no optimiser state)."""
+    return os.path.isfile(os.path.join(path, PRETRAINED_PARAMS)) and os.path.isfile(os.path.join(path, PRETRAINED_META))
+
+
+def save_pretrained(run_dir: str, out_dir: str, which: str = "best", extra: dict | None = None) -> dict:
+    """A small, self-contained copy of a run's checkpoint for shipping: the params and the
+    normalisation statistics in one ``params.npz`` (float32, ``/``-joined key paths) and the
+    checkpoint's meta (config, dataset name and hash, step) plus ``extra`` in ``pretrained.json``.
+    No optimiser state, so it is a third of the checkpoint; it cannot be resumed, only evaluated,
+    exported or fine-tuned from. Written to a temporary directory and renamed."""
+    from flax import traverse_util
+    state, meta = restore_checkpoint(run_dir, which=which)
+    flat = {"params/" + "/".join(k): np.asarray(v, np.float32)
+            for k, v in traverse_util.flatten_dict(state["params"]).items()}
+    flat.update({f"norm/{k}": np.asarray(v, np.float32) for k, v in state["norm"].items()})
+    doc = dict(meta, step=int(np.asarray(state["step"])), source_run=os.path.abspath(run_dir), which=which,
+               **(extra or {}))
+    parent = os.path.dirname(os.path.abspath(out_dir))
+    os.makedirs(parent, exist_ok=True)
+    tmp = os.path.join(parent, f".tmp-{os.path.basename(os.path.abspath(out_dir))}-{os.getpid()}")
+    if os.path.exists(tmp):
+        import shutil
+        shutil.rmtree(tmp)
+    os.makedirs(tmp)
+    np.savez(os.path.join(tmp, PRETRAINED_PARAMS), **flat)
+    with open(os.path.join(tmp, PRETRAINED_META), "w") as f:
+        json.dump(doc, f, indent=1, sort_keys=True)
+    if os.path.isdir(out_dir):
+        if not is_pretrained(out_dir):
+            import shutil
+            shutil.rmtree(tmp)
+            raise FileExistsError(f"{out_dir} exists and is not a pretrained checkpoint; choose another --out")
+        import shutil
+        shutil.rmtree(out_dir)
+    os.replace(tmp, out_dir)
+    return doc
+
+
+def load_pretrained(path: str):
+    """(state, meta) of a ``save_pretrained`` directory, as ``restore_checkpoint`` returns them
+    (``state`` holds params, norm and step only)."""
+    from flax import traverse_util
+    with np.load(os.path.join(path, PRETRAINED_PARAMS)) as z:
+        flat = {k: np.asarray(z[k]) for k in z.files}
+    with open(os.path.join(path, PRETRAINED_META)) as f:
+        meta = json.load(f)
+    params = traverse_util.unflatten_dict({tuple(k.split("/")[1:]): v for k, v in flat.items()
+                                           if k.startswith("params/")})
+    norm = {k.split("/", 1)[1]: v for k, v in flat.items() if k.startswith("norm/")}
+    return {"params": params, "norm": norm, "step": np.asarray(meta["step"], np.int32)}, meta
 
 
 def config_from_meta(meta) -> ml_collections.ConfigDict:
@@ -376,8 +435,14 @@ def _check_resume(meta: dict, data: TrainData, cfg) -> None:
 
 # ----------------------------------------------------------------------------- run
 
-def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None) -> dict:
+def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None, closed_loop=None) -> dict:
     """Train to the end of the configured schedule, resuming from ``workdir`` if it has a run.
+
+    ``closed_loop``: called as ``closed_loop(params, norm, step) -> {"success": {subtask: rate},
+    "mean": float, ...}`` every ``train.eval_every`` steps and at the end (the evaluation layer
+    builds it: ``dail_jax.evaluation.curve.LearningCurve``; the trainer does not know the sim).
+    Its results go to TensorBoard (``closed_loop/*``) and ``workdir/learning_curve.json``; with
+    ``train.best_by = "success"`` they choose the best checkpoint.
 
     Returns a summary: final step, last train/val metrics, best val loss.
     """
@@ -396,11 +461,17 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None) -> di
     if t.max_steps > 0:
         total = min(total, int(t.max_steps))
 
+    best_by = str(t.get("best_by", "val_loss"))
+    if best_by not in ("val_loss", "success"):
+        raise ValueError(f"train.best_by must be val_loss or success, got {best_by!r}")
+    eval_every = int(t.get("eval_every", 0))
+    if best_by == "success" and (eval_every <= 0 or closed_loop is None):
+        raise ValueError("train.best_by=success needs closed-loop evaluation: set --config.train.eval_every=N (> 0)")
     tx = make_optimizer(cfg, total)
     train_step, eval_step = compile_steps(cfg, tx, par, total)
     state = par.put_replicated(init_state(cfg, data, tx))
     os.makedirs(workdir, exist_ok=True)
-    ckpt = Checkpoints(workdir, int(t.keep_latest))
+    ckpt = Checkpoints(workdir, int(t.keep_latest), best_by)
     ckpt_dir = os.path.join(os.path.abspath(workdir), "checkpoints", "latest")
     last_saved = ckpt.latest.latest_step()
     if last_saved is not None:
@@ -456,7 +527,26 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None) -> di
             writer.add_scalar("train/samples_per_sec", sps, step)
         bar.set_postfix(loss=f"{mean['loss']:.4g}", pol=f"{mean['policy']:.4g}")
 
+    def closed_loop_eval():
+        """Closed-loop success at this step (learning curve); with best_by=success, the best checkpoint."""
+        if closed_loop is None or eval_every <= 0:
+            return
+        flush_logs()  # never keep a state whose steps were not checked finite
+        res = closed_loop(state["params"], state["norm"], step)
+        if writer is not None:
+            for k, v in res["success"].items():
+                writer.add_scalar(f"closed_loop/success_{k}", v, step)
+            writer.add_scalar("closed_loop/success_mean", res["mean"], step)
+            writer.flush()
+        if t.progress:
+            bar.write(f"step {step}: closed-loop success " + ", ".join(
+                f"{k} {100 * v:.0f}%" for k, v in res["success"].items()))
+        if best_by == "success":
+            ckpt.save_best(step, state, meta(step // spe, last["val"]) | {"closed_loop": res}, res["mean"])
+
     try:
+        if eval_every > 0 and closed_loop is not None and step == 0:
+            closed_loop_eval()  # the untrained policy: the curve's first point
         while step < total:
             batch = par.put_batch(next(batches))
             state, m = train_step(state, batch)
@@ -480,7 +570,9 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None) -> di
                         for k, v in val.items():
                             writer.add_scalar(f"val/{k}", v, step)
                 ckpt.save_latest(step, state, meta(epoch, val))
-                if val is not None:
+                if writer is not None:
+                    writer.flush()  # scalars up to every checkpoint survive a kill
+                if val is not None and best_by == "val_loss":
                     ckpt.save_best(step, state, meta(epoch, val), val["loss"])
                 last_saved = step
                 if t.progress and val is not None:
@@ -491,6 +583,10 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None) -> di
                 flush_logs()  # never checkpoint a state whose steps were not checked finite
                 ckpt.save_latest(step, state, meta(step // spe))
                 last_saved = step
+                if writer is not None:
+                    writer.flush()
+            if eval_every > 0 and (step % eval_every == 0 or step == total):
+                closed_loop_eval()
     finally:
         bar.close()
         if writer is not None:

@@ -31,9 +31,10 @@ from typing import Callable
 import numpy as np
 
 from dail_jax.config import ConfigError
+from dail_jax.data.stats import STATE_STD_FLOOR
 
 TRAIN_KEYS = ("image", "state", "gaze", "action", "gripper_close")
-STD_FLOOR = 1e-4  # same floor as dail_jax.data.stats
+STD_FLOOR = 1e-4  # same floors as dail_jax.data.stats
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,7 +60,7 @@ def epoch_order(seed: int, epoch: int, n: int) -> np.ndarray:
 
 def _norm_from(state: np.ndarray, action: np.ndarray) -> dict:
     return {"state_mean": state.mean(0).astype(np.float32),
-            "state_std": np.maximum(state.std(0), STD_FLOOR).astype(np.float32),
+            "state_std": np.maximum(state.std(0), np.maximum(STD_FLOOR, STATE_STD_FLOOR)).astype(np.float32),
             "action_mean": action.mean(0).astype(np.float32),
             "action_std": np.maximum(action.std(0), STD_FLOOR).astype(np.float32)}
 

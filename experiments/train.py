@@ -16,7 +16,13 @@ USAGE = __doc__ + """
 flags:
   --config PATH[:ARG]        config file (experiments/configs/*.py); ARG e.g. smoke, baseline, pick_up
   --config.KEY=VALUE         override one config field (e.g. --config.train.num_epochs=10)
-  --workdir DIR              run directory: checkpoints/, tb/ (TensorBoard), config.json
+  --workdir DIR              run directory: checkpoints/, tb/ (TensorBoard), config.json,
+                             learning_curve.json/.png with --config.train.eval_every=N
+
+examples:
+  # Pick at the CPU scale with a closed-loop learning curve every 500 steps on 32 fixed positions
+  python -m experiments.train --config experiments/configs/pick.py:cpu \
+      --config.dataset.path=data/pick_cpu.h5 --config.train.eval_every=500 --workdir runs/pick_cpu/t
 """
 
 
@@ -32,7 +38,14 @@ def main(argv):
     from dail_jax.train import TrainingDiverged, run
 
     try:
-        summary = run(cfg, extra["workdir"])
+        hook = None
+        if int(cfg.train.eval_every) > 0:  # closed-loop learning curve (docs/TRAINING.md)
+            if not cfg.dataset.path:
+                raise ConfigError("train.eval_every needs a real task dataset (--config.dataset.path=...); "
+                                  "the synthetic data has no simulator to evaluate in")
+            from dail_jax.evaluation.curve import LearningCurve
+            hook = LearningCurve(cfg, extra["workdir"], progress=bool(cfg.train.progress))
+        summary = run(cfg, extra["workdir"], closed_loop=hook)
     except TrainingDiverged as e:
         print(f"error: training stopped: {e}", file=sys.stderr)
         return 1

@@ -17,6 +17,15 @@ from dail_jax.data.episode import ACTION_DIM, STATE_DIM, DatasetError
 
 DEFAULT_STD_FLOOR = 1e-4  # below this a dimension is treated as constant (avoid dividing by ~0)
 
+# Per-dimension floor on the STATE std, in each quantity's own unit: gaze 0.02 (image units),
+# TCP position 1 cm, cos/sin of the Euler angles 0.05 (~3 deg), gripper 1 deg. Why: an expert
+# that keeps the wrist at one orientation gives the cos entries a std of ~1e-4, so a closed-loop
+# tilt of 0.1 rad, harmless to the task, reached the policy as a 50-sigma input and its actions
+# went wild (measured: docs/TRAINING.md, "Why a policy fails"). A floor at the scale of a
+# deviation that matters keeps off-distribution states within a few sigma.
+_ARM_STATE_FLOOR = [0.01] * 3 + [0.05] * 6 + [1.0]
+STATE_STD_FLOOR = np.asarray([0.02, 0.02] + _ARM_STATE_FLOOR * 2, np.float64)
+
 
 class RunningMoments:
     """Streaming mean/variance/min/max over rows of (N, D) arrays."""
@@ -50,7 +59,8 @@ class RunningMoments:
 
 @dataclasses.dataclass(frozen=True)
 class NormStats:
-    """Per-dimension mean/std (population std, floored at `std_floor`)."""
+    """Per-dimension mean/std (population std, floored at `std_floor`; the state's also at
+    ``STATE_STD_FLOOR``)."""
 
     state_mean: np.ndarray
     state_std: np.ndarray
@@ -110,6 +120,6 @@ def compute_stats(dataset, episodes: Sequence[int] | None = None, *, seed: int =
         ld = dataset.lowdim(int(e))
         s.update(ld["state"])
         a.update(ld["action"])
-    return NormStats(state_mean=s.mean, state_std=np.maximum(s.std, std_floor),
+    return NormStats(state_mean=s.mean, state_std=np.maximum(s.std, np.maximum(std_floor, STATE_STD_FLOOR)),
                      action_mean=a.mean, action_std=np.maximum(a.std, std_floor),
                      std_floor=std_floor, num_steps=s.n)

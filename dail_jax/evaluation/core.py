@@ -46,7 +46,8 @@ try:
 except ImportError:  # jax before jax.extend.core
   from jax.core import Var as _JaxprVar
 
-SOURCES = ("model", "expert", "random", "zero")
+SOURCES = ("model", "expert", "random", "zero", "replay")
+GAZE_SOURCES = ("model", "true")  # model: the MDN's prediction; true: the task's synthetic operator gaze
 SCRIPTED = ("expert", "random", "zero")  # one compiled program; the source is a runtime switch
 CPU_CHUNK = 64  # CPU MJX batches stay small; hangs seen at >= 32 were XLA:CPU's scheduler (dail_jax/__init__.py)
 MAX_CHUNK_PER_DEVICE = 4096
@@ -288,9 +289,13 @@ class Evaluator:
                video: int = 0, video_size: int = 128, devices: Sequence | None = None,
                block_size: int | None = 4096, render_worlds: int | None = 32, render_split: bool = render_lib.SPLIT_GROUPS,
                override: ActionOverride | None | bool = True, infer: Callable | None = None,
-               compiler_options: dict[str, Any] | None = None, ends_on_host: bool | None = None):
+               compiler_options: dict[str, Any] | None = None, ends_on_host: bool | None = None,
+               gaze_source: str = "model"):
     if source not in SOURCES:
       raise EvalError(f"unknown policy {source!r}; valid: {', '.join(SOURCES)}")
+    if gaze_source not in GAZE_SOURCES:
+      raise EvalError(f"unknown gaze source {gaze_source!r}; valid: {', '.join(GAZE_SOURCES)}")
+    self.gaze_source = gaze_source
     if source == "model" and model_config is None:
       raise EvalError("policy 'model' needs a checkpoint (pass --checkpoint DIR)")
     self.task = task
@@ -372,8 +377,9 @@ class Evaluator:
     frames = self._render(jax.tree.map(lambda x: x[:self.video], s.data)) if self.video else ()
     return ts, g_synth, frames, ()
 
-  def _act_model(self, params, norm, rgb, arm):
-    out = self.infer(params, rgb, arm[:, :10], arm[:, 10:], norm)
+  def _act_model(self, params, norm, rgb, arm, g_synth):
+    gaze = g_synth if self.gaze_source == "true" else None
+    out = self.infer(params, rgb, arm[:, :10], arm[:, 10:], norm, gaze=gaze)
     return (out["action"].astype(jnp.float32), (out["gripper_logit"] > 0.0).astype(jnp.float32),
             out["gaze"].astype(jnp.float32))
 
@@ -389,6 +395,21 @@ class Evaluator:
         lambda s, ts, k: (jnp.zeros((b, 14), jnp.float32), jnp.zeros((b, 2), jnp.float32)),
     ], s, ts, k_t)
     return action, close, g_synth
+
+  def _act_replay(self, params, norm, t, g_synth):
+    """Recorded labels (``params``: action (B, T, 14) physical units, close (B, T, 2)) through a
+    policy's output path: normalised with the checkpoint's statistics when ``norm`` is given and
+    mapped back, as the model's output is; after the recording ends the arms hold still."""
+    from dail_jax.models.pipeline import denormalize_action, normalize_action
+    T = params["action"].shape[1]
+    inside = t < T
+    ti = jnp.minimum(t, T - 1)
+    action = params["action"][:, ti].astype(jnp.float32)
+    if norm:
+      action = denormalize_action(normalize_action(action, norm), norm)
+    close = params["close"][:, ti].astype(jnp.float32)
+    # past the end: zero motion, grippers keep the last close signal (a held object stays held)
+    return jnp.where(inside, action, 0.0), close, g_synth
 
   def _control(self, switches, s, ts, oc, action, close):
     """Programmed override, then the Cartesian controller: -> (override carry, ctrl (B, nu))."""
@@ -418,7 +439,9 @@ class Evaluator:
       s, ts, oc = carry
       ts, g_synth, img, arm = self._sense(s, ts)
       if self.source == "model":
-        action, close, gaze = self._act_model(params, norm, img, arm)
+        action, close, gaze = self._act_model(params, norm, img, arm, g_synth)
+      elif self.source == "replay":
+        action, close, gaze = self._act_replay(params, norm, t, g_synth)
       else:
         action, close, gaze = self._act_scripted(s, ts, keys, t, which, g_synth)
       rec = {"frames": img[:K], "gaze": gaze[:K]} if K else {}
@@ -551,8 +574,17 @@ class Evaluator:
     sw = {k: np.asarray(bool((switches or {}).get(k, True))) for k in self.switch_names}
     n = num_worlds(starts)
     c0 = self.compile_s
-    c = self.choose_chunk(params, norm, starts, n, chunk)
-    compiled = self.compile(params, norm, starts, c)
+    if self.source == "replay":
+      if any(np.shape(params.get(k, ()))[:1] != (n,) for k in ("action", "close")):
+        raise EvalError("policy 'replay' needs params {'action': (N, T, 14), 'close': (N, T, 2)} for the N worlds")
+      # the recording is per world, so the program is compiled for one chunk's rows of it
+      # (no memory search: a replay is a diagnostic of a few hundred worlds at most)
+      c = self.choose_chunk(params, norm, starts, n, chunk or (CPU_CHUNK if self.devices[0].platform == "cpu" else n))
+      params = jax.tree.map(lambda x: np.asarray(x)[np.minimum(np.arange(c), n - 1)], params) if c > n else params
+      compiled = self.compile(jax.tree.map(lambda x: np.asarray(x)[:c], params), norm, starts, c)
+    else:
+      c = self.choose_chunk(params, norm, starts, n, chunk)
+      compiled = self.compile(params, norm, starts, c)
     params_d = jax.device_put(params, self.replicated)
     norm_d = jax.device_put(norm, self.replicated)
     sw_d = jax.device_put(sw, self.replicated)
@@ -564,6 +596,9 @@ class Evaluator:
       idx = np.arange(i * c, (i + 1) * c)
       valid = int(min(c, n - i * c))
       idx = np.where(idx < n, idx, idx[0])  # pad the last chunk with copies of its first world
+      if self.source == "replay":  # this chunk's rows of the recording
+        params_d = jax.device_put(jax.tree.map(lambda x: np.asarray(x)[np.minimum(idx, len(x) - 1)], params),
+                                  self.replicated)
       out, rec = compiled(params_d, norm_d, take(starts, idx), sw_d, which_d)
       out = jax.tree.map(lambda x: np.asarray(x)[:valid], jax.device_get(out))
       outs.append(out)

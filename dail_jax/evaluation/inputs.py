@@ -140,6 +140,13 @@ def load_checkpoint(path: str, task_name: str, model: str | None = None, which: 
     raise EvalError(f"checkpoint {path!r} not found; pass a training --workdir (it holds checkpoints/)")
   order = (which, "latest" if which == "best" else "best")
   state = meta = None
+  if train.is_pretrained(path):  # a shipped params-only checkpoint (train.save_pretrained)
+    try:
+      state, meta = train.load_pretrained(path)
+    except Exception as e:
+      raise EvalError(f"cannot read pretrained checkpoint {path}: {type(e).__name__}: "
+                      f"{(str(e).splitlines() or [''])[0][:200]}") from None
+    order = ()
   for w in order:
     if not os.path.isdir(os.path.join(path, "checkpoints", w)):
       continue

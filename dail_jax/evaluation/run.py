@@ -15,7 +15,7 @@ import time
 import numpy as np
 
 from dail_jax.evaluation import plots, report
-from dail_jax.evaluation.core import SOURCES, EvalError, Evaluator, Starts, device_info, num_worlds
+from dail_jax.evaluation.core import GAZE_SOURCES, SOURCES, EvalError, Evaluator, Starts, device_info, num_worlds
 
 
 @dataclasses.dataclass
@@ -37,7 +37,7 @@ def _evaluator_key(p: Policy):
 def evaluate(task, policies: list[Policy], starts: Starts, seeds, *, steps: int | None = None,
              switches: dict | None = None, chunk: int | None = None, video: int = 0, video_size: int = 128,
              progress: bool = True, devices=None, sources=None, seed: int | None = None,
-             initial_positions: dict | None = None):
+             initial_positions: dict | None = None, gaze_source: str = "model"):
   """Run every policy on the same starts. Returns (results, episode records, recordings)."""
   n = num_worlds(starts)
   evaluators: dict = {}
@@ -47,7 +47,8 @@ def evaluate(task, policies: list[Policy], starts: Starts, seeds, *, steps: int 
     key = _evaluator_key(p)
     if key not in evaluators:
       evaluators[key] = Evaluator(task, p.source, model_config=p.checkpoint["config"] if p.checkpoint else None,
-                                  steps=steps, video=video, video_size=video_size, devices=devices)
+                                  steps=steps, video=video, video_size=video_size, devices=devices,
+                                  gaze_source=gaze_source)
     ev = evaluators[key]
     params = p.checkpoint["params"] if p.checkpoint else None
     norm = p.checkpoint["norm"] if p.checkpoint else None
@@ -70,7 +71,7 @@ def evaluate(task, policies: list[Policy], starts: Starts, seeds, *, steps: int 
   first = blocks[0]
   results = {
       "task": task.name, "policy": first["policy"], "checkpoint": first["checkpoint"],
-      "num_episodes": n, "seed": seed, "steps": steps_run,
+      "num_episodes": n, "seed": seed, "steps": steps_run, "gaze_source": gaze_source,
       "initial_positions": initial_positions or {"source": "given", "distinct": n},
       "programmed_switches": {k: bool((switches or {}).get(k, True))
                               for ev in evaluators.values() for k in ev.switch_names},
@@ -135,6 +136,9 @@ def build_parser() -> argparse.ArgumentParser:
                  help="worlds per compiled call (default: CPU 64; accelerators: from device memory)")
   p.add_argument("--video", type=int, default=0, metavar="K", help="write videos/ of the first K episodes")
   p.add_argument("--video-size", type=int, default=128, help="frame side for scripted-policy videos")
+  p.add_argument("--gaze-source", default="model", choices=GAZE_SOURCES,
+                 help="model: crop at the gaze MDN's prediction (default, as deployed); true: at the task's "
+                      "synthetic operator gaze, as in training (diagnostic: is the gaze the bottleneck?)")
   p.add_argument("--which", default="best", choices=("best", "latest"), help="checkpoint to restore")
   p.add_argument("--model", default=None, help="refuse checkpoints whose model is not this one")
   p.add_argument("--no-programmed-release", action="store_true",
@@ -190,6 +194,8 @@ def run_cli(argv) -> dict:
   check_args(args)
   if args.video < 0:
     raise EvalError(f"--video must be >= 0, got {args.video}")
+  if args.policy == "replay":
+    raise EvalError("--policy replay replays a dataset's recorded actions: use python -m experiments.diagnose replay")
   if args.policy == "model" and not args.checkpoint:
     raise EvalError("--policy model needs at least one --checkpoint DIR (or use --policy expert|random|zero)")
   ckpts = [inputs.load_checkpoint(c, args.task, args.model, args.which) for c in args.checkpoint]
@@ -208,7 +214,7 @@ def run_cli(argv) -> dict:
   results, records, recs = evaluate(
       task, policies, starts, seeds, steps=args.steps, switches=switches, chunk=args.chunk_size,
       video=args.video, video_size=args.video_size, progress=not args.no_progress, sources=sources,
-      seed=args.seed, initial_positions=ip)
+      seed=args.seed, initial_positions=ip, gaze_source=args.gaze_source)
   write_outputs(args.out, task, results, records, recs)
   return results
 

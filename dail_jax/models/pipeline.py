@@ -58,8 +58,10 @@ def make_infer(config, policy_name: str | None = None):
     policy = get_model(policy_name or config.model.name, config)
     crop_size = int(config.model.crop_size)
 
-    def infer(params, image, left_state, right_state, norm, return_attention=False):
-        """image (B, H, W, 3) uint8 or [0, 1] float; left/right (B, 10) world-frame arm states.
+    def infer(params, image, left_state, right_state, norm, return_attention=False, gaze=None):
+        """image (B, H, W, 3) uint8 or [0, 1] float; left/right (B, 10) world-frame arm states;
+        ``gaze`` (B, 2): crop there instead of at the MDN's prediction (the evaluator's
+        ``gaze_source="true"`` diagnostic: is the gaze predictor the bottleneck?).
 
         Returns {"gaze" (B, 2) in [0, 1], "action" (B, 14) in physical units,
         "gripper_logit" (B, 2)[, "attention"], "mdn": the mixture}.
@@ -71,7 +73,7 @@ def make_infer(config, policy_name: str | None = None):
         state0 = jnp.concatenate([zeros, left_state, right_state], axis=-1).astype(jnp.float32)
         mdn = gaze_model.apply(params["gaze"], img, gaze_inputs(normalize_state(state0, norm)))
         # The MDN mean may fall outside the image; the crop and the state use it clipped.
-        gaze = jnp.clip(select_gaze(mdn), 0.0, 1.0)
+        gaze = jnp.clip(select_gaze(mdn) if gaze is None else jnp.asarray(gaze, jnp.float32), 0.0, 1.0)
         crop = foveate(img, gaze, crop_size)
         state = jnp.concatenate([gaze, left_state, right_state], axis=-1).astype(jnp.float32)
         out = policy.apply(params["policy"], crop, normalize_state(state, norm),

@@ -1,0 +1,96 @@
+"""CLI of the learning ladder's diagnostics (``python -m experiments.diagnose``)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import json
+import sys
+
+from dail_jax.evaluation.core import EvalError
+
+
+USAGE = """The learning ladder's diagnostics (docs/TRAINING.md, "Why a policy fails").
+
+    # (1) do the recorded labels redo the demonstrations through the evaluator's action path?
+    python -m experiments.diagnose replay --dataset data/pick.h5 --episodes 64
+    python -m experiments.diagnose replay --dataset data/pick.h5 --which action --checkpoint runs/pick/t
+    # (4) open-loop errors on the validation frames (gaze px, action per dim, gripper accuracy)
+    python -m experiments.diagnose open-loop --checkpoint runs/pick/t
+    # (3) closed loop with the true gaze instead of the MDN's: python -m experiments.evaluate ... --gaze-source true
+"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+  p = argparse.ArgumentParser(prog="python -m experiments.diagnose", description=USAGE.split("\n\n")[0],
+                              formatter_class=argparse.RawDescriptionHelpFormatter, epilog=USAGE)
+  sub = p.add_subparsers(dest="cmd", required=True)
+  r = sub.add_parser("replay", help="replay recorded actions closed loop and compare the successes")
+  r.add_argument("--dataset", required=True, help="HDF5 demonstrations (docs/DATASET.md)")
+  r.add_argument("--episodes", type=int, default=64, help="first N episodes (default 64; 0 = all)")
+  r.add_argument("--which", default="executed", choices=("executed", "action"),
+                 help="executed: what the generator ran (must reproduce the recording); "
+                      "action: the clean labels, open loop")
+  r.add_argument("--checkpoint", default=None,
+                 help="normalise and map back with this run's statistics, as a model's output is")
+  r.add_argument("--steps", type=int, default=None, help="control steps (default: the task's)")
+  o = sub.add_parser("open-loop", help="gaze / action / gripper errors of a checkpoint on its dataset's frames")
+  o.add_argument("--checkpoint", required=True, help="training run directory")
+  o.add_argument("--split", default="val", choices=("val", "train"))
+  o.add_argument("--frames", type=int, default=2048, help="frames evaluated, evenly spaced (default 2048)")
+  o.add_argument("--which", default="best", choices=("best", "latest"))
+  for q in (r, o):
+    q.add_argument("--json", default=None, help="also write the numbers to this JSON file")
+  return p
+
+
+def _replay(args) -> dict:
+  from dail_jax import tasks
+  from dail_jax.data import open_dataset
+  from dail_jax.evaluation import inputs, replay
+  with open_dataset(args.dataset) as ds:
+    name, n = ds.meta.task, ds.num_episodes
+  norm = None
+  if args.checkpoint:
+    norm = inputs.load_checkpoint(args.checkpoint, name)["norm"]
+  k = n if args.episodes <= 0 else min(args.episodes, n)
+  res = replay.replay(tasks.get_task(name), args.dataset, range(k), which=args.which, norm=norm, steps=args.steps,
+                      progress=True)
+  for j, s in enumerate(res["subtasks"]):
+    print(f"{s}: recorded {100 * res['rate_recorded'][j]:.1f}%, replayed {100 * res['rate_replayed'][j]:.1f}%, "
+          f"agree on {int(res['agree'][:, j].sum())}/{k} episodes")
+  return {"which": res["which"], "episodes": k, "subtasks": list(res["subtasks"]),
+          "rate_recorded": [float(x) for x in res["rate_recorded"]],
+          "rate_replayed": [float(x) for x in res["rate_replayed"]],
+          "agree": [int(x) for x in res["agree"].sum(0)]}
+
+
+def _open_loop(args) -> dict:
+  from dail_jax.evaluation import inputs, offline
+  from dail_jax.train_data import open_train_data
+  ck = inputs.load_checkpoint(args.checkpoint, _task_of(args.checkpoint), which=args.which)
+  res = offline.open_loop(ck, open_train_data(ck["config"]), split=args.split, max_frames=args.frames)
+  for line in offline.format_open_loop(res):
+    print(line)
+  return res
+
+
+def _task_of(run_dir: str) -> str:
+  path = os.path.join(run_dir, "config.json")
+  if not os.path.isfile(path):
+    raise EvalError(f"{run_dir} has no config.json; pass a training --workdir")
+  with open(path) as f:
+    return json.load(f)["task"]
+
+
+def main(argv=None) -> int:
+  args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
+  try:
+    res = _replay(args) if args.cmd == "replay" else _open_loop(args)
+  except (EvalError, ValueError, OSError) as e:
+    print(f"error: {str(e).splitlines()[0] if str(e) else type(e).__name__}", file=sys.stderr)
+    return 2
+  if args.json:
+    with open(args.json, "w") as f:
+      json.dump(res, f, indent=1)
+  return 0

@@ -1,0 +1,87 @@
+"""Label replay: recorded episodes re-run through the evaluator's action path.
+
+Rung (1) of the learning ladder (docs/TRAINING.md): if a policy that outputs exactly the
+recorded labels cannot redo the demonstrations, no trained model can, and the fault is in the
+conventions shared by the data and the evaluator (action layout, units, normalisation, gripper
+close), not in learning.
+
+Each episode restarts from its stored ``initial_qpos``/``initial_qvel`` (as
+``--initial-positions dataset``), and the evaluator's ``replay`` source feeds its recorded
+actions, step by step, through the path a model's output takes (normalised with the
+checkpoint's statistics and mapped back when ``norm`` is given, then the programmed override,
+the Cartesian controller and the physics). The detectors score it as any policy.
+
+``which="executed"`` replays what the generator sent to the controller (label + injected
+noise): this must reproduce the recording (same physics, same actions). ``which="action"``
+replays the clean labels open loop: where noise was injected the world drifts from the
+recording, so it measures how much a perfect-but-blind imitation of the labels can do.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dail_jax.evaluation import inputs
+from dail_jax.evaluation.core import EvalError, Evaluator, Starts
+from dail_jax.tasks import rollout as rollout_lib
+
+WHICH = ("executed", "action")
+
+
+def episode_starts(task, ds, ids) -> tuple[Starts, np.ndarray]:
+  """Starts (and per-episode seeds) of episodes ``ids`` of an open dataset."""
+  attrs = [ds.episode_attrs(int(i)) for i in ids]
+  seeds = np.array([int(a["seed"]) for a in attrs], np.int64)
+  qpos = np.stack([np.asarray(a["initial_qpos"]) for a in attrs])
+  qvel = np.stack([np.asarray(a["initial_qvel"]) for a in attrs]).astype(np.float32)
+  params = inputs._sample_inits(task, seeds).params
+  init = inputs.init_from_qpos(task, qpos, params)
+  return Starts(init=init, qvel=qvel, key=np.asarray(rollout_lib.episode_keys(seeds))), seeds
+
+
+def recorded_actions(ds, ids, steps: int, which: str = "executed") -> dict:
+  """{"action": (N, steps, 14), "close": (N, steps, 2), "length": (N,)}; past an episode's end
+  the action is 0 (hold still) and the close signal keeps its last value."""
+  if which not in WHICH:
+    raise EvalError(f"unknown replay source {which!r}; valid: {', '.join(WHICH)}")
+  n = len(ids)
+  act = np.zeros((n, steps, 14), np.float32)
+  close = np.zeros((n, steps, 2), np.float32)
+  length = np.zeros((n,), np.int64)
+  for j, i in enumerate(ids):
+    low = ds.lowdim(int(i))
+    a = ds.executed_action(int(i)) if which == "executed" else low["action"]
+    c = np.asarray(low["gripper_close"], np.float32)
+    t = min(len(a), steps)
+    act[j, :t] = a[:t]
+    close[j, :t] = c[:t]
+    close[j, t:] = c[t - 1]
+    length[j] = t
+  return {"action": act, "close": close, "length": length}
+
+
+def replay(task, path: str, episodes=None, *, which: str = "executed", norm=None, steps: int | None = None,
+           progress: bool = False) -> dict:
+  """Replay episodes of the dataset at ``path`` (default: all) closed loop in the evaluator.
+
+  Returns {"episodes", "recorded_success" (N, S), "replayed_success" (N, S), "agree" (N, S),
+  "rate_recorded", "rate_replayed" (S,), "subtasks"}."""
+  from dail_jax.data import open_dataset
+  ds = open_dataset(path)
+  try:
+    if ds.meta.task != task.name:
+      raise EvalError(f"dataset {path} is for task {ds.meta.task!r}, not {task.name!r}")
+    ids = np.arange(ds.num_episodes) if episodes is None else np.asarray(episodes, np.int64)
+    steps = int(steps or task.episode_steps)
+    starts, _ = episode_starts(task, ds, ids)
+    rec = recorded_actions(ds, ids, steps, which)
+    recorded = np.stack([np.asarray(ds.episode_attrs(int(i))["success"], bool) for i in ids])
+  finally:
+    ds.close()
+  ev = Evaluator(task, "replay", steps=steps)
+  out, _, _ = ev.run({"action": rec["action"], "close": rec["close"]}, norm, starts, progress=progress,
+                     desc=f"replay {which}")
+  got = np.asarray(out["achieved"], bool)
+  return {"episodes": ids, "subtasks": task.subtask_names, "recorded_success": recorded, "replayed_success": got,
+          "agree": recorded == got, "rate_recorded": recorded.mean(0), "rate_replayed": got.mean(0),
+          "which": which, "steps": steps}

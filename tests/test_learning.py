@@ -1,0 +1,79 @@
+"""The learning guard: recorded demonstrations replayed through the evaluator's action path must
+redo themselves, and the closed-loop learning-curve hook scores a policy inside training.
+
+If the training targets (labels, units, normalisation, gripper close) and the evaluator's action
+path disagreed, a trained policy could never succeed however well it fitted; this catches it
+in seconds instead of after a training run.
+"""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from dail_jax import demos, tasks
+from dail_jax.data import compute_stats, open_dataset
+from dail_jax.evaluation import core, replay
+
+N = 3
+
+
+@pytest.fixture(scope="module")
+def demo_file(tmp_path_factory):
+  path = str(tmp_path_factory.mktemp("learn") / "pick.h5")
+  demos.generate("pick", N, path, batch_size=N, image_size=16, seed=7, progress=False)
+  return path
+
+
+def test_replayed_executed_actions_redo_the_recording(demo_file):
+  task = tasks.get_task("pick")
+  with open_dataset(demo_file) as ds:
+    st = compute_stats(ds, list(range(ds.num_episodes)))
+    norm = {k: np.asarray(getattr(st, k), np.float32) for k in ("state_mean", "state_std", "action_mean", "action_std")}
+  res = replay.replay(task, demo_file, which="executed", norm=norm)
+  assert res["recorded_success"].all()  # the generator keeps successful episodes only
+  np.testing.assert_array_equal(res["replayed_success"], res["recorded_success"])
+
+
+def test_replay_source_checks_its_recording_shape(demo_file):
+  task = tasks.get_task("pick")
+  ev = core.Evaluator(task, "replay", steps=4)
+  with open_dataset(demo_file) as ds:
+    starts, _ = replay.episode_starts(task, ds, [0, 1])
+  with pytest.raises(core.EvalError, match="needs params"):
+    ev.run({"action": np.zeros((1, 4, 14)), "close": np.zeros((1, 4, 2))}, None, starts, progress=False)
+
+
+def test_recorded_actions_hold_still_after_the_episode(demo_file):
+  with open_dataset(demo_file) as ds:
+    T = int(ds.episode_lengths[0])
+    rec = replay.recorded_actions(ds, [0], T + 5)
+    np.testing.assert_array_equal(rec["action"][0, :T], ds.executed_action(0))
+    assert not rec["action"][0, T:].any()
+    np.testing.assert_array_equal(rec["close"][0, T:], np.broadcast_to(ds.lowdim(0)["gripper_close"][-1], (5, 2)))
+  with pytest.raises(core.EvalError, match="unknown replay source"):
+    replay.recorded_actions(None, [0], 3, which="label")
+
+
+def test_learning_curve_inside_training_picks_best_by_success(demo_file, tmp_path):
+  from dail_jax import train
+  from dail_jax.evaluation.curve import CURVE_JSON, CURVE_PNG, LearningCurve
+  from _helpers import smoke
+  cfg = smoke(**{"dataset.path": demo_file, "dataset.image_size": 16, "model.crop_size": 8,
+                 "dataset.val_fraction": 0.0, "train.batch_size_per_device": 4, "train.max_steps": 2,
+                 "train.eval_every": 1, "train.eval_episodes": 2, "train.eval_steps": 3,
+                 "train.best_by": "success"})
+  work = str(tmp_path / "run")
+  hook = LearningCurve(cfg, work)
+  summary = train.run(cfg, work, closed_loop=hook)
+  doc = json.load(open(os.path.join(work, CURVE_JSON)))
+  assert [p["step"] for p in doc["points"]] == [0, 1, 2]  # the untrained policy, then every step
+  assert set(doc["points"][0]["success"]) == {"apple", "orange"} and doc["episodes"] == 2
+  assert os.path.getsize(os.path.join(work, CURVE_PNG)) > 1000
+  assert summary["best_step"] in (0, 1, 2)
+  # a resumed run continues the same curve file; best_by=success without a hook is refused
+  again = LearningCurve(cfg, work)
+  assert [p["step"] for p in again.points] == [0, 1, 2]
+  with pytest.raises(ValueError, match="eval_every"):
+    train.run(cfg, str(tmp_path / "other"))
