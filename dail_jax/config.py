@@ -112,6 +112,9 @@ def base_config(task: str, dataset_name: str, mlp_hidden: int = 200) -> ml_colle
     # TensorBoard (closed_loop/*), learning_curve.json and learning_curve.png. eval_gaze: model
     # (the MDN, as deployed) | true (the operator gaze). best_by: val_loss | success (the "best"
     # checkpoint is the one with the highest mean closed-loop success; needs eval_every > 0).
+    # Gaze augmentation (not in the paper): the policy's crop and state gaze are displaced by
+    # N(0, gaze_aug_px) pixels of the global image during training (0 = off).
+    c.train.gaze_aug_px = 0.0
     c.train.eval_every = 0
     c.train.eval_episodes = 32
     c.train.eval_seed = 1000
@@ -155,6 +158,9 @@ def apply_cpu(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     * RAdam at lr 1e-3 with a 100-step warm-up and a cosine decay to 0 (paper: lr 1e-5, constant,
       100 epochs): the paper's rate needs ~100x the steps; the decay lets the last steps settle.
     * ``max_steps`` bounds the run (paper: epochs); the widths are the paper's.
+    * Gaze augmentation of 1 px (``train.gaze_aug_px``; not in the paper): at 64 px the gaze
+      MDN's error is 1-2 px (2-4 cm on the table), and a policy trained only on crops centred on
+      the object missed its grasps (docs/TRAINING.md, "Why a policy fails").
     * A closed-loop learning curve every ``eval_every`` steps on ``eval_episodes`` fixed positions.
     """
     c.dataset.image_size = 64
@@ -162,10 +168,11 @@ def apply_cpu(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     c.optim.lr = 1e-3
     c.optim.schedule = "cosine"
     c.optim.warmup_steps = 100
-    c.train.max_steps = 2500
-    c.train.checkpoint_every = 500
-    c.train.eval_every = 500
+    c.train.max_steps = 3000
+    c.train.checkpoint_every = 600
+    c.train.eval_every = 600
     c.train.eval_episodes = 32
+    c.train.gaze_aug_px = 1.0
     return c
 
 

@@ -90,6 +90,7 @@ class Scale:
   demo_compression: str = "gzip"  # image chunks of the demo files (see demos.generate)
   seeds: tuple = SEEDS  # training seeds of every model (the paper: 0 and 1)
   models: tuple = ()  # the models trained (a subset of the paper's; () = all of them)
+  demo_noise_prob: float | None = None  # per-step perturbation probability of the demos (None: the default)
   # What this scale is and is not evidence of, printed at the top of RESULTS.md; formatted with
   # ``scale=`` this Scale, so the text cannot drift from the numbers it describes.
   note: str = ""
@@ -318,7 +319,8 @@ def stage_demos(scale: Scale, p: Paths, progress: bool) -> dict:
   from dail_jax import demos
   s = demos.generate(p.unit.task, demo_count(scale, p.unit), p.data, batch_size=scale.demo_batch,
                      image_size=scale.image_size, seed=0, progress=progress,
-                     config_overrides=p.unit.task_overrides or None, compression=scale.demo_compression)
+                     config_overrides=p.unit.task_overrides or None, compression=scale.demo_compression,
+                     noise_prob=scale.demo_noise_prob)
   return {"line": s.line()}
 
 
@@ -611,6 +613,23 @@ def build_report(scale: Scale, out: str, task_names, stage_log: list, json_name:
       L.append(f"| {c['task']} | {c['seed']} | {c['mode']} | {c['what']} | {_ci_str(c, False)} | {c['n']} | "
                f"{_outcome(c)} |")
     L.append("")
+  curves = []
+  for t in task_names:
+    for u in units_for(t):
+      for m, sd, label in labels_for(t, scale.seeds, scale):
+        path = os.path.join(Paths(out, u).run(m, sd), "learning_curve.json")
+        if os.path.isfile(path):
+          curves.append((f"{u.key}/{label}", os.path.relpath(path[:-5] + ".png", out), json.load(open(path))))
+  if curves:
+    L += ["## Learning curves", "",
+          "Closed-loop success during training on fixed positions (`train.eval_every`; "
+          "the figures are `learning_curve.png` in each run directory):", "",
+          "| run | positions | " + " | ".join(f"step {p['step']}" for p in curves[0][2]["points"]) + " |",
+          "|---|---|" + "---|" * len(curves[0][2]["points"])]
+    for name, png, doc in curves:
+      cells = [" / ".join(f"{100 * v:.0f}%" for v in p["success"].values()) for p in doc["points"]]
+      L.append(f"| [{name}]({png}) | {doc['episodes']} (seed {doc['seed']}) | " + " | ".join(cells) + " |")
+    L += ["", "(cells: " + " / ".join(curves[0][2]["subtasks"]) + ")", ""]
   missing = [t for t in ALL_TASKS if t not in numbers]
   if missing:
     L += ["## Not run", "", "Tasks not in this run: " + ", ".join(missing) + ".", ""]

@@ -111,14 +111,22 @@ def make_loss_fn(cfg):
     weights = {"l2": float(lc.l2), "l1": float(lc.l1), "angular": float(lc.angular),
                "gripper": float(lc.gripper)}
     w_gaze, w_policy = float(lc.gaze), float(lc.policy)
+    aug = float(cfg.train.get("gaze_aug_px", 0.0)) / float(cfg.dataset.image_size)
 
     def loss_fn(params, batch, norm, train: bool, rng=None):
         img = to_float_image(batch["image"])
         state_n = normalize_state(batch["state"], norm)
         mdn = gaze_model.apply(params["gaze"], img, gaze_inputs(state_n))
         nll = losses.mdn_nll(mdn["mu"], mdn["sigma"], mdn["rho"], mdn["log_p"], batch["gaze"])
-        # Policy input: the crop around the *recorded* gaze (paper), sampled from the uint8 image.
-        crop = foveate(batch["image"], batch["gaze"], crop_size) / 255.0
+        # Policy input: the crop around the *recorded* gaze (paper), sampled from the uint8 image;
+        # with train.gaze_aug_px the policy sees it displaced (crop and state alike), as by an
+        # imprecise gaze predictor, and learns to find the object in the crop.
+        gaze = batch["gaze"]
+        if train and aug > 0:
+            rng, k_aug = jax.random.split(rng)
+            gaze = jnp.clip(gaze + aug * jax.random.normal(k_aug, gaze.shape), 0.0, 1.0)
+            state_n = normalize_state(batch["state"].at[:, :2].set(gaze), norm)
+        crop = foveate(batch["image"], gaze, crop_size) / 255.0
         out = policy.apply(params["policy"], crop, state_n, train=train, rng=rng)
         pl = losses.policy_loss(out["action"], normalize_action(batch["action"], norm),
                                 out["gripper_logit"], batch["gripper_close"], weights)

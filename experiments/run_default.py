@@ -3,7 +3,10 @@
     python -m experiments.run_default [--out out/reproduce_smoke] [--video 1]
     python -m experiments.run_default --rollout [--worlds 8] [--steps 50] [--res 128]   # physics only
 
-Default: ``python -m experiments.reproduce --scale smoke --tasks pick --video K`` —
+Default: first the shipped CPU-scale Transformer (assets/pretrained/pick_cpu_transformer, made by
+``python -m experiments.reproduce --scale cpu`` + ``experiments.make_pretrained``) closed loop on 32
+fresh positions -> out/pretrained_pick/ (success table, videos, learning curve); then
+``python -m experiments.reproduce --scale smoke --tasks pick --video K`` —
 scripted-expert demos -> 6 tiny trainings (transformer, baseline, baseline_gap x seeds 0, 1)
 -> closed-loop evaluation of all six in batched MJX worlds (MP4s of the first K episodes)
 -> attention rollout -> RESULTS.md; then prints where the outputs are. A second call skips
@@ -20,6 +23,8 @@ import os
 import sys
 import time
 
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+PRETRAINED = os.path.join(ROOT, "assets", "pretrained", "pick_cpu_transformer")
 LOOK_AT = (
     ("RESULTS.md", "the report: claims and verdicts, success tables with 95% CIs, paired differences"),
     ("RESULTS_figures/pick_success.png", "success rate per subtask of the six models"),
@@ -75,12 +80,49 @@ def rollout(args) -> int:
   return 0
 
 
+def pretrained(args) -> int:
+  """The shipped CPU-scale Transformer closed loop on fresh positions: success table, videos
+  with the gaze ring, and the learning curve of the run that made it. A clean subprocess, so it
+  compiles with the default XLA options (the smoke pipeline below sets fast-compile flags)."""
+  import json
+  import subprocess
+  if not os.path.isdir(PRETRAINED):
+    print(f"(no shipped checkpoint at {PRETRAINED}; skipping its evaluation)")
+    return 0
+  out = args.pretrained_out
+  if os.path.isfile(os.path.join(out, "results.json")):
+    print(f"shipped checkpoint already evaluated: {out}/summary.md (delete {out} to rerun)")
+  else:
+    cmd = [sys.executable, "-m", "experiments.evaluate", "--checkpoint", PRETRAINED, "--task", "pick",
+           "--initial-positions", "random", "--seed", "1000", "--num-episodes", str(args.pretrained_episodes),
+           "--video", str(max(args.video, 2)), "--out", out] + (["--no-progress"] if args.no_progress else [])
+    print("python -m " + " ".join(cmd[2:]))
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    rc = subprocess.call(cmd, env=env)
+    if rc != 0:
+      return rc
+  with open(os.path.join(PRETRAINED, "pretrained.json")) as f:
+    meta = json.load(f)
+  if meta.get("learning_curve"):
+    from dail_jax.evaluation.curve import plot_curve
+    plot_curve(os.path.join(out, "learning_curve.png"), meta["learning_curve"], label="shipped transformer")
+  print(f"\nShipped Transformer ({PRETRAINED}, trained by: {meta.get('command', '?')}):")
+  print(f"  {out}/summary.md               success per subtask with 95% CIs on {args.pretrained_episodes} fresh positions")
+  print(f"  {out}/videos/                  head camera, red ring = the predicted gaze")
+  print(f"  {out}/learning_curve.png       closed-loop success vs training step of the run that made it\n")
+  return 0
+
+
 def main(argv=None) -> int:
   p = argparse.ArgumentParser(prog="python -m experiments.run_default", description=__doc__.split("\n\n")[0],
                               epilog=__doc__.split("\n\n", 1)[1], formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--out", default=os.path.join("out", "reproduce_smoke"), help="pipeline work directory")
   p.add_argument("--video", type=int, default=1, metavar="K", help="evaluation MP4s per model (default 1)")
   p.add_argument("--no-progress", action="store_true", help="no progress bars (logs, CI)")
+  p.add_argument("--pretrained-out", default=os.path.join("out", "pretrained_pick"),
+                 help="where the shipped checkpoint's evaluation goes")
+  p.add_argument("--pretrained-episodes", type=int, default=32, help="fresh positions for the shipped checkpoint")
   p.add_argument("--rollout", action="store_true", help="only the scripted physics rollout (no learning)")
   p.add_argument("--worlds", type=int, default=8, help="--rollout: parallel worlds")
   p.add_argument("--steps", type=int, default=50, help="--rollout: 10 Hz control steps per world")
@@ -95,6 +137,9 @@ def main(argv=None) -> int:
       print(f"error: --mp4 must end in .mp4, got {args.mp4!r}", file=sys.stderr)
       return 2
     return rollout(args)
+  rc = pretrained(args)
+  if rc != 0:
+    return rc
   from dail_jax import reproduce
   cmd = ["--scale", "smoke", "--tasks", "pick", "--out", args.out, "--video", str(args.video)]
   cmd += ["--no-progress"] if args.no_progress else []

@@ -14,7 +14,7 @@ import pytest
 
 from dail_jax import demos, tasks
 from dail_jax.data import compute_stats, open_dataset
-from dail_jax.evaluation import core, replay
+from dail_jax.evaluation import core, inputs, replay
 
 N = 3
 
@@ -40,7 +40,7 @@ def test_replay_source_checks_its_recording_shape(demo_file):
   task = tasks.get_task("pick")
   ev = core.Evaluator(task, "replay", steps=4)
   with open_dataset(demo_file) as ds:
-    starts, _ = replay.episode_starts(task, ds, [0, 1])
+    starts, _ = inputs.episode_starts(task, ds, [0, 1])
   with pytest.raises(core.EvalError, match="needs params"):
     ev.run({"action": np.zeros((1, 4, 14)), "close": np.zeros((1, 4, 2))}, None, starts, progress=False)
 
@@ -77,3 +77,16 @@ def test_learning_curve_inside_training_picks_best_by_success(demo_file, tmp_pat
   assert [p["step"] for p in again.points] == [0, 1, 2]
   with pytest.raises(ValueError, match="eval_every"):
     train.run(cfg, str(tmp_path / "other"))
+  # a params-only copy for shipping loads like the run itself
+  from dail_jax.evaluation import inputs
+  ship = str(tmp_path / "ship")
+  doc = train.save_pretrained(work, ship, which="latest", extra={"command": "test"})
+  assert doc["command"] == "test" and train.is_pretrained(ship)
+  a, b = inputs.load_checkpoint(work, "pick", which="latest"), inputs.load_checkpoint(ship, "pick")
+  assert a["step"] == b["step"] == 2 and a["config"].to_json() == b["config"].to_json()
+  import jax
+  for x, y in zip(jax.tree.leaves(a["params"]), jax.tree.leaves(b["params"])):
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+  os.makedirs(tmp_path / "notes")
+  with pytest.raises(FileExistsError, match="not a pretrained checkpoint"):
+    train.save_pretrained(work, str(tmp_path / "notes"), which="latest")

@@ -82,6 +82,16 @@ def dataset_starts(task, path: str, n: int, split_seed: int = 0, val_fraction: f
   """(starts, seeds, episode ids) from the dataset's validation episodes, cycled to n."""
   ds, val = validation_episodes(path, task.name, split_seed, val_fraction)
   ids = np.asarray(val)[np.arange(int(n)) % len(val)]
+  try:
+    starts, seeds = episode_starts(task, ds, ids)
+  finally:
+    ds.close()
+  return starts, seeds, ids
+
+
+def episode_starts(task, ds, ids) -> tuple[Starts, np.ndarray]:
+  """(starts, per-episode seeds) of episodes ``ids`` of an open dataset: each episode's stored
+  initial state, and its task parameters re-drawn from its seed."""
   attrs = [ds.episode_attrs(int(i)) for i in ids]
   seeds = np.array([int(a["seed"]) for a in attrs], np.int64)
   qpos = np.stack([np.asarray(a["initial_qpos"]) for a in attrs])
@@ -91,9 +101,8 @@ def dataset_starts(task, path: str, n: int, split_seed: int = 0, val_fraction: f
                     f"{task.env.mj_model.nv}; the dataset was made with another scene")
   params = _sample_inits(task, seeds).params
   init = init_from_qpos(task, qpos, params)
-  ds.close()
   return Starts(init=init, qvel=qvel.astype(np.float32),
-                key=np.asarray(rollout_lib.episode_keys(seeds))), seeds, ids
+                key=np.asarray(rollout_lib.episode_keys(seeds))), seeds
 
 
 # ------------------------------------------------------------------------------ checkpoints

@@ -22,21 +22,9 @@ from __future__ import annotations
 import numpy as np
 
 from dail_jax.evaluation import inputs
-from dail_jax.evaluation.core import EvalError, Evaluator, Starts
-from dail_jax.tasks import rollout as rollout_lib
+from dail_jax.evaluation.core import EvalError, Evaluator
 
 WHICH = ("executed", "action")
-
-
-def episode_starts(task, ds, ids) -> tuple[Starts, np.ndarray]:
-  """Starts (and per-episode seeds) of episodes ``ids`` of an open dataset."""
-  attrs = [ds.episode_attrs(int(i)) for i in ids]
-  seeds = np.array([int(a["seed"]) for a in attrs], np.int64)
-  qpos = np.stack([np.asarray(a["initial_qpos"]) for a in attrs])
-  qvel = np.stack([np.asarray(a["initial_qvel"]) for a in attrs]).astype(np.float32)
-  params = inputs._sample_inits(task, seeds).params
-  init = inputs.init_from_qpos(task, qpos, params)
-  return Starts(init=init, qvel=qvel, key=np.asarray(rollout_lib.episode_keys(seeds))), seeds
 
 
 def recorded_actions(ds, ids, steps: int, which: str = "executed") -> dict:
@@ -73,7 +61,7 @@ def replay(task, path: str, episodes=None, *, which: str = "executed", norm=None
       raise EvalError(f"dataset {path} is for task {ds.meta.task!r}, not {task.name!r}")
     ids = np.arange(ds.num_episodes) if episodes is None else np.asarray(episodes, np.int64)
     steps = int(steps or task.episode_steps)
-    starts, _ = episode_starts(task, ds, ids)
+    starts, _ = inputs.episode_starts(task, ds, ids)
     rec = recorded_actions(ds, ids, steps, which)
     recorded = np.stack([np.asarray(ds.episode_attrs(int(i))["success"], bool) for i in ids])
   finally:

@@ -53,6 +53,11 @@ class EnvConfig:
   # integration vectorised (sim/fast_mjx.py): mjx.step in under half the operations, the same
   # physics up to float32 rounding. False: MJX's own.
   fast_mjx: bool = True
+  # > 0: the gripper follows the binary close signal alone (close -> GRIPPER_CLOSE_CMD_DEG, open ->
+  # this angle) and the action's continuous dg is ignored; 0: open grippers move by dg. Why: a
+  # policy's dg for an idle gripper is integrated step after step, so a small bias closes it
+  # unasked (docs/TRAINING.md, "Why a policy fails").
+  gripper_open_cmd_deg: float = 0.0
 
 
 # What mjx.step both reads and writes (MuJoCo's integrated state; its inputs -- ctrl, applied
@@ -191,6 +196,8 @@ class Env:
     g = self.gripper_deg(data)
     tgt_rot = jax.vmap(lambda e: K.euler_to_mat(e, jnp))(eul + a[:, 3:6])
     grip = jnp.clip(g + a[:, 6], 0.0, C.GRIPPER_OPEN_DEG)
+    if self.config.gripper_open_cmd_deg > 0:
+      grip = jnp.full_like(grip, self.config.gripper_open_cmd_deg)
     grip = jnp.where(jnp.asarray(close).reshape(2) > 0.5, C.GRIPPER_CLOSE_CMD_DEG, grip)
     return pos + a[:, :3], tgt_rot, grip
 

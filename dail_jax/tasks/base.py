@@ -91,6 +91,10 @@ def default_base_config() -> ml_collections.ConfigDict:
   # the pads (soft-contact slip, measured ~0.9 mm per control step for the apple); a higher
   # impratio makes friction stiffer (docs/TASKS.md has the measurements). 0 = as in the XML.
   c.impratio = 10.0
+  # True: the grippers follow the binary close signal only (open = config.open_deg), the paper's
+  # binary gripper signal; False: an open gripper moves by the action's dg (KnotTying's experts
+  # open to several angles). See sim.env.EnvConfig.gripper_open_cmd_deg.
+  c.binary_gripper = False
   return c
 
 
@@ -131,9 +135,11 @@ class Task:
   def __init__(self, config: ml_collections.ConfigDict | None = None):
     self.config = config if config is not None else self.default_config()
     cfg = self.config
+    binary = bool(cfg.get("binary_gripper", False))
     self.env = Env(EnvConfig(xml_path=self.XML, solver=cfg.solver, iterations=cfg.iterations,
                              impratio=float(cfg.impratio or 0.0),
-                             fast_mjx=bool(cfg.get("fast_mjx", True))))
+                             fast_mjx=bool(cfg.get("fast_mjx", True)),
+                             gripper_open_cmd_deg=float(cfg.get("open_deg", C.GRIPPER_OPEN_DEG)) if binary else 0.0))
     m = self.env.mj_model
     self.mj_model = m
     self.pad_geoms = np.array([[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"{a}_pad_{s}") for s in "ab"]

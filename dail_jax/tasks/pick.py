@@ -50,6 +50,7 @@ def default_config() -> ml_collections.ConfigDict:
   base.add_grasp_config(c, lift_timeout=25)
   c.descend_xy_tol = 0.012  # descent pauses (holds z) while the TCP is further than this off the object
   c.abort_xy = 0.04  # ... and restarts the approach beyond this
+  c.binary_gripper = True  # open = open_deg, close = 5 deg; the action's dg is not applied
   return c
 
 

@@ -1,0 +1,31 @@
+"""The shipped CPU-scale Pick Transformer (assets/pretrained/, `make run` evaluates it) loads with
+the current code and still picks the apple closed loop."""
+
+import os
+
+import numpy as np
+import pytest
+
+from dail_jax import tasks
+from dail_jax.evaluation import inputs, run
+
+from _helpers import ROOT
+
+SHIPPED = os.path.join(ROOT, "assets", "pretrained", "pick_cpu_transformer")
+
+
+@pytest.mark.skipif(not os.path.isdir(SHIPPED), reason="no shipped checkpoint")
+def test_shipped_checkpoint_loads_and_succeeds():
+  ck = inputs.load_checkpoint(SHIPPED, "pick")
+  assert ck["config"].model.name == "transformer" and int(ck["config"].dataset.image_size) == 64
+  size = sum(os.path.getsize(os.path.join(SHIPPED, f)) for f in os.listdir(SHIPPED))
+  assert size <= 5e6
+  task = tasks.get_task("pick")
+  starts, seeds = inputs.random_starts(task, 1000, 8)  # the CPU scale's evaluation positions
+  res, _, _ = run.evaluate(task, [run.Policy("model", "shipped", ck)], starts, seeds, progress=False)
+  rates = {k: v["success_rate"] for k, v in res["models"][0]["subtasks"].items()}
+  # when shipped it picked the apple in 8 of these 8 episodes (22/32 and 183/256 on more of the
+  # same positions: pretrained.json); an untrained policy picks none. The orange (10.5 % on 256)
+  # is too rare on 8 positions to assert (docs/TRAINING.md).
+  assert rates["apple"] >= 0.5, rates
+  assert res["models"][0]["failed_worlds"] == []
