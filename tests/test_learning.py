@@ -83,7 +83,7 @@ def test_learning_curve_inside_training_picks_best_by_success(demo_file, tmp_pat
   doc = train.save_pretrained(work, ship, which="latest", extra={"command": "test"})
   assert doc["command"] == "test" and train.is_pretrained(ship)
   a, b = inputs.load_checkpoint(work, "pick", which="latest"), inputs.load_checkpoint(ship, "pick")
-  assert a["step"] == b["step"] == 2 and a["config"].to_json() == b["config"].to_json()
+  assert a["step"] == b["step"] == 2 and a["config"].to_dict() == b["config"].to_dict()
   import jax
   for x, y in zip(jax.tree.leaves(a["params"]), jax.tree.leaves(b["params"])):
     np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
