@@ -90,7 +90,6 @@ class Scale:
   demo_compression: str = "gzip"  # image chunks of the demo files (see demos.generate)
   seeds: tuple = SEEDS  # training seeds of every model (the paper: 0 and 1)
   models: tuple = ()  # the models trained (a subset of the paper's; () = all of them)
-  demo_noise_prob: float | None = None  # per-step perturbation probability of the demos (None: the default)
   # What this scale is and is not evidence of, printed at the top of RESULTS.md; formatted with
   # ``scale=`` this Scale, so the text cannot drift from the numbers it describes.
   note: str = ""
@@ -319,8 +318,7 @@ def stage_demos(scale: Scale, p: Paths, progress: bool) -> dict:
   from dail_jax import demos
   s = demos.generate(p.unit.task, demo_count(scale, p.unit), p.data, batch_size=scale.demo_batch,
                      image_size=scale.image_size, seed=0, progress=progress,
-                     config_overrides=p.unit.task_overrides or None, compression=scale.demo_compression,
-                     noise_prob=scale.demo_noise_prob)
+                     config_overrides=p.unit.task_overrides or None, compression=scale.demo_compression)
   return {"line": s.line()}
 
 
@@ -342,10 +340,8 @@ def stage_train(scale: Scale, p: Paths, model: str, seed: int, progress: bool) -
     with cfg.unlocked():
       cfg.train.progress = False
   t0 = time.perf_counter()
-  hook = None
-  if int(cfg.train.eval_every) > 0:  # the closed-loop learning curve of the run
-    from dail_jax.evaluation.curve import LearningCurve
-    hook = LearningCurve(cfg, p.run(model, seed), task=unit_task(p.unit), progress=progress)
+  from dail_jax.evaluation.curve import learning_curve_hook
+  hook = learning_curve_hook(cfg, p.run(model, seed), task=unit_task(p.unit), progress=progress)
   summary = train.run(cfg, p.run(model, seed), closed_loop=hook)
   info = {"model": model, "seed": seed, "step": int(summary["step"]), "seconds": time.perf_counter() - t0,
           "lr": float(cfg.optim.lr), "optimizer": str(cfg.optim.name), "batch_size": int(cfg.train.batch_size_per_device),

@@ -29,7 +29,9 @@ import dataclasses
 import json
 import math
 import os
+import shutil
 import sys
+import tempfile
 import time
 from typing import Iterator
 
@@ -315,33 +317,29 @@ def is_pretrained(path: str) -> bool:
 
 def save_pretrained(run_dir: str, out_dir: str, which: str = "best", extra: dict | None = None) -> dict:
     """A small, self-contained copy of a run's checkpoint for shipping: the params and the
-    normalisation statistics in one ``params.npz`` (float32, ``/``-joined key paths) and the
+    normalisation statistics in one ``params.npz`` (params float16, read back as float32;
+    ``/``-joined key paths) and the
     checkpoint's meta (config, dataset name and hash, step) plus ``extra`` in ``pretrained.json``.
     No optimiser state, so it is a third of the checkpoint; it cannot be resumed, only evaluated,
     exported or fine-tuned from. Written to a temporary directory and renamed."""
     from flax import traverse_util
+    if os.path.isdir(out_dir) and not is_pretrained(out_dir):
+        raise FileExistsError(f"{out_dir} exists and is not a pretrained checkpoint; choose another --out")
     state, meta = restore_checkpoint(run_dir, which=which)
-    flat = {"params/" + "/".join(k): np.asarray(v, np.float32)
+    # params in float16 (half the bytes; git keeps files under 2 MB), the statistics in float32
+    flat = {"params/" + "/".join(k): np.asarray(v, np.float16)
             for k, v in traverse_util.flatten_dict(state["params"]).items()}
     flat.update({f"norm/{k}": np.asarray(v, np.float32) for k, v in state["norm"].items()})
     doc = dict(meta, step=int(np.asarray(state["step"])), source_run=os.path.abspath(run_dir), which=which,
                **(extra or {}))
     parent = os.path.dirname(os.path.abspath(out_dir))
     os.makedirs(parent, exist_ok=True)
-    tmp = os.path.join(parent, f".tmp-{os.path.basename(os.path.abspath(out_dir))}-{os.getpid()}")
-    if os.path.exists(tmp):
-        import shutil
-        shutil.rmtree(tmp)
-    os.makedirs(tmp)
+    tmp = tempfile.mkdtemp(prefix=".tmp-", dir=parent)
+    os.chmod(tmp, 0o755)
     np.savez(os.path.join(tmp, PRETRAINED_PARAMS), **flat)
     with open(os.path.join(tmp, PRETRAINED_META), "w") as f:
         json.dump(doc, f, indent=1, sort_keys=True)
     if os.path.isdir(out_dir):
-        if not is_pretrained(out_dir):
-            import shutil
-            shutil.rmtree(tmp)
-            raise FileExistsError(f"{out_dir} exists and is not a pretrained checkpoint; choose another --out")
-        import shutil
         shutil.rmtree(out_dir)
     os.replace(tmp, out_dir)
     return doc
@@ -355,7 +353,7 @@ def load_pretrained(path: str):
         flat = {k: np.asarray(z[k]) for k in z.files}
     with open(os.path.join(path, PRETRAINED_META)) as f:
         meta = json.load(f)
-    params = traverse_util.unflatten_dict({tuple(k.split("/")[1:]): v for k, v in flat.items()
+    params = traverse_util.unflatten_dict({tuple(k.split("/")[1:]): v.astype(np.float32) for k, v in flat.items()
                                            if k.startswith("params/")})
     norm = {k.split("/", 1)[1]: v for k, v in flat.items() if k.startswith("norm/")}
     return {"params": params, "norm": norm, "step": np.asarray(meta["step"], np.int32)}, meta
@@ -535,10 +533,10 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None, close
             writer.add_scalar("train/samples_per_sec", sps, step)
         bar.set_postfix(loss=f"{mean['loss']:.4g}", pol=f"{mean['policy']:.4g}")
 
+    curve = closed_loop is not None and eval_every > 0
+
     def closed_loop_eval():
         """Closed-loop success at this step (learning curve); with best_by=success, the best checkpoint."""
-        if closed_loop is None or eval_every <= 0:
-            return
         flush_logs()  # never keep a state whose steps were not checked finite
         res = closed_loop(state["params"], state["norm"], step)
         if writer is not None:
@@ -553,7 +551,7 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None, close
             ckpt.save_best(step, state, meta(step // spe, last["val"]) | {"closed_loop": res}, res["mean"])
 
     try:
-        if eval_every > 0 and closed_loop is not None and step == 0:
+        if curve and step == 0:
             closed_loop_eval()  # the untrained policy: the curve's first point
         while step < total:
             batch = par.put_batch(next(batches))
@@ -593,7 +591,7 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None, close
                 last_saved = step
                 if writer is not None:
                     writer.flush()
-            if eval_every > 0 and (step % eval_every == 0 or step == total):
+            if curve and (step % eval_every == 0 or step == total):
                 closed_loop_eval()
     finally:
         bar.close()

@@ -4,7 +4,7 @@
     python -m experiments.make_pretrained --run out/reproduce_cpu/runs/pick/transformer_s0 \\
         --out assets/pretrained/pick_cpu_transformer
 
-Writes params.npz (params + normalisation statistics, float32, no optimiser state) and
+Writes params.npz (params in float16 + normalisation statistics, no optimiser state) and
 pretrained.json (the run's config, dataset name and hash, step, the closed-loop results of the
 run's evaluation stage when --results is given, and this command). See docs/TRAINING.md.
 """
@@ -25,7 +25,7 @@ def main(argv=None) -> int:
   p.add_argument("--which", default="best", choices=("best", "latest"))
   p.add_argument("--results", default=None,
                  help="results.json of a closed-loop evaluation of this run, copied into the metadata")
-  p.add_argument("--max-mb", type=float, default=5.0, help="refuse an artifact larger than this (default 5 MB)")
+  p.add_argument("--max-mb", type=float, default=2.0, help="refuse an artifact larger than this (default 2 MB)")
   args = p.parse_args(sys.argv[1:] if argv is None else argv)
   from dail_jax import train
   if not os.path.isdir(os.path.join(args.run, "checkpoints")):

@@ -19,7 +19,9 @@ printing compile time and physics throughput, world 0 rendered to out/pick_rollo
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import subprocess
 import sys
 import time
 
@@ -84,8 +86,6 @@ def pretrained(args) -> int:
   """The shipped CPU-scale Transformer closed loop on fresh positions: success table, videos
   with the gaze ring, and the learning curve of the run that made it. A clean subprocess, so it
   compiles with the default XLA options (the smoke pipeline below sets fast-compile flags)."""
-  import json
-  import subprocess
   if not os.path.isdir(PRETRAINED):
     print(f"(no shipped checkpoint at {PRETRAINED}; skipping its evaluation)")
     return 0

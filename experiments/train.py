@@ -38,13 +38,8 @@ def main(argv):
     from dail_jax.train import TrainingDiverged, run
 
     try:
-        hook = None
-        if int(cfg.train.eval_every) > 0:  # closed-loop learning curve (docs/TRAINING.md)
-            if not cfg.dataset.path:
-                raise ConfigError("train.eval_every needs a real task dataset (--config.dataset.path=...); "
-                                  "the synthetic data has no simulator to evaluate in")
-            from dail_jax.evaluation.curve import LearningCurve
-            hook = LearningCurve(cfg, extra["workdir"], progress=bool(cfg.train.progress))
+        from dail_jax.evaluation.curve import learning_curve_hook  # closed-loop learning curve
+        hook = learning_curve_hook(cfg, extra["workdir"], progress=bool(cfg.train.progress))
         summary = run(cfg, extra["workdir"], closed_loop=hook)
     except TrainingDiverged as e:
         print(f"error: training stopped: {e}", file=sys.stderr)

@@ -86,7 +86,8 @@ def test_learning_curve_inside_training_picks_best_by_success(demo_file, tmp_pat
   assert a["step"] == b["step"] == 2 and a["config"].to_dict() == b["config"].to_dict()
   import jax
   for x, y in zip(jax.tree.leaves(a["params"]), jax.tree.leaves(b["params"])):
-    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert np.asarray(y).dtype == np.float32  # stored as float16, read back as float32
+    np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-3, atol=1e-4)
   os.makedirs(tmp_path / "notes")
   with pytest.raises(FileExistsError, match="not a pretrained checkpoint"):
     train.save_pretrained(work, str(tmp_path / "notes"), which="latest")

@@ -19,7 +19,7 @@ def test_shipped_checkpoint_loads_and_succeeds():
   ck = inputs.load_checkpoint(SHIPPED, "pick")
   assert ck["config"].model.name == "transformer" and int(ck["config"].dataset.image_size) == 64
   size = sum(os.path.getsize(os.path.join(SHIPPED, f)) for f in os.listdir(SHIPPED))
-  assert size <= 5e6
+  assert size <= 2e6  # float16 params: git keeps files under 2 MB
   task = tasks.get_task("pick")
   starts, seeds = inputs.random_starts(task, 1000, 8)  # the CPU scale's evaluation positions
   res, _, _ = run.evaluate(task, [run.Policy("model", "shipped", ck)], starts, seeds, progress=False)

@@ -580,8 +580,8 @@ class Evaluator:
       # the recording is per world, so the program is compiled for one chunk's rows of it
       # (no memory search: a replay is a diagnostic of a few hundred worlds at most)
       c = self.choose_chunk(params, norm, starts, n, chunk or (CPU_CHUNK if self.devices[0].platform == "cpu" else n))
-      params = jax.tree.map(lambda x: np.asarray(x)[np.minimum(np.arange(c), n - 1)], params) if c > n else params
-      compiled = self.compile(jax.tree.map(lambda x: np.asarray(x)[:c], params), norm, starts, c)
+      rows = lambda idx: jax.tree.map(lambda x: np.asarray(x)[idx], params)
+      compiled = self.compile(rows(np.minimum(np.arange(c), n - 1)), norm, starts, c)
     else:
       c = self.choose_chunk(params, norm, starts, n, chunk)
       compiled = self.compile(params, norm, starts, c)
@@ -597,8 +597,7 @@ class Evaluator:
       valid = int(min(c, n - i * c))
       idx = np.where(idx < n, idx, idx[0])  # pad the last chunk with copies of its first world
       if self.source == "replay":  # this chunk's rows of the recording
-        params_d = jax.device_put(jax.tree.map(lambda x: np.asarray(x)[np.minimum(idx, len(x) - 1)], params),
-                                  self.replicated)
+        params_d = jax.device_put(rows(idx), self.replicated)
       out, rec = compiled(params_d, norm_d, take(starts, idx), sw_d, which_d)
       out = jax.tree.map(lambda x: np.asarray(x)[:valid], jax.device_get(out))
       outs.append(out)

@@ -35,6 +35,16 @@ def curve_task(cfg):
   return tasks.get_task(cfg.task, tcfg)
 
 
+def learning_curve_hook(cfg, workdir: str, task=None, progress: bool = False):
+  """The ``closed_loop`` hook of ``train.run`` when ``train.eval_every`` > 0, else None."""
+  if int(cfg.train.eval_every) <= 0:
+    return None
+  if not cfg.dataset.path:
+    raise ValueError("train.eval_every needs a real task dataset (--config.dataset.path=...); "
+                     "the synthetic data has no simulator to evaluate in")
+  return LearningCurve(cfg, workdir, task=task, progress=progress)
+
+
 class LearningCurve:
   """``hook(params, norm, step) -> {"step", "success": {subtask: rate}, "mean", "ci95": {...}, ...}``."""
 

@@ -27,7 +27,6 @@ from dail_jax.models.pipeline import denormalize_action, gaze_inputs, normalize_
 
 # physical unit per action dimension: position m -> mm, angles rad -> mrad, gripper deg
 UNITS = (("mm", 1e3),) * 3 + (("mrad", 1e3),) * 3 + (("deg", 1.0),)
-DIM_NAMES = tuple(f"{arm}_{d}" for arm in ("left", "right") for d in ("dx", "dy", "dz", "da", "db", "dg_", "dgrip"))
 
 
 def _predict_fn(cfg):
