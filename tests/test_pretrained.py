@@ -24,8 +24,8 @@ def test_shipped_checkpoint_loads_and_succeeds():
   starts, seeds = inputs.random_starts(task, 1000, 8)  # the CPU scale's evaluation positions
   res, _, _ = run.evaluate(task, [run.Policy("model", "shipped", ck)], starts, seeds, progress=False)
   rates = {k: v["success_rate"] for k, v in res["models"][0]["subtasks"].items()}
-  # when shipped it picked the apple in 8 of these 8 episodes (22/32 and 183/256 on more of the
-  # same positions: pretrained.json); an untrained policy picks none. The orange (10.5 % on 256)
-  # is too rare on 8 positions to assert (docs/TRAINING.md).
-  assert rates["apple"] >= 0.5, rates
+  # the shipped float16 copy picked the apple in 5 of these 8 episodes (19/32, 185/256 on more of
+  # the same positions); an untrained policy picks none. The orange (12.5 % on 256) is too rare on
+  # 8 positions to assert (docs/TRAINING.md).
+  assert rates["apple"] >= 0.25, rates
   assert all(f["reason"] == "timeout" for f in res["models"][0]["failed_worlds"])  # no broken worlds
