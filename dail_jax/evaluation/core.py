@@ -428,7 +428,10 @@ class Evaluator:
   def _finish(self, s, ts, oc):
     """The last carry -> per-episode results (its own program: ``Program``)."""
     v = jax.vmap
-    return {"achieved": ts.achieved, "first_step": ts.first_step, "failed": s.failed,
+    # "achieved"/"first_step": the scored successes (tasks.base.score_step: cumulative and
+    # persistent), what every rate reports; "latched"/"latched_step": condition met at any step
+    return {"achieved": ts.success, "first_step": ts.success_step, "latched": ts.achieved,
+            "latched_step": ts.first_step, "failed": s.failed,
             "fail_reason": s.fail_reason, "steps_run": s.step,
             "metrics": v(self.task.metrics)(s, ts), "events": v(self.override.events)(oc) if self.override else {}}
 

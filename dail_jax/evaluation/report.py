@@ -1,5 +1,10 @@
 """Scoring and the output files: results.json, episodes.jsonl, summary.md (+ plots.py's figures).
 
+Success is the evaluator's ``achieved``: cumulative and persistent (``tasks.base.score_step``:
+subtask k counts once its condition has held ``config.hold_steps`` consecutive steps after
+subtasks 1..k-1 counted). ``latched`` (condition met at any step, each subtask on its own) is
+reported beside it (per episode, and ``steps`` in results.json), never as the success rate.
+
 Failure reasons per episode: ``nonfinite`` (the sim went NaN/Inf: ``EnvState.failed`` with
 ``FAIL_NONFINITE``; the world was frozen, the rest of the batch ran on), ``timeout`` (the episode
 ended before every subtask succeeded), or None. Success rates count every episode (a failed
@@ -60,6 +65,9 @@ def episode_records(task, out: dict, seeds, label: str, sources=None) -> list[di
     for j, n in enumerate(names):
       ok = bool(out["achieved"][i, j])
       sub[n] = {"success": ok, "first_step": int(out["first_step"][i, j]) if ok else None}
+      if "latched" in out:  # condition met at any step, order-free (not the score)
+        met = bool(out["latched"][i, j])
+        sub[n].update(latched=met, latched_step=int(out["latched_step"][i, j]) if met else None)
     r = {"model": label, "episode": i, "seed": int(seeds[i])}
     if sources is not None:
       r["initial_position"] = sources[i]
@@ -95,7 +103,25 @@ def summarize(task, out: dict, seeds) -> dict:
   for k, v in (out.get("events") or {}).items():
     events[k] = {"fired": int((np.asarray(v) >= 0).sum())}
   return {"subtasks": subs, "all": subs_all, "metrics": metrics, "failed_worlds": failed,
-          "failure_counts": counts, "programmed": events}
+          "failure_counts": counts, "programmed": events, "steps": step_summary(task, out)}
+
+
+def step_summary(task, out: dict) -> dict:
+  """Per subtask: the median control step it counted at (over the episodes where it did) and,
+  where the evaluator gave them, the latched numbers (condition met at ANY step, each subtask
+  on its own: not the score) with their median first step."""
+  res = {}
+  for j, name in enumerate(task.subtask_names):
+    ok = np.asarray(out["achieved"], bool)[:, j]
+    st = np.asarray(out["first_step"])[:, j]
+    r = {"median_success_step": float(np.median(st[ok])) if ok.any() else None}
+    if "latched" in out:
+      met = np.asarray(out["latched"], bool)[:, j]
+      lst = np.asarray(out["latched_step"])[:, j]
+      r.update(latched=int(met.sum()), latched_rate=float(met.mean()) if len(met) else None,
+               median_latched_step=float(np.median(lst[met])) if met.any() else None)
+    res[name] = r
+  return res
 
 
 def compare(task, outs: list[dict], labels: list[str]) -> list[dict]:

@@ -16,7 +16,9 @@ Contract every task keeps (ChangeHands and KnotTying build on it):
   what the scene cannot: goals, initial heights). They never read expert
   memory, so the evaluation code scores learned policies with the same code.
 * ``update(env_state, task_state) -> task_state``: after each control step,
-  latches ``achieved`` / ``first_step`` from ``detect`` and advances the
+  latches ``achieved`` / ``first_step`` from ``detect`` (the expert's and the
+  labels' memory), scores ``success`` / ``success_step`` (:func:`score_step`:
+  cumulative and persistent, what every success rate reports) and advances the
   expert's phase machine (``expert_transition``).
 * ``expert(env_state, task_state, key) -> (action (14,), close (2,))`` in the
   paper's format (docs/ARCHITECTURE.md), computed closed-loop from the
@@ -43,6 +45,7 @@ from dail_jax.sim.env import Env, EnvConfig, EnvState
 from dail_jax.tasks import gaze as gaze_lib
 
 NO_SUBTASK = -1  # same value as dail_jax.data.NO_SUBTASK
+HOLD_STEPS = 10  # default config.hold_steps (score_step)
 
 
 @struct.dataclass
@@ -57,10 +60,14 @@ class Init:
 
 @struct.dataclass
 class TaskState:
-  """Per-world task memory. Detector outputs are latched; expert memory is the phase machine."""
+  """Per-world task memory: the detectors' latched flags (expert and label memory), the scored
+  successes (:func:`score_step`) and the expert's phase machine."""
 
-  achieved: jax.Array  # (S,) bool: subtask condition has been met at some step
+  achieved: jax.Array  # (S,) bool: subtask condition has been met at some step (latched, order-free)
   first_step: jax.Array  # (S,) int32: control step it was first met (-1 = never)
+  success: jax.Array  # (S,) bool: subtask COUNTS (cumulative + persistent, score_step)
+  success_step: jax.Array  # (S,) int32: control step it counted (-1 = never)
+  streak: jax.Array  # (S,) int32: consecutive control steps its condition has held up to now
   phase: jax.Array  # int32 expert phase (task-specific enum)
   phase_steps: jax.Array  # int32 control steps spent in the current phase
   memory: jax.Array  # (M,) float32 expert scratch (latched targets, retries, ...)
@@ -74,6 +81,9 @@ def default_base_config() -> ml_collections.ConfigDict:
   c = ml_collections.ConfigDict()
   c.episode_steps = 100  # control steps at 10 Hz
   c.tail_steps = 5  # steps kept after the last subtask succeeds (recording is cut there)
+  # Scoring (score_step): subtask k counts once its condition has held for hold_steps consecutive
+  # control steps and subtasks 1..k-1 have counted (at that step or before).
+  c.hold_steps = HOLD_STEPS
   c.memory_size = 8
   c.gaze = gaze_lib.default_config()
   # expert speed limits per control step
@@ -111,6 +121,37 @@ def add_grasp_config(c: ml_collections.ConfigDict, **overrides) -> ml_collection
       raise KeyError(f"add_grasp_config: unknown field {k!r}; has {', '.join(c.keys())}")
     c[k] = v
   return c
+
+
+def score_step(success, success_step, streak, now, step, hold_steps):
+  """One control step of the scoring every success rate reports (one world; (S,) arrays).
+
+  ``now`` is the detectors' instantaneous condition after step ``step``. A condition's streak
+  counts the consecutive steps it has held; subtask k COUNTS (``success``, latched from then on,
+  ``success_step`` = this step) once its streak reaches ``hold_steps`` while subtasks 1..k-1 have
+  counted, at this step or before. So a condition met for a moment counts for nothing, one met
+  before the subtasks it follows counts only if it still holds once they have counted, and the
+  last one must have held ``hold_steps`` steps when the episode ends. ``hold_steps`` = 1 gives
+  cumulative scoring without persistence. Returns (success, success_step, streak).
+  """
+  streak = jnp.where(now, streak + 1, 0).astype(jnp.int32)
+  persists = streak >= hold_steps
+  ok, out = jnp.bool_(True), []
+  for k in range(success.shape[0]):  # cumulative: k counts only after 1..k-1 (unrolled over S)
+    s_k = success[k] | (ok & persists[k])
+    out.append(s_k)
+    ok = ok & s_k
+  new_success = jnp.stack(out)
+  new_step = jnp.where(new_success & ~success, step, success_step).astype(jnp.int32)
+  return new_success, new_step, streak
+
+
+def cleared_scores(ts: "TaskState") -> "TaskState":
+  """``ts`` with nothing achieved or scored (a fresh episode's detector and scoring memory)."""
+  S = ts.achieved.shape[0]
+  none = jnp.full((S,), -1, jnp.int32)
+  return ts.replace(achieved=jnp.zeros((S,), bool), first_step=none, success=jnp.zeros((S,), bool),
+                    success_step=none, streak=jnp.zeros((S,), jnp.int32))
 
 
 def yaw_quat(yaw):
@@ -232,7 +273,8 @@ class Task:
     S = self.num_subtasks
     ts = TaskState(
         achieved=jnp.zeros((S,), bool), first_step=jnp.full((S,), -1, jnp.int32),
-        phase=jnp.zeros((), jnp.int32), phase_steps=jnp.zeros((), jnp.int32),
+        success=jnp.zeros((S,), bool), success_step=jnp.full((S,), -1, jnp.int32),
+        streak=jnp.zeros((S,), jnp.int32), phase=jnp.zeros((), jnp.int32), phase_steps=jnp.zeros((), jnp.int32),
         memory=jnp.zeros((self.config.memory_size,), jnp.float32),
         params=jnp.asarray(init.params, jnp.float32).reshape(self.N_PARAMS),
         gaze=gaze_lib.GazeState.zeros(k_gaze), step=jnp.zeros((), jnp.int32))
@@ -253,11 +295,15 @@ class Task:
     raise NotImplementedError
 
   def update(self, env_state: EnvState, ts: TaskState) -> TaskState:
-    """Called after every control step: latch detectors, advance the expert phase machine."""
+    """Called after every control step: latch detectors, score (score_step), advance the expert
+    phase machine."""
     step = ts.step + 1
     now = self.detect(env_state, ts)
     new = now & ~ts.achieved
-    ts = ts.replace(achieved=ts.achieved | now, first_step=jnp.where(new, step, ts.first_step), step=step)
+    success, success_step, streak = score_step(ts.success, ts.success_step, ts.streak, now, step,
+                                               int(self.config.get("hold_steps", HOLD_STEPS)))
+    ts = ts.replace(achieved=ts.achieved | now, first_step=jnp.where(new, step, ts.first_step), step=step,
+                    success=success, success_step=success_step, streak=streak)
     phase, memory = self.expert_transition(env_state, ts)
     changed = phase != ts.phase
     return ts.replace(phase=phase, memory=memory,
@@ -269,13 +315,14 @@ class Task:
     return jnp.where(jnp.all(ts.achieved), NO_SUBTASK, idx).astype(jnp.int32)
 
   def success(self, ts: TaskState) -> jax.Array:
-    return ts.achieved
+    """(S,) bool: the scored subtask successes (cumulative + persistent, score_step)."""
+    return ts.success
 
   def metrics(self, env_state: EnvState, ts: TaskState) -> dict:
     """Episode-end numbers (per world). Subclasses add task metrics."""
-    out = {f"success_{n}": ts.achieved[i] for i, n in enumerate(self.SUBTASKS)}
-    out.update({f"first_step_{n}": ts.first_step[i] for i, n in enumerate(self.SUBTASKS)})
-    out["success_all"] = jnp.all(ts.achieved)
+    out = {f"success_{n}": ts.success[i] for i, n in enumerate(self.SUBTASKS)}
+    out.update({f"first_step_{n}": ts.success_step[i] for i, n in enumerate(self.SUBTASKS)})
+    out["success_all"] = jnp.all(ts.success)
     return out
 
   # -------------------------------------------------------------- expert

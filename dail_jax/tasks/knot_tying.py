@@ -217,9 +217,7 @@ class KnotTying(base.Task):
       return (jax.tree.map(pick, s2, s), jax.tree.map(pick, ts2, ts)), None
 
     (s, ts), _ = jax.lax.scan(body, (s, ts), None, length=self.preroll_steps)
-    S = self.num_subtasks
-    ts = ts.replace(achieved=jnp.zeros((S,), bool), first_step=jnp.full((S,), -1, jnp.int32),
-                    step=jnp.zeros((), jnp.int32), phase_steps=jnp.zeros((), jnp.int32))
+    ts = base.cleared_scores(ts).replace(step=jnp.zeros((), jnp.int32), phase_steps=jnp.zeros((), jnp.int32))
     s = s.replace(step=jnp.zeros((), jnp.int32))
     return s, ts.replace(gaze=gaze_lib.init(self.config.gaze, self.env, s.data, self.gaze_target(s, ts), ts.gaze.key))
 

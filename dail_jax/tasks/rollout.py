@@ -144,8 +144,9 @@ class Rollout:
 
     (s, ts, _), traj = jax.lax.scan(body, carry, jnp.swapaxes(step_keys, 0, 1))
     traj = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), traj)
-    traj["success"] = jax.vmap(task.success)(ts)
-    traj["first_step"] = ts.first_step
+    traj["success"] = jax.vmap(task.success)(ts)  # scored (tasks.base.score_step)
+    traj["success_step"] = ts.success_step
+    traj["first_step"] = ts.first_step  # latched: where the recording is cut (episode_length)
     traj["failed"] = s.failed
     traj["metrics"] = jax.vmap(task.metrics)(s, ts)
     traj["qpos0"] = s0.data.qpos
@@ -162,7 +163,9 @@ class Rollout:
 
 
 def episode_length(task: base.Task, traj: dict, i: int) -> int:
-  """Steps to keep for world i: up to the last subtask's success + tail_steps (all steps if it failed)."""
+  """Steps to keep for world i: up to the step the last subtask's condition was first met +
+  tail_steps (all steps if one never was). The cut does not wait for the scoring's hold
+  (config.hold_steps), so a longer episode_steps changes no kept episode's length."""
   T = traj["action"].shape[1]
   first = traj["first_step"][i]
   if np.all(first >= 0):
