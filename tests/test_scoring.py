@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from dail_jax import tasks
 from dail_jax.evaluation import report
 from dail_jax.tasks import base
 from dail_jax.tasks import pick as pick_lib
@@ -104,3 +105,10 @@ def test_report_rates_are_the_score_and_latched_is_beside_it(scheduled):
   rec = report.episode_records(scheduled, out, [0, 1], "x")[0]
   assert rec["subtasks"]["orange"] == {"success": False, "first_step": None, "latched": True, "latched_step": 2}
   assert rec["failure"] == "timeout" and not rec["success_all"]
+
+
+def test_every_task_scores_with_the_documented_hold():
+  """success_hold_steps comes from the base config in every task (no task field of that name
+  overrides it for another purpose)."""
+  for name in tasks.task_names():
+    assert tasks.default_config(name).success_hold_steps == base.HOLD_STEPS == HOLD, name

@@ -1,7 +1,7 @@
 """Scoring and the output files: results.json, episodes.jsonl, summary.md (+ plots.py's figures).
 
 Success is the evaluator's ``achieved``: cumulative and persistent (``tasks.base.score_step``:
-subtask k counts once its condition has held ``config.hold_steps`` consecutive steps after
+subtask k counts once its condition has held ``config.success_hold_steps`` consecutive steps after
 subtasks 1..k-1 counted). ``latched`` (condition met at any step, each subtask on its own) is
 reported beside it (per episode, and ``steps`` in results.json), never as the success rate.
 

@@ -45,7 +45,7 @@ from dail_jax.sim.env import Env, EnvConfig, EnvState
 from dail_jax.tasks import gaze as gaze_lib
 
 NO_SUBTASK = -1  # same value as dail_jax.data.NO_SUBTASK
-HOLD_STEPS = 10  # default config.hold_steps (score_step)
+HOLD_STEPS = 10  # default config.success_hold_steps (score_step)
 
 
 @struct.dataclass
@@ -81,9 +81,9 @@ def default_base_config() -> ml_collections.ConfigDict:
   c = ml_collections.ConfigDict()
   c.episode_steps = 100  # control steps at 10 Hz
   c.tail_steps = 5  # steps kept after the last subtask succeeds (recording is cut there)
-  # Scoring (score_step): subtask k counts once its condition has held for hold_steps consecutive
+  # Scoring (score_step): subtask k counts once its condition has held this many consecutive
   # control steps and subtasks 1..k-1 have counted (at that step or before).
-  c.hold_steps = HOLD_STEPS
+  c.success_hold_steps = HOLD_STEPS
   c.memory_size = 8
   c.gaze = gaze_lib.default_config()
   # expert speed limits per control step
@@ -301,7 +301,7 @@ class Task:
     now = self.detect(env_state, ts)
     new = now & ~ts.achieved
     success, success_step, streak = score_step(ts.success, ts.success_step, ts.streak, now, step,
-                                               int(self.config.get("hold_steps", HOLD_STEPS)))
+                                               int(self.config.get("success_hold_steps", HOLD_STEPS)))
     ts = ts.replace(achieved=ts.achieved | now, first_step=jnp.where(new, step, ts.first_step), step=step,
                     success=success, success_step=success_step, streak=streak)
     phase, memory = self.expert_transition(env_state, ts)

@@ -165,7 +165,7 @@ class Rollout:
 def episode_length(task: base.Task, traj: dict, i: int) -> int:
   """Steps to keep for world i: up to the step the last subtask's condition was first met +
   tail_steps (all steps if one never was). The cut does not wait for the scoring's hold
-  (config.hold_steps), so a longer episode_steps changes no kept episode's length."""
+  (config.success_hold_steps), so a longer episode_steps changes no kept episode's length."""
   T = traj["action"].shape[1]
   first = traj["first_step"][i]
   if np.all(first >= 0):
