@@ -17,7 +17,6 @@ from __future__ import annotations
 import ast
 import importlib.util
 import os
-import sys
 from typing import Sequence
 
 import ml_collections
@@ -296,13 +295,34 @@ def parse_command_line(argv: Sequence[str], extra: Sequence[str] = ("workdir",))
     return cfg, extras
 
 
+def check_config(cfg: ml_collections.ConfigDict) -> None:
+    """Values a run cannot start with, before any data is read or program compiled (ConfigError,
+    one line naming the --config.KEY to change)."""
+    def need(ok, key, value, what):
+        if not ok:
+            raise ConfigError(f"--config.{key} must be {what}, got {value!r}")
+
+    t, m, d = cfg.train, cfg.model, cfg.dataset
+    for key in ("batch_size_per_device", "eval_batch_size_per_device"):
+        need(int(t[key]) >= 1, f"train.{key}", t[key], ">= 1")
+    need(int(t.num_epochs) >= 1 or int(t.max_steps) >= 1, "train.num_epochs", t.num_epochs,
+         ">= 1 (or set train.max_steps >= 1)")
+    need(int(t.max_steps) >= 0, "train.max_steps", t.max_steps, ">= 0 (0: num_epochs decides)")
+    need(int(d.image_size) >= 8, "dataset.image_size", d.image_size, ">= 8 pixels")
+    need(1 <= int(m.crop_size) <= int(d.image_size), "model.crop_size", m.crop_size,
+         f"between 1 and dataset.image_size ({d.image_size}): the crop is a window of the image")
+    need(0.0 <= float(d.val_fraction) < 1.0, "dataset.val_fraction", d.val_fraction, "in [0, 1)")
+    if m.name == "transformer":
+        need(int(m.num_heads) >= 1 and int(m.d_model) % int(m.num_heads) == 0, "model.num_heads", m.num_heads,
+             f">= 1 and divide model.d_model ({m.d_model})")
+
+
 def main_guard(fn, argv=None):
-    """Run ``fn(argv)``; a ConfigError becomes one line on stderr and exit status 2."""
-    try:
-        return fn(sys.argv[1:] if argv is None else argv)
-    except ConfigError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    """Run ``fn(argv)`` through the CLIs' one error guard (``dail_jax.cli.guard``): a ConfigError,
+    another expected failure (bad value, path) becomes one line on stderr and exit status 2."""
+    from dail_jax.cli import guard
+
+    return guard(fn, argv)
 
 
 # ----------------------------------------------------------------------------- task configs
