@@ -43,7 +43,7 @@ def main(argv=None) -> int:
   p.add_argument("--noise-prob", type=float, default=0.0, help="injected perturbations (default 0: clean expert)")
   p.add_argument("--bar", type=float, default=0.95)
   p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                 help="override a top-level task config field (as generate_demos --set)")
+                 help="override a task config field, dotted for nested ones (idle.scale=0)")
   args = p.parse_args(argv)
   if args.task not in tasks.task_names():
     print(f"error: unknown task '{args.task}'; choose one of {', '.join(tasks.task_names())}", file=sys.stderr)
@@ -54,16 +54,20 @@ def main(argv=None) -> int:
   cfg = tasks.default_config(args.task)
   for kv in args.set:
     k, sep, v = kv.partition("=")
-    if not sep or k not in cfg or isinstance(cfg[k], type(cfg)):
-      print(f"error: --set expects KEY=VALUE with KEY a top-level {args.task} config field, got '{kv}'",
-            file=sys.stderr)
+    *path, leaf = k.split(".")
+    node = cfg
+    for part in path:
+      node = node.get(part) if isinstance(node, type(cfg)) else None
+    if not sep or not isinstance(node, type(cfg)) or leaf not in node or isinstance(node[leaf], type(cfg)):
+      print(f"error: --set expects KEY=VALUE with KEY a {args.task} config field (dotted for nested: "
+            f"idle.scale), got '{kv}'", file=sys.stderr)
       return 2
     try:
       val = ast.literal_eval(v)
     except (ValueError, SyntaxError):
       val = v  # a bare string such as pull_out
     try:
-      cfg[k] = val
+      node[leaf] = val
     except TypeError as e:
       print(f"error: --set {kv}: {str(e).splitlines()[0]}", file=sys.stderr)
       return 2

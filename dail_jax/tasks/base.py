@@ -46,6 +46,8 @@ from dail_jax.tasks import gaze as gaze_lib
 
 NO_SUBTASK = -1  # same value as dail_jax.data.NO_SUBTASK
 HOLD_STEPS = 10  # default config.success_hold_steps (score_step)
+ARM_SIDE = (1.0, -1.0)  # world-y sign of the left and the right arm's side of the table
+IDLE_KEY = 0x1D1E  # folded into the reset key for the idle motion (the other reset draws keep their keys)
 
 
 @struct.dataclass
@@ -74,6 +76,7 @@ class TaskState:
   params: jax.Array  # (P,) float32 from Init (goals etc.; detectors may read these)
   gaze: gaze_lib.GazeState
   step: jax.Array  # int32 control steps taken
+  idle: jax.Array  # (2, 18) float32 per-arm idle motion: offset (6) in [-1, 1], frequency (6) Hz, phase (6)
 
 
 def default_base_config() -> ml_collections.ConfigDict:
@@ -105,6 +108,28 @@ def default_base_config() -> ml_collections.ConfigDict:
   # binary gripper signal; False: an open gripper moves by the action's dg (KnotTying's experts
   # open to several angles). See sim.env.EnvConfig.gripper_open_cmd_deg.
   c.binary_gripper = False
+  add_idle_config(c)
+  return c
+
+
+def add_idle_config(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  """The idle arm's operator-like motion in the experts (``Task.idle_offset``): a per-episode
+  hold offset (uniform within +-offset) plus a slow wobble (one sinusoid per position/Euler
+  component, frequency uniform in freq_hz, random phase), as a teleoperator's resting hand
+  drifts. It makes the idle arm's states vary, uncorrelated with the working arm's actions: the
+  paper's distraction. ``scale`` multiplies all of it (0 = a fixed hold pose; the evaluator's
+  distraction ablation sets it)."""
+  c.idle = ml_collections.ConfigDict()
+  c.idle.scale = 1.0
+  c.idle.offset_m = 0.03  # per-episode hold offset, each of x, y, z
+  c.idle.offset_deg = 4.0  # ... and each Euler angle
+  c.idle.amplitude_m = 0.02  # wobble amplitude, each of x, y, z
+  c.idle.amplitude_deg = 3.0  # ... and each Euler angle
+  c.idle.freq_hz = (0.05, 0.3)  # wobble frequencies (a resting human hand: slow)
+  # speed limits of an idle arm per control step: the wobble needs < 4 mm and 0.6 deg; a faster
+  # move to the offset would jerk a held object out of the pads
+  c.idle.max_dpos = 0.006
+  c.idle.max_drot = 0.02
   return c
 
 
@@ -277,9 +302,36 @@ class Task:
         streak=jnp.zeros((S,), jnp.int32), phase=jnp.zeros((), jnp.int32), phase_steps=jnp.zeros((), jnp.int32),
         memory=jnp.zeros((self.config.memory_size,), jnp.float32),
         params=jnp.asarray(init.params, jnp.float32).reshape(self.N_PARAMS),
-        gaze=gaze_lib.GazeState.zeros(k_gaze), step=jnp.zeros((), jnp.int32))
+        gaze=gaze_lib.GazeState.zeros(k_gaze), step=jnp.zeros((), jnp.int32),
+        idle=self.sample_idle(jax.random.fold_in(key, IDLE_KEY)))
     ts = self.init_task_state(s, ts)
     return s, ts.replace(gaze=gaze_lib.init(self.config.gaze, self.env, s.data, self.gaze_target(s, ts), ts.gaze.key))
+
+  def sample_idle(self, key: jax.Array) -> jax.Array:
+    """(2, 18) idle-motion parameters of one episode (see ``add_idle_config``)."""
+    lo, hi = self.config.idle.freq_hz
+    k_off, k_f, k_ph = jax.random.split(key, 3)
+    return jnp.concatenate([jax.random.uniform(k_off, (2, 6), jnp.float32, -1.0, 1.0),
+                            jax.random.uniform(k_f, (2, 6), jnp.float32, lo, hi),
+                            jax.random.uniform(k_ph, (2, 6), jnp.float32, 0.0, 2 * np.pi)], -1)
+
+  def idle_offset(self, ts: TaskState) -> tuple[jax.Array, jax.Array]:
+    """(2, 3) position (m) and (2, 3) Euler (rad) offsets of each arm's idle pose at this step.
+    A task's expert adds them to the hold/home target of an arm that is not working."""
+    c = self.config.idle
+    off, freq, phase = ts.idle[:, :6], ts.idle[:, 6:12], ts.idle[:, 12:]
+    t = ts.step.astype(jnp.float32) * C.CONTROL_DT
+    deg = np.pi / 180.0
+    off_scale = jnp.asarray([c.offset_m] * 3 + [c.offset_deg * deg] * 3, jnp.float32)
+    amp = jnp.asarray([c.amplitude_m] * 3 + [c.amplitude_deg * deg] * 3, jnp.float32)
+    wave = jnp.sin(2 * np.pi * freq * t + phase)
+    d = off_scale * off + amp * wave
+    # sideways only outwards (left arm +y, right arm -y), so an idle arm never drifts toward the
+    # working arm or its object
+    outward = off_scale[1] * jnp.abs(off[:, 1]) + amp[1] * 0.5 * (1.0 + wave[:, 1])
+    d = d.at[:, 1].set(outward * jnp.asarray(ARM_SIDE, jnp.float32))
+    d = c.scale * d
+    return d[:, :3], d[:, 3:]
 
   def init_task_state(self, env_state: EnvState, ts: TaskState) -> TaskState:
     """Hook: fill memory/params that depend on the reset sim state."""
@@ -377,10 +429,11 @@ class Task:
             & (local[2] > -0.07) & (local[2] < 0.01 + 0.5 * radius)
             & (2 * half_gap < 2 * radius + 0.004))
 
-  def move_action(self, env_state: EnvState, tgt_pos, tgt_eul, tgt_grip, close, max_dpos=None):
+  def move_action(self, env_state: EnvState, tgt_pos, tgt_eul, tgt_grip, close, max_dpos=None, max_drot=None):
     """Paper action (14,) moving each arm toward absolute targets, speed-limited per control step.
 
-    tgt_pos (2, 3), tgt_eul (2, 3), tgt_grip (2,) deg, close (2,) {0,1}; max_dpos (2,) or scalar.
+    tgt_pos (2, 3), tgt_eul (2, 3), tgt_grip (2,) deg, close (2,) {0,1}; max_dpos, max_drot (2,)
+    or scalar (default: the config's).
     """
     cfg = self.config
     pos, eul, g, _ = self.tcp(env_state)
@@ -388,7 +441,8 @@ class Task:
     lim = jnp.broadcast_to(jnp.asarray(cfg.max_dpos if max_dpos is None else max_dpos, jnp.float32), (2,))
     n = jnp.linalg.norm(dp, axis=-1, keepdims=True)
     dp = dp * jnp.minimum(1.0, lim[:, None] / jnp.maximum(n, 1e-9))
-    de = jnp.clip(K.wrap_angle(tgt_eul - eul, jnp), -cfg.max_drot, cfg.max_drot)
+    rlim = jnp.broadcast_to(jnp.asarray(cfg.max_drot if max_drot is None else max_drot, jnp.float32), (2,))
+    de = jnp.clip(K.wrap_angle(tgt_eul - eul, jnp), -rlim[:, None], rlim[:, None])
     dg = jnp.clip(tgt_grip - g, -cfg.max_dgrip, cfg.max_dgrip)
     action = jnp.concatenate([dp, de, dg[:, None]], axis=-1).reshape(14)
     return action.astype(jnp.float32), jnp.asarray(close, jnp.float32).reshape(2)

@@ -9,7 +9,10 @@ Initial positions (uniform, seeded; docs/TASKS.md): apple centre x in
 (left half y > 0, right half y < 0), resting on the table; random yaw.
 
 Expert (per arm, left first): approach above the object, descend to the grasp
-height, close (the gripper command goes to 5 deg) and wait, lift, hold. Every
+height, close (the gripper command goes to 5 deg) and wait, lift, hold. The arm
+not working (the right one at home while the left picks, the left one holding
+the apple while the right picks) drifts around a per-episode offset of its
+hold pose (``config.idle``, ``Task.idle_offset``), as a teleoperator's idle hand. Every
 target is recomputed from the current object pose; a missed grasp (fingers
 closed past the object, or no hold after lifting) re-opens and approaches again.
 """
@@ -169,7 +172,9 @@ class Pick(base.Task):
     home = jnp.asarray(np.stack([C.HOME_TCP_POS[a] for a in C.ARMS]), jnp.float32)
     arm = ts.phase // 4  # 0, 1, or 2 (done)
     sub = ts.phase % 4
-    tgts, grips, closes, speeds = [], [], [], []
+    idle_dp, idle_de = self.idle_offset(ts)  # the arm not working drifts like a resting hand
+    eul0 = jnp.asarray(C.HOME_EULER, jnp.float32)
+    tgts, euls, grips, closes, speeds, rot_speeds = [], [], [], [], [], []
     for i in range(2):
       active = arm == i
       hold_xy = ts.memory[2 * i:2 * i + 2]
@@ -180,14 +185,16 @@ class Pick(base.Task):
                             [above[i], descend, grasp[i]], hold)
       c_active = (sub == CLOSE) | (sub == LIFT)
       finished = (arm > i) | ts.achieved[i]  # done with its object (keeps holding while the other re-picks)
-      tgt = jnp.where(active, t_active, jnp.where(finished, hold, home[i]))
+      tgt = jnp.where(active, t_active, jnp.where(finished, hold, home[i]) + idle_dp[i])
       close = jnp.where(active, c_active, finished)
-      speed = jnp.where(active & (sub == DESCEND), cfg.descend_speed, cfg.max_dpos)
+      speed = jnp.where(active, jnp.where(sub == DESCEND, cfg.descend_speed, cfg.max_dpos), cfg.idle.max_dpos)
+      rot_speeds.append(jnp.where(active, cfg.max_drot, cfg.idle.max_drot))
       tgts.append(tgt); closes.append(close); speeds.append(speed)
+      # an arm holding its fruit does not tilt: the two-pad grasp of a sphere slips when tilted
+      euls.append(jnp.where(active | finished, eul0, eul0 + idle_de[i]))
       grips.append(jnp.where(close, C.GRIPPER_CLOSE_CMD_DEG, cfg.open_deg))
-    eul = jnp.broadcast_to(jnp.asarray(C.HOME_EULER, jnp.float32), (2, 3))
-    return self.move_action(env_state, jnp.stack(tgts), eul, jnp.stack(grips),
-                            jnp.stack(closes).astype(jnp.float32), jnp.stack(speeds))
+    return self.move_action(env_state, jnp.stack(tgts), jnp.stack(euls), jnp.stack(grips),
+                            jnp.stack(closes).astype(jnp.float32), jnp.stack(speeds), jnp.stack(rot_speeds))
 
   def noise_mask(self, env_state, ts):
     """No perturbation of an arm holding its lifted object: in MJX the two-pad grasp of a sphere
