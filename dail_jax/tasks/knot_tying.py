@@ -18,8 +18,9 @@ Subtasks (instantaneous conditions on sim state + ``params`` = end A's initial p
 * ``pick_up``: the knot link is held by the right hand (both right pads touch it, or its centre
   is between the closed right pads) and its lowest point is >= ``lift_height`` above the table.
 * ``grasp``: end A (link 0) is held by the left hand.
-* ``pull_out``: end A is held by the left hand and its centre has moved >= ``pull_dist`` from
-  where it started.
+* ``pull_out``: end A is held by the left hand, its centre has moved >= ``pull_dist`` from where
+  it started, and it is out of the loop: >= ``pull_past`` to the left (+y) of the knot link's
+  centre (it starts to the right of it, so a drift in any other direction does not count).
 * ``release_and_pick``: end B is held by the right hand while end A is held by the left.
 
 Per-subtask episodes (the paper recorded PickUp, Grasp, PullOut and ReleaseAndPick separately):
@@ -87,7 +88,8 @@ def default_config() -> ml_collections.ConfigDict:
   c.bend_noise_deg = 6.0  # uniform +- noise on each loop bend
   # detectors
   c.lift_height = 0.04  # knot link's lowest point above the table (m)
-  c.pull_dist = 0.08  # end A moved at least this far from its start (m)
+  c.pull_dist = 0.08  # end A moved at least this far from its start (m) ...
+  c.pull_past = 0.04  # ... and its centre this far +y of the knot link's centre (pulled out of the loop)
   # programmed release (paper Sec. V-C); same numbers as dail_jax.deploy.ReleaseRule
   c.release_margin = 0.05  # left TCP y - right TCP y (m)
   c.release_closed_deg = 15.0  # a hand is "closed" below this measured gripper angle
@@ -243,9 +245,11 @@ class KnotTying(base.Task):
     knot_held = self.held_link(env_state, 1, self.knot)
     lifted = self.lowest_z(env_state, self.knot) - C.TABLE_Z >= cfg.lift_height
     a_held = self.held_link(env_state, 0, self.end_a)
-    moved = jnp.linalg.norm(self.link_pos(env_state, self.end_a)[:2] - ts.params[:2])
+    p_a = self.link_pos(env_state, self.end_a)
+    moved = jnp.linalg.norm(p_a[:2] - ts.params[:2])
+    out = p_a[1] - self.link_pos(env_state, self.knot)[1] >= cfg.pull_past  # world +y = the left
     b_held = self.held_link(env_state, 1, self.end_b)
-    return jnp.stack([knot_held & lifted, a_held, a_held & (moved >= cfg.pull_dist), b_held & a_held])
+    return jnp.stack([knot_held & lifted, a_held, a_held & (moved >= cfg.pull_dist) & out, b_held & a_held])
 
   def detect(self, env_state, ts):
     return self.detect_all(env_state, ts)[self.sub_range[0]:self.sub_range[1]]
