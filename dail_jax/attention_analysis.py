@@ -268,19 +268,25 @@ def write_figures(result: dict, out_dir: str) -> list[str]:
   return names
 
 
-def write_outputs(result: dict, out_dir: str) -> list[str]:
-  """attention.json + PNGs, atomically (temp dir, then rename over ``out_dir``)."""
-  from dail_jax.evaluation.report import AtomicDir, json_clean
-  tmp = AtomicDir(out_dir)
-  try:
-    with open(tmp.path("attention.json"), "w") as f:
+ATTENTION_JSON = "attention.json"
+
+
+def check_out(out_dir: str, force: bool = False) -> str:
+  """Refuse (one line) an --out that is not a previous attention analysis (attention.json)."""
+  from dail_jax import io
+  return io.check_output(out_dir, own=io.has_files(ATTENTION_JSON), force=force, tool="experiments.attention")
+
+
+def write_outputs(result: dict, out_dir: str, *, force: bool = False) -> list[str]:
+  """attention.json + PNGs, atomically (dail_jax.io.AtomicDir, renamed over ``out_dir``), which
+  may be new, empty or a previous analysis; anything else only with ``force``."""
+  from dail_jax import io
+  from dail_jax.evaluation.report import json_clean
+  check_out(out_dir, force)
+  with io.AtomicDir(out_dir) as tmp:
+    with open(tmp.path(ATTENTION_JSON), "w") as f:
       json.dump(json_clean(result), f, indent=1)
-    names = ["attention.json"] + write_figures(result, tmp.tmp)
-    tmp.commit()
-    return names
-  except BaseException:
-    tmp.abort()
-    raise
+    return [ATTENTION_JSON] + write_figures(result, tmp.tmp)
 
 
 # -------------------------------------------------------------------------------------- CLI
@@ -296,7 +302,9 @@ def build_parser():
   p.add_argument("--checkpoint", required=True, help="training run directory of a transformer model")
   p.add_argument("--task", required=True, help="pick | box_push | change_hands | knot_tying")
   p.add_argument("--num-episodes", type=int, default=256, help="episodes to run or read (default 256)")
-  p.add_argument("--out", required=True, help="output directory (written atomically)")
+  p.add_argument("--out", required=True, help="output directory (written atomically; replaces only a previous "
+                 "analysis, i.e. one holding attention.json, unless --force)")
+  p.add_argument("--force", action="store_true", help="replace --out even if it is not a previous analysis")
   p.add_argument("--offline", action="store_true",
                  help="feed the dataset's validation episodes instead of running closed loop")
   p.add_argument("--initial-positions", default="dataset", choices=("dataset", "random"),
@@ -315,7 +323,7 @@ def run_cli(argv) -> dict:
   from dail_jax import tasks
   from dail_jax.evaluation import inputs
   from dail_jax.evaluation.run import check_args, cli_starts
-  check_args(args)
+  check_args(args, check_out)
   ckpt = inputs.load_checkpoint(args.checkpoint, args.task, "transformer", args.which)
   cfg = ckpt["config"]
   path = args.dataset or ckpt["dataset"]["path"]
@@ -335,7 +343,7 @@ def run_cli(argv) -> dict:
   result = analyse(col)
   result["checkpoint"] = ckpt["path"]
   result["checkpoint_step"] = ckpt["step"]
-  write_outputs(result, args.out)
+  write_outputs(result, args.out, force=args.force)
   return result
 
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import os
 import json
-import sys
 
 from dail_jax.evaluation.core import EvalError
 
@@ -40,8 +39,31 @@ def build_parser() -> argparse.ArgumentParser:
   o.add_argument("--frames", type=int, default=2048, help="frames evaluated, evenly spaced (default 2048)")
   o.add_argument("--which", default="best", choices=("best", "latest"))
   for q in (r, o):
-    q.add_argument("--json", default=None, help="also write the numbers to this JSON file")
+    q.add_argument("--json", default=None, help="also write the numbers to this JSON file (replaces only a "
+                   "previous diagnose JSON unless --force)")
+    q.add_argument("--force", action="store_true", help="replace --json even if it is not a previous diagnose JSON")
   return p
+
+
+MARKER = "diagnose"  # the key naming the rung in every --json this CLI writes (its overwrite marker)
+
+
+def _is_diagnose_json(path: str) -> bool:
+  with open(path) as f:
+    doc = json.load(f)
+  return isinstance(doc, dict) and MARKER in doc
+
+
+def check_args(args) -> None:
+  """Values and the --json path, before any dataset is read or program compiled."""
+  from dail_jax import io
+  if args.cmd == "replay" and args.steps is not None and args.steps < 1:
+    raise EvalError(f"--steps must be >= 1, got {args.steps} (leave it out for the task's episode length)")
+  if args.cmd == "open-loop" and args.frames < 1:
+    raise EvalError(f"--frames must be >= 1, got {args.frames}")
+  if args.json:
+    io.check_output(args.json, own=_is_diagnose_json, kind="file", force=args.force, flag="--json",
+                    tool="experiments.diagnose")
 
 
 def _replay(args) -> dict:
@@ -84,13 +106,15 @@ def _task_of(run_dir: str) -> str:
 
 
 def main(argv=None) -> int:
-  args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
-  try:
-    res = _replay(args) if args.cmd == "replay" else _open_loop(args)
-  except (EvalError, ValueError, OSError) as e:
-    print(f"error: {str(e).splitlines()[0] if str(e) else type(e).__name__}", file=sys.stderr)
-    return 2
+  from dail_jax.cli import guard
+  return guard(_main, argv)  # a bad value, path or checkpoint: one line, exit 2
+
+
+def _main(argv) -> int:
+  from dail_jax import io
+  args = build_parser().parse_args(argv)
+  check_args(args)
+  res = _replay(args) if args.cmd == "replay" else _open_loop(args)
   if args.json:
-    with open(args.json, "w") as f:
-      json.dump(res, f, indent=1)
+    io.write_text(args.json, json.dumps({MARKER: args.cmd, **res}, indent=1))
   return 0

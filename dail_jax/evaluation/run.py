@@ -9,11 +9,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
-import sys
 import time
 
 import numpy as np
 
+from dail_jax import io
 from dail_jax.evaluation import plots, report
 from dail_jax.evaluation.core import GAZE_SOURCES, SOURCES, EvalError, Evaluator, Starts, device_info, num_worlds
 
@@ -87,11 +87,24 @@ def evaluate(task, policies: list[Policy], starts: Starts, seeds, *, steps: int 
   return results, records, recs
 
 
-def write_outputs(out_dir: str, task, results: dict, records: list, recordings: dict) -> list[str]:
-  """All output files, atomically (temp dir then rename). Returns the file names written."""
-  tmp = report.AtomicDir(out_dir)
-  try:
-    report.write_json(tmp.path("results.json"), results)
+RESULTS_JSON = "results.json"
+is_results_dir = io.has_files(RESULTS_JSON, "episodes.jsonl")  # an evaluation's --out (marker, dail_jax.io)
+
+
+def check_out(out_dir: str, force: bool = False) -> str:
+  """Refuse (one line) an --out that is not a previous evaluation's, unless ``force``."""
+  return io.check_output(out_dir, own=is_results_dir, force=force, tool="experiments.evaluate")
+
+
+def write_outputs(out_dir: str, task, results: dict, records: list, recordings: dict, *,
+                  force: bool = False) -> list[str]:
+  """All output files, atomically (dail_jax.io.AtomicDir). Returns the file names written.
+
+  ``out_dir`` may be new, empty or a previous evaluation (it holds results.json); anything else
+  only with ``force`` (io.OutputError otherwise, before anything is written)."""
+  check_out(out_dir, force)
+  with io.AtomicDir(out_dir) as tmp:
+    report.write_json(tmp.path(RESULTS_JSON), results)
     report.write_jsonl(tmp.path("episodes.jsonl"), records)
     with open(tmp.path("summary.md"), "w") as f:
       f.write(report.summary_markdown(results))
@@ -100,12 +113,7 @@ def write_outputs(out_dir: str, task, results: dict, records: list, recordings: 
       for i in range(rec["frames"].shape[0]):
         plots.write_video(tmp.path(os.path.join("videos", f"{label}_ep{i:04d}.mp4")),
                           rec["frames"][i], rec["gaze"][i])
-    names = sorted(os.path.relpath(os.path.join(r, f), tmp.tmp) for r, _, fs in os.walk(tmp.tmp) for f in fs)
-    tmp.commit()
-    return names
-  except BaseException:
-    tmp.abort()
-    raise
+    return tmp.files()
 
 
 # -------------------------------------------------------------------------------------- CLI
@@ -123,7 +131,9 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--policy", default="model", choices=SOURCES,
                  help="model (the checkpoints), expert (scripted), random or zero (sanity floors)")
   p.add_argument("--num-episodes", type=int, default=1024, help="episodes (worlds) to run (default 1024)")
-  p.add_argument("--out", required=True, help="output directory (written atomically)")
+  p.add_argument("--out", required=True, help="output directory (written atomically; replaces only a previous "
+                 "evaluation's, i.e. one holding results.json, unless --force)")
+  p.add_argument("--force", action="store_true", help="replace --out even if it is not a previous evaluation")
   p.add_argument("--initial-positions", default="dataset", choices=("dataset", "random"),
                  help="dataset: the validation episodes of the checkpoint's dataset (cycled); "
                       "random: fresh draws from the task sampler with --seed")
@@ -158,8 +168,9 @@ def _labels(paths):
   return out
 
 
-def check_args(args) -> None:
-  """Argument checks shared by the evaluate and attention CLIs (one EvalError line each)."""
+def check_args(args, check_out=check_out) -> None:
+  """Argument checks shared by the evaluate and attention CLIs (one EvalError / OutputError line
+  each), before anything is loaded or compiled; ``check_out(args.out, args.force)`` checks --out."""
   from dail_jax import tasks
   if args.task not in tasks.task_names():
     raise EvalError(f"unknown task {args.task!r}; available: {', '.join(tasks.task_names())}")
@@ -167,6 +178,9 @@ def check_args(args) -> None:
     raise EvalError(f"--num-episodes must be >= 1, got {args.num_episodes}")
   if args.chunk_size is not None and args.chunk_size < 1:
     raise EvalError(f"--chunk-size must be >= 1, got {args.chunk_size}")
+  if args.steps is not None and args.steps < 1:
+    raise EvalError(f"--steps must be >= 1, got {args.steps} (leave it out for the task's episode length)")
+  check_out(args.out, args.force)
 
 
 def cli_starts(task, mode: str, n: int, seed: int, path, split_seed: int, val_fraction: float, why: str):
@@ -191,9 +205,11 @@ def run_cli(argv) -> dict:
   args = build_parser().parse_args(argv)
   from dail_jax import tasks
   from dail_jax.evaluation import inputs
-  check_args(args)
   if args.video < 0:
     raise EvalError(f"--video must be >= 0, got {args.video}")
+  if args.video_size < 16:
+    raise EvalError(f"--video-size must be >= 16, got {args.video_size}")
+  check_args(args)
   if args.policy == "replay":
     raise EvalError("--policy replay replays a dataset's recorded actions: use python -m experiments.diagnose replay")
   if args.policy == "model" and not args.checkpoint:
@@ -215,22 +231,22 @@ def run_cli(argv) -> dict:
       task, policies, starts, seeds, steps=args.steps, switches=switches, chunk=args.chunk_size,
       video=args.video, video_size=args.video_size, progress=not args.no_progress, sources=sources,
       seed=args.seed, initial_positions=ip, gaze_source=args.gaze_source)
-  write_outputs(args.out, task, results, records, recs)
+  write_outputs(args.out, task, results, records, recs, force=args.force)
   return results
 
 
 def guarded_main(run_cli, summary, argv=None) -> int:
   """CLI shell shared with the attention CLI: ``run_cli(argv)``, then print ``summary(result)``'s
-  lines; an EvalError becomes one ``error: ...`` line on stderr and exit status 2."""
-  argv = sys.argv[1:] if argv is None else argv
-  try:
-    result = run_cli(argv)
-  except EvalError as e:
-    print(f"error: {e}", file=sys.stderr)
-    return 2
-  for line in summary(result):
-    print(line)
-  return 0
+  lines, through the CLIs' error guard (dail_jax.cli.guard): an EvalError, a refused --out or
+  another expected failure becomes one ``error: ...`` line on stderr and exit status 2."""
+  from dail_jax.cli import guard
+
+  def body(args):
+    for line in summary(run_cli(args)):
+      print(line)
+    return 0
+
+  return guard(body, argv)
 
 
 def summary_lines(results: dict) -> list[str]:
