@@ -10,8 +10,9 @@ with a symbolic batch ``b``. There is no second model implementation: the same
 ``infer`` that evaluation uses is traced once and either serialised by
 ``jax.export`` (lowered for CPU and CUDA) or converted by jax2onnx. Both payloads
 are checked against the in-framework ``infer`` on random inputs before the artifact
-is committed (written to a temp directory, then renamed), and ``metadata.json``
-records the max errors seen.
+is committed (written to a temp directory, then renamed: ``dail_jax.io``), and ``metadata.json``
+records the max errors seen. ``out`` may be new, empty or a previous artifact (its
+``metadata.json`` names the format); anything else is replaced only with ``force``.
 
 Params are baked into the graph as constants (see docs/EXPORT.md for why): one
 payload file, one sha256 over weights AND graph, and a runtime that needs no
@@ -25,15 +26,13 @@ from __future__ import annotations
 import datetime
 import json
 import os
-import shutil
-import tempfile
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 import dail_jax
-from dail_jax import deploy
+from dail_jax import deploy, io
 from dail_jax.logs import quiet_loggers
 from dail_jax.models.pipeline import make_infer
 from dail_jax.models.transformer import ACTION_DIM, GRIPPER_DIM
@@ -253,17 +252,18 @@ def _sim_constants() -> dict:
             "control_dt_s": float(C.CONTROL_DT), "policy_camera": C.POLICY_CAMERA}
 
 
-def _commit_dir(tmp: str, out: str, force: bool) -> None:
-    """Atomically put the finished temp dir at ``out`` (replacing an old artifact only with force)."""
-    if os.path.exists(out):
-        if not force:
-            raise ExportError(f"{out} already exists; pass --force to replace it")
-        old = out.rstrip("/") + f".old-{os.getpid()}"
-        os.replace(out, old)
-        os.replace(tmp, out)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(tmp, out)
+def is_artifact(path: str) -> bool:
+    """A directory written by ``export_policy`` (its metadata.json names the artifact format)."""
+    try:
+        with open(os.path.join(path, deploy.METADATA_FILE)) as f:
+            return json.load(f).get("format") == deploy.FORMAT_NAME
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def check_out(out: str, force: bool = False) -> str:
+    """Refuse (io.OutputError, one line) an ``out`` that is not a previous artifact, unless ``force``."""
+    return io.check_output(out, own=is_artifact, force=force, tool="experiments.export")
 
 
 def export_policy(config, params, norm, out: str, fmt: str = "stablehlo", *, attention: bool = False,
@@ -276,8 +276,7 @@ def export_policy(config, params, norm, out: str, fmt: str = "stablehlo", *, att
     progress = progress or (lambda stage: None)
     if fmt not in deploy.FORMATS:
         raise ExportError(f"unknown format {fmt!r}; valid: {', '.join(deploy.FORMATS)}")
-    if os.path.exists(out) and not force:
-        raise ExportError(f"{out} already exists; pass --force to replace it")
+    check_out(out, force)
     norm = {k: np.asarray(v, np.float32) for k, v in norm.items()}
     missing = {"state_mean", "state_std", "action_mean", "action_std"} - set(norm)
     if missing:
@@ -302,10 +301,9 @@ def export_policy(config, params, norm, out: str, fmt: str = "stablehlo", *, att
     progress("write")
     inputs, outputs = io_spec(config, attention)
     fname = deploy.PAYLOAD_FILES[fmt]
-    parent = os.path.dirname(os.path.abspath(out))
-    os.makedirs(parent, exist_ok=True)
-    tmp = tempfile.mkdtemp(prefix=".export-", dir=parent)
-    try:
+    check_out(out, force)  # again: the path may have changed during the compile
+    with io.AtomicDir(out) as art:
+        tmp = art.tmp
         with open(os.path.join(tmp, fname), "wb") as f:
             f.write(blob)
         meta = {
@@ -333,11 +331,6 @@ def export_policy(config, params, norm, out: str, fmt: str = "stablehlo", *, att
         }
         with open(os.path.join(tmp, deploy.METADATA_FILE), "w") as f:
             json.dump(meta, f, indent=2)
-        os.chmod(tmp, 0o755)
-        _commit_dir(tmp, out, force)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return meta
 
 
@@ -352,6 +345,10 @@ def load_checkpoint(checkpoint: str, which: str = "best"):
         state, meta = restore_checkpoint(checkpoint, which=which)
     except FileNotFoundError as e:
         raise ExportError(str(e).splitlines()[0] + " (try --which latest)") from None
+    except Exception as e:  # a corrupt or incomplete orbax directory: the storage library's own error
+        raise ExportError(f"cannot restore the {which} checkpoint of {checkpoint}: {type(e).__name__}: "
+                          f"{(str(e).splitlines() or [''])[0][:200]} (delete that step or try --which "
+                          f"{'latest' if which == 'best' else 'best'})") from None
     cfg = config_from_meta(meta)
     norm = state.get("norm") or {k: np.asarray(v, np.float32) for k, v in meta["norm"].items()}
     source = {"checkpoint": os.path.abspath(checkpoint), "which": which, "step": meta.get("step"),
@@ -361,9 +358,10 @@ def load_checkpoint(checkpoint: str, which: str = "best"):
 
 def export_checkpoint(checkpoint: str, out: str, fmt: str = "stablehlo", *, which: str = "best",
                       **kw) -> dict:
+    check_out(out, kw.get("force", False))  # before the restore
     cfg, params, norm, source = load_checkpoint(checkpoint, which)
     return export_policy(cfg, params, norm, out, fmt, source=source, **kw)
 
 
-__all__ = ["ExportError", "export_policy", "export_checkpoint", "load_checkpoint", "make_step", "rollout_jnp",
+__all__ = ["ExportError", "export_policy", "is_artifact", "check_out", "export_checkpoint", "load_checkpoint", "make_step", "rollout_jnp",
            "io_spec", "compare", "make_policy_at_gaze", "random_inputs", "run_payload", "output_names"]

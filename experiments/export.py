@@ -7,7 +7,8 @@ The artifact holds the whole inference step (image + arm states -> gaze, action,
 gripper logit[, attention rollout]) with the weights baked in, a metadata.json
 and the payload's sha256; it is checked against the in-framework model before it
 is written. Load it with ``dail_jax.deploy.Policy.load(out)``.
-A bad argument or checkpoint prints one line and exits 2.
+A bad argument or checkpoint prints one line and exits 2; so does an --out that is not a previous
+artifact (pass --force to replace it).
 """
 
 from __future__ import annotations
@@ -17,9 +18,16 @@ import sys
 
 
 def main(argv=None) -> int:
+    from dail_jax.cli import guard
+
+    return guard(_main, argv)
+
+
+def _main(argv) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.export", description=__doc__.splitlines()[0])
     p.add_argument("--checkpoint", required=True, help="training run directory (the --workdir of experiments.train)")
-    p.add_argument("--out", required=True, help="artifact directory to create")
+    p.add_argument("--out", required=True, help="artifact directory to write (replaces only a previous artifact "
+                   "unless --force)")
     p.add_argument("--format", default="stablehlo", choices=("stablehlo", "onnx"),
                    help="stablehlo: jax.export, lowered for cpu+cuda; onnx: jax2onnx, checked with onnxruntime")
     p.add_argument("--which", default="best", choices=("best", "latest"), help="checkpoint to export (default best)")
@@ -27,31 +35,29 @@ def main(argv=None) -> int:
     p.add_argument("--platforms", default="cpu,cuda", help="stablehlo lowering platforms (default cpu,cuda)")
     p.add_argument("--tolerance", type=float, default=1e-4,
                    help="max |artifact - infer| accepted by the export-time check (default 1e-4)")
-    p.add_argument("--force", action="store_true", help="replace an existing artifact at --out")
+    p.add_argument("--force", action="store_true", help="replace --out even if it is not a previous artifact")
     args = p.parse_args(argv)
 
     from tqdm import tqdm
 
     from dail_jax import deploy
-    from dail_jax.export import ExportError, export_checkpoint
+    from dail_jax.export import check_out, export_checkpoint
 
+    check_out(args.out, args.force)
     bar = tqdm(total=4, desc=f"export {args.format}", unit="stage", dynamic_ncols=True)
 
     def progress(stage):
         bar.set_postfix_str(stage)
         bar.update(1)
 
-    try:
+    try:  # a bad checkpoint or a failed check: one line from the guard (dail_jax.cli), exit 2
         bar.set_postfix_str("restore")
         meta = export_checkpoint(args.checkpoint, args.out, args.format, which=args.which,
                                  attention=args.attention, tolerance=args.tolerance, force=args.force,
                                  platforms=tuple(x for x in args.platforms.split(",") if x), progress=progress)
         bar.update(1)
-    except (ExportError, deploy.ArtifactError, ValueError, FileNotFoundError) as e:
+    finally:
         bar.close()
-        print(f"error: {str(e).splitlines()[0] if str(e) else type(e).__name__}", file=sys.stderr)
-        return 2
-    bar.close()
     print(f"wrote {args.out}: {deploy.describe(meta)}")
     chk = meta["check"]
     print("max |artifact - infer| on random inputs (batch 1, 7), end to end: "

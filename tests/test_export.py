@@ -129,10 +129,16 @@ def test_cli_from_checkpoint(tmp_path, setup, capsys):
     got, ref = policy.run(img, left, right), infer(img, left, right)
     np.testing.assert_allclose(got["action"], np.asarray(ref["action"]), rtol=0, atol=TOL)
     capsys.readouterr()
-    # An existing artifact is not overwritten without --force; a missing run is one line, exit 2.
-    assert main(["--checkpoint", str(run), "--out", str(out)]) == 2
+    # A previous artifact is replaced; a directory export did not write is refused without --force
+    # (dail_jax.io); a missing run is one line, exit 2.
+    assert main(["--checkpoint", str(run), "--format", "stablehlo", "--out", str(out)]) == 0
+    assert deploy.Policy.load(str(out)).metadata["source"]["step"] == 3
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "keep.txt").write_text("mine")
+    assert main(["--checkpoint", str(run), "--out", str(other)]) == 2
     assert main(["--checkpoint", str(tmp_path / "nope"), "--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len([l for l in err if l.startswith("error:")]) == 2
-    assert any("already exists" in l for l in err) and any("not found" in l for l in err)
-    assert not (tmp_path / "x").exists()
+    assert any("did not write" in l for l in err) and any("not found" in l for l in err)
+    assert not (tmp_path / "x").exists() and os.listdir(other) == ["keep.txt"]
