@@ -13,14 +13,17 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import re
 import time
 
 import jax
 import numpy as np
 
+from dail_jax import io
 from dail_jax import tasks as tasks_lib
 from dail_jax import video
 from dail_jax.data import DatasetMeta, DatasetWriter, Episode
+from dail_jax.data import hdf5
 from dail_jax.data.hdf5 import COMPRESSIONS
 from dail_jax.tasks import rollout as rollout_lib
 
@@ -51,14 +54,38 @@ def _check(cond, msg):
     raise GenerateError(msg)
 
 
+VIDEO_NAME = re.compile(r"episode_\d{6}\.mp4")
+
+
+def videos_dir(out: str) -> str:
+  """Where ``--video K`` puts its MP4s: ``<out without .h5>_videos/``."""
+  return os.path.splitext(out)[0] + "_videos"
+
+
+def _is_videos_dir(path: str) -> bool:
+  """A previous run's videos directory: only episode_NNNNNN.mp4 files."""
+  return os.path.isdir(path) and all(VIDEO_NAME.fullmatch(f) for f in os.listdir(path))
+
+
+def check_out(out: str, video: int = 0, force: bool = False) -> None:
+  """Refuse (io.OutputError, one line) an --out that is not a dataset file (and, with videos, a
+  videos directory that holds other files), unless ``force``; before any work."""
+  hdf5.check_out(out, force, tool="experiments.generate_demos")
+  if video > 0:
+    io.check_output(videos_dir(out), own=_is_videos_dir, force=force, flag="videos directory",
+                    tool="experiments.generate_demos")
+
+
 def generate(task: str, num: int, out: str, *, batch_size: int = 64, image_size: int = 256, seed: int = 0,
              keep_failures: bool = False, noise_prob: float | None = None, video: int = 0,
              max_attempts: int | None = None, progress: bool = True, config_overrides: dict | None = None,
-             compression: str = "gzip") -> Summary:
+             compression: str = "gzip", force: bool = False) -> Summary:
   """Roll out experts until `num` episodes are kept and write them to `out` (atomically).
 
   ``compression`` of the image chunks: "gzip" (smallest, the default), "lzf" (several times
   faster to inflate), "none" (fastest to read when the file fits the page cache).
+  An existing ``out`` is replaced only if it is a demonstration file (or empty), or with
+  ``force`` (``check_out``; checked before anything is compiled).
   """
   _check(task in tasks_lib.task_names(), f"unknown task '{task}'; choose one of {', '.join(tasks_lib.task_names())}")
   _check(num >= 1, f"--num must be >= 1, got {num}")
@@ -69,11 +96,11 @@ def generate(task: str, num: int, out: str, *, batch_size: int = 64, image_size:
   _check(compression in COMPRESSIONS, f"--compression must be one of {', '.join(COMPRESSIONS)}, got '{compression}'")
   out_dir = os.path.dirname(os.path.abspath(out))
   _check(not os.path.isdir(out), f"--out {out} is a directory; give a file path such as data/{task}.h5")
+  check_out(out, video, force)
   try:
     os.makedirs(out_dir, exist_ok=True)
   except OSError as e:
     raise GenerateError(f"cannot create output directory {out_dir}: {e.strerror}") from None
-  _check(os.access(out_dir, os.W_OK), f"output directory {out_dir} is not writable")
 
   cfg = tasks_lib.default_config(task)
   for k, v in (config_overrides or {}).items():
@@ -103,9 +130,9 @@ def generate(task: str, num: int, out: str, *, batch_size: int = 64, image_size:
     bar = tqdm(total=num, desc=f"{task} demos", unit="ep")
   kept, attempted, succ_sum = 0, 0, np.zeros(t_obj.num_subtasks)
   videos = []
-  vid_dir = os.path.splitext(out)[0] + "_videos"
+  vid_dir = videos_dir(out)
   try:
-    with DatasetWriter(out, meta, timestamp=False, compression=compression) as writer:
+    with DatasetWriter(out, meta, timestamp=False, compression=compression, overwrite=force) as writer:
       while kept < num:
         _check(attempted < max_attempts,
                f"only {kept} of {num} episodes succeeded in {attempted} attempts; raise --max-attempts or use --keep-failures")

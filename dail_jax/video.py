@@ -7,8 +7,6 @@ not a multiple of 16 (H.264 macroblocks) is fixed, which the callers pass in.
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 
 
@@ -44,15 +42,12 @@ def align16(frames: np.ndarray, how: str) -> np.ndarray:
 def write_mp4(path: str, frames: np.ndarray, *, fps: int = 10, quality: int = 8, align: str = "pad") -> str:
   """H.264 MP4 (libx264 via imageio-ffmpeg) of uint8 frames (T, H, W, 3), written atomically."""
   import imageio.v2 as imageio
+
+  from dail_jax import io
   frames = align16(frames, align)
-  tmp = path + ".tmp.mp4"  # the extension tells imageio the container
-  try:
+  with io.atomic_file(path) as tmp:  # a hidden .NAME.tmp-XXXX.mp4: the extension tells imageio the container
     with imageio.get_writer(tmp, fps=fps, codec="libx264", quality=quality, macro_block_size=16,
                             ffmpeg_log_level="error") as w:
       for f in frames:
         w.append_data(f)
-    os.replace(tmp, path)
-  finally:
-    if os.path.exists(tmp):
-      os.remove(tmp)
   return path

@@ -27,7 +27,9 @@ def parse_args(argv=None):
                               formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
   p.add_argument("--task", required=True, help=f"one of {', '.join(tasks.task_names())}")
   p.add_argument("--num", type=int, default=None, help="episodes to keep (default: the paper's count for the task)")
-  p.add_argument("--out", required=True, help="output .h5 path (written atomically)")
+  p.add_argument("--out", required=True, help="output .h5 path (written atomically; replaces only a previous "
+                 "demonstration file unless --force)")
+  p.add_argument("--force", action="store_true", help="replace --out even if it is not a demonstration file")
   p.add_argument("--batch-size", type=int, default=64, help="worlds simulated at once (default 64)")
   p.add_argument("--image-size", type=int, default=256, help="head_left image side in pixels (default 256)")
   p.add_argument("--seed", type=int, default=0, help="run seed (default 0)")
@@ -47,6 +49,11 @@ def parse_args(argv=None):
 
 
 def main(argv=None) -> int:
+  from dail_jax.cli import guard
+  return guard(_main, argv)  # a bad value or path: one line, exit 2 (--debug: the traceback)
+
+
+def _main(argv) -> int:
   args = parse_args(argv)
   from dail_jax import demos  # heavy imports after --help
   overrides = {}
@@ -60,14 +67,10 @@ def main(argv=None) -> int:
     except (ValueError, SyntaxError):
       overrides[k] = v  # a bare string such as pull_out
   num = args.num if args.num is not None else tasks.paper_demo_count(args.task, overrides)
-  try:
-    s = demos.generate(args.task, num, args.out, batch_size=args.batch_size, image_size=args.image_size,
-                       seed=args.seed, keep_failures=args.keep_failures, noise_prob=args.noise_prob,
-                       video=args.video, max_attempts=args.max_attempts, progress=not args.no_progress,
-                       config_overrides=overrides, compression=args.compression)
-  except (demos.GenerateError, ValueError, OSError) as e:
-    print(f"error: {e}", file=sys.stderr)
-    return 2
+  s = demos.generate(args.task, num, args.out, batch_size=args.batch_size, image_size=args.image_size,
+                     seed=args.seed, keep_failures=args.keep_failures, noise_prob=args.noise_prob,
+                     video=args.video, max_attempts=args.max_attempts, progress=not args.no_progress,
+                     config_overrides=overrides, compression=args.compression, force=args.force)
   print(s.line())
   for v in s.videos:
     print(f"video: {v}")

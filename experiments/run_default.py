@@ -43,6 +43,7 @@ def rollout(args) -> int:
   import jax
   import numpy as np
 
+  from dail_jax import io
   from dail_jax.sim import constants as C
   from dail_jax.sim import demo
   from dail_jax.sim.env import Env
@@ -74,10 +75,8 @@ def rollout(args) -> int:
   print(f"rendered {len(frames)} frames {args.res}x{args.res} of world 0 in {time.perf_counter() - t0:.1f} s "
         "(incl. compile)")
   out = args.mp4
-  os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-  tmp = out[:-4] + ".tmp.mp4"
-  imageio.mimwrite(tmp, list(frames), fps=int(round(1 / C.CONTROL_DT)), macro_block_size=1)
-  os.replace(tmp, out)
+  with io.atomic_file(out) as tmp:
+    imageio.mimwrite(tmp, list(frames), fps=int(round(1 / C.CONTROL_DT)), macro_block_size=1)
   print(f"wrote {out} ({len(frames)} frames)")
   return 0
 

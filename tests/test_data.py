@@ -345,6 +345,7 @@ def test_lerobot_round_trip(tmp_path, h5file):
     import json
 
     from dail_jax.data.lerobot import export_lerobot, import_lerobot
+    from dail_jax.io import OutputError
 
     out = str(tmp_path / "lr")
     export_lerobot(h5file, out)
@@ -370,8 +371,10 @@ def test_lerobot_round_trip(tmp_path, h5file):
             assert ea.seed == eb.seed and ea.images.shape == eb.images.shape
             err.append(np.abs(ea.images.astype(np.int16) - eb.images).mean())
         assert 0 < np.mean(err) < 12, err  # lossy H.264 on 16x16 colour patterns
-    with pytest.raises(DatasetError):
-        export_lerobot(h5file, out)  # exists, no overwrite
-    assert not glob.glob(str(tmp_path / "lr.tmp-*"))
+    export_lerobot(h5file, out)  # a previous export: replaced (dail_jax.io's rule)
+    assert json.load(open(os.path.join(out, "meta/info.json")))["total_episodes"] == 20
+    with pytest.raises(OutputError, match="did not write"):
+        export_lerobot(h5file, str(tmp_path))  # a directory it did not write: refused before the work
+    assert not glob.glob(str(tmp_path / ".lr.*"))
     _one_line_error(lambda: import_lerobot(str(tmp_path / "nothing"), str(tmp_path / "x.h5")), "missing")
     assert not os.path.exists(tmp_path / "x.h5")

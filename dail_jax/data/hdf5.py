@@ -38,7 +38,6 @@ from __future__ import annotations
 import datetime
 import json
 import os
-import tempfile
 import threading
 import zlib
 from concurrent.futures import ThreadPoolExecutor
@@ -47,6 +46,7 @@ from typing import Iterable
 import h5py
 import numpy as np
 
+from dail_jax import io
 from dail_jax.data.episode import (
     ACTION_DIM, CLOSE_DIM, FORMAT_NAME, FORMAT_VERSION, GAZE_DIM, STATE_DIM,
     DatasetError, DatasetMeta, Episode,
@@ -80,6 +80,23 @@ def now_utc() -> str:
     return datetime.datetime.now(datetime.timezone.utc).replace(microsecond=0).isoformat()
 
 
+def is_dataset_file(path: str | os.PathLike) -> bool:
+    """An HDF5 file written by ``DatasetWriter`` (its ``format`` attribute): the writer's marker."""
+    try:
+        if not h5py.is_hdf5(path):
+            return False
+        with h5py.File(path, "r") as f:
+            return _attr_str(f.attrs.get("format", "")) == FORMAT_NAME
+    except (OSError, ValueError):
+        return False
+
+
+def check_out(path: str | os.PathLike, force: bool = False, flag: str = "--out",
+              tool: str = "dail_jax's dataset writer") -> str:
+    """Refuse (``io.OutputError``, one line) to write a dataset over a file that is not one."""
+    return io.check_output(os.fspath(path), own=is_dataset_file, kind="file", force=force, flag=flag, tool=tool)
+
+
 def _str_array(items: Iterable[str]) -> np.ndarray:
     return np.array(list(items), dtype=h5py.string_dtype())
 
@@ -90,10 +107,12 @@ COMPRESSIONS = ("gzip", "lzf", "none")  # image-chunk codecs DatasetWriter accep
 class DatasetWriter:
     """Streams episodes into ``path`` atomically.
 
-    Writes to ``<path>.tmp-XXXX`` in the same directory; ``close()`` writes the
-    episode count, fsyncs and renames onto ``path``. Any exception inside the
-    ``with`` block (or ``abort()``) deletes the temporary file, so a half-written
-    file never sits at ``path``.
+    Writes to a hidden ``.<name>.tmp-XXXX.h5`` in the same directory (``dail_jax.io``; mode
+    0666 minus the umask); ``close()`` writes the episode count, fsyncs and renames onto
+    ``path``. Any exception inside the ``with`` block (or ``abort()``) deletes the temporary
+    file, so a half-written file never sits at ``path``. An existing ``path`` is replaced only
+    if it is a dataset file (``is_dataset_file``) or empty, or with ``overwrite=True``;
+    otherwise ``io.OutputError`` before anything is written.
 
     Deterministic: no HDF5 object timestamps (``track_times=False``), attributes
     written in a fixed order, config stored as sorted JSON. With
@@ -102,11 +121,11 @@ class DatasetWriter:
     """
 
     def __init__(self, path: str | os.PathLike, meta: DatasetMeta, *, compression: str = "gzip",
-                 compression_level: int = 4, timestamp: bool = True, overwrite: bool = True,
+                 compression_level: int = 4, timestamp: bool = True, overwrite: bool = False,
                  num_workers: int | None = None):
         self.path = os.fspath(path)
-        if os.path.exists(self.path) and not overwrite:
-            raise DatasetError(f"{self.path}: already exists (pass overwrite=True to replace it)")
+        self._closed = True  # until the temp file exists (abort() and __del__ look at it)
+        check_out(self.path, overwrite, flag="output")
         if compression not in COMPRESSIONS:
             raise DatasetError(f"compression must be one of {', '.join(COMPRESSIONS)}, got '{compression}'")
         if timestamp and not meta.created_utc:
@@ -117,10 +136,7 @@ class DatasetWriter:
         workers = min(8, os.cpu_count() or 1) if num_workers is None else int(num_workers)
         self._pool = ThreadPoolExecutor(workers, thread_name_prefix="dail_jax-deflate") \
             if (workers > 1 and compression == "gzip") else None
-        directory = os.path.dirname(os.path.abspath(self.path))
-        os.makedirs(directory, exist_ok=True)
-        fd, self._tmp = tempfile.mkstemp(prefix=os.path.basename(self.path) + ".tmp-", dir=directory)
-        os.close(fd)
+        self._tmp = io.temp_file(self.path)
         self._n = 0
         self._steps = 0
         self._closed = False
@@ -208,7 +224,7 @@ class DatasetWriter:
             self._f.close()
             with open(self._tmp, "rb+") as fh:
                 os.fsync(fh.fileno())
-            os.replace(self._tmp, self.path)
+            io.commit(self._tmp, self.path)
             dfd = os.open(os.path.dirname(os.path.abspath(self.path)), os.O_RDONLY)
             try:
                 os.fsync(dfd)

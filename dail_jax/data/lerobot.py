@@ -19,14 +19,15 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import tempfile
 
 import numpy as np
+
+from dail_jax import io
 
 from dail_jax.data.episode import (
     ACTION_NAMES, CLOSE_NAMES, STATE_NAMES, DatasetError, DatasetMeta, Episode,
 )
+from dail_jax.data import hdf5
 from dail_jax.data.hdf5 import DatasetWriter, open_dataset
 from dail_jax.data.stats import RunningMoments
 
@@ -85,18 +86,13 @@ def _stat_entry(m: RunningMoments) -> dict:
             "count": [int(m.n)]}
 
 
-def _replace_dir(tmp: str, out: str, overwrite: bool) -> None:
-    if os.path.exists(out):
-        if not overwrite:
-            shutil.rmtree(tmp)
-            raise DatasetError(f"{out}: already exists (use --overwrite)")
-        old = tempfile.mkdtemp(prefix=os.path.basename(out) + ".old-", dir=os.path.dirname(os.path.abspath(out)))
-        os.rmdir(old)
-        os.replace(out, old)
-        os.replace(tmp, out)
-        shutil.rmtree(old)
-    else:
-        os.replace(tmp, out)
+is_export_dir = io.has_files("meta/info.json", OUR_META)  # a previous export_lerobot (marker, dail_jax.io)
+
+
+def check_export_out(out_dir: str, overwrite: bool = False) -> str:
+    """Refuse (io.OutputError, one line) an ``out_dir`` that is not a previous export, unless ``overwrite``."""
+    return io.check_output(out_dir, own=is_export_dir, force=overwrite, flag="dst",
+                           tool="experiments.lerobot_convert export")
 
 
 def export_lerobot(h5_path: str, out_dir: str, *, crf: int = 18, gop: int = 2, overwrite: bool = False,
@@ -104,7 +100,10 @@ def export_lerobot(h5_path: str, out_dir: str, *, crf: int = 18, gop: int = 2, o
     """Write `h5_path` as a LeRobot v3.0 dataset directory at `out_dir` (atomic: temp dir, then rename).
 
     Streams one episode at a time (a parquet row group and its video frames), so RAM stays bounded.
+    An existing `out_dir` is replaced only if it is a previous export (or empty), or with
+    ``overwrite`` (io.OutputError before any work otherwise).
     """
+    check_export_out(out_dir, overwrite)
     pa, pq = _pa()
     import imageio_ffmpeg
 
@@ -116,9 +115,7 @@ def export_lerobot(h5_path: str, out_dir: str, *, crf: int = 18, gop: int = 2, o
     fps = meta.control_hz
     vkey = video_key(meta.camera)
     out_dir = os.path.abspath(out_dir)
-    parent = os.path.dirname(out_dir)
-    os.makedirs(parent, exist_ok=True)
-    tmp = tempfile.mkdtemp(prefix=os.path.basename(out_dir) + ".tmp-", dir=parent)
+    tmp = io.temp_dir(out_dir)
     try:
         for sub in ("meta/episodes/chunk-000", "data/chunk-000", f"videos/{vkey}/chunk-000"):
             os.makedirs(os.path.join(tmp, sub))
@@ -241,10 +238,10 @@ def export_lerobot(h5_path: str, out_dir: str, *, crf: int = 18, gop: int = 2, o
             with open(os.path.join(tmp, name), "w") as fh:
                 json.dump(obj, fh, indent=4)
         ds.close()
-        _replace_dir(tmp, out_dir, overwrite)
+        io.commit(tmp, out_dir)
     except BaseException as e:
         ds.close()
-        shutil.rmtree(tmp, ignore_errors=True)
+        io.discard(tmp)
         if isinstance(e, (OSError, RuntimeError, pa.ArrowException)) and not isinstance(e, DatasetError):
             raise DatasetError(f"{out_dir}: export failed ({type(e).__name__}: {e})") from None
         raise
@@ -252,7 +249,11 @@ def export_lerobot(h5_path: str, out_dir: str, *, crf: int = 18, gop: int = 2, o
 
 
 def import_lerobot(in_dir: str, h5_path: str, *, progress: bool = False, **writer_kw) -> str:
-    """Read a LeRobot v3.0 directory written by :func:`export_lerobot` back into an HDF5 file (atomic)."""
+    """Read a LeRobot v3.0 directory written by :func:`export_lerobot` back into an HDF5 file (atomic).
+
+    An existing `h5_path` is replaced only if it is a demonstration file (or empty), or with
+    ``overwrite=True`` (a DatasetWriter argument); checked before anything is read."""
+    hdf5.check_out(h5_path, writer_kw.get("overwrite", False), flag="dst", tool="experiments.lerobot_convert import")
     pa, pq = _pa()
     try:
         return _import(pa, pq, in_dir, h5_path, progress, writer_kw)

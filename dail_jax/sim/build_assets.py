@@ -144,11 +144,9 @@ def generated_files() -> dict[str, str]:
 
 
 def main() -> None:
+  from dail_jax import io
   for path, text in generated_files().items():
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-      f.write(text)
-    os.replace(tmp, path)
+    io.write_text(path, text)
     print("wrote", path)
 
 
