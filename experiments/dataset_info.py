@@ -16,6 +16,12 @@ from dail_jax.data.info import format_summary, summarize
 
 
 def main(argv=None) -> int:
+    from dail_jax.cli import guard
+
+    return guard(_main, argv)
+
+
+def _main(argv) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.dataset_info", description=__doc__.splitlines()[0])
     p.add_argument("paths", nargs="+", help="HDF5 demonstration file(s)")
     p.add_argument("--sample", type=int, default=256, help="frames sampled for image mean/std (default 256)")

@@ -11,4 +11,5 @@ import sys
 from dail_jax.reproduce import main
 
 if __name__ == "__main__":
-  sys.exit(main())
+  from dail_jax.cli import guard
+  sys.exit(guard(main))  # an unexpected bad path or value: one line, exit 2 (--debug: the traceback)

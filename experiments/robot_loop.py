@@ -17,6 +17,12 @@ import sys
 
 
 def main(argv=None) -> int:
+    from dail_jax.cli import guard
+
+    return guard(_main, argv)  # a bad argument, artifact or path: one line, exit 2
+
+
+def _main(argv) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.robot_loop", description=__doc__.splitlines()[0])
     p.add_argument("--artifact", required=True, help="directory written by experiments.export")
     p.add_argument("--task", default=None, help="task (scene + rules); default: the artifact's task")

@@ -6,6 +6,8 @@
 
 Any config field can be overridden with --config.<dotted.key>=<value>; a rerun
 with the same --workdir resumes from its latest checkpoint. See docs/TRAINING.md.
+A bad value, or a --workdir that is a file or a non-empty directory of something else, prints
+one line and exits 2 before anything is compiled (--debug: the traceback).
 """
 
 from __future__ import annotations
@@ -18,12 +20,37 @@ flags:
   --config.KEY=VALUE         override one config field (e.g. --config.train.num_epochs=10)
   --workdir DIR              run directory: checkpoints/, tb/ (TensorBoard), config.json,
                              learning_curve.json/.png with --config.train.eval_every=N
+                             (new, empty, or a previous run's: nothing else is written into)
+  --debug                    tracebacks instead of one-line errors
 
 examples:
   # Pick at the CPU scale with a closed-loop learning curve every 500 steps on 32 fixed positions
   python -m experiments.train --config experiments/configs/pick.py:cpu \
       --config.dataset.path=data/pick_cpu.h5 --config.train.eval_every=500 --workdir runs/pick_cpu/t
 """
+
+
+RUN_MARKERS = ("config.json", "checkpoints", "learning_curve.json")  # what dail_jax.train writes first
+
+
+def is_run_dir(path: str) -> bool:
+    import os
+    return os.path.isdir(path) and any(os.path.exists(os.path.join(path, m)) for m in RUN_MARKERS)
+
+
+def check_run(cfg, workdir: str) -> None:
+    """Before anything is read or compiled: config values, the workdir (new, empty or a previous
+    run's; dail_jax.io's rule without --force: training adds files, it replaces no directory), and
+    an absolute dataset.path, so config.json and the checkpoints name the file from any directory."""
+    import os
+
+    from dail_jax import io
+    from dail_jax.config import check_config
+    check_config(cfg)
+    io.check_output(workdir, own=is_run_dir, flag="--workdir", tool="experiments.train",
+                    hint="choose another --workdir (a run directory holds config.json and checkpoints/)")
+    if cfg.dataset.path:
+        cfg.dataset.path = os.path.abspath(os.path.expanduser(cfg.dataset.path))
 
 
 def main(argv):
@@ -35,6 +62,7 @@ def main(argv):
     cfg, extra = parse_command_line(argv, extra=("workdir",))
     if "workdir" not in extra:
         raise ConfigError("missing --workdir DIR (where checkpoints and logs go)")
+    check_run(cfg, extra["workdir"])
     from dail_jax.train import TrainingDiverged, run
 
     try:
@@ -44,8 +72,11 @@ def main(argv):
     except TrainingDiverged as e:
         print(f"error: training stopped: {e}", file=sys.stderr)
         return 1
-    except (ValueError, FileNotFoundError) as e:
-        print(f"error: {str(e).splitlines()[0] if str(e) else type(e).__name__}", file=sys.stderr)
+    except (ValueError, OSError) as e:  # a run that cannot go on (data, resume): one line, exit 1
+        from dail_jax.cli import debugging, error_line
+        if debugging():
+            raise
+        print(f"error: {error_line(e)}", file=sys.stderr)
         return 1
     val = summary["val"]
     print(f"done: step {summary['step']}"
