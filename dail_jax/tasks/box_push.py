@@ -50,7 +50,7 @@ PHASE_NAMES = ("approach", "descend", "push", "hold")
 
 def default_config() -> ml_collections.ConfigDict:
   c = base.default_base_config()
-  c.episode_steps = 60
+  c.episode_steps = 80  # >= 2x the expert's median step the push counts at (docs/TASKS.md)
   c.home_q_noise = 0.03
   # sampler: box centre (m) and yaw (deg)
   c.box_x = (0.37, 0.42)

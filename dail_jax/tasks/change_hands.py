@@ -66,7 +66,7 @@ RIGHT_YAW = np.pi / 2  # right TCP x (finger axis) along world +y
 
 def default_config() -> ml_collections.ConfigDict:
   c = base.default_base_config()
-  c.episode_steps = 120
+  c.episode_steps = 190  # >= 2x the expert's median step the flip counts at (91, docs/TASKS.md)
   c.home_q_noise = 0.03
   # sampler (world frame): banana middle-capsule centre and the stem's yaw offset from -y
   c.banana_x = (0.40, 0.50)

@@ -37,7 +37,7 @@ PHASE_NAMES = ("left_approach", "left_descend", "left_close", "left_lift",
 
 def default_config() -> ml_collections.ConfigDict:
   c = base.default_base_config()
-  c.episode_steps = 80
+  c.episode_steps = 110  # >= 2x the expert's median step the orange counts at (53, docs/TASKS.md)
   # sampler (world frame, metres)
   c.x_range = (0.38, 0.52)
   c.apple_y = (0.06, 0.20)
