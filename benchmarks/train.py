@@ -3,6 +3,7 @@
     python benchmarks/train.py                       # pick config, batch 64, float32, all models + torch
     python benchmarks/train.py --batch 64 --steps 30 --dtype bfloat16
     python benchmarks/train.py --no-torch --models transformer
+    python benchmarks/train.py --models transformer --no-torch --no-policy --data host,device --data-batches 64,512
 
 Rows:
   jax   <model>  full    the real dail_jax.train step: gaze MDN on the 256x256 image + foveation +
@@ -11,6 +12,12 @@ Rows:
   torch transformer policy  the same policy, written layer for layer in PyTorch (same shapes and
                          parameter count, post-LN encoder, same loss, torch.optim.RAdam),
                          torch.compile'd; compare with the jax "policy" row on the same device
+
+  jax   <model>  hdf5    the full step fed as ``train.run`` feeds it from an HDF5 file (written
+                         first, synthetic episodes, uncompressed): the per-step host loader
+                         (gather + prefetch thread + host-to-device copy)
+  jax   <model>  device  the same file loaded into device memory once (``train.data_on_device``),
+                         batches gathered inside the jitted step
 
 Each row: compile/warm-up steps first (not timed), then ``--steps`` timed steps
 synchronised at the end (jax: block_until_ready; torch: cuda.synchronize).
@@ -102,6 +109,62 @@ def bench_jax_full(cfg, args):
 
     dt = _time(one, args.steps, args.warmup, lambda: jax.block_until_ready(box["s"]))
     return gbs, dt
+
+
+def write_synthetic_hdf5(cfg, path, rows):
+    """An uncompressed dail_jax HDF5 file of synthetic episodes (32 steps each) with >= rows steps."""
+    from dail_jax.data import DatasetMeta, Episode, write_dataset
+
+    rng = np.random.default_rng(0)
+    size = int(cfg.dataset.image_size)
+    eps = []
+    for i in range(-(-rows // 32)):
+        e = synthetic_episode(rng, 32, size)
+        eps.append(Episode(images=e["image"], state=e["state"], gaze=e["gaze"], action=e["action"],
+                           gripper_close=e["gripper_close"].astype(np.uint8),
+                           subtask=np.zeros(32, np.int8), success=np.ones(1, bool), seed=i,
+                           initial_qpos=np.zeros(3), initial_qvel=np.zeros(3)))
+    write_dataset(path, DatasetMeta(task="pick", subtask_names=("pick",), image_size=(size, size)), eps,
+                  compression="none")
+    return path
+
+
+def bench_jax_data(cfg, args, path, batch, mode):
+    """The full step at per-device ``batch`` fed from the HDF5 file by the host loader (``hdf5``)
+    or from device memory (``device``), as train.run does. -> (global batch, s/step, load s)."""
+    from dail_jax.data.loader import prefetch
+    from dail_jax.train_data import open_train_data
+
+    cfg = cfg.copy_and_resolve_references()
+    cfg.dataset.path = path
+    cfg.dataset.val_fraction = 0.0
+    cfg.train.batch_size_per_device = batch
+    data = open_train_data(cfg)
+    par = train.Parallel.over()
+    gbs = batch * par.num_devices * int(cfg.train.grad_accum_steps)
+    spe = data.train.num_steps // gbs
+    if spe < 1:
+        raise SystemExit(f"error: the benchmark file has {data.train.num_steps} steps, fewer than a batch of {gbs}")
+    tx = train.make_optimizer(cfg, 10 ** 6)
+    on_device = mode == "device"
+    step, _ = train.compile_steps(cfg, tx, par, 10 ** 6, on_device)
+    box = {"s": par.put_replicated(train.init_state(cfg, data, tx))}
+    order = (0, 0, spe, gbs, gbs, 0)
+    t0 = time.perf_counter()
+    if on_device:
+        arrays = par.put_replicated(data.train.arrays())
+        jax.block_until_ready(arrays)
+        rows = train._train_rows(data, *order)
+
+        def one():
+            box["s"], _ = step(box["s"], arrays, par.put_batch(next(rows)))
+    else:
+        batches = prefetch(train._train_batches(data, *order), name="bench-prefetch")
+
+        def one():
+            box["s"], _ = step(box["s"], par.put_batch(next(batches)))
+    load = time.perf_counter() - t0
+    return gbs, _time(one, args.steps, args.warmup, lambda: jax.block_until_ready(box["s"])), load
 
 
 def train_norm(b):
@@ -284,6 +347,10 @@ def main(argv=None):
     p.add_argument("--no-torch", action="store_true", help="skip the PyTorch twin")
     p.add_argument("--no-full", action="store_true", help="skip the full (gaze + policy) jax rows")
     p.add_argument("--torch-eager-opt", action="store_true", help="don't torch.compile the optimizer step")
+    p.add_argument("--no-policy", action="store_true", help="skip the policy-only jax rows")
+    p.add_argument("--data", default="", help="comma list of hdf5,device: the full step fed from an HDF5 file "
+                   "by the host loader and from device memory (train.data_on_device), side by side")
+    p.add_argument("--data-batches", default="64,512", help="per-device batches of the --data rows")
     p.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
                    help="config override, e.g. --override model.dropout=0.0 (repeatable)")
     args = p.parse_args(argv)
@@ -309,8 +376,27 @@ def main(argv=None):
         if not args.no_full:
             gbs, dt = bench_jax_full(cfg, args)
             emit(("jax " + jax.__version__, f"{jax_dev} x{jax.device_count()}", name, "full", gbs, dt))
-        dt = bench_jax_policy(cfg, args, inputs)
-        emit(("jax " + jax.__version__, jax_dev, name, "policy", args.batch, dt))
+        if not args.no_policy:
+            dt = bench_jax_policy(cfg, args, inputs)
+            emit(("jax " + jax.__version__, jax_dev, name, "policy", args.batch, dt))
+        modes = [m for m in args.data.split(",") if m]
+        if modes:
+            import tempfile
+            batches = [int(b) for b in args.data_batches.split(",") if b]
+            with tempfile.TemporaryDirectory(prefix="bench_train_") as tmp:
+                t0 = time.perf_counter()
+                path = write_synthetic_hdf5(cfg, os.path.join(tmp, "bench.h5"),
+                                            4 * max(batches) * jax.device_count() * int(cfg.train.grad_accum_steps))
+                print(f"benchmark file {path}: {os.path.getsize(path) / 2 ** 30:.2f} GiB written in "
+                      f"{time.perf_counter() - t0:.1f} s", flush=True)
+                for b in batches:
+                    for mode in modes:
+                        if mode not in ("hdf5", "device"):
+                            raise SystemExit(f"error: --data takes hdf5 and/or device, got {mode!r}")
+                        gbs, dt, load = bench_jax_data(cfg, args, path, b, mode)
+                        emit(("jax " + jax.__version__, f"{jax_dev} x{jax.device_count()}", name, mode, gbs, dt))
+                        if mode == "device":
+                            print(f"  (device load {load:.1f} s)", flush=True)
     torch_note = None
     if not args.no_torch:
         try:

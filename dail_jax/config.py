@@ -100,6 +100,13 @@ def base_config(task: str, dataset_name: str, mlp_hidden: int = 200) -> ml_colle
     c.train.checkpoint_every = 1000  # steps between "latest" checkpoints (also every epoch end)
     c.train.keep_latest = 2
     c.train.eval_batch_size_per_device = 64
+    # Gradient accumulation: each optimiser step averages the gradients of this many batches of
+    # batch_size_per_device (the paper's global batch of 512 = 64 x 8 V100s is 64 x 8 here on one
+    # device); steps, epochs and the schedule count optimiser steps.
+    c.train.grad_accum_steps = 1
+    # Training data in device memory, batches gathered inside the jitted step (no host loader):
+    # auto = on an accelerator when the split takes at most half of the device's memory; yes; no.
+    c.train.data_on_device = "auto"
     c.train.distributed = False  # call jax.distributed.initialize() (multi-host)
     c.train.progress = True  # tqdm bar
     # Compile with XLA's backend optimisation off (xla_backend_optimization_level=0): on CPU

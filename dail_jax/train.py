@@ -49,7 +49,7 @@ from dail_jax.logs import quiet_loggers
 from dail_jax.models import get_model
 from dail_jax.models.foveation import foveate
 from dail_jax.models.pipeline import gaze_inputs, normalize_action, normalize_state, to_float_image
-from dail_jax.train_data import TrainData, epoch_order, open_train_data
+from dail_jax.train_data import TRAIN_KEYS, TrainData, epoch_order, open_train_data
 
 METRIC_KEYS = ("loss", "gaze_nll", "policy", "l2", "l1", "angular", "bce")
 
@@ -138,30 +138,58 @@ def make_loss_fn(cfg):
     return loss_fn
 
 
-def make_train_step(cfg, tx, total_steps: int):
+def gather_rows(arrays: dict, rows):
+    """A batch from device-resident training data (inside the jitted step)."""
+    return {k: jnp.take(arrays[k], rows, axis=0) for k in TRAIN_KEYS}
+
+
+def make_train_step(cfg, tx, total_steps: int, on_device: bool = False):
+    """``train_step(state, batch)``, or with ``on_device`` ``train_step(state, arrays, rows)``
+    gathering the batch from device-resident data. With ``train.grad_accum_steps = K`` the
+    batch holds K micro-batches (row r in micro-batch r % K, so each micro-batch stays spread
+    over the data-parallel devices); their gradients are averaged in a ``lax.scan`` and the
+    optimiser steps once."""
     loss_fn = make_loss_fn(cfg)
     sched = lr_schedule(cfg.optim, total_steps)
+    accum = int(cfg.train.get("grad_accum_steps", 1))
+
+    def grads_of(params, norm, batch, rng):
+        def objective(p):
+            per = loss_fn(p, batch, norm, True, rng)
+            return per["loss"].mean(), per
+
+        (_, per), grads = jax.value_and_grad(objective, has_aux=True)(params)
+        return grads, {k: v.mean() for k, v in per.items()}
 
     def train_step(state, batch):
         rng, sub = jax.random.split(state["rng"])
+        if accum == 1:
+            grads, metrics = grads_of(state["params"], state["norm"], batch, sub)
+        else:
+            micro = jax.tree.map(lambda x: jnp.swapaxes(x.reshape((-1, accum) + x.shape[1:]), 0, 1), batch)
 
-        def objective(params):
-            per = loss_fn(params, batch, state["norm"], True, sub)
-            return per["loss"].mean(), per
+            def body(total, xs):
+                g, m = grads_of(state["params"], state["norm"], *xs)
+                return jax.tree.map(jnp.add, total, g), m
 
-        (_, per), grads = jax.value_and_grad(objective, has_aux=True)(state["params"])
+            zero = jax.tree.map(jnp.zeros_like, state["params"])
+            total, ms = jax.lax.scan(body, zero, (micro, jax.random.split(sub, accum)))
+            grads = jax.tree.map(lambda g: g / accum, total)
+            metrics = jax.tree.map(jnp.mean, ms)
         updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
         params = optax.apply_updates(state["params"], updates)
-        metrics = {k: v.mean() for k, v in per.items()}
         metrics["grad_norm"] = optax.tree.norm(grads)
         metrics["lr"] = sched(state["step"])
         new = dict(state, params=params, opt_state=opt_state, step=state["step"] + 1, rng=rng)
         return new, metrics
 
+    if on_device:
+        return lambda state, arrays, rows: train_step(state, gather_rows(arrays, rows))
     return train_step
 
 
-def make_eval_step(cfg):
+def make_eval_step(cfg, on_device: bool = False):
+    """``eval_step(params, norm, batch, mask)``; with ``on_device`` ``(params, norm, arrays, rows, mask)``."""
     loss_fn = make_loss_fn(cfg)
 
     def eval_step(params, norm, batch, mask):
@@ -170,6 +198,8 @@ def make_eval_step(cfg):
         sums["count"] = jnp.sum(mask)
         return sums
 
+    if on_device:
+        return lambda params, norm, arrays, rows, mask: eval_step(params, norm, gather_rows(arrays, rows), mask)
     return eval_step
 
 
@@ -213,21 +243,25 @@ _STEP_CACHE: dict = {}
 FAST_COMPILE_OPTIONS = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 
 
-def compile_steps(cfg, tx, par: Parallel, total_steps: int):
+def compile_steps(cfg, tx, par: Parallel, total_steps: int, on_device: bool = False):
     """The jitted train and eval steps. Memoised per (model/gaze/loss/optim config, total steps,
-    devices) so repeated runs in one process (sweeps, resume, tests) don't retrace."""
+    gradient accumulation, data placement, devices) so repeated runs in one process (sweeps,
+    resume, tests) don't retrace."""
     c = _config_json(cfg)
     fast = bool(cfg.train.xla_fast_compile)
     key = (json.dumps({k: c[k] for k in ("model", "gaze", "loss", "optim")}, sort_keys=True),
-           int(total_steps), tuple(d.id for d in par.mesh.devices.flat), fast)
+           int(total_steps), tuple(d.id for d in par.mesh.devices.flat), fast,
+           int(cfg.train.get("grad_accum_steps", 1)), bool(on_device))
     if key in _STEP_CACHE:
         return _STEP_CACHE[key]
     opts = FAST_COMPILE_OPTIONS if fast else None
-    train_step = jax.jit(make_train_step(cfg, tx, total_steps), in_shardings=(par.replicated, par.batch),
+    data_in = (par.replicated, par.batch) if on_device else (par.batch,)  # (arrays, rows) or (batch,)
+    train_step = jax.jit(make_train_step(cfg, tx, total_steps, on_device),
+                         in_shardings=(par.replicated,) + data_in,
                          out_shardings=(par.replicated, par.replicated), donate_argnums=(0,),
                          compiler_options=opts)
-    eval_step = jax.jit(make_eval_step(cfg),
-                        in_shardings=(par.replicated, par.replicated, par.batch, par.batch),
+    eval_step = jax.jit(make_eval_step(cfg, on_device),
+                        in_shardings=(par.replicated, par.replicated) + data_in + (par.batch,),
                         out_shardings=par.replicated, compiler_options=opts)
     _STEP_CACHE[key] = (train_step, eval_step)
     return train_step, eval_step
@@ -369,21 +403,54 @@ def config_from_meta(meta) -> ml_collections.ConfigDict:
 
 # ----------------------------------------------------------------------------- loop helpers
 
-def _train_batches(data: TrainData, seed: int, start_step: int, spe: int, global_bs: int,
-                   local_bs: int, proc: int) -> Iterator[dict]:
-    """Host batches from ``start_step`` on: epoch e's order is epoch_order(seed, e)."""
+def _train_rows(data: TrainData, seed: int, start_step: int, spe: int, global_bs: int,
+                local_bs: int, proc: int) -> Iterator[np.ndarray]:
+    """This process's training rows of every step from ``start_step`` on: epoch e's order is
+    epoch_order(seed, e)."""
     step = start_step
     while True:
         epoch, b = divmod(step, spe)
         order = epoch_order(seed, epoch, data.train.num_steps)
         for i in range(b, spe):
-            rows = order[i * global_bs:(i + 1) * global_bs][proc * local_bs:(proc + 1) * local_bs]
-            yield data.train.gather(rows)
+            yield order[i * global_bs:(i + 1) * global_bs][proc * local_bs:(proc + 1) * local_bs].astype(np.int32)
         step = (epoch + 1) * spe
 
 
-def evaluate(eval_step, params, norm, data: TrainData, par: Parallel, per_device: int) -> dict:
-    """Mean of every metric over the whole validation split (last batch padded and masked)."""
+def _train_batches(data: TrainData, *args) -> Iterator[dict]:
+    """Host batches of ``_train_rows`` (the per-step loader)."""
+    for rows in _train_rows(data, *args):
+        yield data.train.gather(rows)
+
+
+DATA_ON_DEVICE = ("auto", "yes", "no")
+
+
+def data_on_device(cfg, data: TrainData, par: "Parallel") -> bool:
+    """Whether ``train.data_on_device`` puts the training data in device memory: ``yes``,
+    ``no``, or ``auto`` = on one process with an accelerator whose memory holds the train and
+    validation splits in at most half of it."""
+    mode = str(cfg.train.get("data_on_device", "auto")).lower()
+    if mode not in DATA_ON_DEVICE:
+        raise ValueError(f"train.data_on_device must be one of {', '.join(DATA_ON_DEVICE)}, got {mode!r}")
+    if mode == "no":
+        return False
+    if jax.process_count() > 1:  # each process reads only its rows; the arrays would be global
+        if mode == "yes":
+            raise ValueError("train.data_on_device=yes is single-process only; use auto or no with train.distributed")
+        return False
+    if mode == "yes":
+        return True
+    dev = par.mesh.devices.flat[0]
+    if dev.platform == "cpu":
+        return False
+    limit = (dev.memory_stats() or {}).get("bytes_limit")
+    need = data.train.nbytes(data.image_size) + data.val.nbytes(data.image_size)
+    return limit is not None and need <= 0.5 * float(limit)
+
+
+def evaluate(eval_step, params, norm, data: TrainData, par: Parallel, per_device: int, arrays=None) -> dict:
+    """Mean of every metric over the whole validation split (last batch padded and masked);
+    ``arrays``: the split in device memory (``eval_step`` then gathers the rows itself)."""
     gbs = per_device * par.num_devices
     lbs = per_device * par.num_local_devices
     proc = jax.process_index()
@@ -394,8 +461,10 @@ def evaluate(eval_step, params, norm, data: TrainData, par: Parallel, per_device
         mask = (rows < n).astype(np.float32)
         rows = np.minimum(rows, n - 1)
         sl = slice(proc * lbs, (proc + 1) * lbs)
-        batch = data.val.gather(rows[sl])
-        out = eval_step(params, norm, par.put_batch(batch), par.put_batch(mask[sl]))
+        if arrays is not None:
+            out = eval_step(params, norm, arrays, par.put_batch(rows[sl].astype(np.int32)), par.put_batch(mask[sl]))
+        else:
+            out = eval_step(params, norm, par.put_batch(data.val.gather(rows[sl])), par.put_batch(mask[sl]))
         sums = out if sums is None else jax.tree.map(jnp.add, sums, out)
     sums = jax.device_get(sums)
     count = float(sums.pop("count"))
@@ -457,8 +526,11 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None, close
     par = Parallel.over(devices)
     data = data if data is not None else open_train_data(cfg)
     t = cfg.train
-    gbs = int(t.batch_size_per_device) * par.num_devices
-    lbs = int(t.batch_size_per_device) * par.num_local_devices
+    accum = int(t.get("grad_accum_steps", 1))
+    if accum < 1:
+        raise ValueError(f"train.grad_accum_steps must be >= 1, got {accum}")
+    gbs = int(t.batch_size_per_device) * par.num_devices * accum
+    lbs = int(t.batch_size_per_device) * par.num_local_devices * accum
     spe = data.train.num_steps // gbs
     if spe < 1:
         raise ValueError(f"the training split has {data.train.num_steps} steps, fewer than one global "
@@ -474,7 +546,8 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None, close
     if best_by == "success" and (eval_every <= 0 or closed_loop is None):
         raise ValueError("train.best_by=success needs closed-loop evaluation: set --config.train.eval_every=N (> 0)")
     tx = make_optimizer(cfg, total)
-    train_step, eval_step = compile_steps(cfg, tx, par, total)
+    on_device = data_on_device(cfg, data, par)
+    train_step, eval_step = compile_steps(cfg, tx, par, total, on_device)
     state = par.put_replicated(init_state(cfg, data, tx))
     os.makedirs(workdir, exist_ok=True)
     ckpt = Checkpoints(workdir, int(t.keep_latest), best_by)
@@ -497,7 +570,7 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None, close
         return {"config": cfg_json, "dataset": {"name": data.name, "hash": data.hash},
                 "norm": {k: [float(x) for x in v] for k, v in data.norm.items()},
                 "step": step, "epoch": epoch, "val": val, "num_devices": par.num_devices,
-                "global_batch": gbs}
+                "global_batch": gbs, "grad_accum_steps": accum}
 
     writer = None
     if jax.process_index() == 0:
@@ -507,13 +580,25 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None, close
     bar = tqdm(total=total, initial=step, desc=f"train {cfg.model.name}", unit="step", dynamic_ncols=True,
                disable=not (t.progress and jax.process_index() == 0))
     log(f"{data.name}: {data.train.num_steps} train / {data.val.num_steps} val steps; "
-        f"{par.num_devices} device(s), global batch {gbs}, {spe} steps/epoch, {total} steps")
+        f"{par.num_devices} device(s), global batch {gbs}"
+        + (f" ({accum} accumulated batches of {gbs // accum})" if accum > 1 else "")
+        + f", {spe} steps/epoch, {total} steps")
 
     metrics = _Metrics()
     last = {"train": None, "val": None}
     history: list[dict] = []  # one entry per host sync: mean train metrics since the previous one
-    batches = prefetch(_train_batches(data, int(cfg.seed), step, spe, gbs, lbs, jax.process_index()),
-                       name="dail_jax-train-prefetch")
+    order = (int(cfg.seed), step, spe, gbs, lbs, jax.process_index())
+    dev_train = dev_val = None
+    if on_device:
+        t0 = time.perf_counter()
+        dev_train = par.put_replicated(data.train.arrays())
+        dev_val = par.put_replicated(data.val.arrays()) if data.val.num_steps > 0 else None
+        jax.block_until_ready(dev_train)
+        gib = (data.train.nbytes(data.image_size) + data.val.nbytes(data.image_size)) / 2 ** 30
+        log(f"training data in device memory: {gib:.2f} GiB in {time.perf_counter() - t0:.1f} s")
+        batches = (par.put_batch(rows) for rows in _train_rows(data, *order))
+    else:
+        batches = (par.put_batch(b) for b in prefetch(_train_batches(data, *order), name="dail_jax-train-prefetch"))
     t_log, step_log = time.perf_counter(), step
 
     def flush_logs():
@@ -554,8 +639,10 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None, close
         if curve and step == 0:
             closed_loop_eval()  # the untrained policy: the curve's first point
         while step < total:
-            batch = par.put_batch(next(batches))
-            state, m = train_step(state, batch)
+            if on_device:
+                state, m = train_step(state, dev_train, next(batches))
+            else:
+                state, m = train_step(state, next(batches))
             step += 1
             metrics.add(step, m)
             bar.update(1)
@@ -567,7 +654,7 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None, close
                 val = None
                 if data.val.num_steps > 0:
                     val = evaluate(eval_step, state["params"], state["norm"], data, par,
-                                   int(t.eval_batch_size_per_device))
+                                   int(t.eval_batch_size_per_device), dev_val)
                     last["val"] = val
                     if not math.isfinite(val["loss"]):
                         raise TrainingDiverged(f"validation loss became {val['loss']} after epoch {epoch}; "

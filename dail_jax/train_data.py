@@ -7,6 +7,8 @@ each host of a multi-host run can read only its own slice of a global batch.
 
     TrainData(name, hash, norm, train: Split, val: Split)
     Split.num_steps, Split.gather(rows) -> batch dict of numpy arrays
+    Split.arrays() -> the whole split (``train.data_on_device``: put on the device once, batches
+                      gathered inside the jitted step)
 
 Two providers:
   * ``dataset.path`` set -> the HDF5 files of ``dail_jax.data`` through its
@@ -41,6 +43,24 @@ STD_FLOOR = 1e-4  # same floors as dail_jax.data.stats
 class Split:
     num_steps: int
     gather: Callable[[np.ndarray], dict]
+
+    def arrays(self, chunk: int = 4096) -> dict:
+        """The whole split as one host array per key (for device-resident training data),
+        gathered ``chunk`` rows at a time into preallocated arrays (peak host memory: the split
+        once, not twice)."""
+        out = None
+        for start in range(0, self.num_steps, chunk):
+            rows = np.arange(start, min(start + chunk, self.num_steps))
+            b = self.gather(rows)
+            if out is None:
+                out = {k: np.empty((self.num_steps,) + np.shape(b[k])[1:], np.asarray(b[k]).dtype) for k in TRAIN_KEYS}
+            for k in TRAIN_KEYS:
+                out[k][rows] = b[k]
+        return out or {}
+
+    def nbytes(self, image_size: int) -> int:
+        """Bytes of ``arrays()``: uint8 images and float32 low-dim rows."""
+        return int(self.num_steps) * (int(image_size) ** 2 * 3 + 4 * (22 + 2 + 14 + 2))
 
 
 @dataclasses.dataclass(frozen=True)

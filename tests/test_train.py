@@ -277,3 +277,31 @@ def test_trains_from_dail_jax_data_hdf5(tmp_path):
     # A wrong image size is a one-line config error, not a crash deep in jit.
     with pytest.raises(ConfigError, match="dataset.image_size"):
         open_train_data(smoke(**{"dataset.path": path, "dataset.image_size": 128}))
+
+
+# ----------------------------------------------------------------------------- data on the device
+
+def test_device_resident_data_and_gradient_accumulation_match_the_host_loader(tmp_path):
+    """train.data_on_device=yes gathers the same rows inside the step as the host loader does
+    (same params); 2 accumulated batches of 4 take the step one batch of 8 takes."""
+    def params_after(name, **kw):
+        cfg = smoke(**{"train.max_steps": 4, "train.batch_size_per_device": 8, **kw})  # one epoch
+        s = train.run(cfg, str(tmp_path / name))
+        return s, [np.asarray(x, np.float64) for x in jax.tree_util.tree_leaves(s["state"]["params"])]
+
+    host, p_host = params_after("host", **{"train.data_on_device": "no"})
+    dev, p_dev = params_after("dev", **{"train.data_on_device": "yes"})
+    acc, p_acc = params_after("acc", **{"train.data_on_device": "yes", "train.batch_size_per_device": 4,
+                                        "train.grad_accum_steps": 2})
+    for a, b in zip(p_host, p_dev):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(host["val"]["loss"], dev["val"]["loss"], rtol=1e-6)
+    for a, b in zip(p_host, p_acc):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+    init = train.init_state(smoke(), open_train_data(smoke()), train.make_optimizer(smoke(), 3))["params"]
+    moved = [float(np.abs(np.asarray(a) - b).max()) for a, b in zip(jax.tree_util.tree_leaves(init), p_host)]
+    assert max(moved) > 1e-4  # it trained
+    _, meta = train.restore_checkpoint(str(tmp_path / "acc"), which="latest")
+    assert meta["global_batch"] == 8 and meta["grad_accum_steps"] == 2
+    with pytest.raises(ValueError, match="data_on_device"):
+        train.run(smoke(**{"train.data_on_device": "maybe"}), str(tmp_path / "bad"))
