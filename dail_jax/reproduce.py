@@ -90,6 +90,9 @@ class Scale:
   demo_compression: str = "gzip"  # image chunks of the demo files (see demos.generate)
   seeds: tuple = SEEDS  # training seeds of every model (the paper: 0 and 1)
   models: tuple = ()  # the models trained (a subset of the paper's; () = all of them)
+  # the global batch of every training (0 = the config's per-device batch x devices): the
+  # per-device batch becomes global_batch / devices (the paper: 64 per V100 x 8 = 512)
+  global_batch: int = 0
   # What this scale is and is not evidence of, printed at the top of RESULTS.md; formatted with
   # ``scale=`` this Scale, so the text cannot drift from the numbers it describes.
   note: str = ""
@@ -107,7 +110,7 @@ SCALES = {
                         "expected."),
     # GPU: the paper's demo counts, 256 px, paper configs (RAdam lr 1e-5, 100 epochs), 1024 worlds.
     "full": Scale("full", ("pick", "box_push", "change_hands", "knot_tying"), None, 256, 256, "", {}, 1024, None,
-                  256, False, eval_groups="per_model",
+                  256, False, eval_groups="per_model", global_batch=512, demo_compression="none",
                   note="Full scale: paper demonstration counts, {scale.image_size}-px images, the paper's training "
                        "configs, {scale.eval_episodes} evaluation initial positions per task."),
     # CPU, <= 45 min on 2 cores, Pick only: a policy that learns (experiments/configs/pick.py:cpu
@@ -328,6 +331,13 @@ def train_config(scale: Scale, unit: Unit, model: str, seed: int, data_path: str
   cfg = load_config(os.path.join(ROOT, "experiments", "configs", f"{unit.task}.py:{arg}"))
   set_override(cfg, "dataset.path", os.path.abspath(data_path))
   set_override(cfg, "seed", str(seed))
+  if scale.global_batch:
+    import jax
+    ndev = jax.device_count()
+    if scale.global_batch % ndev:
+      raise ReproduceError(f"the {scale.name} scale's global batch {scale.global_batch} is not divisible by "
+                           f"{ndev} devices")
+    set_override(cfg, "train.batch_size_per_device", str(scale.global_batch // ndev))
   for k, v in scale.train_overrides.items():
     set_override(cfg, k, str(v))
   return cfg
@@ -548,6 +558,9 @@ def build_report(scale: Scale, out: str, task_names, stage_log: list, json_name:
        "when all its comparisons are wins, *not reproduced* when none is, *mixed* otherwise).", ""]
   if scale.note:
     L += [scale.note.format(scale=scale), ""]
+  if scale.train_overrides:
+    L += ["Training overrides of this run (after each model's config): "
+          + ", ".join(f"`{k}={v}`" for k, v in scale.train_overrides.items()) + ".", ""]
   L += ["## Claims", ""] + [claims[k]["sentence"] for k in CLAIMS] + [""]
   L += ["## Training budgets", "", "| task/model | optimizer | lr | batch/device | epochs | max steps | steps run | val loss |",
         "|---|---|---|---|---|---|---|---|"]
@@ -660,7 +673,13 @@ def stages(scale: Scale, out: str, task_names, progress: bool, video: int = 0):
   for t in task_names:
     for u in units_for(t):
       p = Paths(out, u)
-      yield f"{u.key}/demos", p.data, (lambda p=p: stage_demos(scale, p, progress))
+      readers = [p.train_done(m, s) for m, s, _ in labels_for(t, scale.seeds, scale)]
+      if t != "knot_tying" and scale.attention_offline:
+        readers += [os.path.join(p.attention(s), "attention.json") for s in scale.seeds]
+      # the demos are only read by training and offline attention: once those are done (e.g. a
+      # run copied back with --resume-from), they are not generated again
+      done = p.data if not all(os.path.exists(r) for r in readers) else readers[0]
+      yield f"{u.key}/demos", done, (lambda p=p: stage_demos(scale, p, progress))
       for m, s, label in labels_for(t, scale.seeds, scale):
         yield (f"{u.key}/train/{label}", p.train_done(m, s),
                (lambda p=p, m=m, s=s: stage_train(scale, p, m, s, progress)))
@@ -674,13 +693,54 @@ def stages(scale: Scale, out: str, task_names, progress: bool, video: int = 0):
                (lambda p=p, s=s: stage_attention(scale, p, s, progress)))
 
 
-def run(scale_name: str, out: str, task_names=None, *, progress: bool = True, results_path: str | None = None,
+def customise(scale: Scale, models=None, seeds=None, train_sets=()) -> Scale:
+  """The scale with other models, seeds, or extra training overrides (``KEY=VALUE`` strings,
+  applied after the scale's own; they are part of the report's header)."""
+  extra = {}
+  for kv in train_sets:
+    k, sep, v = kv.partition("=")
+    if not sep or not k:
+      raise ReproduceError(f"--train-set expects KEY=VALUE (a training config field), got {kv!r}")
+    extra[k] = v
+  paper = ("transformer", "baseline", "baseline_gap")
+  for m in models or ():
+    if m not in paper:
+      raise ReproduceError(f"--models: unknown model {m!r}; valid: {', '.join(paper)}")
+  return dataclasses.replace(scale, models=tuple(models) if models else scale.models,
+                             seeds=tuple(int(x) for x in seeds) if seeds else scale.seeds,
+                             train_overrides={**scale.train_overrides, **extra})
+
+
+def resume_from(src: str, out: str) -> int:
+  """Copy a previous work directory's outputs (e.g. unpacked from a GPU call's tarball) into
+  ``out`` without replacing anything there; the stages they complete are then skipped and a
+  checkpointed training continues. Returns the number of files copied."""
+  import shutil
+  if not os.path.isdir(src):
+    raise ReproduceError(f"--resume-from {src}: not a directory")
+  n = 0
+  for root, _, files in os.walk(src):
+    rel = os.path.relpath(root, src)
+    for f in files:
+      dst = os.path.join(out, rel, f)
+      if not os.path.exists(dst):
+        os.makedirs(os.path.dirname(dst), exist_ok=True)
+        shutil.copy2(os.path.join(root, f), dst)
+        n += 1
+  return n
+
+
+def run(scale_name: "str | Scale", out: str, task_names=None, *, progress: bool = True, results_path: str | None = None,
         log=print, video: int = 0, max_seconds: float | None = None, force_report: bool = False) -> dict:
-  """Run the missing stages, then (re)write the report. With ``max_seconds`` no stage is STARTED
-  after that much time; the result then has finished=False and no report (run again)."""
-  if scale_name not in SCALES:
+  """Run the missing stages, then (re)write the report. ``scale_name``: a name of SCALES or a
+  Scale (``customise``). With ``max_seconds`` no stage is STARTED after that much time; the
+  result then has finished=False and no report (run again)."""
+  if isinstance(scale_name, Scale):
+    scale = scale_name
+  elif scale_name not in SCALES:
     raise ReproduceError(f"unknown --scale {scale_name!r}; valid: {', '.join(SCALES)}")
-  scale = SCALES[scale_name]
+  else:
+    scale = SCALES[scale_name]
   from dail_jax import tasks
   task_names = tuple(task_names or scale.tasks)
   for t in task_names:
@@ -754,6 +814,14 @@ def main(argv=None) -> int:
   p.add_argument("--no-fast-compile", action="store_true",
                  help="smoke: keep XLA's backend optimisation on (slower compiles, faster physics)")
   p.add_argument("--no-progress", action="store_true", help="no progress bars (logs, CI)")
+  p.add_argument("--models", default=None, help="comma list of the models to train (default: the scale's)")
+  p.add_argument("--seeds", default=None, help="comma list of training seeds (default: the scale's)")
+  p.add_argument("--train-set", action="append", default=[], metavar="KEY=VALUE",
+                 help="training config override for every model, after the scale's (repeatable), "
+                      "e.g. --train-set train.max_steps=5000")
+  p.add_argument("--resume-from", default=None, metavar="DIR",
+                 help="copy DIR's outputs (a previous --out, e.g. unpacked from a GPU call) into --out first: "
+                      "finished stages are skipped, a checkpointed training continues")
   a = p.parse_args(sys.argv[1:] if argv is None else argv)
   if SCALES[a.scale].fast_compile and not a.no_fast_compile:
     add_xla_flags(FAST_COMPILE_XLA_FLAGS, unless="xla_backend_optimization_level")
@@ -763,7 +831,11 @@ def main(argv=None) -> int:
   from dail_jax.evaluation.core import EvalError
   t0 = time.perf_counter()
   try:
-    r = run(a.scale, out, task_names, progress=not a.no_progress, results_path=results, video=a.video,
+    split = lambda x: [v for v in (x or "").split(",") if v]
+    scale = customise(SCALES[a.scale], split(a.models), split(a.seeds), a.train_set)
+    if a.resume_from:
+      print(f"resume: {resume_from(a.resume_from, out)} files copied from {a.resume_from} into {out}")
+    r = run(scale, out, task_names, progress=not a.no_progress, results_path=results, video=a.video,
             max_seconds=a.max_seconds, force_report=a.force_report)
   except (ReproduceError, EvalError) as e:
     print(f"error: {e}", file=sys.stderr)

@@ -269,3 +269,33 @@ def test_bad_arguments_one_line(tmp_path, capsys, monkeypatch):
   assert rp.FAST_COMPILE_XLA_FLAGS in os.environ["XLA_FLAGS"]
   assert rp.main(["--scale", "smoke", "--video", "-1", "--out", str(tmp_path / "o")]) == 2
   assert "--video must be >= 0" in capsys.readouterr().err
+
+
+def test_one_call_full_pick_stages_and_resume_from(tmp_path):
+  """--scale full --tasks pick --models transformer --seeds 0: one model, the paper's global batch;
+  a work directory copied back with --resume-from skips what it finished, demos included."""
+  sc = rp.customise(rp.SCALES["full"], ["transformer"], ["0"], ["train.max_steps=5000"])
+  assert sc.global_batch == 512 and sc.train_overrides == {"train.max_steps": "5000"}
+  names = [n for n, _, _ in rp.stages(sc, str(tmp_path / "a"), ["pick"], False)]
+  assert names == ["pick/demos", "pick/train/transformer_s0", "pick/evaluate/transformer",
+                   "pick/attention/transformer_s0"]
+  cfg = rp.train_config(sc, rp.Unit("pick"), "transformer", 0, str(tmp_path / "d.h5"))
+  import jax
+  assert cfg.train.batch_size_per_device * jax.device_count() == 512 and cfg.train.max_steps == 5000
+  with pytest.raises(rp.ReproduceError, match="--models"):
+    rp.customise(sc, ["mlp"])
+  with pytest.raises(rp.ReproduceError, match="KEY=VALUE"):
+    rp.customise(sc, train_sets=["train.max_steps"])
+  # a finished training copied back: the demos are not generated again, the evaluation still runs
+  src = tmp_path / "back"
+  p = rp.Paths(str(src), rp.Unit("pick"))
+  os.makedirs(p.run("transformer", 0))
+  open(p.train_done("transformer", 0), "w").write("{}")
+  os.makedirs(p.attention(0))
+  open(os.path.join(p.attention(0), "attention.json"), "w").write("{}")
+  out = tmp_path / "b"
+  os.makedirs(out / "runs")
+  assert rp.resume_from(str(src), str(out)) == 2
+  assert rp.resume_from(str(src), str(out)) == 0  # nothing replaced
+  todo = [n for n, done, _ in rp.stages(sc, str(out), ["pick"], False) if not os.path.exists(done)]
+  assert todo == ["pick/evaluate/transformer"]
