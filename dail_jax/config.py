@@ -310,8 +310,9 @@ def check_config(cfg: ml_collections.ConfigDict) -> None:
             raise ConfigError(f"--config.{key} must be {what}, got {value!r}")
 
     t, m, d = cfg.train, cfg.model, cfg.dataset
-    for key in ("batch_size_per_device", "eval_batch_size_per_device"):
-        need(int(t[key]) >= 1, f"train.{key}", t[key], ">= 1")
+    for key in ("batch_size_per_device", "eval_batch_size_per_device", "grad_accum_steps"):
+        if key in t:
+            need(int(t[key]) >= 1, f"train.{key}", t[key], ">= 1")
     need(int(t.num_epochs) >= 1 or int(t.max_steps) >= 1, "train.num_epochs", t.num_epochs,
          ">= 1 (or set train.max_steps >= 1)")
     need(int(t.max_steps) >= 0, "train.max_steps", t.max_steps, ">= 0 (0: num_epochs decides)")

@@ -235,6 +235,7 @@ def test_train_and_make_pretrained_refuse_user_paths(capsys, tmp_path, user_file
 
 @pytest.mark.parametrize("override,must", [
     ("train.batch_size_per_device=0", "train.batch_size_per_device must be >= 1"),
+    ("train.grad_accum_steps=0", "train.grad_accum_steps must be >= 1"),
     ("model.crop_size=80", "model.crop_size must be between 1 and dataset.image_size (64)"),
     ("dataset.image_size=4", "dataset.image_size must be >= 8"),
 ])
