@@ -107,6 +107,9 @@ def base_config(task: str, dataset_name: str, mlp_hidden: int = 200) -> ml_colle
     # Training data in device memory, batches gathered inside the jitted step (no host loader):
     # auto = on an accelerator when the split takes at most half of the device's memory; yes; no.
     c.train.data_on_device = "auto"
+    # Stop (checkpoint, last learning-curve point) once the run has taken this many seconds of
+    # wall time (0 = off): a training that must fit a fixed time slot, e.g. one GPU call.
+    c.train.max_seconds = 0.0
     c.train.distributed = False  # call jax.distributed.initialize() (multi-host)
     c.train.progress = True  # tqdm bar
     # Compile with XLA's backend optimisation off (xla_backend_optimization_level=0): on CPU

@@ -353,7 +353,8 @@ def stage_train(scale: Scale, p: Paths, model: str, seed: int, progress: bool) -
   from dail_jax.evaluation.curve import learning_curve_hook
   hook = learning_curve_hook(cfg, p.run(model, seed), task=unit_task(p.unit), progress=progress)
   summary = train.run(cfg, p.run(model, seed), closed_loop=hook)
-  info = {"model": model, "seed": seed, "step": int(summary["step"]), "seconds": time.perf_counter() - t0,
+  info = {"model": model, "seed": seed, "step": int(summary["step"]), "total_steps": int(summary["total_steps"]),
+          "stopped_by_time": int(summary["step"]) < int(summary["total_steps"]), "seconds": time.perf_counter() - t0,
           "lr": float(cfg.optim.lr), "optimizer": str(cfg.optim.name), "batch_size": int(cfg.train.batch_size_per_device),
           "num_epochs": int(cfg.train.num_epochs), "max_steps": int(cfg.train.max_steps),
           "val_loss": (summary.get("val") or {}).get("loss"), "best_step": summary.get("best_step")}
@@ -674,7 +675,7 @@ def stages(scale: Scale, out: str, task_names, progress: bool, video: int = 0):
     for u in units_for(t):
       p = Paths(out, u)
       readers = [p.train_done(m, s) for m, s, _ in labels_for(t, scale.seeds, scale)]
-      if t != "knot_tying" and scale.attention_offline:
+      if t != "knot_tying" and scale.attention_offline and scale.attention_episodes:
         readers += [os.path.join(p.attention(s), "attention.json") for s in scale.seeds]
       # the demos are only read by training and offline attention: once those are done (e.g. a
       # run copied back with --resume-from), they are not generated again
@@ -686,16 +687,17 @@ def stages(scale: Scale, out: str, task_names, progress: bool, video: int = 0):
       for g, labels in eval_groups(scale, t):
         yield (f"{u.key}/evaluate/{g}", os.path.join(p.eval(g), "results.json"),
                (lambda p=p, g=g, labels=labels: stage_evaluate(scale, p, g, labels, progress, video)))
-      if t == "knot_tying":  # claim (d) is about Pick and BoxPush; no attention stage here
+      if t == "knot_tying" or not scale.attention_episodes:  # claim (d) is about Pick and BoxPush
         continue
       for s in scale.seeds:
         yield (f"{u.key}/attention/transformer_s{s}", os.path.join(p.attention(s), "attention.json"),
                (lambda p=p, s=s: stage_attention(scale, p, s, progress)))
 
 
-def customise(scale: Scale, models=None, seeds=None, train_sets=()) -> Scale:
+def customise(scale: Scale, models=None, seeds=None, train_sets=(), attention: bool = True) -> Scale:
   """The scale with other models, seeds, or extra training overrides (``KEY=VALUE`` strings,
-  applied after the scale's own; they are part of the report's header)."""
+  applied after the scale's own; they are part of the report's header); ``attention=False``
+  drops the attention stages (claim (d) then has no comparisons)."""
   extra = {}
   for kv in train_sets:
     k, sep, v = kv.partition("=")
@@ -708,7 +710,8 @@ def customise(scale: Scale, models=None, seeds=None, train_sets=()) -> Scale:
       raise ReproduceError(f"--models: unknown model {m!r}; valid: {', '.join(paper)}")
   return dataclasses.replace(scale, models=tuple(models) if models else scale.models,
                              seeds=tuple(int(x) for x in seeds) if seeds else scale.seeds,
-                             train_overrides={**scale.train_overrides, **extra})
+                             train_overrides={**scale.train_overrides, **extra},
+                             attention_episodes=scale.attention_episodes if attention else 0)
 
 
 def resume_from(src: str, out: str) -> int:
@@ -819,6 +822,7 @@ def main(argv=None) -> int:
   p.add_argument("--train-set", action="append", default=[], metavar="KEY=VALUE",
                  help="training config override for every model, after the scale's (repeatable), "
                       "e.g. --train-set train.max_steps=5000")
+  p.add_argument("--no-attention", action="store_true", help="skip the attention stages (claim (d))")
   p.add_argument("--resume-from", default=None, metavar="DIR",
                  help="copy DIR's outputs (a previous --out, e.g. unpacked from a GPU call) into --out first: "
                       "finished stages are skipped, a checkpointed training continues")
@@ -832,7 +836,7 @@ def main(argv=None) -> int:
   t0 = time.perf_counter()
   try:
     split = lambda x: [v for v in (x or "").split(",") if v]
-    scale = customise(SCALES[a.scale], split(a.models), split(a.seeds), a.train_set)
+    scale = customise(SCALES[a.scale], split(a.models), split(a.seeds), a.train_set, attention=not a.no_attention)
     if a.resume_from:
       print(f"resume: {resume_from(a.resume_from, out)} files copied from {a.resume_from} into {out}")
     r = run(scale, out, task_names, progress=not a.no_progress, results_path=results, video=a.video,

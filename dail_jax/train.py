@@ -521,6 +521,7 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None, close
 
     Returns a summary: final step, last train/val metrics, best val loss.
     """
+    t_start = time.perf_counter()
     if cfg.train.distributed:
         jax.distributed.initialize()  # env (coordinator, process id/count) from the cluster
     par = Parallel.over(devices)
@@ -543,6 +544,7 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None, close
     if best_by not in ("val_loss", "success"):
         raise ValueError(f"train.best_by must be val_loss or success, got {best_by!r}")
     eval_every = int(t.get("eval_every", 0))
+    max_seconds = float(t.get("max_seconds", 0.0))
     if best_by == "success" and (eval_every <= 0 or closed_loop is None):
         raise ValueError("train.best_by=success needs closed-loop evaluation: set --config.train.eval_every=N (> 0)")
     tx = make_optimizer(cfg, total)
@@ -646,8 +648,10 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None, close
             step += 1
             metrics.add(step, m)
             bar.update(1)
+            out_of_time = max_seconds > 0 and time.perf_counter() - t_start > max_seconds
+            final = step == total or out_of_time
             end_of_epoch = step % spe == 0
-            if step % t.log_every == 0 or end_of_epoch or step == total:
+            if step % t.log_every == 0 or end_of_epoch or final:
                 flush_logs()
             if end_of_epoch:
                 epoch = step // spe - 1
@@ -672,19 +676,23 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None, close
                     bar.write(f"epoch {epoch}: step {step} train loss {last['train']['loss']:.5g} "
                               f"val loss {val['loss']:.5g} (policy {val['policy']:.5g}, "
                               f"gaze nll {val['gaze_nll']:.5g})")
-            elif step % t.checkpoint_every == 0 or step == total:
+            elif step % t.checkpoint_every == 0 or final:
                 flush_logs()  # never checkpoint a state whose steps were not checked finite
                 ckpt.save_latest(step, state, meta(step // spe))
                 last_saved = step
                 if writer is not None:
                     writer.flush()
-            if curve and (step % eval_every == 0 or step == total):
+            if curve and (step % eval_every == 0 or final):
                 closed_loop_eval()
+            if out_of_time:
+                log(f"train.max_seconds={max_seconds:g} reached at step {step} of {total}; latest checkpoint "
+                    f"{step} in {ckpt_dir} (raise max_seconds and rerun to continue)")
+                break
     finally:
         bar.close()
         if writer is not None:
             writer.close()
         ckpt.close()
     best = ckpt.best.best_step() if ckpt.best.all_steps() else None
-    return {"step": step, "train": last["train"], "val": last["val"], "best_step": best,
+    return {"step": step, "total_steps": total, "train": last["train"], "val": last["val"], "best_step": best,
             "history": history, "state": state}

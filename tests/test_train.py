@@ -305,3 +305,12 @@ def test_device_resident_data_and_gradient_accumulation_match_the_host_loader(tm
     assert meta["global_batch"] == 8 and meta["grad_accum_steps"] == 2
     with pytest.raises(ValueError, match="data_on_device"):
         train.run(smoke(**{"train.data_on_device": "maybe"}), str(tmp_path / "bad"))
+
+
+def test_max_seconds_stops_with_a_checkpoint_and_resumes(tmp_path):
+    wd = str(tmp_path / "run")
+    s = train.run(smoke(**{"train.max_steps": 40, "train.max_seconds": 1e-3}), wd)
+    assert s["step"] == 1 < s["total_steps"]  # the time was up after the first step
+    _, meta = train.restore_checkpoint(wd, which="latest")
+    assert meta["step"] == 1
+    assert train.run(smoke(**{"train.max_steps": 3}), wd)["step"] == 3  # continues from step 1
