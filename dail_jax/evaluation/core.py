@@ -183,8 +183,8 @@ class ComposedOverride(ActionOverride):
 
 @dataclasses.dataclass(frozen=True)
 class StretchTieOverride(ActionOverride):
-  """The paper's programmed final tie: once the task's last subtask is achieved (KnotTying: both
-  rope ends held), both hands stretch apart for ``steps`` steps, whatever the policy outputs: the
+  """The paper's programmed final tie: once the task's last subtask has counted (KnotTying: both
+  rope ends held for ``success_hold_steps``, tasks.base.score_step), both hands stretch apart for ``steps`` steps, whatever the policy outputs: the
   left to +y, the right to -y by the task's ``stretch_dy`` at ``stretch_z``, grippers closed,
   orientation kept. The same motion as the expert's ``stretch`` phase; it comes after the last
   scored subtask, so it changes no success rate, only the tie metrics."""
@@ -203,7 +203,7 @@ class StretchTieOverride(ActionOverride):
   def apply(self, on, env_state, task_state, carry, action, close):
     cfg = self.task.config
     pos, eul, _, _ = self.task.tcp(env_state)
-    start = on[self.switch] & (carry["fired"] < 0) & task_state.achieved[-1]
+    start = on[self.switch] & (carry["fired"] < 0) & task_state.success[-1]
     dy = jnp.asarray([cfg.stretch_dy, -cfg.stretch_dy], jnp.float32)
     tgt_new = jnp.stack([pos[:, 0], pos[:, 1] + dy, jnp.full((2,), cfg.stretch_z, jnp.float32)], axis=-1)
     target = jnp.where(start, tgt_new, carry["target"])

@@ -57,7 +57,8 @@ PHASE_NAMES = ("right_approach", "right_descend", "right_close", "right_lift", "
 SUBTASK_START_PHASE = {"pick_up": R_APPROACH, "grasp": L_APPROACH, "pull_out": L_PULL,
                        "release_and_pick": R_RELEASE}
 # control-step budget per subtask (the episode length is the sum over the chosen range)
-SUBTASK_STEPS = {"pick_up": 35, "grasp": 30, "pull_out": 15, "release_and_pick": 35}
+# >= 2x the step the expert's subtask counts at in its own episode (median: 29.5, 29.5, 16, 30.5; docs/TASKS.md)
+SUBTASK_STEPS = {"pick_up": 60, "grasp": 60, "pull_out": 35, "release_and_pick": 65}
 STRETCH_STEPS = 15
 
 KNOT_LINK = 5
@@ -359,8 +360,11 @@ class KnotTying(base.Task):
     nls = jnp.where((ls == L_SUB_CLOSE) & (ln >= cfg.close_steps - 1), jnp.where(a_held, L_HOLD, L_SUB_APPROACH), nls)
     nls = jnp.where(post, nls, L_HOLD)
     a_ok = a_held & (nls == L_HOLD)
+    # the stretch waits until release_and_pick has COUNTED (held success_hold_steps, base.score_step):
+    # stretching at once pulled end A out of the left hand before the hold in 6 of 32 layouts
+    counted = ts.success[-1] if self.sub_range[1] == len(ALL_SUBTASKS) else jnp.bool_(True)
     nxt = jnp.where((ph == R_CLOSE_B) & (n >= cfg.close_steps - 1),
-                    jnp.where(b_held, jnp.where(a_ok, STRETCH, R_CLOSE_B), R_APPROACH_B), nxt)
+                    jnp.where(b_held, jnp.where(a_ok & counted, STRETCH, R_CLOSE_B), R_APPROACH_B), nxt)
     nxt = jnp.where((ph == STRETCH) & (n >= STRETCH_STEPS - 1), DONE, nxt).astype(jnp.int32)
 
     mem = ts.memory
