@@ -112,3 +112,18 @@ def test_every_task_scores_with_the_documented_hold():
   overrides it for another purpose)."""
   for name in tasks.task_names():
     assert tasks.default_config(name).success_hold_steps == base.HOLD_STEPS == HOLD, name
+
+
+# The scripted experts' median control step at which the LAST subtask counts (docs/TASKS.md,
+# "The scripted experts under the scoring"); KnotTying per subtask, in its own episode.
+EXPERT_MEDIAN = {"pick": 53, "box_push": 37, "change_hands": 91}
+KNOT_MEDIAN = {"pick_up": 29.5, "grasp": 29.5, "pull_out": 16, "release_and_pick": 30.5}
+
+
+def test_episode_budgets_leave_a_slower_policy_twice_the_experts_time():
+  from dail_jax.tasks import knot_tying
+  for name, med in EXPERT_MEDIAN.items():
+    assert tasks.default_config(name).episode_steps >= 2 * med, name
+  assert set(KNOT_MEDIAN) == set(knot_tying.ALL_SUBTASKS)
+  for sub, med in KNOT_MEDIAN.items():
+    assert knot_tying.SUBTASK_STEPS[sub] >= 2 * med, sub
