@@ -185,5 +185,21 @@ case "${1:-core}" in
     run sim 90 python3 benchmarks/sim.py --batch 4096 --control-steps 5 --cpu-worlds 4096 --threads 16
     run train 80 python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --no-full
     ;;
-  *) echo "unknown section $1 (core|tasks|all|s3|short|s4|s5|s6|s7|s9|mini)"; exit 2;;
+  pick1)  # issue 38 in one call: the full train step fed by the HDF5 loader vs from device memory
+          # (batch 64, 512), then the paper-scale Pick Transformer end to end (1,030 demos at 256 px,
+          # global batch 512, a learning curve, 1,024 evaluation positions); back under $out: the logs,
+          # the float16 pretrained copy, and the work directory without data (for --resume-from).
+          # PICK1_S: the reproduce row's limit; PICK1_ARGS: its extra arguments (--train-set ...).
+    run train_data "${PICK1_BENCH_S:-100}" python3 benchmarks/train.py --models transformer --no-torch --no-policy \
+        --no-full --data hdf5,device --data-batches 64,512 --steps 10 --warmup 2
+    w=${PICK1_WORK:-/tmp/pick1}
+    # shellcheck disable=SC2086
+    run pick1 "${PICK1_S:-420}" python3 -m experiments.reproduce --scale full --tasks pick --models transformer \
+        --seeds 0 --no-attention --out "$w" --results "$w/RESULTS.md" --no-progress ${PICK1_ARGS:-}
+    run pick1_pretrained 60 python3 -m experiments.make_pretrained --run "$w/runs/pick/transformer_s0" \
+        --out "$w/pretrained" --results "$w/eval/pick/transformer/results.json" --max-mb 8
+    [ -d "$w/pretrained" ] && tar czf "$out/pick1_pretrained.tgz" -C "$w" pretrained
+    (cd "$w" && tar czf - --exclude=./data --exclude=./pretrained . | split -b 15m - "$out/pick1_work.tgz.part-")
+    ;;
+  *) echo "unknown section $1 (core|tasks|all|s3|short|s4|s5|s6|s7|s9|mini|pick1)"; exit 2;;
 esac
