@@ -189,9 +189,10 @@ case "${1:-core}" in
           # (batch 64, 512), then the paper-scale Pick Transformer end to end (1,030 demos at 256 px,
           # global batch 512, a learning curve, 1,024 evaluation positions); back under $out: the logs,
           # the float16 pretrained copy, and the work directory without data (for --resume-from).
-          # PICK1_S: the reproduce row's limit; PICK1_ARGS: its extra arguments (--train-set ...).
+          # PICK1_S: the reproduce row's limit; PICK1_ARGS: its extra arguments (--train-set ...,
+          # --models transformer,baseline --resume-from DIR: DIR = a previous call's work tarball unpacked).
     run train_data "${PICK1_BENCH_S:-100}" python3 benchmarks/train.py --models transformer --no-torch --no-policy \
-        --no-full --data hdf5,device --data-batches 64,512 --steps 10 --warmup 2
+        --no-full --data hdf5,device --data-batches "${PICK1_BENCH_BATCHES:-64,512}" --steps "${PICK1_BENCH_STEPS:-10}" --warmup 2
     w=${PICK1_WORK:-/tmp/pick1}
     # shellcheck disable=SC2086
     run pick1 "${PICK1_S:-420}" python3 -m experiments.reproduce --scale full --tasks pick --models transformer \
@@ -199,7 +200,9 @@ case "${1:-core}" in
     run pick1_pretrained 60 python3 -m experiments.make_pretrained --run "$w/runs/pick/transformer_s0" \
         --out "$w/pretrained" --results "$w/eval/pick/transformer/results.json" --max-mb 8
     [ -d "$w/pretrained" ] && tar czf "$out/pick1_pretrained.tgz" -C "$w" pretrained
-    (cd "$w" && tar czf - --exclude=./data --exclude=./pretrained . | split -b 15m - "$out/pick1_work.tgz.part-")
+    # the work directory for --resume-from: no data, no pretrained copy, no "best" (the latest suffices)
+    (cd "$w" && tar czf - --exclude=./data --exclude=./pretrained --exclude='*/checkpoints/best' . | \
+        split -b 15m - "$out/pick1_work.tgz.part-")
     ;;
   *) echo "unknown section $1 (core|tasks|all|s3|short|s4|s5|s6|s7|s9|mini|pick1)"; exit 2;;
 esac
