@@ -126,7 +126,9 @@ def base_config(task: str, dataset_name: str, mlp_hidden: int = 200) -> ml_colle
     c.train.gaze_aug_px = 0.0
     c.train.eval_every = 0
     c.train.eval_episodes = 32
-    c.train.eval_seed = 1000
+    # 2000: positions disjoint from the demos' and from the final evaluation's (reproduce and the
+    # docs use sampler seed 1000), so best_by=success never selects a checkpoint on test positions
+    c.train.eval_seed = 2000
     c.train.eval_gaze = "model"
     c.train.eval_steps = 0  # control steps per episode (0 = the task's episode_steps)
     c.train.best_by = "val_loss"

@@ -112,7 +112,8 @@ SCALES = {
     "full": Scale("full", ("pick", "box_push", "change_hands", "knot_tying"), None, 256, 256, "", {}, 1024, None,
                   256, False, eval_groups="per_model", global_batch=512, demo_compression="none",
                   note="Full scale: paper demonstration counts, {scale.image_size}-px images, the paper's training "
-                       "configs, {scale.eval_episodes} evaluation initial positions per task."),
+                       "configs at its global batch of {scale.global_batch} (unless overridden below), "
+                       "{scale.eval_episodes} evaluation initial positions per task."),
     # CPU, <= 45 min on 2 cores, Pick only: a policy that learns (experiments/configs/pick.py:cpu
     # says what is smaller than the paper and why), the Transformer and the baseline, one seed,
     # closed loop on 256 fresh positions, learning curves inside training.
