@@ -694,5 +694,6 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None, close
             writer.close()
         ckpt.close()
     best = ckpt.best.best_step() if ckpt.best.all_steps() else None
-    return {"step": step, "total_steps": total, "train": last["train"], "val": last["val"], "best_step": best,
+    return {"step": step, "total_steps": total, "dataset_hash": data.hash, "train": last["train"], "val": last["val"],
+            "best_step": best,
             "history": history, "state": state}
