@@ -36,6 +36,15 @@ def test_replayed_executed_actions_redo_the_recording(demo_file):
   np.testing.assert_array_equal(res["replayed_success"], res["recorded_success"])
 
 
+def test_idle_arm_moves_in_the_demonstrations(demo_file):
+  """The right arm, idle while the left picks the apple, drifts (config.idle): its position std
+  over the apple stretch is ~1.7 cm with the motion and ~0.45 cm with a fixed hold pose."""
+  from dail_jax.data.info import arm_motion, format_summary, summarize
+  rows = {(r["subtask"], r["arm"]): r for r in arm_motion(open_dataset(demo_file))}
+  assert rows[("apple", "right")]["pos_cm_time"] > 1.0, rows
+  assert "arm motion per subtask" in format_summary(summarize(open_dataset(demo_file), image_sample=4))
+
+
 def test_replay_source_checks_its_recording_shape(demo_file):
   task = tasks.get_task("pick")
   ev = core.Evaluator(task, "replay", steps=4)

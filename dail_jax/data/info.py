@@ -10,6 +10,51 @@ from dail_jax.data.episode import NO_SUBTASK
 from dail_jax.data.hdf5 import Dataset
 
 
+ARMS = ("left", "right")
+
+
+def _arm_pose(state: np.ndarray, arm: int):
+    """(T, 3) position (m) and (T, 3) unwrapped Euler angles (rad) of one arm from the 22-d state
+    (gaze 2, then per arm: position 3, cos/sin of 3 Euler angles, gripper)."""
+    o = 2 + 10 * arm
+    pos = state[:, o:o + 3]
+    cs = state[:, o + 3:o + 9].reshape(-1, 3, 2)
+    return pos, np.unwrap(np.arctan2(cs[..., 1], cs[..., 0]), axis=0)
+
+
+def _wrap(a):
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def arm_motion(ds: Dataset) -> list[dict]:
+    """Per subtask and arm, how much the arm moves: the std over time within each episode's
+    stretch of that subtask (mean over episodes), and the std between episodes of its mean pose.
+    The arm that is not working should move (the idle arm's distraction, docs/TASKS.md)."""
+    rows = []
+    segs = {}  # (subtask, arm) -> list of (pos, euler)
+    for i in range(ds.num_episodes):
+        ld = ds.lowdim(i)
+        for k in np.unique(ld["subtask"]):
+            if k == NO_SUBTASK:
+                continue
+            sel = ld["subtask"] == k
+            if sel.sum() < 2:
+                continue
+            for a in range(2):
+                segs.setdefault((int(k), a), []).append(_arm_pose(ld["state"][sel], a))
+    norm = lambda v: float(np.sqrt(np.sum(v)))
+    for (k, a), got in sorted(segs.items()):
+        rows.append({
+            "subtask": ds.meta.subtask_names[k], "arm": ARMS[a], "episodes": len(got),
+            "pos_cm_time": 100 * float(np.mean([norm(p.var(0)) for p, _ in got])),
+            "rot_deg_time": float(np.degrees(np.mean([norm(e.var(0)) for _, e in got]))),
+            "pos_cm_between": 100 * norm(np.var([p.mean(0) for p, _ in got], axis=0)),
+            "rot_deg_between": float(np.degrees(norm(np.var(_wrap(np.stack([e.mean(0) for _, e in got])
+                                                                   - got[0][1].mean(0)), axis=0)))),
+        })
+    return rows
+
+
 def summarize(ds: Dataset, *, image_sample: int = 256, seed: int = 0) -> dict:
     """Counts, per-subtask share of steps and success, image mean/std per channel over a random frame sample."""
     n, steps = ds.num_episodes, ds.total_steps
@@ -50,6 +95,7 @@ def summarize(ds: Dataset, *, image_sample: int = 256, seed: int = 0) -> dict:
         "dail_jax_version": ds.meta.dail_jax_version,
         "executed_action_episodes": int(rec.sum()),
         "perturbed_step_share": float(np.concatenate(perturbed).mean()) if perturbed else float("nan"),
+        "arm_motion": arm_motion(ds),
     }
 
 
@@ -80,6 +126,12 @@ def format_summary(s: dict) -> str:
     for t in s["subtasks"]:
         rate = "-" if t["success_rate"] != t["success_rate"] else f"{100 * t['success_rate']:.1f} %"
         lines.append(f"  {t['name']:<20} {100 * t['step_share']:>12.1f} % {rate:>9} {t['episodes_recorded']:>13}")
+    if s.get("arm_motion"):
+        lines += ["", "  arm motion per subtask: std over time within an episode (mean over episodes) | between episodes",
+                  f"  {'subtask':<20} {'arm':<6} {'position':>9} {'orient.':>8}   {'position':>9} {'orient.':>8}"]
+        for r in s["arm_motion"]:
+            lines.append(f"  {r['subtask']:<20} {r['arm']:<6} {r['pos_cm_time']:>6.2f} cm {r['rot_deg_time']:>6.2f}°"
+                         f"   {r['pos_cm_between']:>6.2f} cm {r['rot_deg_between']:>6.2f}°")
     lines += ["", f"  image stats over {s['image_sample']} frames (RGB in [0, 1])",
               f"  {'':<8} {'R':>7} {'G':>7} {'B':>7}",
               "  mean     " + " ".join(f"{v:7.3f}" for v in s["image_mean"]),
