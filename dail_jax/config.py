@@ -110,6 +110,10 @@ def base_config(task: str, dataset_name: str, mlp_hidden: int = 200) -> ml_colle
     # Stop (checkpoint, last learning-curve point) once the run has taken this many seconds of
     # wall time (0 = off): a training that must fit a fixed time slot, e.g. one GPU call.
     c.train.max_seconds = 0.0
+    # A resumed run refuses a config that differs from the checkpoint's in anything but how long
+    # and how it runs (train.RESUME_MAY_CHANGE); true accepts it and records it in
+    # config_changes.jsonl (config.json keeps what the run started with).
+    c.train.allow_config_change = False
     c.train.distributed = False  # call jax.distributed.initialize() (multi-host)
     c.train.progress = True  # tqdm bar
     # Compile with XLA's backend optimisation off (xla_backend_optimization_level=0): on CPU

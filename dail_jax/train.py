@@ -494,18 +494,46 @@ class _Metrics:
         return got
 
 
-def _check_resume(meta: dict, data: TrainData, cfg) -> None:
+# Fields a resumed run may change: how long and how it is run, logged and checked, not what it
+# learns (the model, data, optimiser, schedule, losses and seed must stay as they were).
+RESUME_MAY_CHANGE = ("train.max_steps", "train.num_epochs", "train.max_seconds", "train.progress",
+                     "train.log_every", "train.checkpoint_every", "train.keep_latest", "train.eval_every",
+                     "train.eval_episodes", "train.eval_steps", "train.eval_seed", "train.eval_gaze",
+                     "train.eval_batch_size_per_device",
+                     "train.data_on_device", "train.xla_fast_compile", "train.distributed",
+                     "train.allow_config_change", "dataset.path")
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def config_changes(saved: dict, now: dict) -> list[str]:
+    """``key (saved -> now)`` for every config value a resume would change, RESUME_MAY_CHANGE aside."""
+    a, b = _flat(saved), _flat(now)
+    keys = sorted(k for k in set(a) | set(b) if k not in RESUME_MAY_CHANGE and a.get(k) != b.get(k))
+    return [f"{k} ({a.get(k)!r} -> {b.get(k)!r})" for k in keys]
+
+
+def _check_resume(meta: dict, data: TrainData, cfg) -> list[str]:
+    """Refuse a resume on other data or with another config (one line naming the fields);
+    ``train.allow_config_change`` accepts the changes, which are returned to be recorded."""
     if meta["dataset"]["hash"] != data.hash:
         raise ValueError(f"the workdir's run was trained on {meta['dataset']['name']} "
                          f"(hash {meta['dataset']['hash']}), not {data.name} (hash {data.hash}); "
                          f"use a fresh --workdir")
-    saved = meta["config"]
-    for sec in ("model", "gaze"):
-        now = _config_json(cfg)[sec]
-        if saved[sec] != now:
-            diff = sorted(k for k in now if saved[sec].get(k) != now[k])
-            raise ValueError(f"the workdir's run used a different {sec} config (differs in: "
-                             f"{', '.join(diff)}); use a fresh --workdir or the same overrides")
+    changes = config_changes(meta["config"], _config_json(cfg))
+    if changes and not bool(cfg.train.get("allow_config_change", False)):
+        raise ValueError(f"the workdir's run used other config values: {'; '.join(changes)}; use a fresh "
+                         f"--workdir, the same values, or --config.train.allow_config_change=true "
+                         f"(recorded in config_changes.jsonl)")
+    return changes
 
 
 # ----------------------------------------------------------------------------- run
@@ -555,14 +583,20 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None, close
     ckpt = Checkpoints(workdir, int(t.keep_latest), best_by)
     ckpt_dir = os.path.join(os.path.abspath(workdir), "checkpoints", "latest")
     last_saved = ckpt.latest.latest_step()
+    cfg_json = _config_json(cfg)
     if last_saved is not None:
+        # the readable check first (from the checkpoint's JSON meta alone), then the restore
+        saved_meta = ckpt.latest.restore(last_saved, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+        changes = _check_resume(saved_meta, data, cfg)
         state, meta = Checkpoints.restore(ckpt.latest, last_saved, state)
-        _check_resume(meta, data, cfg)
+        if changes and jax.process_index() == 0:
+            with open(os.path.join(workdir, "config_changes.jsonl"), "a") as f:
+                f.write(json.dumps({"step": last_saved, "changes": changes}) + "\n")
         log(f"resumed from checkpoint at step {last_saved} ({ckpt_dir})")
     step = int(jax.device_get(state["step"]))
 
-    cfg_json = _config_json(cfg)
-    if jax.process_index() == 0:
+    if jax.process_index() == 0 and (last_saved is None or not os.path.exists(os.path.join(workdir, "config.json"))):
+        # written once, by the run that started; a resume never rewrites it
         tmp = os.path.join(workdir, "config.json.tmp")
         with open(tmp, "w") as f:
             json.dump(cfg_json, f, indent=2)

@@ -314,3 +314,21 @@ def test_max_seconds_stops_with_a_checkpoint_and_resumes(tmp_path):
     _, meta = train.restore_checkpoint(wd, which="latest")
     assert meta["step"] == 1
     assert train.run(smoke(**{"train.max_steps": 3}), wd)["step"] == 3  # continues from step 1
+
+
+def test_resume_refuses_a_changed_config_before_restoring(tmp_path):
+    """A different optim.lr on resume: one line naming it, checked before the restore; with
+    train.allow_config_change it continues and is recorded; config.json is never rewritten."""
+    wd = str(tmp_path / "run")
+    train.run(smoke(**{"train.max_steps": 2}), wd)
+    before = open(os.path.join(wd, "config.json")).read()
+    with pytest.raises(ValueError, match=r"optim\.lr") as e:
+        train.run(smoke(**{"train.max_steps": 4, "optim.lr": 0.5}), wd)
+    assert "\n" not in str(e.value) and "allow_config_change" in str(e.value)
+    with pytest.raises(ValueError, match=r"model\.d_model"):  # readable, not orbax's tree mismatch
+        train.run(smoke(**{"train.max_steps": 4, "model.d_model": 32}), wd)
+    s = train.run(smoke(**{"train.max_steps": 4, "optim.lr": 0.5, "train.allow_config_change": True}), wd)
+    assert s["step"] == 4
+    assert open(os.path.join(wd, "config.json")).read() == before
+    rec = [json.loads(x) for x in open(os.path.join(wd, "config_changes.jsonl"))]
+    assert rec[0]["step"] == 2 and "optim.lr" in rec[0]["changes"][0]
