@@ -652,14 +652,9 @@ def build_report(scale: Scale, out: str, task_names, stage_log: list, json_name:
                f"{_outcome(c)} |")
     L.append("")
   curves = []
-  for t in task_names:
-    for u in units_for(t):
-      for m, sd, label in labels_for(t, scale.seeds, scale):
-        path = os.path.join(Paths(out, u).run(m, sd), "learning_curve.json")
-        if os.path.isfile(path):
-          name = f"{u.key}/{label}"
-          png = (figures or {}).get("curves", {}).get(name) or os.path.relpath(path[:-5] + ".png", out)
-          curves.append((name, png, json.load(open(path))))
+  for name, png in learning_curve_files(scale, out, task_names).items():
+    linked = (figures or {}).get("curves", {}).get(name) or os.path.relpath(png, out)
+    curves.append((name, linked, json.load(open(png[:-4] + ".json"))))
   if curves:
     L += ["## Learning curves", "",
           "Closed-loop success during training on fixed positions (`train.eval_every`; "
@@ -681,13 +676,13 @@ def build_report(scale: Scale, out: str, task_names, stage_log: list, json_name:
 
 
 def learning_curve_files(scale: Scale, out: str, task_names) -> dict:
-  """{"<unit>/<label>": learning_curve.png} of the runs that have one."""
+  """{"<unit>/<label>": learning_curve.png} of the runs that have one (and its .json)."""
   found = {}
   for t in task_names:
     for u in units_for(t):
       for m, sd, label in labels_for(t, scale.seeds, scale):
         png = os.path.join(Paths(out, u).run(m, sd), "learning_curve.png")
-        if os.path.isfile(png):
+        if os.path.isfile(png) and os.path.isfile(png[:-4] + ".json"):
           found[f"{u.key}/{label}"] = png
   return found
 
@@ -751,7 +746,7 @@ def customise(scale: Scale, models=None, seeds=None, train_sets=(), attention: b
     if not sep or not k:
       raise ReproduceError(f"--train-set expects KEY=VALUE (a training config field), got {kv!r}")
     extra[k] = v
-  paper = ("transformer", "baseline", "baseline_gap")
+  paper = models_for("pick")  # every model of the paper (Pick has all three)
   for m in models or ():
     if m not in paper:
       raise ReproduceError(f"--models: unknown model {m!r}; valid: {', '.join(paper)}")

@@ -29,9 +29,7 @@ import dataclasses
 import json
 import math
 import os
-import shutil
 import sys
-import tempfile
 import time
 from typing import Iterator
 
@@ -43,7 +41,7 @@ import optax
 import orbax.checkpoint as ocp
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from dail_jax import losses
+from dail_jax import io, losses
 from dail_jax.data.loader import prefetch
 from dail_jax.logs import quiet_loggers
 from dail_jax.models import get_model
@@ -366,16 +364,11 @@ def save_pretrained(run_dir: str, out_dir: str, which: str = "best", extra: dict
     flat.update({f"norm/{k}": np.asarray(v, np.float32) for k, v in state["norm"].items()})
     doc = dict(meta, step=int(np.asarray(state["step"])), source_run=os.path.abspath(run_dir), which=which,
                **(extra or {}))
-    parent = os.path.dirname(os.path.abspath(out_dir))
-    os.makedirs(parent, exist_ok=True)
-    tmp = tempfile.mkdtemp(prefix=".tmp-", dir=parent)
-    os.chmod(tmp, 0o755)
-    np.savez(os.path.join(tmp, PRETRAINED_PARAMS), **flat)
-    with open(os.path.join(tmp, PRETRAINED_META), "w") as f:
-        json.dump(doc, f, indent=1, sort_keys=True)
-    if os.path.isdir(out_dir):
-        shutil.rmtree(out_dir)
-    os.replace(tmp, out_dir)
+    os.makedirs(os.path.dirname(os.path.abspath(out_dir)), exist_ok=True)
+    with io.AtomicDir(out_dir) as tmp:  # the old copy is replaced only once the new one is complete
+        np.savez(tmp.path(PRETRAINED_PARAMS), **flat)
+        with open(tmp.path(PRETRAINED_META), "w") as f:
+            json.dump(doc, f, indent=1, sort_keys=True)
     return doc
 
 
@@ -597,10 +590,7 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None, close
 
     if jax.process_index() == 0 and (last_saved is None or not os.path.exists(os.path.join(workdir, "config.json"))):
         # written once, by the run that started; a resume never rewrites it
-        tmp = os.path.join(workdir, "config.json.tmp")
-        with open(tmp, "w") as f:
-            json.dump(cfg_json, f, indent=2)
-        os.replace(tmp, os.path.join(workdir, "config.json"))
+        io.write_text(os.path.join(workdir, "config.json"), json.dumps(cfg_json, indent=2))
 
     def meta(epoch, val=None):
         return {"config": cfg_json, "dataset": {"name": data.name, "hash": data.hash},

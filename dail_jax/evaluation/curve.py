@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from dail_jax import stats
+from dail_jax import io, stats
 from dail_jax.evaluation import inputs
 from dail_jax.evaluation.core import Evaluator
 
@@ -90,10 +90,7 @@ class LearningCurve:
     os.makedirs(self.workdir, exist_ok=True)
     doc = {"task": self.task.name, "episodes": self.n, "seed": self.seed, "gaze_source": self.evaluator.gaze_source,
            "subtasks": list(self.task.subtask_names), "points": self.points}
-    tmp = os.path.join(self.workdir, CURVE_JSON + ".tmp")
-    with open(tmp, "w") as f:
-      json.dump(doc, f, indent=1)
-    os.replace(tmp, os.path.join(self.workdir, CURVE_JSON))
+    io.write_text(os.path.join(self.workdir, CURVE_JSON), json.dumps(doc, indent=1))
     plot_curve(os.path.join(self.workdir, CURVE_PNG), doc)
 
 
@@ -124,7 +121,6 @@ def plot_curve(path: str, doc: dict, label: str | None = None) -> None:
     ax.spines[side].set_visible(False)
   ax.legend(fontsize=7, frameon=False)
   fig.tight_layout()
-  tmp = path + ".tmp.png"
-  fig.savefig(tmp)
+  with io.atomic_file(path) as tmp:
+    fig.savefig(tmp)
   plt.close(fig)
-  os.replace(tmp, path)

@@ -16,9 +16,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import shutil
-import tempfile
 
 import numpy as np
 
@@ -208,38 +205,7 @@ def summary_markdown(results: dict) -> str:
   return "\n".join(lines)
 
 
-# ----------------------------------------------------------------------------- atomic output
-
-class AtomicDir:
-  """Write everything into a temp dir next to ``out``, then swap it in by rename.
-
-  ``out`` either keeps its previous complete content or gets the complete new set; a failed or
-  killed run leaves only a ``.eval-tmp-*`` directory, never a half-written ``out``.
-  """
-
-  def __init__(self, out: str):
-    self.out = os.path.abspath(out)
-    parent = os.path.dirname(self.out)
-    os.makedirs(parent, exist_ok=True)
-    self.tmp = tempfile.mkdtemp(prefix=".eval-tmp-", dir=parent)
-
-  def path(self, name: str) -> str:
-    p = os.path.join(self.tmp, name)
-    os.makedirs(os.path.dirname(p), exist_ok=True)
-    return p
-
-  def commit(self) -> None:
-    if os.path.exists(self.out):
-      old = tempfile.mkdtemp(prefix=".eval-old-", dir=os.path.dirname(self.out))
-      os.replace(self.out, os.path.join(old, "prev"))
-      os.replace(self.tmp, self.out)
-      shutil.rmtree(old, ignore_errors=True)
-    else:
-      os.replace(self.tmp, self.out)
-
-  def abort(self) -> None:
-    shutil.rmtree(self.tmp, ignore_errors=True)
-
+# ----------------------------------------------------------------------------- JSON output
 
 def write_json(path: str, obj) -> None:
   with open(path, "w") as f:
