@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dail_jax import attention as att
-from dail_jax.evaluation.core import EvalError, Evaluator, Starts, num_worlds, take
+from dail_jax.evaluation.core import EvalError, Evaluator, Starts, num_worlds, switch_values, take
 
 DOMAINS = tuple(att.DOMAINS)
 # The paper's comparisons (claim d): which domain should dominate in which subtask.
@@ -102,7 +102,7 @@ def collect_closed_loop(task, ckpt: dict, starts: Starts, sources, *, steps=None
   compiled = ev.compile(ckpt["params"], ckpt["norm"], starts, c)
   put = lambda x: jax.device_put(x, ev.replicated)
   params, norm = put(ckpt["params"]), put(ckpt["norm"])
-  sw = put({k: np.asarray(True) for k in ev.switch_names})
+  sw = put(switch_values(ev.switch_defaults, None))
   which = put(np.asarray(0, np.int32))
   weights, labels = [], []
   for i in tqdm(range(int(math.ceil(n / c))), desc="attention", unit="chunk", disable=not progress):

@@ -294,7 +294,7 @@ def evaluate_checkpoints(task, ckpts: list, labels: list, starts, seeds, *, step
       "task": task.name, "policy": "model", "checkpoint": first["checkpoint"], "num_episodes": n,
       "seed": EVAL_SEED, "steps": ev.steps,
       "initial_positions": initial_positions or {"source": "given", "distinct": n},
-      "programmed_switches": {k: True for k in ev.switch_names},
+      "programmed_switches": {k: v.item() for k, v in core.switch_values(ev.switch_defaults, None).items()},
       "subtasks": first["subtasks"], "all": first["all"], "metrics": first["metrics"],
       "failed_worlds": first["failed_worlds"],
       "wall_time": {"compile_s": ev.compile_s, "run_s": sum(b["wall_time"]["run_s"] for b in blocks),

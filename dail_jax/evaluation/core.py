@@ -106,6 +106,11 @@ class ActionOverride:
 
   switches: tuple[str, ...] = ()
 
+  @property
+  def switch_defaults(self) -> dict:
+    """Each switch's value when a call does not give it; its type (bool or float) is the switch's."""
+    return {k: True for k in self.switches}
+
   def init(self, env_state, task_state):
     raise NotImplementedError
 
@@ -164,6 +169,10 @@ class ComposedOverride(ActionOverride):
   def switches(self):
     return tuple(s for p in self.parts for s in p.switches)
 
+  @property
+  def switch_defaults(self):
+    return {k: v for p in self.parts for k, v in p.switch_defaults.items()}
+
   def init(self, env_state, task_state):
     return tuple(p.init(env_state, task_state) for p in self.parts)
 
@@ -215,6 +224,16 @@ class StretchTieOverride(ActionOverride):
 
   def events(self, carry):
     return {self.switch: carry["fired"]}
+
+
+def switch_values(defaults: dict, given: dict | None) -> dict:
+  """One call's override switches: each given value in its switch's type, the default otherwise.
+  Keys this evaluator does not have are ignored, so one dict serves every task's evaluator."""
+  out = {}
+  for k, d in defaults.items():
+    v = (given or {}).get(k, d)
+    out[k] = np.asarray(bool(v)) if isinstance(d, (bool, np.bool_)) else np.asarray(float(v), np.float32)
+  return out
 
 
 def task_override(task) -> ActionOverride | None:
@@ -304,7 +323,8 @@ class Evaluator:
     self.steps = int(steps or task.episode_steps)
     self.video = int(video)
     self.override = task_override(task) if override is True else (override or None)
-    self.switch_names = tuple(self.override.switches) if self.override else ()
+    self.switch_defaults = dict(self.override.switch_defaults) if self.override else {}
+    self.switch_names = tuple(self.switch_defaults)
     m = task.env.mj_model
     cam_name = task.config.gaze.camera
     self.scene = render_lib.Scene.create(m, split_groups=render_split)  # render.Scene.split_groups
@@ -574,7 +594,7 @@ class Evaluator:
     which = np.asarray(SCRIPTED.index(source) if source in SCRIPTED else 0, np.int32)
     params = params if params is not None else {}
     norm = norm if norm is not None else {}
-    sw = {k: np.asarray(bool((switches or {}).get(k, True))) for k in self.switch_names}
+    sw = switch_values(self.switch_defaults, switches)
     n = num_worlds(starts)
     c0 = self.compile_s
     if self.source == "replay":

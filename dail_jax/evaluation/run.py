@@ -15,7 +15,8 @@ import numpy as np
 
 from dail_jax import io
 from dail_jax.evaluation import plots, report
-from dail_jax.evaluation.core import GAZE_SOURCES, SOURCES, EvalError, Evaluator, Starts, device_info, num_worlds
+from dail_jax.evaluation.core import (GAZE_SOURCES, SOURCES, EvalError, Evaluator, Starts, device_info, num_worlds,
+                                      switch_values)
 
 
 @dataclasses.dataclass
@@ -73,8 +74,8 @@ def evaluate(task, policies: list[Policy], starts: Starts, seeds, *, steps: int 
       "task": task.name, "policy": first["policy"], "checkpoint": first["checkpoint"],
       "num_episodes": n, "seed": seed, "steps": steps_run, "gaze_source": gaze_source,
       "initial_positions": initial_positions or {"source": "given", "distinct": n},
-      "programmed_switches": {k: bool((switches or {}).get(k, True))
-                              for ev in evaluators.values() for k in ev.switch_names},
+      "programmed_switches": {k: v.item() for ev in evaluators.values()
+                              for k, v in switch_values(ev.switch_defaults, switches).items()},
       "subtasks": first["subtasks"], "all": first["all"], "metrics": first["metrics"],
       "failed_worlds": first["failed_worlds"],
       "wall_time": {"compile_s": sum(b["wall_time"]["compile_s"] for b in blocks),
