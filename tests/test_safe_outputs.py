@@ -194,6 +194,18 @@ def test_steps_and_sizes_checked_before_the_work(capsys, tmp_path):
   assert not os.path.exists(out) and os.listdir(tmp_path) == []
 
 
+def test_evaluator_refuses_steps_below_one():
+  """Library use: steps=0 is an error, not the task's default; None is the default."""
+  from dail_jax import tasks
+  from dail_jax.evaluation.core import EvalError, Evaluator
+  task = tasks.get_task("pick")
+  for bad in (0, -3):
+    with pytest.raises(EvalError, match=f"steps must be >= 1, got {bad}"):
+      Evaluator(task, "zero", steps=bad)
+  assert Evaluator(task, "zero", steps=None).steps == task.episode_steps
+  assert Evaluator(task, "zero", steps=5).steps == 5
+
+
 def test_generate_export_lerobot_diagnose_refuse_user_paths(capsys, tmp_path, user_files):
   from dail_jax.evaluation import diagnose
   from experiments import export, generate_demos, lerobot_convert

@@ -320,7 +320,9 @@ class Evaluator:
     self.task = task
     self.env = task.env
     self.source = source
-    self.steps = int(steps or task.episode_steps)
+    if steps is not None and int(steps) < 1:
+      raise EvalError(f"steps must be >= 1, got {steps} (None: the task's episode length)")
+    self.steps = int(task.episode_steps if steps is None else steps)
     self.video = int(video)
     self.override = task_override(task) if override is True else (override or None)
     self.switch_defaults = dict(self.override.switch_defaults) if self.override else {}

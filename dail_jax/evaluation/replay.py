@@ -60,7 +60,9 @@ def replay(task, path: str, episodes=None, *, which: str = "executed", norm=None
     if ds.meta.task != task.name:
       raise EvalError(f"dataset {path} is for task {ds.meta.task!r}, not {task.name!r}")
     ids = np.arange(ds.num_episodes) if episodes is None else np.asarray(episodes, np.int64)
-    steps = int(steps or task.episode_steps)
+    steps = int(task.episode_steps if steps is None else steps)
+    if steps < 1:
+      raise EvalError(f"steps must be >= 1, got {steps} (None: the task's episode length)")
     starts, _ = inputs.episode_starts(task, ds, ids)
     rec = recorded_actions(ds, ids, steps, which)
     recorded = np.stack([np.asarray(ds.episode_attrs(int(i))["success"], bool) for i in ids])
