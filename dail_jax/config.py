@@ -59,7 +59,11 @@ def base_config(task: str, dataset_name: str, mlp_hidden: int = 200) -> ml_colle
     c.model.num_layers = 3  # paper
     c.model.num_heads = 8  # not in the paper; Vaswani et al.'s value
     c.model.d_ff = 256  # not in the paper; Vaswani's 4 x d_model
-    c.model.dropout = 0.1  # Vaswani et al.
+    # Dropout in training (off at evaluation). Not in the paper: the Transformer's 0.1 on each
+    # encoder sub-layer output is Vaswani et al.'s; the paper names no dropout for its baselines.
+    c.model.dropout = 0.1  # the Transformer's
+    c.model.baseline_dropout = 0.0  # after each hidden layer of the baseline
+    c.model.baseline_gap_dropout = 0.0  # after each hidden layer of baseline-GAP
     c.model.mlp_hidden = mlp_hidden  # paper: 200 (400 for knot tying)
     c.model.baseline_hidden = 0  # 0 = solve for the Transformer's parameter count
     c.model.baseline_gap_hidden = 0  # 0 = solve for the Transformer's parameter count

@@ -507,9 +507,15 @@ def _flat(d: dict, prefix: str = "") -> dict:
     return out
 
 
+# Fields younger than some checkpoints, with the value those checkpoints ran with: a saved
+# config without the field is read as having it (so their resumes compare like for like).
+FIELDS_ADDED = {"model.baseline_dropout": 0.0, "model.baseline_gap_dropout": 0.0}
+
+
 def config_changes(saved: dict, now: dict) -> list[str]:
     """``key (saved -> now)`` for every config value a resume would change, RESUME_MAY_CHANGE aside."""
-    a, b = _flat(saved), _flat(now)
+    b = _flat(now)
+    a = {**{k: v for k, v in FIELDS_ADDED.items() if k in b}, **_flat(saved)}
     keys = sorted(k for k in set(a) | set(b) if k not in RESUME_MAY_CHANGE and a.get(k) != b.get(k))
     return [f"{k} ({a.get(k)!r} -> {b.get(k)!r})" for k in keys]
 

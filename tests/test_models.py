@@ -153,6 +153,29 @@ def test_dropout_only_in_training(smoke):
         model.apply(params, crop, state, train=True)
 
 
+@pytest.mark.parametrize("name,field", [("baseline", "baseline_dropout"), ("baseline_gap", "baseline_gap_dropout")])
+def test_baseline_dropout_train_vs_eval(smoke, name, field):
+    """A baseline with dropout > 0: two train-mode calls with different rngs differ, eval mode is
+    deterministic and equals the dropout-free model (dropout has no params)."""
+    cfg = load_config(CFG + "pick.py:smoke")
+    assert cfg.model[field] == 0.0  # the default keeps the paper's dropout-free baselines
+    cfg.model[field] = 0.5
+    model = get_model(name, cfg)
+    _, params, ref_apply = _jitted(name, smoke)
+    apply = jax.jit(model.apply, static_argnames=("train", "return_attention"), compiler_options=FAST)
+    crop, state = _inputs(cfg)
+    t1 = np.asarray(apply(params, crop, state, train=True, rng=jax.random.PRNGKey(1))["action"])
+    t2 = np.asarray(apply(params, crop, state, train=True, rng=jax.random.PRNGKey(2))["action"])
+    assert not np.allclose(t1, t2)
+    e1 = np.asarray(apply(params, crop, state, train=False)["action"])
+    e2 = np.asarray(apply(params, crop, state, train=False)["action"])
+    np.testing.assert_array_equal(e1, e2)
+    np.testing.assert_allclose(e1, np.asarray(ref_apply(params, crop, state)["action"]), rtol=1e-5, atol=1e-6)
+    assert not np.allclose(t1, e1)
+    with pytest.raises(ValueError, match="needs an rng"):
+        model.apply(params, crop, state, train=True)
+
+
 def test_gaze_mdn_outputs(smoke):
     model = get_model("gaze_mdn", smoke)
     params = model.init(jax.random.PRNGKey(0))

@@ -332,3 +332,13 @@ def test_resume_refuses_a_changed_config_before_restoring(tmp_path):
     assert open(os.path.join(wd, "config.json")).read() == before
     rec = [json.loads(x) for x in open(os.path.join(wd, "config_changes.jsonl"))]
     assert rec[0]["step"] == 2 and "optim.lr" in rec[0]["changes"][0]
+
+
+def test_config_changes_reads_fields_a_checkpoint_predates_as_their_old_value():
+    """A checkpoint saved before the baselines had a dropout field ran without dropout: resuming
+    it with the default (0) is no change, with dropout on it is one."""
+    now = {"model": {"dropout": 0.1, "baseline_dropout": 0.0, "baseline_gap_dropout": 0.0}}
+    saved = {"model": {"dropout": 0.1}}
+    assert train.config_changes(saved, now) == []
+    now["model"]["baseline_dropout"] = 0.2
+    assert train.config_changes(saved, now) == ["model.baseline_dropout (0.0 -> 0.2)"]

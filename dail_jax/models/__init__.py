@@ -15,7 +15,10 @@ Gaze (``gaze_mdn``):
 ``config`` is the full run config (``config.model``, ``config.gaze``,
 ``config.dataset.image_size``). A baseline hidden width of 0 means "solve
 for the width that gives the Transformer's parameter count" for the
-config's task and crop size.
+config's task and crop size. Every policy has a dropout rate in the config
+(``policy_dropout``: ``model.dropout`` for the Transformer,
+``model.baseline_dropout`` / ``model.baseline_gap_dropout``), active only with
+``train=True`` and an rng.
 """
 
 from __future__ import annotations
@@ -108,6 +111,16 @@ def resolved_hidden(name: str, config) -> int:
     return _matched_hidden(name, _model_items(m), int(m.crop_size))
 
 
+# The config field that holds each policy's dropout rate (applied in training only).
+DROPOUT_FIELDS = {"transformer": "dropout", "baseline": "baseline_dropout",
+                  "baseline_gap": "baseline_gap_dropout"}
+
+
+def policy_dropout(name: str, config) -> float:
+    """A policy's dropout rate; a config saved before the baselines had the field means 0."""
+    return float(config.model.get(DROPOUT_FIELDS[name], 0.0))
+
+
 def _policy(name: str, module, crop_size: int) -> Model:
     def init(key):
         crop = jax.ShapeDtypeStruct((1, crop_size, crop_size, 3), jnp.float32)
@@ -150,9 +163,11 @@ def get_model(name: str, config) -> Model:
     if name == "transformer":
         return _policy(name, transformer.module_from_config(m), crop)
     if name == "baseline":
-        return _policy(name, baseline.module_from_config(m, resolved_hidden(name, config)), crop)
+        return _policy(name, baseline.module_from_config(m, resolved_hidden(name, config),
+                                                         policy_dropout(name, config)), crop)
     if name == "baseline_gap":
-        return _policy(name, baseline_gap.module_from_config(m, resolved_hidden(name, config)), crop)
+        return _policy(name, baseline_gap.module_from_config(m, resolved_hidden(name, config),
+                                                             policy_dropout(name, config)), crop)
     raise ValueError(f"unknown model {name!r}; valid: {', '.join(MODEL_NAMES)}")
 
 
@@ -170,5 +185,5 @@ def count_model_params(name: str, config) -> int:
     return _count(shapes["params"])
 
 
-__all__ = ["get_model", "count_model_params", "param_count", "resolved_hidden", "Model",
+__all__ = ["get_model", "count_model_params", "param_count", "resolved_hidden", "policy_dropout", "Model",
            "POLICY_NAMES", "MODEL_NAMES", "STATE_DIM", "ACTION_DIM", "GRIPPER_DIM"]

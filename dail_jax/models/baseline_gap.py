@@ -5,6 +5,8 @@ five fully connected layers (four hidden of width ``baseline_gap_hidden``,
 ReLU, then the 16-d output: 14 actions + 2 gripper logits). "Replaces each
 Transformer encoder layer with one fully connected layer" plus the head's
 layers gives five; the width is solved to match the Transformer's count.
+Dropout after each hidden layer in training: config ``model.baseline_gap_dropout``
+(default 0, as the paper gives none).
 """
 
 from __future__ import annotations
@@ -25,5 +27,6 @@ class BaselineGAPPolicy(BaselinePolicy):
     NAME: ClassVar[str] = "baseline_gap"
 
 
-def module_from_config(cfg, hidden: int) -> BaselineGAPPolicy:
-    return BaselineGAPPolicy(tuple(cfg.conv_channels), str(cfg.norm), int(hidden), jnp.dtype(cfg.dtype))
+def module_from_config(cfg, hidden: int, dropout: float = 0.0) -> BaselineGAPPolicy:
+    return BaselineGAPPolicy(tuple(cfg.conv_channels), str(cfg.norm), int(hidden), jnp.dtype(cfg.dtype),
+                             float(dropout))
