@@ -52,6 +52,10 @@ SCRIPTED = ("expert", "random", "zero")  # one compiled program; the source is a
 CPU_CHUNK = 64  # CPU MJX batches stay small; hangs seen at >= 32 were XLA:CPU's scheduler (dail_jax/__init__.py)
 MAX_CHUNK_PER_DEVICE = 4096
 MEMORY_FRACTION = 0.6  # of the device's bytes_limit a chunk may plan to use
+# Worlds per gaze-MDN + policy call inside a step (``Evaluator.policy_worlds``, ``map_worlds``):
+# the MDN's activations on the 256^2 images are the loop's largest buffers, about 4 MiB a world on
+# XLA:CPU (docs/EVALUATION.md, "Memory"); in chunks of 256 only one chunk's are live at a time.
+POLICY_WORLDS = 256
 # XLA options for the closed-loop program per platform (``jax.stages.Lowered.compile``'s
 # compiler_options: DebugOptions fields by name); ``Evaluator(compiler_options=...)`` replaces them.
 # GPU: skipping LLVM's expensive passes cut XLA's compile of the 1,024-world Pick program by 8-10 %
@@ -226,6 +230,52 @@ class StretchTieOverride(ActionOverride):
     return {self.switch: carry["fired"]}
 
 
+@dataclasses.dataclass(frozen=True)
+class IdlePartnerOverride(ActionOverride):
+  """The paper's distraction made a knob: with ``idle_partner`` on, a scripted partner drives the
+  arm the task calls idle (``Task.idle_arms``) with the experts' idle motion (``Task.idle_offset``)
+  at ``idle_scale`` times the default demonstrations' offsets and amplitudes (``config.idle`` at
+  scale 1), whatever the policy outputs for that arm; the policy still reads that arm's states.
+  A waiting arm rests about its home pose, gripper open; an arm that finished with an object
+  keeps it closed about its hold pose, without tilting (as the experts). Off (the default), the
+  policy drives both arms. Event: the first step the partner drove an arm."""
+
+  task: Any = None
+
+  @property
+  def switches(self):
+    return ("idle_partner", "idle_scale")
+
+  @property
+  def switch_defaults(self):
+    return {"idle_partner": False, "idle_scale": 1.0}
+
+  def init(self, env_state, task_state):
+    return {"idle": jnp.zeros((2,), bool), "anchor": jnp.zeros((2, 3), jnp.float32),
+            "fired": jnp.full((), -1, jnp.int32)}
+
+  def apply(self, on, env_state, task_state, carry, action, close):
+    task = self.task
+    cfg = task.config
+    idle, holding, anchor_now = task.idle_arms(env_state, task_state)
+    idle = idle & on["idle_partner"]
+    new = idle & ~carry["idle"]
+    anchor = jnp.where(new[:, None], anchor_now, carry["anchor"])
+    dp, de = task.idle_offset(task_state, on["idle_scale"])
+    eul0 = jnp.broadcast_to(jnp.asarray(C.HOME_EULER, jnp.float32), (2, 3))
+    tgt_eul = jnp.where(holding[:, None], eul0, eul0 + de)
+    grip = jnp.where(holding, C.GRIPPER_CLOSE_CMD_DEG, cfg.get("open_deg", C.GRIPPER_OPEN_DEG))
+    a, c = task.move_action(env_state, anchor + dp, tgt_eul, grip, holding.astype(jnp.float32),
+                            cfg.idle.max_dpos, cfg.idle.max_drot)
+    action = jnp.where(idle[:, None], a.reshape(2, 7), action.reshape(2, 7)).reshape(14)
+    close = jnp.where(idle, c, close)
+    fired = jnp.where((carry["fired"] < 0) & jnp.any(idle), env_state.step, carry["fired"]).astype(jnp.int32)
+    return action, close, {"idle": idle, "anchor": anchor, "fired": fired}
+
+  def events(self, carry):
+    return {"idle_partner": carry["fired"]}
+
+
 def switch_values(defaults: dict, given: dict | None) -> dict:
   """One call's override switches: each given value in its switch's type, the default otherwise.
   Keys this evaluator does not have are ignored, so one dict serves every task's evaluator."""
@@ -237,8 +287,16 @@ def switch_values(defaults: dict, given: dict | None) -> dict:
 
 
 def task_override(task) -> ActionOverride | None:
+  """The task's programmed actions (``programmed_override``), then, for a task with an idle arm,
+  the distraction partner (off unless switched on)."""
   hook = getattr(task, "programmed_override", None)
-  return hook() if callable(hook) else None
+  parts = [hook()] if callable(hook) else []
+  if getattr(task, "HAS_IDLE_ARM", False):
+    parts.append(IdlePartnerOverride(task=task))
+  parts = [p for p in parts if p is not None]
+  if not parts:
+    return None
+  return parts[0] if len(parts) == 1 else ComposedOverride(tuple(parts))
 
 
 # ------------------------------------------------------------------------------------ evaluator
@@ -303,6 +361,9 @@ class Evaluator:
   the devices. The default is the devices for a task whose reset steps the physics (KnotTying's
   pre-roll to a later subtask, ``preroll_steps`` > 0), which the host would be slow at.
   """
+
+  # worlds per gaze-MDN + policy call inside a control step (``_act_model``); None/0 = all at once
+  policy_worlds: int | None = POLICY_WORLDS
 
   def __init__(self, task, source: str = "model", *, model_config=None, steps: int | None = None,
                video: int = 0, video_size: int = 128, devices: Sequence | None = None,
@@ -400,10 +461,16 @@ class Evaluator:
     return ts, g_synth, frames, ()
 
   def _act_model(self, params, norm, rgb, arm, g_synth):
-    gaze = g_synth if self.gaze_source == "true" else None
-    out = self.infer(params, rgb, arm[:, :10], arm[:, 10:], norm, gaze=gaze)
-    return (out["action"].astype(jnp.float32), (out["gripper_logit"] > 0.0).astype(jnp.float32),
-            out["gaze"].astype(jnp.float32))
+    """The model's step (gaze MDN -> foveate -> policy) in ``lax.map`` steps of
+    ``policy_worlds`` worlds (``map_worlds``): the MDN's activations on the full images are the
+    step's largest buffers, so only one chunk's are live at a time."""
+    def one(x):
+      rgb, arm, gaze = x
+      out = self.infer(params, rgb, arm[:, :10], arm[:, 10:], norm, gaze=gaze)
+      return (out["action"].astype(jnp.float32), (out["gripper_logit"] > 0.0).astype(jnp.float32),
+              out["gaze"].astype(jnp.float32))
+
+    return map_worlds(one, (rgb, arm, g_synth if self.gaze_source == "true" else None), self.policy_worlds)
 
   def _act_scripted(self, s, ts, keys, t, which, g_synth):
     task, v = self.task, jax.vmap
@@ -521,7 +588,8 @@ class Evaluator:
     carry, keys = self._carry_like(reset_lowered, self.sharded)
     return self._jit.lower(
         jax.tree.map(lambda x: sd(x, self.replicated), params), jax.tree.map(lambda x: sd(x, self.replicated), norm),
-        carry, keys, {k: jax.ShapeDtypeStruct((), np.bool_, sharding=self.replicated) for k in self.switch_names},
+        carry, keys, {k: jax.ShapeDtypeStruct((), v.dtype, sharding=self.replicated)
+                      for k, v in switch_values(self.switch_defaults, None).items()},
         jax.ShapeDtypeStruct((), np.int32, sharding=self.replicated))
 
   def compile(self, params, norm, starts: Starts, chunk: int) -> Program:
@@ -635,6 +703,29 @@ class Evaluator:
       k = min(self.video, n)
       rec0 = {"frames": np.swapaxes(rec0["frames"][:, :k], 0, 1), "gaze": np.swapaxes(rec0["gaze"][:, :k], 0, 1)}
     return result, rec0, timing
+
+
+def map_worlds(fn, xs, worlds: int | None):
+  """``fn(xs)`` for a batch pytree ``xs`` (leading axis = world; None leaves allowed), in ``lax.map``
+  steps of ``worlds`` worlds, as ``render.render_batch`` chunks the camera: strided chunks (chunk j
+  = worlds j, j + nc, ...) so a world-sharded batch stays sharded inside each step; a batch that is
+  not a multiple is padded with copies of world 0 and the padding dropped. ``worlds`` None/0 or
+  >= the batch: one call, the same program as without chunking."""
+  n = jax.tree.leaves(xs)[0].shape[0]
+  w = int(worlds or 0)
+  if not w or n <= w:
+    return fn(xs)
+  nc = -(-n // w)
+
+  def chunked(x):
+    if nc * w != n:
+      x = jnp.concatenate([x, jnp.broadcast_to(x[:1], (nc * w - n,) + x.shape[1:])])
+    return jnp.swapaxes(x.reshape((w, nc) + x.shape[1:]), 0, 1)
+
+  def unchunked(y):
+    return jnp.swapaxes(y, 0, 1).reshape((nc * w,) + y.shape[2:])[:n]
+
+  return jax.tree.map(unchunked, jax.lax.map(fn, jax.tree.map(chunked, xs)))
 
 
 def _bytes_limit(devices):

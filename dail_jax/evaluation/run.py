@@ -156,8 +156,25 @@ def build_parser() -> argparse.ArgumentParser:
                  help="KnotTying: switch off the paper's programmed right-hand release")
   p.add_argument("--no-programmed-tie", action="store_true",
                  help="KnotTying: switch off the programmed final tie")
+  p.add_argument("--idle-partner", action="store_true",
+                 help="Pick, ChangeHands: a scripted partner drives the idle arm with the experts' idle motion "
+                      "(the distraction; the policy drives only the working arm)")
+  p.add_argument("--idle-scale", type=float, default=1.0, metavar="K",
+                 help="the partner's idle motion, K times the default demonstrations' (default 1; 0 = held still)")
   p.add_argument("--no-progress", action="store_true", help="no progress bar (logs, CI)")
   return p
+
+
+def check_partner(task_name: str, partner: bool, scales) -> None:
+  """One EvalError line for a distraction partner the task cannot have or a negative scale."""
+  from dail_jax import tasks
+  if partner and not tasks.has_idle_arm(task_name):
+    have = [t for t in tasks.task_names() if tasks.has_idle_arm(t)]
+    raise EvalError(f"task {task_name!r} has no idle arm for the distraction partner (both arms work); "
+                    f"tasks with one: {', '.join(have)}")
+  bad = [k for k in scales if not (k >= 0.0 and np.isfinite(k))]
+  if bad:
+    raise EvalError(f"the idle-motion scale must be a finite number >= 0, got {bad[0]}")
 
 
 def _labels(paths):
@@ -211,6 +228,7 @@ def run_cli(argv) -> dict:
   if args.video_size < 16:
     raise EvalError(f"--video-size must be >= 16, got {args.video_size}")
   check_args(args)
+  check_partner(args.task, args.idle_partner, [args.idle_scale])
   if args.policy == "replay":
     raise EvalError("--policy replay replays a dataset's recorded actions: use python -m experiments.diagnose replay")
   if args.policy == "model" and not args.checkpoint:
@@ -227,7 +245,8 @@ def run_cli(argv) -> dict:
       task, args.initial_positions, int(args.num_episodes), args.seed, path,
       int(cfg0.dataset.split_seed) if cfg0 else 0, float(cfg0.dataset.val_fraction) if cfg0 else 0.1,
       "the checkpoint was trained on synthetic data" if ckpts else "no --checkpoint or --dataset given")
-  switches = {"release": not args.no_programmed_release, "final_tie": not args.no_programmed_tie}
+  switches = {"release": not args.no_programmed_release, "final_tie": not args.no_programmed_tie,
+              "idle_partner": args.idle_partner, "idle_scale": args.idle_scale}
   results, records, recs = evaluate(
       task, policies, starts, seeds, steps=args.steps, switches=switches, chunk=args.chunk_size,
       video=args.video, video_size=args.video_size, progress=not args.no_progress, sources=sources,

@@ -44,6 +44,11 @@ def _cls(name: str):
   return getattr(importlib.import_module(mod), cls)
 
 
+def has_idle_arm(name: str) -> bool:
+  """Whether one arm of the task waits or holds while the other works (``Task.HAS_IDLE_ARM``)."""
+  return bool(_cls(name).HAS_IDLE_ARM)
+
+
 def default_config(name: str):
   return _cls(name).default_config()
 

@@ -197,6 +197,7 @@ class Task:
   XML: str = ""
   SUBTASKS: tuple[str, ...] = ()
   N_PARAMS: int = 0
+  HAS_IDLE_ARM: bool = False  # one arm waits or holds while the other works (``idle_arms``)
 
   def __init__(self, config: ml_collections.ConfigDict | None = None):
     self.config = config if config is not None else self.default_config()
@@ -315,9 +316,11 @@ class Task:
                             jax.random.uniform(k_f, (2, 6), jnp.float32, lo, hi),
                             jax.random.uniform(k_ph, (2, 6), jnp.float32, 0.0, 2 * np.pi)], -1)
 
-  def idle_offset(self, ts: TaskState) -> tuple[jax.Array, jax.Array]:
+  def idle_offset(self, ts: TaskState, scale=None) -> tuple[jax.Array, jax.Array]:
     """(2, 3) position (m) and (2, 3) Euler (rad) offsets of each arm's idle pose at this step.
-    A task's expert adds them to the hold/home target of an arm that is not working."""
+    A task's expert adds them to the hold/home target of an arm that is not working. ``scale``
+    (default ``config.idle.scale``) multiplies the config's offsets and amplitudes (the
+    evaluator's distraction ablation, ``evaluation.core.IdlePartnerOverride``)."""
     c = self.config.idle
     off, freq, phase = ts.idle[:, :6], ts.idle[:, 6:12], ts.idle[:, 12:]
     t = ts.step.astype(jnp.float32) * C.CONTROL_DT
@@ -330,8 +333,17 @@ class Task:
     # working arm or its object
     outward = off_scale[1] * jnp.abs(off[:, 1]) + amp[1] * 0.5 * (1.0 + wave[:, 1])
     d = d.at[:, 1].set(outward * jnp.asarray(ARM_SIDE, jnp.float32))
-    d = c.scale * d
+    d = (c.scale if scale is None else scale) * d
     return d[:, :3], d[:, 3:]
+
+  def idle_arms(self, env_state: EnvState, ts: TaskState) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The arms the operator is not working with at this step (their states are the paper's
+    distraction): (idle (2,) bool, holding (2,) bool: an idle arm that keeps an object it finished
+    with, anchor (2, 3): the pose an arm that becomes idle now rests about). Tasks with an idle
+    arm (``HAS_IDLE_ARM``) define it; the default is none."""
+    del env_state, ts
+    home = jnp.asarray(np.stack([C.HOME_TCP_POS[a] for a in C.ARMS]), jnp.float32)
+    return jnp.zeros((2,), bool), jnp.zeros((2,), bool), home
 
   def init_task_state(self, env_state: EnvState, ts: TaskState) -> TaskState:
     """Hook: fill memory/params that depend on the reset sim state."""

@@ -62,6 +62,7 @@ class Pick(base.Task):
   XML = C.PICK_XML
   SUBTASKS = ("apple", "orange")
   N_PARAMS = 0
+  HAS_IDLE_ARM = True
   OBJECTS = ("apple", "orange")  # object of arm 0 (left), arm 1 (right)
 
   def __init__(self, config=None):
@@ -195,6 +196,17 @@ class Pick(base.Task):
       grips.append(jnp.where(close, C.GRIPPER_CLOSE_CMD_DEG, cfg.open_deg))
     return self.move_action(env_state, jnp.stack(tgts), jnp.stack(euls), jnp.stack(grips),
                             jnp.stack(closes).astype(jnp.float32), jnp.stack(speeds), jnp.stack(rot_speeds))
+
+  def idle_arms(self, env_state, ts):
+    """The left arm works until the apple has been lifted in its hand (latched), then the right:
+    the right arm waits at home before, the left holds the apple at the lift height after."""
+    pos, _, _, _ = self.tcp(env_state)
+    working = ts.achieved[0].astype(jnp.int32)
+    idle = jnp.arange(2) != working
+    holding = idle & ts.achieved
+    home = jnp.asarray(np.stack([C.HOME_TCP_POS[a] for a in C.ARMS]), jnp.float32)
+    hold = jnp.concatenate([pos[:, :2], jnp.full((2, 1), self.config.lift_z, jnp.float32)], -1)
+    return idle, holding, jnp.where(holding[:, None], hold, home)
 
   def noise_mask(self, env_state, ts):
     """No perturbation of an arm holding its lifted object: in MJX the two-pad grasp of a sphere
