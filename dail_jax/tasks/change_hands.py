@@ -36,7 +36,9 @@ descends around the stem capsule and closes; the left opens and backs off along
 +y; the right then turns the banana about its finger axis by ``flip_rot_deg``
 (150 deg) and lifts it by ``flip_dz``. Recovery: a missed or lost left grasp
 re-approaches; a missed right grasp re-approaches with the right hand; a
-banana dropped onto the table restarts from the left approach.
+banana dropped onto the table restarts from the left approach. The arm not working (the right
+before its approach, the left after its retreat) drifts about its home pose (``config.idle``,
+``Task.idle_offset``), as a teleoperator's idle hand.
 """
 
 from __future__ import annotations
@@ -101,6 +103,7 @@ class ChangeHands(base.Task):
   XML = CHANGE_HANDS_XML
   SUBTASKS = ("grasp", "stand_up", "regrasp", "flip")
   N_PARAMS = 0
+  HAS_IDLE_ARM = True
 
   def __init__(self, config=None):
     super().__init__(config)
@@ -292,11 +295,28 @@ class ChangeHands(base.Task):
     # while the right hand holds, it stays where it closed (not on the moving capsule centre)
     r_hold = ts.memory[0:3]
     r_pos = jnp.where((ph == L_RELEASE) | (ph == L_RETREAT), r_hold, r_pos)
+    # the arm not working (the right before its approach, the left after its retreat) drifts
+    # about home like a resting hand (config.idle)
+    idle = jnp.stack([ph >= R_FLIP, ph < R_APPROACH])
+    idle_dp, idle_de = self.idle_offset(ts)
+    tgt = jnp.stack([l_pos, r_pos]) + jnp.where(idle[:, None], idle_dp, 0.0)
+    tgt_eul = jnp.stack([l_eul, r_eul]) + jnp.where(idle[:, None], idle_de, 0.0)
     close = jnp.stack([l_close, r_close])
     grip = jnp.where(close > 0.5, C.GRIPPER_CLOSE_CMD_DEG, cfg.open_deg)
     speed = jnp.stack([jnp.where(ph == L_DESCEND, cfg.descend_speed, cfg.max_dpos),
                        jnp.where(ph == R_DESCEND, cfg.descend_speed, cfg.max_dpos)])
-    return self.move_action(env_state, jnp.stack([l_pos, r_pos]), jnp.stack([l_eul, r_eul]), grip, close, speed)
+    speed = jnp.where(idle, cfg.idle.max_dpos, speed)
+    rot_speed = jnp.where(idle, cfg.idle.max_drot, cfg.max_drot)
+    return self.move_action(env_state, tgt, tgt_eul, grip, close, speed, rot_speed)
+
+  def idle_arms(self, env_state, ts):
+    """The right arm waits at home until the banana stands up in the left hand (the evaluator's
+    partner does not take the left arm after the hand-over: it is still at the banana)."""
+    del env_state
+    sub = self.current_subtask(ts)
+    idle = jnp.stack([jnp.zeros((), bool), (sub >= 0) & (sub <= 1)])
+    home = jnp.asarray(np.stack([C.HOME_TCP_POS[a] for a in C.ARMS]), jnp.float32)
+    return idle, jnp.zeros((2,), bool), home
 
   def gaze_target(self, env_state, ts):
     """The left grasp point (middle capsule) through grasp and stand-up, the right grasp point
