@@ -296,6 +296,42 @@ def test_choose_chunk_halves_until_the_program_fits(monkeypatch):
   assert ev.choose_chunk({}, {}, None, 3000) == 4096 and asked == [4096]
 
 
+def test_policy_in_world_chunks_same_actions_less_memory(pick):
+  """The model's step in lax.map chunks of Evaluator.policy_worlds (core.map_worlds, padded when
+  the batch is not a multiple) returns what one call on all worlds returns, each world's own
+  outputs in its place, up to float rounding (XLA:CPU's convolutions and products round
+  differently at another batch size, ~1e-7 relative), with the MDN's activations of one chunk
+  live instead of all worlds' (XLA's memory_analysis); likewise with a given gaze
+  (gaze_source='true')."""
+  from dail_jax.models import get_model
+  cfg = smoke()
+  ev = core.Evaluator(pick, "model", model_config=cfg)
+  params = {"gaze": get_model("gaze_mdn", cfg).init(jax.random.PRNGKey(0)),
+            "policy": get_model(cfg.model.name, cfg).init(jax.random.PRNGKey(1))}
+  norm = {"state_mean": np.zeros(22, np.float32), "state_std": np.ones(22, np.float32),
+          "action_mean": np.zeros(14, np.float32), "action_std": np.full(14, 0.01, np.float32)}
+  n, s = 30, int(cfg.dataset.image_size)
+  rng = np.random.default_rng(0)
+  rgb = rng.integers(0, 256, (n, s, s, 3), dtype=np.uint8)
+  arm = rng.normal(size=(n, 20)).astype(np.float32)
+  g = rng.uniform(size=(n, 2)).astype(np.float32)
+  for gaze_source in ("model", "true"):
+    ev.gaze_source = gaze_source
+    out, temp = {}, {}
+    for w in (0, 8):  # 0: one call; 8: four chunks, the last padded with 2 copies of world 0
+      ev.policy_worlds = w
+      comp = jax.jit(lambda p, r, a, gz: ev._act_model(p, norm, r, a, gz)).lower(params, rgb, arm, g).compile()
+      out[w], temp[w] = comp(params, rgb, arm, g), comp.memory_analysis().temp_size_in_bytes
+    np.testing.assert_allclose(out[8][0], out[0][0], rtol=0, atol=5e-6)  # action (~1e-2: action_std 0.01)
+    np.testing.assert_array_equal(out[8][1], out[0][1])  # close
+    np.testing.assert_allclose(out[8][2], out[0][2], rtol=0, atol=1e-5)  # gaze
+    assert not np.allclose(out[0][0][:8], out[0][0][8:16])  # the worlds differ (a mixed-up chunk would show)
+    assert out[8][0].shape == (n, 14) and out[8][2].shape == (n, 2)
+    if gaze_source == "model":  # (with a given gaze XLA drops the MDN: little is left to save)
+      assert temp[8] < 0.5 * temp[0], temp
+  np.testing.assert_array_equal(out[8][2], g)  # the given gaze is the crop's
+
+
 def test_episode_ends_run_on_the_host_unless_the_reset_steps_the_physics(pick, scripted, starts, expert_out):
   """The reset and the final metrics are programs of their own, on the host's CPU by default;
   on the devices they give the same episodes (here both are this CPU, so bit for bit).
