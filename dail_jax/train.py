@@ -29,7 +29,9 @@ import dataclasses
 import json
 import math
 import os
+import signal
 import sys
+import threading
 import time
 from typing import Iterator
 
@@ -40,6 +42,9 @@ import numpy as np
 import optax
 import orbax.checkpoint as ocp
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from tensorboardX.event_file_writer import EventsWriter
+from tensorboardX.proto.event_pb2 import Event, SessionLog
+from tensorboardX.summary import scalar as scalar_summary
 
 from dail_jax import io, losses
 from dail_jax.data.loader import prefetch
@@ -54,6 +59,16 @@ METRIC_KEYS = ("loss", "gaze_nll", "policy", "l2", "l1", "angular", "bce")
 
 class TrainingDiverged(RuntimeError):
     """A non-finite loss or gradient; the message says where the last good checkpoint is."""
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM stopped ``run`` after the current step and a checkpoint of it; the
+    message is the one line for the user (the CLI prints it and exits 130)."""
+
+    def __init__(self, step: int, checkpoint: int | None, signum: int):
+        self.step, self.checkpoint, self.signum = step, checkpoint, signum
+        super().__init__(f"interrupted at step {step}; latest checkpoint "
+                         f"{'none' if checkpoint is None else checkpoint}; rerun the same command to resume")
 
 
 def log(msg: str) -> None:
@@ -535,6 +550,80 @@ def _check_resume(meta: dict, data: TrainData, cfg) -> list[str]:
     return changes
 
 
+# ----------------------------------------------------------------------------- signals, TensorBoard
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+class StopSignals:
+    """Between ``install()`` and ``restore()`` (or as a context manager): the first SIGINT or
+    SIGTERM is only remembered (``received``), so the loop can finish its step and checkpoint;
+    a second one raises ``KeyboardInterrupt`` at once.
+
+    Installed only from the main thread (Python delivers signals there); ``restore()`` puts the
+    previous handlers back, so ``run`` can be called from a notebook or a sweep. Multi-host: the
+    signal must reach every process (cluster schedulers send SIGTERM to all), since saving a
+    checkpoint is collective.
+    """
+
+    def __init__(self):
+        self.received: int | None = None
+        self._previous: dict = {}
+
+    def _handle(self, signum, frame):
+        if self.received is not None:
+            raise KeyboardInterrupt
+        self.received = signum
+
+    def install(self) -> "StopSignals":
+        if threading.current_thread() is threading.main_thread():
+            for s in STOP_SIGNALS:
+                self._previous[s] = signal.signal(s, self._handle)
+        return self
+
+    def restore(self) -> None:
+        for s, h in self._previous.items():
+            signal.signal(s, signal.SIG_DFL if h is None else h)  # None: a handler set outside Python
+        self._previous = {}
+
+    def __enter__(self):
+        return self.install()
+
+    def __exit__(self, *exc):
+        self.restore()
+        return False
+
+
+class ScalarLog:
+    """TensorBoard scalars in ``logdir``, written by the calling thread: after ``flush()`` every
+    scalar added so far is in the events file. (tensorboardX's SummaryWriter hands events to a
+    worker thread, and its ``flush()`` does not wait for that queue, so a kill -9 after a flush
+    could still lose scalars.) One file per process, named ``events.out.tfevents.<time>.<host>.<pid>``.
+
+    ``resumed_at``: the checkpoint step a resumed run starts from. Its file begins with
+    TensorBoard's restart marker (``SessionLog.START`` at ``resumed_at + 1``; tensorboardX calls
+    it ``purge_step``), so the scalars a killed run logged after that checkpoint are hidden, not
+    drawn twice, and those up to the checkpoint stay.
+    """
+
+    def __init__(self, logdir: str, resumed_at: int | None = None):
+        os.makedirs(logdir, exist_ok=True)
+        self._writer = EventsWriter(os.path.join(logdir, "events"), f".{os.getpid()}")
+        if resumed_at:
+            self._writer.write_event(Event(wall_time=time.time(), step=int(resumed_at) + 1,
+                                           session_log=SessionLog(status=SessionLog.START)))
+
+    def add_scalar(self, tag: str, value, step: int) -> None:
+        self._writer.write_event(Event(wall_time=time.time(), step=int(step),
+                                       summary=scalar_summary(tag, float(value))))
+
+    def flush(self) -> None:
+        self._writer.flush()
+
+    def close(self) -> None:
+        self._writer.close()
+
+
 # ----------------------------------------------------------------------------- run
 
 def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None, closed_loop=None) -> dict:
@@ -545,6 +634,11 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None, close
     builds it: ``dail_jax.evaluation.curve.LearningCurve``; the trainer does not know the sim).
     Its results go to TensorBoard (``closed_loop/*``) and ``workdir/learning_curve.json``; with
     ``train.best_by = "success"`` they choose the best checkpoint.
+
+    SIGINT / SIGTERM (``StopSignals``): the current step finishes, a "latest" checkpoint of it
+    is saved, TensorBoard is flushed and ``TrainingInterrupted`` is raised (a second signal stops
+    at once); rerunning with the same ``workdir`` resumes. TensorBoard is flushed before every
+    checkpoint, so a kill -9 loses no scalar up to the latest checkpoint.
 
     Returns a summary: final step, last train/val metrics, best val loss.
     """
@@ -604,10 +698,7 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None, close
                 "step": step, "epoch": epoch, "val": val, "num_devices": par.num_devices,
                 "global_batch": gbs, "grad_accum_steps": accum}
 
-    writer = None
-    if jax.process_index() == 0:
-        from tensorboardX import SummaryWriter
-        writer = SummaryWriter(os.path.join(workdir, "tb"))
+    writer = ScalarLog(os.path.join(workdir, "tb"), resumed_at=step) if jax.process_index() == 0 else None
     from tqdm import tqdm
     bar = tqdm(total=total, initial=step, desc=f"train {cfg.model.name}", unit="step", dynamic_ncols=True,
                disable=not (t.progress and jax.process_index() == 0))
@@ -660,17 +751,28 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None, close
             for k, v in res["success"].items():
                 writer.add_scalar(f"closed_loop/success_{k}", v, step)
             writer.add_scalar("closed_loop/success_mean", res["mean"], step)
-            writer.flush()
+            writer.flush()  # before the best checkpoint below
         if t.progress:
             bar.write(f"step {step}: closed-loop success " + ", ".join(
                 f"{k} {100 * v:.0f}%" for k, v in res["success"].items()))
         if best_by == "success":
             ckpt.save_best(step, state, meta(step // spe, last["val"]) | {"closed_loop": res}, res["mean"])
 
+    def save_latest(epoch, val=None):
+        """The "latest" checkpoint of this step, TensorBoard flushed first: the scalars up to every
+        checkpoint on disk survive a kill."""
+        nonlocal last_saved
+        if writer is not None:
+            writer.flush()
+        ckpt.save_latest(step, state, meta(epoch, val))
+        last_saved = step
+
+    stop = StopSignals()
     try:
+        stop.install()
         if curve and step == 0:
             closed_loop_eval()  # the untrained policy: the curve's first point
-        while step < total:
+        while step < total and stop.received is None:
             if on_device:
                 state, m = train_step(state, dev_train, next(batches))
             else:
@@ -696,29 +798,31 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None, close
                     if writer is not None:
                         for k, v in val.items():
                             writer.add_scalar(f"val/{k}", v, step)
-                ckpt.save_latest(step, state, meta(epoch, val))
-                if writer is not None:
-                    writer.flush()  # scalars up to every checkpoint survive a kill
+                save_latest(epoch, val)
                 if val is not None and best_by == "val_loss":
                     ckpt.save_best(step, state, meta(epoch, val), val["loss"])
-                last_saved = step
                 if t.progress and val is not None:
                     bar.write(f"epoch {epoch}: step {step} train loss {last['train']['loss']:.5g} "
                               f"val loss {val['loss']:.5g} (policy {val['policy']:.5g}, "
                               f"gaze nll {val['gaze_nll']:.5g})")
             elif step % t.checkpoint_every == 0 or final:
                 flush_logs()  # never checkpoint a state whose steps were not checked finite
-                ckpt.save_latest(step, state, meta(step // spe))
-                last_saved = step
-                if writer is not None:
-                    writer.flush()
+                save_latest(step // spe)
             if curve and (step % eval_every == 0 or final):
                 closed_loop_eval()
             if out_of_time:
                 log(f"train.max_seconds={max_seconds:g} reached at step {step} of {total}; latest checkpoint "
                     f"{step} in {ckpt_dir} (raise max_seconds and rerun to continue)")
                 break
+        if stop.received is not None and step < total:
+            if last_saved != step:
+                flush_logs()
+                save_latest(step // spe)
+            if writer is not None:
+                writer.flush()
+            raise TrainingInterrupted(step, last_saved, stop.received)
     finally:
+        stop.restore()
         bar.close()
         if writer is not None:
             writer.close()

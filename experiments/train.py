@@ -6,6 +6,8 @@
 
 Any config field can be overridden with --config.<dotted.key>=<value>; a rerun
 with the same --workdir resumes from its latest checkpoint. See docs/TRAINING.md.
+Ctrl-C or SIGTERM: the current step finishes and is checkpointed, one line says where, exit 130
+(a second Ctrl-C stops at once; the checkpoint before it stays).
 A bad value, or a --workdir that is a file or a non-empty directory of something else, prints
 one line and exits 2 before anything is compiled (--debug: the traceback).
 """
@@ -63,7 +65,7 @@ def main(argv):
     if "workdir" not in extra:
         raise ConfigError("missing --workdir DIR (where checkpoints and logs go)")
     check_run(cfg, extra["workdir"])
-    from dail_jax.train import TrainingDiverged, run
+    from dail_jax.train import TrainingDiverged, TrainingInterrupted, run
 
     try:
         from dail_jax.evaluation.curve import learning_curve_hook  # closed-loop learning curve
@@ -72,6 +74,9 @@ def main(argv):
     except TrainingDiverged as e:
         print(f"error: training stopped: {e}", file=sys.stderr)
         return 1
+    except TrainingInterrupted as e:
+        print(e, file=sys.stderr)
+        return 130
     except (ValueError, OSError) as e:  # a run that cannot go on (data, resume): one line, exit 1
         from dail_jax.cli import debugging, error_line
         if debugging():

@@ -1,4 +1,5 @@
-"""Training: overfitting, checkpoint round trips, SIGKILL resume, NaN stop, config errors, sharding.
+"""Training: overfitting, checkpoint round trips, SIGKILL / SIGINT resume, TensorBoard scalars,
+NaN stop, config errors, sharding.
 
 CPU compile time dominates; the tests share the smoke config (so the
 persistent XLA cache in .jax_cache serves the subprocesses too) and keep
@@ -9,6 +10,7 @@ import dataclasses
 import json
 import os
 import signal
+import struct
 import subprocess
 import sys
 import textwrap
@@ -17,6 +19,7 @@ import time
 import jax
 import numpy as np
 import pytest
+from tensorboardX.proto.event_pb2 import Event, SessionLog
 
 from dail_jax.config import ConfigError, parse_command_line
 from dail_jax.models.pipeline import make_infer
@@ -100,15 +103,21 @@ def test_checkpoint_holds_full_state_and_restores_bit_identical(first_run):
     assert any(f.startswith("events") for f in os.listdir(os.path.join(wd, "tb")))
 
 
-def test_same_seed_same_run_and_resume_continues(first_run, tmp_path):
+@pytest.fixture(scope="module")
+def straight_8(tmp_path_factory):
+    """An uninterrupted 8-step run (two epochs) of the smoke config: the reference for resumes."""
+    s = train.run(smoke(**{"train.max_steps": 8}), str(tmp_path_factory.mktemp("straight_8")))
+    return dict(s, state=jax.device_get(s["state"]))
+
+
+def test_same_seed_same_run_and_resume_continues(first_run, straight_8, tmp_path):
     cfg, wd, summary = first_run
     again = train.run(smoke(**{"train.max_steps": 6}), str(tmp_path / "b"))
     assert _same(jax.device_get(again["state"]["params"]), jax.device_get(summary["state"]["params"]))
     # Resume the first run for two more steps == an uninterrupted 8-step run.
     resumed = train.run(smoke(**{"train.max_steps": 8}), wd)
-    straight = train.run(smoke(**{"train.max_steps": 8}), str(tmp_path / "c"))
-    assert resumed["step"] == straight["step"] == 8
-    assert _same(jax.device_get(resumed["state"]), jax.device_get(straight["state"]))
+    assert resumed["step"] == straight_8["step"] == 8
+    assert _same(jax.device_get(resumed["state"]), straight_8["state"])
 
 
 def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path):
@@ -132,10 +141,33 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path):
     assert all(np.all(np.isfinite(x)) for x in _leaves(state["params"]))
 
 
-# ----------------------------------------------------------------------------- SIGKILL
+# ----------------------------------------------------------------------------- SIGKILL, SIGINT
 
 def _steps(d):
     return sorted(int(n) for n in os.listdir(d) if n.isdigit()) if os.path.isdir(d) else []
+
+
+def _scalars(tb_dir: str, tag: str) -> dict:
+    """{step: value} of ``tag`` as TensorBoard shows it: the events files in name (= time) order,
+    a restart marker (SessionLog.START at step S) hiding what earlier files logged at steps >= S,
+    a torn last record (kill -9 mid-write) ignored. A step shown twice fails."""
+    shown: dict = {}
+    for name in sorted(os.listdir(tb_dir)):
+        data = open(os.path.join(tb_dir, name), "rb").read()
+        pos = 0
+        while pos + 12 <= len(data):  # TFRecord: u64 length, u32 crc, payload, u32 crc
+            (n,) = struct.unpack("<Q", data[pos:pos + 8])
+            if pos + 16 + n > len(data):
+                break
+            ev = Event.FromString(data[pos + 12:pos + 12 + n])
+            pos += 16 + n
+            if ev.HasField("session_log") and ev.session_log.status == SessionLog.START:
+                shown = {s: v for s, v in shown.items() if s < ev.step}
+            for v in ev.summary.value:
+                if v.tag == tag:
+                    assert ev.step not in shown, (tag, ev.step)
+                    shown[ev.step] = v.simple_value
+    return shown
 
 
 def test_sigkill_mid_epoch_resumes_from_last_checkpoint(tmp_path):
@@ -171,8 +203,88 @@ def test_sigkill_mid_epoch_resumes_from_last_checkpoint(tmp_path):
     assert _steps(latest)[-1] == target
     resumed, _ = train.restore_checkpoint(wd, which="latest")
     assert int(resumed["step"]) == target
+    # TensorBoard: every scalar up to the last checkpoint survived the kill (flushed before each
+    # checkpoint), the resumed run logged the rest, none twice. Logged every 2 steps, at each
+    # epoch end (4 steps) and at the final step; validated at each epoch end.
+    tb = os.path.join(wd, "tb")
+    assert sorted(_scalars(tb, "train/loss")) == sorted(set(range(2, target + 1, 2)) | {target})
+    assert sorted(_scalars(tb, "val/loss")) == list(range(4, target + 1, 4))
     # (That a resumed run equals an uninterrupted one bit for bit is checked in-process in
-    # test_same_seed_same_run_and_resume_continues; here: the process boundary and SIGKILL.)
+    # test_same_seed_same_run_and_resume_continues and across processes after SIGINT below.)
+
+
+def _catches(pid: int, signum: int) -> bool:
+    """Whether process ``pid`` has a handler for ``signum`` (Linux: SigCgt in /proc/PID/status)."""
+    with open(f"/proc/{pid}/status") as f:
+        caught = next(int(ln.split()[1], 16) for ln in f if ln.startswith("SigCgt:"))
+    return bool(caught >> (signum - 1) & 1)
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="reads /proc/PID/status")
+def test_sigint_checkpoints_the_step_and_the_same_command_resumes(tmp_path, straight_8):
+    """Ctrl-C: the current step finishes and is checkpointed, one line says where, exit 130;
+    rerunning the same command ends where an uninterrupted run ends, with the same losses."""
+    wd = str(tmp_path / "run")
+    cmd = [sys.executable, "-m", "experiments.train", "--config", SMOKE, "--workdir", wd,
+           "--config.train.progress=false", "--config.train.max_steps=8"]
+    p = subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 120
+        while not _catches(p.pid, signal.SIGTERM):  # train.StopSignals installed: the loop starts
+            assert p.poll() is None and time.time() < deadline, p.stderr.read()[-2000:] if p.poll() is not None else "slow"
+            time.sleep(0.02)
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == 130, err[-2000:]
+    last = err.strip().splitlines()[-1]
+    step = _steps(os.path.join(wd, "checkpoints", "latest"))[-1]
+    assert 1 <= step < 8 and "done" not in out
+    assert last == f"interrupted at step {step}; latest checkpoint {step}; rerun the same command to resume"
+    r = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=180)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert f"resumed from checkpoint at step {step}" in r.stderr and "done: step 8" in r.stdout
+    state, _ = train.restore_checkpoint(wd, which="latest")
+    assert _same(state, straight_8["state"])  # params, optimiser state, rng: bit for bit
+    # TensorBoard: the interrupted run's scalars up to its checkpoint, then the resumed run's; a
+    # logged value is the mean since the previous log, so they equal the uninterrupted run's from
+    # the resumed run's second log on (its first averages fewer steps).
+    losses = _scalars(os.path.join(wd, "tb"), "train/loss")
+    want = {h["step"]: h["loss"] for h in straight_8["history"]}
+    assert sorted(losses) == sorted(set(want) | {step})
+    same = [k for k in sorted(want) if k > min(k for k in want if k > step)]
+    np.testing.assert_allclose([losses[k] for k in same], [want[k] for k in same], rtol=1e-6)
+    val = _scalars(os.path.join(wd, "tb"), "val/loss")  # a whole validation pass: no window
+    assert sorted(val) == [4, 8]
+    np.testing.assert_allclose(val[8], straight_8["val"]["loss"], rtol=1e-6)
+
+
+def test_sigterm_in_process_raises_after_a_checkpoint_and_restores_handlers(tmp_path):
+    """Library use: SIGTERM during run() -> TrainingInterrupted after the step's checkpoint; the
+    caller's handlers are back afterwards."""
+    cfg = smoke(**{"train.max_steps": 8, "train.data_on_device": "no"})
+    data = open_train_data(cfg)
+    calls = {"n": 0}
+
+    def signalling(rows, gather=data.train.gather):
+        calls["n"] += 1
+        if calls["n"] == 2:  # while the loader prepares the second batch
+            os.kill(os.getpid(), signal.SIGTERM)
+        return gather(rows)
+
+    mine = lambda signum, frame: None  # noqa: E731
+    old = signal.signal(signal.SIGTERM, mine)
+    try:
+        with pytest.raises(train.TrainingInterrupted) as e:
+            train.run(cfg, str(tmp_path), data=dataclasses.replace(data, train=Split(data.train.num_steps, signalling)))
+        assert signal.getsignal(signal.SIGTERM) is mine
+    finally:
+        signal.signal(signal.SIGTERM, old)
+    assert e.value.signum == signal.SIGTERM and 1 <= e.value.step < 8 and e.value.checkpoint == e.value.step
+    assert _steps(os.path.join(str(tmp_path), "checkpoints", "latest"))[-1] == e.value.step
 
 
 # ----------------------------------------------------------------------------- config errors
