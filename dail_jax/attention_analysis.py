@@ -9,9 +9,29 @@ Two ways to collect ``(episode, step)`` attention with a subtask label per step:
   validation episodes (no simulation; labels are the stored per-step ``subtask``).
 
 Both return ``Collected``: per episode the (T,) series of W^Image/Gaze/Left/Right from
-``attention.rollout`` + ``domain_weights`` (raw, before z-normalisation) and the (T,) labels.
-``analyse`` z-normalises each episode over its own steps, aggregates by subtask and resamples
-to 100 points; ``write_figures`` draws the bars and the left-vs-right time series (Agg PNGs).
+``attention.rollout`` + ``domain_weights`` (raw, before z-normalisation) and the (T,) labels,
+for the trained policy and for the random-initialised null (``null_params``: the same config
+with the policy freshly initialised, fed the very inputs the trained policy saw).
+``analyse`` z-normalises each episode over its own steps, aggregates by subtask, resamples
+to 100 points and tests the paper's statements (``CONTRASTS``) against two nulls; ``write_figures``
+draws the bars and the left-vs-right time series (Agg PNGs).
+
+The paper's statements and what is counted (Sec. V-D): Pick, "when using the left arm
+(apple-picking), the Transformer pays more attention to the states of the left arm, and vice
+versa"; BoxPush, "in the Set subtask, the Transformer attended more to the left arm and right arm
+states than the image embedding. In contrast, in the Push subtask, it attended to the image
+embedding". Each task's statement has two parts, one per subtask, and after z-normalising each
+domain over the episode they are one statistic: every z-series has mean 0 over the labelled
+steps, so with two subtasks ``n_1 m_1(d) + n_2 m_2(d) = 0`` for every domain d and part 2 is part 1
+times ``n_1 / n_2`` in every episode. So each task has ONE counted contrast, the mean of its parts'
+episode means; the parts are reported beside it, not counted.
+
+A contrast is reproduced only if its 95% CI over episodes lies above 0 and above the 95% CI of
+both nulls: ``random_init`` (the same statistic from the random-initialised Transformer on the
+same inputs and labels: attention that follows the inputs without any learning) and
+``shuffled_boundaries`` (the trained model's attention with each episode's subtask boundaries
+redrawn uniformly at random, the subtasks kept in their order: attention that drifts over the
+episode without following the subtasks).
 
 Why average the heads in the scan: rollout averages heads first, so doing it on the device is
 exact and keeps the recorded arrays (T, B, layers, 23, 23) 8x smaller.
@@ -27,16 +47,29 @@ import os
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm import tqdm
 
 from dail_jax import attention as att
+from dail_jax.evaluation import inputs
 from dail_jax.evaluation.core import EvalError, Evaluator, Starts, num_worlds, switch_values, take
+from dail_jax.models import get_model
+from dail_jax.models.pipeline import make_infer
 
 DOMAINS = tuple(att.DOMAINS)
-# The paper's comparisons (claim d): which domain should dominate in which subtask.
-EXPECTED = {
-    "pick": [("apple", "left", "right"), ("orange", "right", "left")],
-    "box_push": [("push", "image", None)],  # image attention higher while pushing than while setting
+# The paper's statements (claim d, module docstring): one counted contrast per task, made of one
+# part per subtask, each part a signed sum of z-normalised domains averaged over that subtask's steps.
+CONTRASTS = {
+    "pick": [{"name": "working arm - idle arm", "parts": (
+        ("apple", {"left": 1.0, "right": -1.0}, "apple: left - right"),
+        ("orange", {"right": 1.0, "left": -1.0}, "orange: right - left"))}],
+    "box_push": [{"name": "set: arms - image, push: image - arms", "parts": (
+        ("set", {"left": 0.5, "right": 0.5, "image": -1.0}, "set: arms - image"),
+        ("push", {"image": 1.0, "left": -0.5, "right": -0.5}, "push: image - arms"))}],
 }
+NULL_SEED = 7919  # init key of the random-initialised null policy (not a training seed)
+SHUFFLE_DRAWS = 32  # random boundary draws per episode, averaged, for the shuffled-boundaries null
+SHUFFLE_SEED = 0
+NULLS = ("random_init", "shuffled_boundaries")
 
 
 @dataclasses.dataclass
@@ -47,6 +80,9 @@ class Collected:
   weights: list  # per episode: dict domain -> (T,) raw rollout column sums
   labels: list  # per episode: (T,) int subtask label (-1 = none)
   sources: list  # per episode: where it started (random:seed / dataset:id)
+  # per episode: the random-initialised null's weights on the same inputs (None: not computed)
+  null_weights: list | None = None
+  null_seed: int | None = None
 
 
 def _domain_series(attn_steps):
@@ -62,10 +98,25 @@ def _valid_length(labels):
   return int(idx[-1] + 1) if idx.size else 0
 
 
+def null_params(ckpt: dict, seed: int = NULL_SEED) -> dict:
+  """The checkpoint's params with the policy freshly initialised (same config, init key ``seed``).
+  The trained gaze MDN is kept, so the null crops where the trained policy crops and only the
+  Transformer is untrained."""
+  cfg = ckpt["config"]
+  return {**ckpt["params"], "policy": get_model(cfg.model.name, cfg).init(jax.random.PRNGKey(int(seed)))}
+
+
+def _head_mean(attention):
+  """(L, B, heads, 23, 23) -> (B, L, 23, 23) float32."""
+  return jnp.swapaxes(attention.astype(jnp.float32).mean(axis=2), 0, 1)
+
+
 # ----------------------------------------------------------------------------- closed loop
 
 class AttentionEvaluator(Evaluator):
-  """The evaluator's scan, model source only, recording attention + labels at every step."""
+  """The evaluator's scan, model source only, recording attention + labels at every step.
+  ``params`` is ``{"trained": checkpoint params, "null": null_params(...)}``: the trained policy
+  acts, the null sees the same images, crop (the trained gaze) and arm states."""
 
   def __init__(self, task, model_config, *, steps=None, devices=None):
     if model_config.model.name != "transformer":
@@ -80,52 +131,54 @@ class AttentionEvaluator(Evaluator):
       s, ts, oc = carry
       ts, _, rgb, arm = self._sense(s, ts)
       label = jax.vmap(self.task.current_subtask)(ts)
-      out = self.infer(params, rgb, arm[:, :10], arm[:, 10:], norm, return_attention=True)
+      out = self.infer(params["trained"], rgb, arm[:, :10], arm[:, 10:], norm, return_attention=True)
+      null = self.infer(params["null"], rgb, arm[:, :10], arm[:, 10:], norm, return_attention=True,
+                        gaze=out["gaze"])  # (its unused MDN is dead code to XLA)
       action = out["action"].astype(jnp.float32)
       close = (out["gripper_logit"] > 0.0).astype(jnp.float32)
-      attn = jnp.swapaxes(out["attention"].astype(jnp.float32).mean(axis=2), 0, 1)  # (B, L, 23, 23)
       alive = ~s.failed
       oc, ctrl = self._control(switches, s, ts, oc, action, close)
       s, ts = self._settle(s, ts, self._substeps(s.data, ctrl))
-      return (s, ts, oc), {"attn": attn, "label": jnp.where(alive, label, -1)}
+      return (s, ts, oc), {"attn": _head_mean(out["attention"]), "null_attn": _head_mean(null["attention"]),
+                           "label": jnp.where(alive, label, -1)}
 
     last, rec = jax.lax.scan(body, carry, None, length=self.steps)
     return self._for_finish(last), rec
 
 
 def collect_closed_loop(task, ckpt: dict, starts: Starts, sources, *, steps=None, chunk=None,
-                        progress=True) -> Collected:
-  from tqdm import tqdm
+                        progress=True, null_seed: int = NULL_SEED) -> Collected:
   ev = AttentionEvaluator(task, ckpt["config"], steps=steps)
   n = num_worlds(starts)
-  c = ev.choose_chunk(ckpt["params"], ckpt["norm"], starts, n, chunk)
-  compiled = ev.compile(ckpt["params"], ckpt["norm"], starts, c)
+  both = {"trained": ckpt["params"], "null": null_params(ckpt, null_seed)}
+  c = ev.choose_chunk(both, ckpt["norm"], starts, n, chunk)
+  compiled = ev.compile(both, ckpt["norm"], starts, c)
   put = lambda x: jax.device_put(x, ev.replicated)
-  params, norm = put(ckpt["params"]), put(ckpt["norm"])
+  params, norm = put(both), put(ckpt["norm"])
   sw = put(switch_values(ev.switch_defaults, None))
   which = put(np.asarray(0, np.int32))
-  weights, labels = [], []
+  weights, nulls, labels = [], [], []
   for i in tqdm(range(int(math.ceil(n / c))), desc="attention", unit="chunk", disable=not progress):
     idx = np.arange(i * c, (i + 1) * c)
     valid = int(min(c, n - i * c))
     idx = np.where(idx < n, idx, idx[0])
     _, rec = compiled(params, norm, take(starts, idx), sw, which)
-    attn = np.asarray(rec["attn"])  # (T, B, L, 23, 23)
+    attn, null = np.asarray(rec["attn"]), np.asarray(rec["null_attn"])  # (T, B, L, 23, 23)
     lab = np.asarray(rec["label"])  # (T, B)
     for b in range(valid):
       weights.append(_domain_series(attn[:, b]))
+      nulls.append(_domain_series(null[:, b]))
       labels.append(lab[:, b].astype(np.int64))
-  return Collected(task.name, "closed_loop", tuple(task.subtask_names), weights, labels, list(sources))
+  return Collected(task.name, "closed_loop", tuple(task.subtask_names), weights, labels, list(sources),
+                   nulls, int(null_seed))
 
 
 # ---------------------------------------------------------------------------------- offline
 
 def collect_offline(task_name: str, ckpt: dict, dataset_path: str, num_episodes: int, *, batch: int = 64,
-                    progress=True) -> Collected:
-  """The policy on the recorded inputs of the validation episodes (the training run's split)."""
-  from tqdm import tqdm
-  from dail_jax.evaluation import inputs
-  from dail_jax.models.pipeline import make_infer
+                    progress=True, null_seed: int = NULL_SEED) -> Collected:
+  """The policy (and the random-initialised null) on the recorded inputs of the validation
+  episodes (the training run's split)."""
   cfg = ckpt["config"]
   if cfg.model.name != "transformer":
     raise EvalError(f"attention analysis needs a 'transformer' checkpoint, got {cfg.model.name!r}")
@@ -136,27 +189,35 @@ def collect_offline(task_name: str, ckpt: dict, dataset_path: str, num_episodes:
     raise EvalError(f"dataset {dataset_path} has {tuple(ds.meta.image_size)} images, the checkpoint "
                     f"expects {size}x{size}; use the dataset it was trained on")
   infer = make_infer(cfg)
-  fn = jax.jit(lambda p, im, l, r, nm: jnp.swapaxes(
-      infer(p, im, l, r, nm, return_attention=True)["attention"].astype(jnp.float32).mean(axis=2), 0, 1))
+
+  def both(p, pn, im, l, r, nm):
+    out = infer(p, im, l, r, nm, return_attention=True)
+    null = infer(pn, im, l, r, nm, return_attention=True, gaze=out["gaze"])
+    return _head_mean(out["attention"]), _head_mean(null["attention"])
+
+  fn = jax.jit(both)
+  pnull = null_params(ckpt, null_seed)
   ids = list(np.asarray(val)[: int(num_episodes)])
-  weights, labels, sources = [], [], []
+  weights, nulls, labels, sources = [], [], [], []
   for i in tqdm(ids, desc="attention (offline)", unit="episode", disable=not progress):
     low = ds.lowdim(int(i))
     imgs = ds.images(int(i))
     state = np.asarray(low["state"], np.float32)
     T = state.shape[0]
-    out = []
+    out, out_null = [], []
     for s0 in range(0, T, batch):  # fixed batch shape: one compile for all episodes
       sl = np.arange(s0, s0 + batch)
       sl = np.where(sl < T, sl, T - 1)
-      out.append(np.asarray(fn(ckpt["params"], imgs[sl], state[sl, 2:12], state[sl, 12:22], ckpt["norm"])))
-    attn = np.concatenate(out, 0)[:T]
-    weights.append(_domain_series(attn))
+      a, an = fn(ckpt["params"], pnull, imgs[sl], state[sl, 2:12], state[sl, 12:22], ckpt["norm"])
+      out.append(np.asarray(a))
+      out_null.append(np.asarray(an))
+    weights.append(_domain_series(np.concatenate(out, 0)[:T]))
+    nulls.append(_domain_series(np.concatenate(out_null, 0)[:T]))
     labels.append(np.asarray(low["subtask"], np.int64))
     sources.append(f"dataset:{int(i)}")
   names = tuple(ds.meta.subtask_names)
   ds.close()
-  return Collected(task_name, "offline", names, weights, labels, sources)
+  return Collected(task_name, "offline", names, weights, labels, sources, nulls, int(null_seed))
 
 
 # --------------------------------------------------------------------------------- analysis
@@ -171,55 +232,129 @@ def _ci(vals):
   return {"mean": m, "ci95": [m - h, m + h], "n": n}
 
 
+def _normalised(weights, labels):
+  """Per episode: (z-normalised series over its labelled steps, labels), or None if < 2 steps."""
+  T = _valid_length(labels)
+  if T < 2:
+    return None  # nothing labelled to normalise over
+  return {k: att.znormalise(np.asarray(v)[:T]) for k, v in weights.items()}, np.asarray(labels)[:T]
+
+
+def _part_means(series: dict, lab, spec: dict, names) -> list:
+  """Per part of ``spec``: the mean over its subtask's steps of the signed domain sum (NaN when
+  the subtask has no step)."""
+  out = []
+  for sub, w, _ in spec["parts"]:
+    m = lab == names.index(sub)
+    out.append(float(sum(c * series[d][m] for d, c in w.items()).mean()) if m.any() else float("nan"))
+  return out
+
+
+def _counts(lab, spec: dict, names) -> bool:
+  """A contrast is defined for an episode with steps of at least two of its subtasks: with one,
+  the z-normalised statistic is 0 by construction and says nothing."""
+  return sum(int(np.any(lab == names.index(sub))) for sub, _, _ in spec["parts"]) >= 2
+
+
+def shuffle_boundaries(lab, rng: np.random.Generator):
+  """The labels with their boundaries redrawn: the same runs of labels in the same order, cut at
+  positions drawn uniformly without replacement (each run keeps at least one step)."""
+  lab = np.asarray(lab)
+  starts = np.concatenate([[0], np.nonzero(np.diff(lab))[0] + 1])
+  runs = lab[starts]
+  cuts = np.sort(rng.choice(np.arange(1, lab.size), size=runs.size - 1, replace=False))
+  return np.repeat(runs, np.diff(np.concatenate([[0], cuts, [lab.size]])))
+
+
+def _contrast_value(series, lab, spec, names) -> float:
+  return float(np.mean(_part_means(series, lab, spec, names)))
+
+
+def _shuffled_value(series, lab, spec, names, rng) -> float:
+  """Mean over SHUFFLE_DRAWS boundary draws of the contrast on the trained model's attention."""
+  return float(np.mean([_contrast_value(series, shuffle_boundaries(lab, rng), spec, names)
+                        for _ in range(SHUFFLE_DRAWS)]))
+
+
+def _finite(x) -> bool:
+  """A number, not None (JSON's NaN) or NaN."""
+  return x is not None and bool(np.isfinite(x))
+
+
+def null_upper(contrast: dict) -> float | None:
+  """The highest upper 95% bound of the nulls (None when a null is missing or undefined)."""
+  his = [((contrast.get("null") or {}).get(k) or {}).get("ci95", [None, None])[1] for k in NULLS]
+  return float(max(his)) if all(_finite(h) for h in his) else None
+
+
+def beats_null(contrast: dict) -> bool:
+  """The contrast's 95% CI is above 0 and above the 95% CI of every null."""
+  lo, nh = contrast["ci95"][0], null_upper(contrast)
+  return _finite(lo) and lo > 0 and nh is not None and lo > nh
+
+
 def analyse(col: Collected, length: int = 100) -> dict:
-  """Everything attention.json holds: per-subtask means, time series, the claim-(d) contrasts."""
-  series, labels = [], []
-  for w, lab in zip(col.weights, col.labels):
-    T = _valid_length(lab)
-    if T < 2:
-      continue  # nothing labelled to normalise over
-    series.append({k: att.znormalise(np.asarray(v)[:T]) for k, v in w.items()})
-    labels.append(np.asarray(lab)[:T])
-  by_sub = att.aggregate_by_subtask(series, labels, col.subtask_names)
+  """Everything attention.json holds: per-subtask means, time series, the claim-(d) contrasts
+  with their parts and nulls."""
+  names = col.subtask_names
+  kept = []  # (series, labels, null series or None)
+  for i, (w, lab) in enumerate(zip(col.weights, col.labels)):
+    e = _normalised(w, lab)
+    if e is not None:
+      nw = _normalised(col.null_weights[i], lab)[0] if col.null_weights is not None else None
+      kept.append((e[0], e[1], nw))
+  series, labels = [e[0] for e in kept], [e[1] for e in kept]
+  by_sub = att.aggregate_by_subtask(series, labels, names)
   ts = {}
   for d in DOMAINS:
     if series:
       r = np.stack([att.resample(s[d], length) for s in series])
       sem = r.std(0, ddof=1) / np.sqrt(len(r)) if len(r) > 1 else np.full(length, np.nan)
       ts[d] = {"mean": r.mean(0).tolist(), "sem": sem.tolist()}
-  # Per-episode contrasts (episode = the unit of replication for the CI).
+  # Per-episode contrasts (episode = the unit of replication for the CI), each with its nulls.
   contrasts = []
-  for sub, hi, lo in EXPECTED.get(col.task, []):
-    if sub not in col.subtask_names:
+  rng = np.random.default_rng(SHUFFLE_SEED)
+  for spec in CONTRASTS.get(col.task, []):
+    if any(sub not in names for sub, _, _ in spec["parts"]):
       continue
-    k = col.subtask_names.index(sub)
-    per_ep = []
-    for s, lab in zip(series, labels):
-      m = lab == k
-      if lo is None:  # same domain, this subtask vs the other subtasks
-        o = (lab >= 0) & ~m
-        if m.any() and o.any():
-          per_ep.append(float(s[hi][m].mean() - s[hi][o].mean()))
-      elif m.any():
-        per_ep.append(float(s[hi][m].mean() - s[lo][m].mean()))
-    name = f"{sub}: {hi} - {lo}" if lo else f"{hi}: {sub} - other subtasks"
-    contrasts.append({"name": name, "subtask": sub, "higher": hi, "lower": lo, **_ci(per_ep)})
+    eps = [(s, lab, nw) for s, lab, nw in kept if _counts(lab, spec, names)]
+    parts = np.asarray([_part_means(s, lab, spec, names) for s, lab, _ in eps],
+                       np.float64).reshape(len(eps), len(spec["parts"]))
+    values = [_contrast_value(s, lab, spec, names) for s, lab, _ in eps]
+    null = {"shuffled_boundaries": {**_ci([_shuffled_value(s, lab, spec, names, rng) for s, lab, _ in eps]),
+                                    "draws_per_episode": SHUFFLE_DRAWS}}
+    if col.null_weights is not None:
+      null["random_init"] = {**_ci([_contrast_value(nw, lab, spec, names) for _, lab, nw in eps]),
+                             "init_seed": col.null_seed}
+    c = {"name": spec["name"], "counted": True, **_ci(values),
+         "parts": [{"name": pname, "subtask": sub, "weights": dict(w), **_ci(parts[:, j])}
+                   for j, (sub, w, pname) in enumerate(spec["parts"])],
+         "null": null}
+    c["null_ci95_hi"] = null_upper(c)
+    c["beats_null"] = beats_null(c)
+    contrasts.append(c)
   return {"task": col.task, "mode": col.mode, "num_episodes": len(col.weights),
-          "num_episodes_used": len(series), "subtask_names": list(col.subtask_names),
+          "num_episodes_used": len(series), "subtask_names": list(names),
           "by_subtask": by_sub, "time_series": {"length": length, **ts}, "contrasts": contrasts,
+          "nulls": {"random_init": "the same config with the policy freshly initialised (init key "
+                                   f"{col.null_seed}; the trained gaze MDN kept), on the same inputs and labels"
+                                   if col.null_weights is not None else None,
+                    "shuffled_boundaries": f"the trained attention with each episode's subtask boundaries "
+                                           f"redrawn uniformly ({SHUFFLE_DRAWS} draws, order kept)"},
           "sources": col.sources}
 
 
 def verdict(contrast: dict) -> str:
-  """'reproduced' when the 95% CI is above 0, 'not reproduced' when it is below or includes 0
-  with the wrong sign, 'mixed' when it includes 0 with the expected sign (or is not defined)."""
-  lo, hi = contrast["ci95"]
-  m = contrast["mean"]
-  if not np.isfinite(m) or not (np.isfinite(lo) and np.isfinite(hi)):
+  """'reproduced' when the 95% CI is above 0 and above both nulls' CIs; 'not reproduced' when
+  the mean is not above 0, the CI is below 0, or the mean is not above a null's CI; 'mixed'
+  otherwise (the expected sign beyond the nulls' CIs, but the CIs overlap or are undefined)."""
+  hi, m = contrast["ci95"][1], contrast["mean"]
+  if not _finite(m):
     return "mixed"
-  if lo > 0:
+  if beats_null(contrast):
     return "reproduced"
-  if hi < 0 or m <= 0:
+  nh = null_upper(contrast)
+  if m <= 0 or (_finite(hi) and hi < 0) or (nh is not None and m <= nh):
     return "not reproduced"
   return "mixed"
 
@@ -348,7 +483,9 @@ def run_cli(argv) -> dict:
 
 
 def summary_line(result: dict) -> str:
-  parts = [f"{c['name']} = {c['mean']:+.3f} [{c['ci95'][0]:+.3f}, {c['ci95'][1]:+.3f}] (n={c['n']})"
+  fmt = lambda c: f"{c['mean']:+.3f} [{c['ci95'][0]:+.3f}, {c['ci95'][1]:+.3f}]"
+  parts = [f"{c['name']} = {fmt(c)} (n={c['n']}; nulls: "
+           + ", ".join(f"{k} {fmt(v)}" for k, v in c["null"].items()) + f") -> {verdict(c)}"
            for c in result["contrasts"]]
   return (f"{result['task']} ({result['mode']}): {result['num_episodes_used']}/{result['num_episodes']} episodes; "
           + ("; ".join(parts) if parts else "no paper contrast for this task"))

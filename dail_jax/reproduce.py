@@ -59,9 +59,13 @@ CLAIMS = {
     "c": ("change_hands", "the Transformer has higher ChangeHands subtask success than the baseline"),
     "c2": ("knot_tying", "the Transformer has higher KnotTying subtask success than the baseline"),
     "d": (None, "attention goes to the working arm (Pick: left while picking the apple, right while picking "
-                "the orange) and to the image while pushing the box (BoxPush)"),
+                "the orange; one statistic, counted once) and, in BoxPush, to the arms while setting and to the "
+                "image while pushing (one statistic), beyond a random-initialised Transformer and shuffled subtask "
+                "boundaries"),
 }
 ALL_TASKS = ("pick", "box_push", "change_hands", "knot_tying")
+# the nulls of attention.json's contrasts (attention_analysis.NULLS), in the report's column order
+ATTENTION_NULLS = ("random_init", "shuffled_boundaries")
 
 
 class ReproduceError(ValueError):
@@ -107,12 +111,14 @@ SCALES = {
                         "are trained for {scale.train_overrides[train.max_steps]} steps on {scale.image_size}-px images "
                         "of a handful of demonstrations, so near-zero success and 'not reproduced' verdicts are "
                         "expected."),
-    # GPU: the paper's demo counts, 256 px, paper configs (RAdam lr 1e-5, 100 epochs), 1024 worlds.
+    # GPU: the paper's demo counts, 256 px, paper configs (RAdam lr 1e-5; 100 epochs, an assumption:
+    # the paper gives no epoch count), 1024 worlds.
     "full": Scale("full", ("pick", "box_push", "change_hands", "knot_tying"), None, 256, 256, "", {}, 1024, None,
                   256, False, eval_groups="per_model", global_batch=512, demo_compression="none",
                   note="Full scale: paper demonstration counts, {scale.image_size}-px images, the paper's training "
                        "configs at its global batch of {scale.global_batch} (unless overridden below), "
-                       "{scale.eval_episodes} evaluation initial positions per task."),
+                       "{scale.eval_episodes} evaluation initial positions per task. The epoch count (100) is our "
+                       "assumption: the paper gives none."),
     # CPU, <= 45 min on 2 cores, Pick only: a policy that learns (experiments/configs/pick.py:cpu
     # says what is smaller than the paper and why), the Transformer and the baseline, one seed,
     # closed loop on 256 fresh positions, learning curves inside training.
@@ -124,13 +130,14 @@ SCALES = {
                       "the Transformer and the baseline; closed loop on {scale.eval_episodes} fresh initial positions."),
     # GPU, ONE 10-minute call, Pick only: the paper's 1,030 demos at 256 px (uncompressed: the
     # loader then reads from the page cache instead of inflating gzip) and its three models, but
-    # 2,000 steps (~1.5 epochs; paper 100) at lr 3e-4 (paper 1e-5), one seed, 1,024 evaluation
+    # 2,000 steps (~1.5 epochs; the configs' assumed 100, the paper gives none) at lr 3e-4 (paper 1e-5), one seed, 1,024 evaluation
     # worlds, attention on 128 validation episodes (offline, as the paper's figures).
     "short": Scale("short", ("pick",), None, 256, 256, "", {"train.max_steps": 2000, "optim.lr": 3e-4}, 1024,
                    None, 128, True, eval_groups="shared", demo_compression="none", seeds=(0,),
                    note="**Short scale: the paper's data and models, but about 1.5% of its training budget "
                         "({scale.train_overrides[train.max_steps]:,} steps at lr {scale.train_overrides[optim.lr]:g}; "
-                        "paper: 100 epochs at 1e-5) and one seed.** The verdicts are about these under-trained "
+                        "the configs: 100 epochs, our assumption as the paper gives no epoch count, at the paper's "
+                        "lr 1e-5) and one seed.** The verdicts are about these under-trained "
                         "models, not about the paper's claims at its budget."),
 }
 
@@ -404,10 +411,16 @@ def _episodes(eval_dir: str) -> dict:
 
 
 def _outcome(c: dict) -> str:
+  """win / loss / tie of one comparison; an attention contrast (it has ``null_hi``) wins only when
+  its CI is also above both nulls' CIs (``null_hi``: the higher upper bound; None = no null)."""
   lo, hi = c["ci95"]
   if lo is None or hi is None or not (math.isfinite(lo) and math.isfinite(hi)):
     return "tie"
-  return "win" if lo > 0 else ("loss" if hi < 0 else "tie")
+  if hi < 0:
+    return "loss"
+  if "null_hi" in c and (c["null_hi"] is None or lo <= c["null_hi"]):
+    return "tie"
+  return "win" if lo > 0 else "tie"
 
 
 def claim_verdict(comparisons: list) -> str:
@@ -494,8 +507,12 @@ def attention_numbers(out: str, task_name: str, seeds=SEEDS) -> list:
       continue
     a = json.load(open(path))
     for c in a["contrasts"]:
+      nulls = c.get("null") or {}
       comps.append({"task": task_name, "seed": seed, "what": c["name"], "kind": "z_diff", "diff": c["mean"],
-                    "ci95": c["ci95"], "n": c["n"], "mode": a["mode"]})
+                    "ci95": c["ci95"], "n": c["n"], "mode": a["mode"],
+                    "parts": [{"what": p["name"], "diff": p["mean"], "ci95": p["ci95"]} for p in c.get("parts", [])],
+                    "nulls": {k: {"diff": v["mean"], "ci95": v["ci95"]} for k, v in nulls.items()},
+                    "null_hi": c.get("null_ci95_hi")})
   return comps
 
 
@@ -576,7 +593,8 @@ def build_report(scale: Scale, out: str, task_names, stage_log: list, json_name:
        + (f" --seeds {','.join(str(x) for x in scale.seeds)}" if scale.seeds != SEEDS else "")
        + (" --no-attention" if not scale.attention_episodes else "") + "` from the "
        f"numbers in `{json_name}` beside this file; the verdicts are computed, not written by hand (rule: a paired "
-       "comparison counts as a win when its 95% CI is above 0 in the paper's direction; a claim is *reproduced* "
+       "comparison counts as a win when its 95% CI is above 0 in the paper's direction, an attention contrast "
+       "when its CI is also above both nulls' CIs; a claim is *reproduced* "
        "when all its comparisons are wins, *not reproduced* when none is, *mixed* otherwise).", ""]
   if scale.note:
     L += [scale.note.format(scale=scale), ""]
@@ -589,7 +607,8 @@ def build_report(scale: Scale, out: str, task_names, stage_log: list, json_name:
   for k, v in train_info.items():
     L.append(f"| {k} | {v['optimizer']} | {v['lr']:g} | {v['batch_size']} | {v['num_epochs']} | "
              f"{v['max_steps'] or '-'} | {v['step']} | {_num(v['val_loss'], '{:.4g}')} | {v.get('dataset_hash') or '?'} |")
-  L.append("")
+  L += ["", "The paper gives no epoch count: the configs' epochs are our assumption (docs/REPRODUCE.md, "
+        "\"Differences from the paper\", lists this and every other difference).", ""]
   for t in task_names:
     for u in units_for(t):
       hashes = {v.get("dataset_hash") for k, v in train_info.items() if k.startswith(u.key + "/")}
@@ -645,11 +664,21 @@ def build_report(scale: Scale, out: str, task_names, stage_log: list, json_name:
   if att:
     L += ["## Attention (claim d)", "",
           "Per-episode mean of the z-normalised rollout weights (Abnar & Zuidema rollout, paper's W sums), "
-          "95% CI over episodes; figures in `attention/<task>_s<seed>/`.", "",
-          "| task | seed | mode | contrast | mean [95% CI] | episodes | outcome |", "|---|---|---|---|---|---|---|"]
+          "95% CI over episodes; figures in `attention/<task>_s<seed>/`. One contrast per task: the paper's "
+          "two statements per task (Pick: apple left − right, orange right − left; BoxPush: Set arms − image, "
+          "Push image − arms) are one statistic after z-normalising each episode (the second is the first "
+          "times n₁/n₂ in every episode), so their mean is counted once and the parts are shown beside it. "
+          "Nulls: *random init*, the same analysis of a freshly initialised Transformer of the same config "
+          "(the trained gaze MDN kept) on the same inputs and labels; *shuffled boundaries*, the trained "
+          "model's attention with each episode's subtask boundaries redrawn uniformly at random (order kept). "
+          "A contrast is a win only when its CI is above 0 and above both nulls' CIs.", "",
+          "| task | seed | mode | contrast | mean [95% CI] | parts | null: random init | null: shuffled boundaries "
+          "| episodes | outcome |", "|---|---|---|---|---|---|---|---|---|---|"]
     for c in att:
-      L.append(f"| {c['task']} | {c['seed']} | {c['mode']} | {c['what']} | {_ci_str(c, False)} | {c['n']} | "
-               f"{_outcome(c)} |")
+      parts = "; ".join(f"{p['what']} {_ci_str(p, False)}" for p in c.get("parts", [])) or "-"
+      nulls = [_ci_str(c["nulls"][k], False) if k in c.get("nulls", {}) else "not computed" for k in ATTENTION_NULLS]
+      L.append(f"| {c['task']} | {c['seed']} | {c['mode']} | {c['what']} | {_ci_str(c, False)} | {parts} | "
+               + " | ".join(nulls) + f" | {c['n']} | {_outcome(c)} |")
     L.append("")
   curves = []
   for name, png in learning_curve_files(scale, out, task_names).items():

@@ -20,13 +20,24 @@ def test_claim_verdict_rule():
   assert rp.claim_verdict([c(-0.1, 0.3), c(-0.3, -0.1)]) == "not reproduced"
   assert rp.claim_verdict([{"ci95": [None, None], "diff": None}]) == "not reproduced"  # undefined CI is a tie
   assert rp.claim_verdict([]) == "not run"
+  # an attention contrast wins only above its nulls' CIs; without a null it cannot win
+  a = lambda lo, hi, null_hi: {**c(lo, hi), "null_hi": null_hi}
+  assert rp.claim_verdict([a(0.3, 0.5, 0.2)]) == "reproduced"
+  assert rp.claim_verdict([a(0.3, 0.5, 0.4)]) == "not reproduced"  # above 0, not above the null
+  assert rp.claim_verdict([a(0.3, 0.5, None)]) == "not reproduced"
+  assert rp._outcome(a(-0.5, -0.3, 0.1)) == "loss"
 
 
 def _independent_verdict(comps):
   """The documented rule, re-implemented from the JSON numbers only."""
   if not comps:
     return "not run"
-  wins = sum(1 for c in comps if c["ci95"][0] is not None and c["ci95"][0] > 0)
+  def win(c):
+    lo, hi = c["ci95"]
+    if lo is None or hi is None or lo <= 0:
+      return False
+    return "null_hi" not in c or (c["null_hi"] is not None and lo > c["null_hi"])  # attention: beat the nulls
+  wins = sum(1 for c in comps if win(c))
   return "reproduced" if wins == len(comps) else ("not reproduced" if wins == 0 else "mixed")
 
 
@@ -86,7 +97,10 @@ def test_smoke_pipeline_artifacts_and_verdicts(smoke):
   assert "no numbers in the tex" in md and "Smoke scale" in md
   assert data["claims"]["b"]["verdict"] == "not run"  # BoxPush is not in the smoke run
   assert data["claims"]["c2"]["verdict"] == "not run"
-  assert len(data["claims"]["d"]["comparisons"]) == 4  # 2 Pick contrasts x 2 seeds
+  d = data["claims"]["d"]["comparisons"]
+  assert len(d) == 2  # ONE Pick contrast x 2 seeds, each with its two parts and both nulls
+  assert all(len(c["parts"]) == 2 and set(c["nulls"]) == {"random_init", "shuffled_boundaries"} for c in d)
+  assert "null: random init" in md and "null: shuffled boundaries" in md
 
 
 def _rewrite_eval(ev_dir, success):
