@@ -98,7 +98,7 @@ def base_config(task: str, dataset_name: str, mlp_hidden: int = 200) -> ml_colle
 
     c.train = ml_collections.ConfigDict()
     c.train.batch_size_per_device = 64  # paper: 64 per GPU
-    c.train.num_epochs = 100
+    c.train.num_epochs = 100  # our assumption: the paper gives no epoch count
     c.train.max_steps = 0  # stop after this many steps (0 = num_epochs decides)
     c.train.log_every = 50  # steps between host syncs (metrics, NaN check, TensorBoard)
     c.train.checkpoint_every = 1000  # steps between "latest" checkpoints (also every epoch end)
