@@ -449,6 +449,8 @@ def build_parser():
   p.add_argument("--steps", type=int, default=None, help="closed-loop control steps (default: the task's)")
   p.add_argument("--chunk-size", type=int, default=None, help="worlds per compiled call")
   p.add_argument("--which", default="best", choices=("best", "latest"), help="checkpoint to restore")
+  p.add_argument("--null-seed", type=int, default=NULL_SEED,
+                 help=f"init key of the random-initialised null Transformer (default {NULL_SEED})")
   p.add_argument("--no-progress", action="store_true", help="no progress bar (logs, CI)")
   return p
 
@@ -467,14 +469,14 @@ def run_cli(argv) -> dict:
     if not path:
       raise EvalError("the checkpoint was trained on synthetic data, so it has no dataset; pass --dataset PATH "
                       "or run closed loop with --initial-positions random")
-    col = collect_offline(args.task, ckpt, path, args.num_episodes, progress=progress)
+    col = collect_offline(args.task, ckpt, path, args.num_episodes, progress=progress, null_seed=args.null_seed)
   else:
     task = tasks.get_task(args.task)
     starts, _, sources, _ = cli_starts(task, args.initial_positions, int(args.num_episodes), args.seed, path,
                                        int(cfg.dataset.split_seed), float(cfg.dataset.val_fraction),
                                        "the checkpoint was trained on synthetic data")
     col = collect_closed_loop(task, ckpt, starts, sources, steps=args.steps, chunk=args.chunk_size,
-                              progress=progress)
+                              progress=progress, null_seed=args.null_seed)
   result = analyse(col)
   result["checkpoint"] = ckpt["path"]
   result["checkpoint_step"] = ckpt["step"]

@@ -173,13 +173,13 @@ def _dataset(path, n=4, T=5, size=64, one_arm_moves=False):
   return write_dataset(path, meta, eps)
 
 
-def _check_out(out, mode, n):
+def _check_out(out, mode, n, null_seed=aa.NULL_SEED):
   assert sorted(os.listdir(out)) == ["attention.json", "attention_by_subtask.png", "attention_time_series.png"]
   res = json.load(open(os.path.join(out, "attention.json")))
   assert res["mode"] == mode and res["num_episodes"] == n and res["subtask_names"] == ["apple", "orange"]
   (c,) = res["contrasts"]
   assert c["name"] == "working arm - idle arm"
-  assert c["null"]["random_init"]["init_seed"] == aa.NULL_SEED and c["null"]["random_init"]["n"] == c["n"]
+  assert c["null"]["random_init"]["init_seed"] == null_seed and c["null"]["random_init"]["n"] == c["n"]
   assert c["null"]["shuffled_boundaries"]["n"] == c["n"]
   for f in ("attention_by_subtask.png", "attention_time_series.png"):
     assert open(os.path.join(out, f), "rb").read(8) == b"\x89PNG\r\n\x1a\n"
@@ -190,8 +190,8 @@ def test_cli_offline_on_validation_episodes(ckpt, tmp_path, capsys):
   path = _dataset(str(tmp_path / "d.h5"), n=10)
   out = str(tmp_path / "off")
   assert aa.main(["--checkpoint", ckpt, "--task", "pick", "--offline", "--dataset", path,
-                  "--num-episodes", "5", "--no-progress", "--out", out]) == 0
-  res = _check_out(out, "offline", 1)  # 10 episodes, val_fraction 0.1 -> one validation episode
+                  "--num-episodes", "5", "--no-progress", "--null-seed", "5", "--out", out]) == 0
+  res = _check_out(out, "offline", 1, null_seed=5)  # 10 episodes, val_fraction 0.1 -> one validation episode
   assert res["num_episodes_used"] == 1 and res["by_subtask"]["apple"]["left"]["steps"] == 2
   assert "pick (offline)" in capsys.readouterr().out
   # bad input: one line, exit 2, nothing written
