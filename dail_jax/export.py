@@ -339,12 +339,14 @@ def load_checkpoint(checkpoint: str, which: str = "best"):
     if not os.path.isdir(checkpoint):
         raise ExportError(f"checkpoint run directory {checkpoint!r} not found; pass the --workdir of a "
                           f"training run (it holds checkpoints/best and checkpoints/latest)")
-    from dail_jax.train import config_from_meta, restore_checkpoint
+    from dail_jax.train import CheckpointError, config_from_meta, restore_checkpoint
 
     try:
         state, meta = restore_checkpoint(checkpoint, which=which)
     except FileNotFoundError as e:
         raise ExportError(str(e).splitlines()[0] + " (try --which latest)") from None
+    except CheckpointError:  # one line naming the step and what to do
+        raise
     except Exception as e:  # a corrupt or incomplete orbax directory: the storage library's own error
         raise ExportError(f"cannot restore the {which} checkpoint of {checkpoint}: {type(e).__name__}: "
                           f"{(str(e).splitlines() or [''])[0][:200]} (delete that step or try --which "

@@ -61,6 +61,17 @@ class TrainingDiverged(RuntimeError):
     """A non-finite loss or gradient; the message says where the last good checkpoint is."""
 
 
+class CheckpointError(ValueError):
+    """A checkpoint step that cannot be read (incomplete or corrupt); the message names the step
+    and its directory and says what to do."""
+
+
+def damaged_checkpoint(step: int, directory: str, error: BaseException, fix: str) -> CheckpointError:
+    cause = (str(error).strip().splitlines() or [""])[0][:120]
+    return CheckpointError(f"checkpoint step {step} in {directory} is incomplete or corrupt: {fix} "
+                           f"({type(error).__name__}: {cause})")
+
+
 class TrainingInterrupted(KeyboardInterrupt):
     """SIGINT or SIGTERM stopped ``run`` after the current step and a checkpoint of it; the
     message is the one line for the user (the CLI prints it and exits 130)."""
@@ -338,18 +349,23 @@ class Checkpoints:
 def restore_checkpoint(path: str, cfg=None, which: str = "best"):
     """Load (state, meta) from a run directory for evaluation/export; the config comes from meta.
 
-    Returns host numpy arrays. ``which`` = "best" or "latest".
+    Returns host numpy arrays. ``which`` = "best" or "latest". No checkpoint: FileNotFoundError;
+    one that cannot be read: ``CheckpointError`` (one line: the step, its directory, what to do).
     """
+    root = os.path.join(os.path.abspath(path), "checkpoints", which)
     with quiet_loggers("absl"):  # orbax's read-only notice on every restore
-        mgr = ocp.CheckpointManager(os.path.join(os.path.abspath(path), "checkpoints", which),
-                                    item_names=("state", "meta"),
+        mgr = ocp.CheckpointManager(root, item_names=("state", "meta"),
                                     options=ocp.CheckpointManagerOptions(read_only=True))
     step = mgr.best_step() if which == "best" else mgr.latest_step()
     if step is None:
         raise FileNotFoundError(f"no {which} checkpoint under {path}/checkpoints/{which}")
-    got = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(),
-                                                    meta=ocp.args.JsonRestore()))
-    mgr.close()
+    try:
+        got = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(),
+                                                        meta=ocp.args.JsonRestore()))
+    except Exception as e:  # the storage library's errors for missing, truncated or garbled files
+        raise damaged_checkpoint(step, root, e, f"delete it or pass --which {'latest' if which == 'best' else 'best'}") from e
+    finally:
+        mgr.close()
     return jax.tree.map(np.asarray, got["state"]), got["meta"]
 
 
@@ -678,10 +694,18 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None, close
     last_saved = ckpt.latest.latest_step()
     cfg_json = _config_json(cfg)
     if last_saved is not None:
+        earlier = [s for s in ckpt.latest.all_steps() if s < last_saved]
+        fix = f"delete it to resume from step {max(earlier)}" if earlier else "delete it to start again"
         # the readable check first (from the checkpoint's JSON meta alone), then the restore
-        saved_meta = ckpt.latest.restore(last_saved, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+        try:
+            saved_meta = ckpt.latest.restore(last_saved, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+        except Exception as e:
+            raise damaged_checkpoint(last_saved, ckpt_dir, e, fix) from e
         changes = _check_resume(saved_meta, data, cfg)
-        state, meta = Checkpoints.restore(ckpt.latest, last_saved, state)
+        try:
+            state, meta = Checkpoints.restore(ckpt.latest, last_saved, state)
+        except Exception as e:  # the config matched (checked above): the files are damaged
+            raise damaged_checkpoint(last_saved, ckpt_dir, e, fix) from e
         if changes and jax.process_index() == 0:
             with open(os.path.join(workdir, "config_changes.jsonl"), "a") as f:
                 f.write(json.dumps({"step": last_saved, "changes": changes}) + "\n")

@@ -9,6 +9,7 @@ step counts small.
 import dataclasses
 import json
 import os
+import shutil
 import signal
 import struct
 import subprocess
@@ -139,6 +140,32 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path):
     state, _ = train.restore_checkpoint(str(tmp_path), which="latest")
     assert int(state["step"]) == 4
     assert all(np.all(np.isfinite(x)) for x in _leaves(state["params"]))
+
+
+def _truncate_arrays(step_dir: str) -> None:
+    """Damage a checkpoint step as a full disk would: every array data file cut to 10 bytes."""
+    for r, _, fs in os.walk(os.path.join(step_dir, "state")):
+        for f in fs:
+            if os.path.basename(r) == "d":
+                with open(os.path.join(r, f), "r+b") as fh:
+                    fh.truncate(10)
+
+
+def test_damaged_latest_checkpoint_is_one_line_and_deleting_it_resumes(tmp_path):
+    wd = str(tmp_path / "run")
+    train.run(smoke(**{"train.max_steps": 2, "train.checkpoint_every": 1}), wd)
+    latest = os.path.join(wd, "checkpoints", "latest")
+    assert _steps(latest) == [1, 2]
+    _truncate_arrays(os.path.join(latest, "2"))
+    with pytest.raises(train.CheckpointError) as e:
+        train.run(smoke(**{"train.max_steps": 3}), wd)
+    msg = str(e.value)
+    assert "\n" not in msg
+    assert msg.startswith(f"checkpoint step 2 in {latest} is incomplete or corrupt: delete it to resume from step 1 (")
+    with pytest.raises(train.CheckpointError, match="step 2 .* incomplete or corrupt: delete it or pass --which best"):
+        train.restore_checkpoint(wd, which="latest")
+    shutil.rmtree(os.path.join(latest, "2"))
+    assert train.run(smoke(**{"train.max_steps": 3}), wd)["step"] == 3
 
 
 # ----------------------------------------------------------------------------- SIGKILL, SIGINT

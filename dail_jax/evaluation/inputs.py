@@ -164,7 +164,9 @@ def load_checkpoint(path: str, task_name: str, model: str | None = None, which: 
       break
     except FileNotFoundError:
       continue
-    except Exception as e:  # corrupt / unreadable orbax directory
+    except train.CheckpointError:  # one line naming the step and what to do
+      raise
+    except Exception as e:  # unreadable orbax directory
       raise EvalError(f"cannot restore checkpoint {path}: {type(e).__name__}: "
                       f"{(str(e).splitlines() or [''])[0][:200]}") from None
   if state is None:
