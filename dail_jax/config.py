@@ -45,6 +45,9 @@ def base_config(task: str, dataset_name: str, mlp_hidden: int = 200) -> ml_colle
     # Only steps of this subtask (KnotTying: one subtask dataset per run); None = all.
     c.dataset.subtask = config_dict.placeholder(str)
     c.dataset.image_size = 256  # global image side (paper: 256)
+    # what the policy imitates (data.LABELS): "command", the expert's speed-limited target delta
+    # (the stored action); "realised", the paper's a_t = s_{t+1} - s_t from the recorded states
+    c.dataset.label = "command"
     c.dataset.synthetic = ml_collections.ConfigDict()
     c.dataset.synthetic.num_episodes = 40
     c.dataset.synthetic.episode_len = 40
@@ -333,6 +336,8 @@ def check_config(cfg: ml_collections.ConfigDict) -> None:
     need(1 <= int(m.crop_size) <= int(d.image_size), "model.crop_size", m.crop_size,
          f"between 1 and dataset.image_size ({d.image_size}): the crop is a window of the image")
     need(0.0 <= float(d.val_fraction) < 1.0, "dataset.val_fraction", d.val_fraction, "in [0, 1)")
+    need(d.get("label", "command") in ("command", "realised"), "dataset.label", d.get("label"),
+         "'command' or 'realised' (data.LABELS)")
     if m.name == "transformer":
         need(int(m.num_heads) >= 1 and int(m.d_model) % int(m.num_heads) == 0, "model.num_heads", m.num_heads,
              f">= 1 and divide model.d_model ({m.d_model})")

@@ -540,7 +540,7 @@ def _flat(d: dict, prefix: str = "") -> dict:
 
 # Fields younger than some checkpoints, with the value those checkpoints ran with: a saved
 # config without the field is read as having it (so their resumes compare like for like).
-FIELDS_ADDED = {"model.baseline_dropout": 0.0, "model.baseline_gap_dropout": 0.0}
+FIELDS_ADDED = {"model.baseline_dropout": 0.0, "model.baseline_gap_dropout": 0.0, "dataset.label": "command"}
 
 
 def config_changes(saved: dict, now: dict) -> list[str]:

@@ -192,7 +192,7 @@ def hdf5_data(cfg) -> TrainData:
 
     d = cfg.dataset
     try:
-        ds = open_dataset(d.path)
+        ds = open_dataset(d.path, label=d.get("label", "command"))
         h, w = ds.meta.image_size
         if (h, w) != (int(d.image_size), int(d.image_size)):
             raise ConfigError(f"{d.path} has {h}x{w} images but dataset.image_size is {d.image_size}; "

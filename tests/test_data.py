@@ -378,3 +378,47 @@ def test_lerobot_round_trip(tmp_path, h5file):
     assert not glob.glob(str(tmp_path / ".lr.*"))
     _one_line_error(lambda: import_lerobot(str(tmp_path / "nothing"), str(tmp_path / "x.h5")), "missing")
     assert not os.path.exists(tmp_path / "x.h5")
+
+
+# -- realised labels (dataset.label=realised) ----------------------------------------------------
+
+def test_realised_action_is_the_state_change_with_wrapped_angles():
+  from dail_jax.data import realised_action
+  from dail_jax.sim import kinematics as K
+  T = 5
+  rng = np.random.default_rng(3)
+  pos = rng.normal(scale=0.1, size=(T, 2, 3))
+  eul = np.stack([np.pi - 0.01 + 0.02 * np.arange(T)] * 3, -1)[:, None].repeat(2, 1)  # crosses +pi
+  g = rng.uniform(0, 60, size=(T, 2))
+  state = np.zeros((T, 22))
+  for k in range(2):
+    cs = np.stack([np.cos(eul[:, k]), np.sin(eul[:, k])], -1).reshape(T, 6)
+    state[:, 2 + 10 * k:12 + 10 * k] = np.concatenate([pos[:, k], cs, g[:, k, None]], -1)
+  a = realised_action(state)
+  assert a.shape == (T, 14) and not a[-1].any()  # the last step has no next state: hold still
+  for k in range(2):
+    np.testing.assert_allclose(a[:-1, 7 * k:7 * k + 3], np.diff(pos[:, k], axis=0), atol=1e-6)
+    np.testing.assert_allclose(a[:-1, 7 * k + 3:7 * k + 6], 0.02, atol=1e-5)  # not -2 pi + 0.02 at the wrap
+    np.testing.assert_allclose(a[:-1, 7 * k + 6], np.diff(g[:, k]), atol=1e-4)
+  np.testing.assert_allclose(K.wrap_angle(np.float64(np.pi + 0.01)), -np.pi + 0.01)
+
+
+def test_dataset_opened_with_realised_labels(h5file):
+  from dail_jax.data import realised_action
+  with open_dataset(h5file, label="realised") as ds, open_dataset(h5file) as cmd:
+    low, low_cmd = ds.lowdim(3), cmd.lowdim(3)
+    np.testing.assert_array_equal(low["action"], realised_action(low["state"]))
+    np.testing.assert_array_equal(low["state"], low_cmd["state"])
+    assert not np.array_equal(low["action"], low_cmd["action"])
+    s_r, s_c = compute_stats(ds, [0, 1, 2]), compute_stats(cmd, [0, 1, 2])
+    assert not np.allclose(s_r.action_std, s_c.action_std)  # the statistics follow the label
+  _one_line_error(lambda: open_dataset(h5file, label="target"), "unknown label 'target'", "command, realised")
+
+
+def test_config_refuses_an_unknown_label():
+  from dail_jax import config as config_lib
+  c = config_lib.base_config("pick", "pick")
+  config_lib.check_config(c)  # the default, "command"
+  c.dataset.label = "target"
+  with pytest.raises(config_lib.ConfigError, match="dataset.label"):
+    config_lib.check_config(c)

@@ -38,6 +38,27 @@ STATE_NAMES = (
 ACTION_NAMES = [f"{arm}_{k}" for arm in ("left", "right")
                 for k in ("dx", "dy", "dz", "da", "db", "dg", "dgrip_deg")]
 CLOSE_NAMES = ["left_close", "right_close"]
+# What training imitates (``dataset.label``): "command", the expert's speed-limited target delta
+# (the stored ``action``); "realised", the paper's a_t = s_{t+1} - s_t from the recorded states
+# (``realised_action``).
+LABELS = ("command", "realised")
+
+
+def realised_action(state: np.ndarray) -> np.ndarray:
+    """(T, 22) recorded states -> (T, 14) realised arm-state changes in the action layout: per arm
+    [dx dy dz] (m), [dα dβ dγ] (rad, wrapped to (-pi, pi]) and dg (deg) from step t to t+1; the
+    last step (no next state) is 0, i.e. hold still."""
+    state = np.asarray(state, np.float64)
+    out = np.zeros((len(state), ACTION_DIM), np.float32)
+    for k in range(2):
+        s = state[:, GAZE_DIM + ARM_DIM * k:GAZE_DIM + ARM_DIM * (k + 1)]
+        eul = np.arctan2(s[:, 4:9:2], s[:, 3:9:2])
+        d_eul = np.diff(eul, axis=0)
+        d_eul = d_eul - 2 * np.pi * np.floor((d_eul + np.pi) / (2 * np.pi))
+        out[:-1, 7 * k:7 * k + 3] = np.diff(s[:, :3], axis=0)
+        out[:-1, 7 * k + 3:7 * k + 6] = d_eul
+        out[:-1, 7 * k + 6] = np.diff(s[:, 9])
+    return out
 
 
 class DatasetError(ValueError):

@@ -48,8 +48,8 @@ import numpy as np
 
 from dail_jax import io
 from dail_jax.data.episode import (
-    ACTION_DIM, CLOSE_DIM, FORMAT_NAME, FORMAT_VERSION, GAZE_DIM, STATE_DIM,
-    DatasetError, DatasetMeta, Episode,
+    ACTION_DIM, CLOSE_DIM, FORMAT_NAME, FORMAT_VERSION, GAZE_DIM, LABELS, STATE_DIM,
+    DatasetError, DatasetMeta, Episode, realised_action,
 )
 
 EPISODES = "episodes"
@@ -287,7 +287,10 @@ class Dataset:
     a global lock; we add our own so prefetch threads cannot interleave).
     """
 
-    def __init__(self, path: str | os.PathLike, *, check_images: bool = False):
+    def __init__(self, path: str | os.PathLike, *, check_images: bool = False, label: str = "command"):
+        if label not in LABELS:
+            raise DatasetError(f"unknown label {label!r}; valid: {', '.join(LABELS)}")
+        self.label = label
         self.path = os.fspath(path)
         self._lock = threading.RLock()
         self._fast: dict = {}
@@ -388,7 +391,10 @@ class Dataset:
                         img[t]
                     except OSError as e:
                         raise self._err(f"corrupt image at t={t}: {e}", i) from None
-            self._lowdim.append(ep.lowdim())
+            low = ep.lowdim()
+            if self.label == "realised":  # what training reads as "action" (the stored label stays in the file)
+                low = dict(low, action=realised_action(low["state"]))
+            self._lowdim.append(low)
             self._executed.append(ep.executed_action)
             self._executed_recorded.append("executed_action" in arrays)
             self._attrs.append({"length": T, "seed": ep.seed, "success": ep.success, "success_all": ep.success_all,
@@ -412,7 +418,8 @@ class Dataset:
         return int(self.episode_lengths.sum())
 
     def lowdim(self, i: int) -> dict[str, np.ndarray]:
-        """state/gaze/action/gripper_close/subtask of episode i (in RAM, do not mutate)."""
+        """state/gaze/action/gripper_close/subtask of episode i (in RAM, do not mutate); "action"
+        is the stored label, or the realised state change when opened with ``label="realised"``."""
         return self._lowdim[i]
 
     def episode_attrs(self, i: int) -> dict:
@@ -530,10 +537,11 @@ class Dataset:
             pass
 
 
-def open_dataset(path: str | os.PathLike, *, check_images: bool = False) -> Dataset:
+def open_dataset(path: str | os.PathLike, *, check_images: bool = False, label: str = "command") -> Dataset:
     """Open and validate a demonstration file; any problem raises a one-line DatasetError.
 
     check_images=True also decompresses and checksums every image chunk (slow on
-    big files; by default image chunks are checked when they are read).
+    big files; by default image chunks are checked when they are read). ``label`` (LABELS):
+    what ``lowdim(i)["action"]`` holds, the stored command or the realised state change.
     """
-    return Dataset(path, check_images=check_images)
+    return Dataset(path, check_images=check_images, label=label)

@@ -6,7 +6,11 @@ import argparse
 import os
 import json
 
+from dail_jax import tasks
+from dail_jax.data import open_dataset
+from dail_jax.evaluation import inputs, offline, replay
 from dail_jax.evaluation.core import EvalError
+from dail_jax.train_data import open_train_data
 
 
 USAGE = """The learning ladder's diagnostics (docs/TRAINING.md, "Why a policy fails").
@@ -27,9 +31,9 @@ def build_parser() -> argparse.ArgumentParser:
   r = sub.add_parser("replay", help="replay recorded actions closed loop and compare the successes")
   r.add_argument("--dataset", required=True, help="HDF5 demonstrations (docs/DATASET.md)")
   r.add_argument("--episodes", type=int, default=64, help="first N episodes (default 64; 0 = all)")
-  r.add_argument("--which", default="executed", choices=("executed", "action"),
+  r.add_argument("--which", default="executed", choices=replay.WHICH,
                  help="executed: what the generator ran (must reproduce the recording); "
-                      "action: the clean labels, open loop")
+                      "action: the clean labels, open loop; realised: s_{t+1} - s_t, open loop")
   r.add_argument("--checkpoint", default=None,
                  help="normalise and map back with this run's statistics, as a model's output is")
   r.add_argument("--steps", type=int, default=None, help="control steps (default: the task's)")
@@ -67,9 +71,6 @@ def check_args(args) -> None:
 
 
 def _replay(args) -> dict:
-  from dail_jax import tasks
-  from dail_jax.data import open_dataset
-  from dail_jax.evaluation import inputs, replay
   with open_dataset(args.dataset) as ds:
     name, n = ds.meta.task, ds.num_episodes
   norm = None
@@ -88,8 +89,6 @@ def _replay(args) -> dict:
 
 
 def _open_loop(args) -> dict:
-  from dail_jax.evaluation import inputs, offline
-  from dail_jax.train_data import open_train_data
   ck = inputs.load_checkpoint(args.checkpoint, _task_of(args.checkpoint), which=args.which)
   res = offline.open_loop(ck, open_train_data(ck["config"]), split=args.split, max_frames=args.frames)
   for line in offline.format_open_loop(res):

@@ -15,16 +15,19 @@ the Cartesian controller and the physics). The detectors score it as any policy.
 noise): this must reproduce the recording (same physics, same actions). ``which="action"``
 replays the clean labels open loop: where noise was injected the world drifts from the
 recording, so it measures how much a perfect-but-blind imitation of the labels can do.
+``which="realised"`` replays the paper's labels a_t = s_{t+1} - s_t (``data.realised_action``,
+what ``dataset.label=realised`` trains on) as commands, open loop likewise.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from dail_jax.data import realised_action
 from dail_jax.evaluation import inputs
 from dail_jax.evaluation.core import EvalError, Evaluator
 
-WHICH = ("executed", "action")
+WHICH = ("executed", "action", "realised")
 
 
 def recorded_actions(ds, ids, steps: int, which: str = "executed") -> dict:
@@ -38,7 +41,8 @@ def recorded_actions(ds, ids, steps: int, which: str = "executed") -> dict:
   length = np.zeros((n,), np.int64)
   for j, i in enumerate(ids):
     low = ds.lowdim(int(i))
-    a = ds.executed_action(int(i)) if which == "executed" else low["action"]
+    a = {"executed": lambda: ds.executed_action(int(i)), "action": lambda: low["action"],
+         "realised": lambda: realised_action(low["state"])}[which]()
     c = np.asarray(low["gripper_close"], np.float32)
     t = min(len(a), steps)
     act[j, :t] = a[:t]
