@@ -693,6 +693,8 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None, close
     ckpt_dir = os.path.join(os.path.abspath(workdir), "checkpoints", "latest")
     last_saved = ckpt.latest.latest_step()
     cfg_json = _config_json(cfg)
+    if cfg_json["dataset"].get("path"):  # absolute: the run can be evaluated from any directory
+        cfg_json["dataset"]["path"] = os.path.abspath(os.path.expanduser(cfg_json["dataset"]["path"]))
     if last_saved is not None:
         earlier = [s for s in ckpt.latest.all_steps() if s < last_saved]
         fix = f"delete it to resume from step {max(earlier)}" if earlier else "delete it to start again"

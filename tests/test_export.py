@@ -115,16 +115,18 @@ def _write_checkpoint(workdir, cfg, params, norm):
     ck.close()
 
 
-def test_cli_from_checkpoint(tmp_path, setup, capsys):
+def test_cli_from_checkpoint(tmp_path, setup, capsys, monkeypatch):
     from experiments.export import main
 
     cfg, params, norm, infer = setup
     run = tmp_path / "run"
     _write_checkpoint(run, cfg, params, norm)
     out = tmp_path / "exp"
-    assert main(["--checkpoint", str(run), "--format", "stablehlo", "--out", str(out)]) == 0
+    monkeypatch.chdir(tmp_path)  # relative paths on the command line, absolute in the metadata
+    assert main(["--checkpoint", "run", "--format", "stablehlo", "--out", "exp"]) == 0
     policy = deploy.Policy.load(str(out))
     assert policy.metadata["source"]["step"] == 3 and policy.output_names == deploy.OUTPUT_NAMES
+    assert policy.metadata["source"]["checkpoint"] == str(run)
     img, left, right = export.random_inputs(cfg, norm, 2, seed=5)
     got, ref = policy.run(img, left, right), infer(img, left, right)
     np.testing.assert_allclose(got["action"], np.asarray(ref["action"]), rtol=0, atol=TOL)

@@ -388,7 +388,7 @@ def test_data_parallel_over_4_devices_matches_single_device():
 
 # ----------------------------------------------------------------------------- real dataset files
 
-def test_trains_from_dail_jax_data_hdf5(tmp_path):
+def test_trains_from_dail_jax_data_hdf5(tmp_path, monkeypatch):
     from dail_jax.data import DatasetMeta, Episode, write_dataset
     from dail_jax.train_data import synthetic_episode
 
@@ -403,7 +403,8 @@ def test_trains_from_dail_jax_data_hdf5(tmp_path):
                            initial_qpos=np.zeros(3), initial_qvel=np.zeros(3)))
     path = str(tmp_path / "pick.h5")
     write_dataset(path, DatasetMeta(task="pick", subtask_names=("pick",), image_size=(64, 64)), eps)
-    cfg = smoke(**{"dataset.path": path, "train.max_steps": 4})
+    monkeypatch.chdir(tmp_path)  # a relative dataset.path is stored absolute (config.json, checkpoints)
+    cfg = smoke(**{"dataset.path": "pick.h5", "train.max_steps": 4})
     data = open_train_data(cfg)
     assert (data.train.num_steps, data.val.num_steps) == (36, 12)  # 3 + 1 episodes of 12 steps
     b = data.train.gather(np.array([0, 5, 13]))
@@ -413,6 +414,8 @@ def test_trains_from_dail_jax_data_hdf5(tmp_path):
     assert summary["step"] == 4 and np.isfinite(summary["val"]["loss"])
     _, meta = train.restore_checkpoint(str(tmp_path / "run"), which="best")
     assert meta["dataset"] == {"name": "pick", "hash": data.hash}
+    assert meta["config"]["dataset"]["path"] == path
+    assert json.load(open(tmp_path / "run" / "config.json"))["dataset"]["path"] == path
     # A wrong image size is a one-line config error, not a crash deep in jit.
     with pytest.raises(ConfigError, match="dataset.image_size"):
         open_train_data(smoke(**{"dataset.path": path, "dataset.image_size": 128}))
