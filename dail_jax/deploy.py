@@ -10,7 +10,10 @@ tests/test_deploy.py in a fresh interpreter).
 
 It is also the authority on the artifact format (docs/EXPORT.md): the format
 version, file names, input/output names and the integrity check live here and
-``dail_jax.export`` writes what this module reads.
+``dail_jax.export`` writes what this module reads. Every byte is checked: ``metadata.json``
+carries the sha256 of its own bytes (``metadata_sha256``, computed with that value read as 64
+zeros; ``seal_metadata``) and the payload's sha256, so an edited ``control_dt_s``, task,
+statistic or payload is refused with one line before anything runs.
 
     policy = Policy.load("exports/pick_transformer")
     policy.reset()                                   # at every episode start
@@ -23,6 +26,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import re
 import time
 from typing import Sequence
 
@@ -33,10 +37,13 @@ import numpy as np
 # Compatibility rule (docs/EXPORT.md): a runtime loads an artifact iff the artifact's
 # format major version equals FORMAT_VERSION[0] and its minor is <= FORMAT_VERSION[1]
 # (minor bumps only add optional metadata keys; a newer minor may mean outputs this
-# runtime would silently ignore, so it is refused too).
-FORMAT_VERSION = (1, 0)
+# runtime would silently ignore, so it is refused too). Major 2: metadata.json is hashed.
+FORMAT_VERSION = (2, 0)
 FORMAT_NAME = "dail_jax.policy"
 METADATA_FILE = "metadata.json"
+METADATA_HASH_KEY = "metadata_sha256"
+_UNSEALED = "0" * 64
+_HASH_FIELD = re.compile(rb'"' + METADATA_HASH_KEY.encode() + rb'"\s*:\s*"([0-9a-f]{64})"')
 PAYLOAD_FILES = {"stablehlo": "model.stablehlo", "onnx": "model.onnx"}
 FORMATS = tuple(PAYLOAD_FILES)
 
@@ -71,8 +78,42 @@ def sha256_file(path: str, chunk: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
+def seal_metadata(meta: dict) -> bytes:
+    """The bytes of ``metadata.json`` for ``meta``, holding the sha256 of those same bytes (with
+    the ``metadata_sha256`` value read as 64 zeros) under ``metadata_sha256``."""
+    body = {k: v for k, v in meta.items() if k != METADATA_HASH_KEY}
+    text = json.dumps({**body, METADATA_HASH_KEY: _UNSEALED}, indent=2).encode()
+    field = f'"{METADATA_HASH_KEY}": "{_UNSEALED}"'.encode()
+    if text.count(field) != 1:
+        raise ArtifactError(f"cannot seal the metadata: {METADATA_HASH_KEY} must occur once")
+    return text.replace(field, f'"{METADATA_HASH_KEY}": "{hashlib.sha256(text).hexdigest()}"'.encode())
+
+
+def verify_metadata(mpath: str, raw: bytes) -> None:
+    """Refuse (one line) a ``metadata.json`` whose bytes are not the ones ``seal_metadata`` wrote."""
+    found = _HASH_FIELD.findall(raw)
+    if len(found) != 1:
+        raise ArtifactError(f"{mpath} has {'no' if not found else 'more than one'} {METADATA_HASH_KEY} "
+                            f"entry, so its task, control_dt_s and statistics cannot be checked; re-export the artifact")
+    start, end = _HASH_FIELD.search(raw).span(1)
+    got = hashlib.sha256(raw[:start] + _UNSEALED.encode() + raw[end:]).hexdigest()
+    if got != found[0].decode():
+        raise ArtifactError(f"{mpath} was edited or is corrupt: sha256 {got[:16]}... != {found[0].decode()[:16]}... "
+                            f"recorded in it (task, control_dt_s, statistics and the payload hash are all covered); "
+                            f"re-export the artifact")
+
+
+def check_task(meta: dict, task: str | None, force: bool = False, where: str = "artifact") -> None:
+    """Refuse (one line) to run an artifact on another task than it was exported for, unless ``force``."""
+    if task is None or force or task == meta.get("task"):
+        return
+    raise ArtifactError(f"{where} was exported for task {meta.get('task')!r}, not {task!r}; pass --task "
+                        f"{meta.get('task')} (or --force to run it on {task!r} anyway)")
+
+
 def read_metadata(path: str) -> dict:
-    """Parse ``path/metadata.json`` and check the format name and version (no payload read)."""
+    """Parse ``path/metadata.json``, check the format name and version, then the metadata's own
+    sha256 (no payload read)."""
     mpath = os.path.join(path, METADATA_FILE)
     if not os.path.isdir(path):
         raise ArtifactError(f"artifact directory {path!r} not found; export one with "
@@ -80,15 +121,17 @@ def read_metadata(path: str) -> dict:
     if not os.path.isfile(mpath):
         raise ArtifactError(f"{mpath} missing: {path!r} is not an exported policy "
                             f"(python -m experiments.export writes one)")
+    with open(mpath, "rb") as f:
+        raw = f.read()
     try:
-        with open(mpath) as f:
-            meta = json.load(f)
+        meta = json.loads(raw)
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ArtifactError(f"{mpath} is not valid JSON ({e.msg if hasattr(e, 'msg') else e}); "
                             f"re-export the artifact") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT_NAME:
         raise ArtifactError(f"{mpath} is not a {FORMAT_NAME} artifact (format={meta.get('format') if isinstance(meta, dict) else None!r})")
     check_version(meta.get("format_version"), mpath)
+    verify_metadata(mpath, raw)
     return meta
 
 
@@ -299,15 +342,18 @@ class Policy:
     # ------------------------------------------------------------------ loading
     @classmethod
     def load(cls, path: str, *, release_rule: bool | ReleaseRule | None = None,
-             onnx_threads: int | None = None, onnx_providers=None, warmup: bool = True) -> "Policy":
-        """Verify (format version, sha256) and load an artifact directory.
+             onnx_threads: int | None = None, onnx_providers=None, warmup: bool = True,
+             task: str | None = None, force_task: bool = False) -> "Policy":
+        """Verify (format version, metadata and payload sha256) and load an artifact directory.
 
         ``release_rule``: None = on iff the artifact's task is knot_tying; True/False force it;
         or pass a configured ``ReleaseRule``. ``warmup`` runs one batch-1 call so that the
         first ``act`` does not pay for compilation (StableHLO is jitted on first use).
+        ``task``: the task it will run; another than the artifact's is refused unless ``force_task``.
         """
         path = os.fspath(path)
         meta = read_metadata(path)
+        check_task(meta, task, force_task, where=f"artifact {path}")
         payload = verify_payload(path, meta)
         fmt = meta["payload"]["format"]
         backend = (_StableHLOBackend(payload) if fmt == "stablehlo"
@@ -408,5 +454,5 @@ def describe(meta: dict) -> str:
 
 
 __all__ = ["ArtifactError", "InputError", "Command", "Policy", "ReleaseRule", "read_metadata",
-           "verify_payload", "sha256_file", "FORMAT_VERSION", "FORMATS", "INPUT_NAMES", "OUTPUT_NAMES",
+           "verify_payload", "verify_metadata", "seal_metadata", "check_task", "sha256_file", "FORMAT_VERSION", "FORMATS", "INPUT_NAMES", "OUTPUT_NAMES",
            "ATTENTION_OUTPUT", "describe"]

@@ -16,7 +16,8 @@ records the max errors seen. ``out`` may be new, empty or a previous artifact (i
 
 Params are baked into the graph as constants (see docs/EXPORT.md for why): one
 payload file, one sha256 over weights AND graph, and a runtime that needs no
-knowledge of the parameter pytree.
+knowledge of the parameter pytree. ``metadata.json`` carries its own sha256 too
+(``deploy.seal_metadata``), so the statistics, ``control_dt_s``, task and layout are checked.
 
 The format itself (names, version, hash check) is defined in ``dail_jax.deploy``.
 """
@@ -329,8 +330,8 @@ def export_policy(config, params, norm, out: str, fmt: str = "stablehlo", *, att
                       "tolerance_applies_to": "max_abs_err_at_artifact_gaze (+ attention_rollout end to end)",
                       "runtime": "onnxruntime CPU" if fmt == "onnx" else f"jax.export.deserialize ({jax.default_backend()})"},
         }
-        with open(os.path.join(tmp, deploy.METADATA_FILE), "w") as f:
-            json.dump(meta, f, indent=2)
+        with open(os.path.join(tmp, deploy.METADATA_FILE), "wb") as f:
+            f.write(deploy.seal_metadata(meta))  # its own sha256 inside: every byte is checked on load
     return meta
 
 

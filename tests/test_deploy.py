@@ -45,7 +45,7 @@ def test_tampered_payload(tmp_path, tmp_path_factory, fmt):
     assert "tampered" in _one_line(e)
 
 
-@pytest.mark.parametrize("version", ["2.0", "1.7", "0.9", "x"])
+@pytest.mark.parametrize("version", ["3.0", "2.7", "1.0", "x"])
 def test_incompatible_version(tmp_path, tmp_path_factory, version):
     d = _copy(tmp_path, tmp_path_factory)
     meta = json.loads((d / "metadata.json").read_text())
@@ -55,6 +55,45 @@ def test_incompatible_version(tmp_path, tmp_path_factory, version):
         deploy.Policy.load(str(d))
     msg = _one_line(e)
     assert ("incompatible" in msg or "bad format_version" in msg) and version in msg
+
+
+def test_edited_metadata_is_refused(tmp_path, tmp_path_factory):
+    """metadata.json carries its own sha256: an edited control_dt_s (the robot loop's rate), a
+    statistic, one whitespace byte or a removed hash are each refused with one line."""
+    d = _copy(tmp_path, tmp_path_factory)
+    mpath = d / "metadata.json"
+    good = mpath.read_bytes()
+    deploy.read_metadata(str(d))  # as exported: accepted
+    meta = json.loads(good)
+    edits = {
+        "control_dt_s": json.dumps({**meta, "constants": {**meta["constants"], "control_dt_s": 0.01}}, indent=2).encode(),
+        "norm": json.dumps({**meta, "norm": {**meta["norm"], "action_std": [1.0] * 14}}, indent=2).encode(),
+        "whitespace": good.replace(b'"task": ', b'"task":  ', 1),
+    }
+    for what, raw in edits.items():
+        assert raw != good, what
+        mpath.write_bytes(raw)
+        with pytest.raises(deploy.ArtifactError) as e:
+            deploy.Policy.load(str(d))
+        assert "metadata.json was edited or is corrupt" in _one_line(e), what
+    mpath.write_text(json.dumps({k: v for k, v in meta.items() if k != deploy.METADATA_HASH_KEY}, indent=2))
+    with pytest.raises(deploy.ArtifactError) as e:
+        deploy.read_metadata(str(d))
+    assert "has no metadata_sha256 entry" in _one_line(e)
+
+
+def test_task_mismatch_is_refused_unless_forced(tmp_path_factory, capsys):
+    from experiments.robot_loop import main
+
+    path = artifact(tmp_path_factory, "stablehlo")  # exported for pick
+    with pytest.raises(deploy.ArtifactError) as e:
+        deploy.Policy.load(path, task="change_hands", warmup=False)
+    assert "exported for task 'pick', not 'change_hands'" in _one_line(e) and "--force" in str(e.value)
+    assert deploy.Policy.load(path, task="change_hands", force_task=True, warmup=False).task == "pick"
+    assert deploy.Policy.load(path, task="pick", warmup=False).task == "pick"
+    assert main(["--artifact", path, "--task", "change_hands", "--steps", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: artifact") and "not 'change_hands'" in err[0], err
 
 
 def test_missing_and_foreign_artifacts(tmp_path):
@@ -245,7 +284,7 @@ def test_robot_loop_cli_against_standin(tmp_path_factory, capsys):
     assert main(["--artifact", path, "--task", "pick", "--steps", "4", "--no-realtime"]) == 0
     out = capsys.readouterr().out
     assert "4 steps at 10 Hz" in out and "missed deadlines" in out and "Policy.act" in out
-    assert main(["--artifact", path, "--task", "no_such_task", "--steps", "2"]) == 2
+    assert main(["--artifact", path, "--task", "no_such_task", "--steps", "2", "--force"]) == 2
     assert "no scene XML" in capsys.readouterr().err
 
 
