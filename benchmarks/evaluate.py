@@ -1,7 +1,8 @@
-"""Closed-loop evaluation throughput: Pick episodes/minute with the Transformer, vs a CPU MuJoCo peer.
+"""Closed-loop evaluation throughput and memory: Pick with the Transformer, vs a CPU MuJoCo peer.
 
-    python benchmarks/evaluate.py                                  # paper config (256 px), N = 64..4096, 300 steps
-    python benchmarks/evaluate.py --smoke --sizes 4,16 --steps 5 --cpu-worlds 4,16 --cpu-steps 3   # 2-core CPU
+    python benchmarks/evaluate.py --cpu-worlds 256 --workers 16    # accelerator: paper config (256 px), N = 256, 1024, 4096, 300 steps
+    python benchmarks/evaluate.py --sizes 8,16 --cpu-worlds ''     # CPU: the defaults there are N = 8, 16 and 5 steps
+    python benchmarks/evaluate.py --smoke --sizes 4,16 --steps 5 --cpu-worlds 4,16 --cpu-steps 3   # 64 px smoke widths
 
 JAX rows (the device JAX picks; random-init params: throughput does not depend on the weights):
   full      ``evaluation.core.Evaluator`` with policy 'model': render head_left -> gaze MDN ->
@@ -10,11 +11,17 @@ JAX rows (the device JAX picks; random-init params: throughput does not depend o
   physics   the same scan with only ``vmap(env.step)`` (IK + 20 MJX substeps), zero actions.
   camera    the same scan with only ``render_batch`` of head_left, in the evaluator's chunks of
             worlds (poses nudged per step so the render cannot be hoisted out of the loop).
-  policy    the same scan with only ``make_infer`` on N images (nudged per step likewise).
-"XLA temp MiB/world" = the compiled program's memory_analysis().temp_size_in_bytes / N (its scratch
-memory; the 4,096-world program needed 148 GiB on an H200, so this says which part to chunk).
-episodes/min = N * 60 / (run time of one episode), compile excluded; ``full+compile`` includes
-the first lower+compile (persistent cache OFF unless --cache, so it is the cold number).
+  policy    the same scan with only ``make_infer`` on N images (nudged per step likewise), in the
+            evaluator's chunks of ``policy_worlds`` worlds (``core.map_worlds``).
+One table, one row per (path, N): compile s (lower + XLA compile; persistent cache OFF unless
+--cache, so the cold number), run s (one batch of N episodes of --steps steps, best of --reps
+for the parts), env-steps/s = N * steps / run s, episodes/min, "XLA MiB/w" = the compiled loop's
+memory_analysis() (arguments + outputs + temporaries, what ``Evaluator.choose_chunk`` plans with)
+per world, "XLA GiB" the same in all, "peak GiB" = the device's ``memory_stats()``
+peak_bytes_in_use after the row (the process's peak so far, so rows run in increasing N; "-"
+where the backend has no memory stats, e.g. the CPU), "share" = the part's run time as a share of
+the three parts' sum. A program that does not fit the device prints its XLA plan and "OOM".
+``full+compile`` = compile + run of the full row.
 
 CPU peer (what one would otherwise write): one ``mujoco.MjData`` per world, split over worker
 processes (one per core, ``--workers``, each owning its worlds for the run), each stepping its worlds with plain MuJoCo (numpy
@@ -214,16 +221,26 @@ def cpu_peer(task, infer, params, norm, qpos0, steps, workers, image_size):
 
 # ------------------------------------------------------------------------------ JAX components
 
-def _temp_bytes(compiled) -> float:
-  """XLA's planned scratch memory of a compiled program (NaN where the backend has no analysis)."""
+def _xla_bytes(compiled) -> float:
+  """XLA's plan for a compiled program: arguments + outputs + temporaries (NaN without an analysis)."""
   try:
-    return float(compiled.memory_analysis().temp_size_in_bytes)
+    m = compiled.memory_analysis()
+    return float(m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes)
+  except Exception:
+    return float("nan")
+
+
+def _peak_bytes() -> float:
+  """The first device's peak_bytes_in_use so far (NaN where the backend keeps no memory stats)."""
+  import jax
+  try:
+    return float((jax.devices()[0].memory_stats() or {})["peak_bytes_in_use"])
   except Exception:
     return float("nan")
 
 
 def _scan_time(fn, carry, steps, reps=2, options=None):
-  """(best run s, compile s, temp bytes) of ``fn`` scanned ``steps`` times."""
+  """(best run s, compile s, XLA bytes) of ``fn`` scanned ``steps`` times."""
   import jax
   f = jax.jit(lambda c: jax.lax.scan(lambda c, _: (fn(c), None), c, None, length=steps)[0])
   t0 = time.perf_counter()
@@ -235,13 +252,14 @@ def _scan_time(fn, carry, steps, reps=2, options=None):
     t0 = time.perf_counter()
     jax.block_until_ready(comp(carry))
     best = min(best, time.perf_counter() - t0)
-  return best, c_s, _temp_bytes(comp)
+  return best, c_s, _xla_bytes(comp)
 
 
 def main(argv=None) -> int:
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--sizes", type=ints, default=ints("64,256,1024,4096"), help="worlds N (JAX rows)")
-  p.add_argument("--steps", type=int, default=300, help="control steps per episode")
+  p.add_argument("--sizes", type=ints, default=None,
+                 help="worlds N (JAX rows); default 256,1024,4096 on an accelerator, 8,16 on the CPU")
+  p.add_argument("--steps", type=int, default=None, help="control steps per episode (default 300; 5 on the CPU)")
   p.add_argument("--smoke", action="store_true", help="smoke model config (64 px images, tiny widths)")
   p.add_argument("--cpu-worlds", type=ints, default=ints("64,256"), help="worlds for the CPU peer ('' = skip)")
   p.add_argument("--cpu-steps", type=int, default=10, help="timed control steps of the CPU peer")
@@ -255,6 +273,9 @@ def main(argv=None) -> int:
                  "README Notes): run twice to time a warm start")
   p.add_argument("--render-block", type=int, default=4096, help="camera rays per lax.map block (Evaluator block_size)")
   p.add_argument("--render-worlds", type=int, default=32, help="worlds per camera call (Evaluator render_worlds)")
+  p.add_argument("--policy-worlds", type=int, default=None,
+                 help="worlds per gaze-MDN + policy call inside a step (Evaluator.policy_worlds; default "
+                      "core.POLICY_WORLDS; 0 = all worlds at once)")
   p.add_argument("--render-split", action=argparse.BooleanOptionalAction, default=None,
                  help="camera with render.Scene.split_groups (one kernel per geom type, the default) for the "
                       "JAX rows; --no-render-split fuses all geom types into one kernel")
@@ -290,46 +311,73 @@ def main(argv=None) -> int:
   split = render_lib.SPLIT_GROUPS if args.render_split is None else args.render_split
   infer = make_infer(cfg)
   dev = core.device_info()
+  on_cpu = jax.devices()[0].platform == "cpu"
+  if args.sizes is None:
+    args.sizes = [8, 16] if on_cpu else [256, 1024, 4096]
+  if args.steps is None:
+    args.steps = 5 if on_cpu else 300
   ev = core.Evaluator(task, "model", model_config=cfg, steps=args.steps, block_size=args.render_block,
                       render_worlds=args.render_worlds, render_split=split,
                       compiler_options=None if args.xla_option is None else
                       {k: v for k, v in args.xla_option if k != "none"})
+  if args.policy_worlds is not None:
+    ev.policy_worlds = args.policy_worlds
   options = ev.compiler_options  # the evaluator's platform default unless --xla-option was given
   print(f"device: {dev['platform']} x{dev['count']} ({', '.join(dev['kinds'])}); host cores {os.cpu_count()}; "
         f"model {cfg.model.name} ({'smoke' if args.smoke else 'paper'} config, {S} px image, "
         f"{cfg.model.crop_size} px crop); {args.steps} control steps/episode; cache {'on' if args.cache else 'off'}; "
         f"camera {args.render_worlds} worlds x {args.render_block} rays per call, "
-        f"geom groups {'split' if split else 'fused'}; XLA options {options or 'none'}")
+        f"geom groups {'split' if split else 'fused'}; policy {ev.policy_worlds or 'all'} worlds per call; "
+        f"XLA options {options or 'none'}")
   print()
-  hdr = f"{'path':<30}{'N':>6}{'compile s':>11}{'s/episode-batch':>17}{'episodes/min':>14}{'phys %':>8}{'cam %':>7}{'pol %':>7}"
+  hdr = (f"{'path':<30}{'N':>6}{'compile s':>11}{'run s':>10}{'env-steps/s':>13}{'episodes/min':>14}"
+         f"{'XLA MiB/w':>11}{'XLA GiB':>9}{'peak GiB':>10}{'share':>7}")
   print(hdr, flush=True)
   cam, scene = ev.camera, ev.scene
+
+  def row(name, n, compile_s, run_s, mem=np.nan, share=None, note=""):
+    ok = run_s is not None and np.isfinite(run_s)
+    rate = lambda x: f"{x:,.0f}" if ok else "-"
+    peak = _peak_bytes()
+    print(f"{name:<30}{n:>6}{compile_s:>11.1f}{(f'{run_s:.2f}' if ok else 'OOM'):>10}"
+          f"{rate(n * args.steps / run_s if ok else 0):>13}{rate(n * 60 / run_s if ok else 0):>14}"
+          f"{mem / n / 2**20:>11.2f}{mem / 2**30:>9.2f}{(f'{peak / 2**30:.2f}' if peak == peak else '-'):>10}"
+          f"{(f'{100 * share:.0f}%' if share is not None else ''):>7}{('   ' + note) if note else ''}", flush=True)
+
   for n in args.sizes:
     starts, _ = inputs.random_starts(task, 0, n)
     if not args.no_full:
       t0, cpu0 = time.perf_counter(), time.process_time()
       # what ev.compile does, keeping the lowering to count its operations
-      ev._compiled[n], lowered = ev.compile_with_lowering(params, norm, starts, n)
+      try:
+        ev._compiled[n], lowered = ev.compile_with_lowering(params, norm, starts, n)
+      except Exception as e:  # XLA may refuse a program larger than the device at compile time
+        print(f"{'JAX full (' + dev['platform'] + ')':<30}{n:>6}   did not compile: {type(e).__name__}: "
+              f"{str(e).splitlines()[0][:300]}", flush=True)
+        continue
       # process CPU time counts every thread: above the compile wall = XLA used several cores
       compile_s, compile_cpu = time.perf_counter() - t0, time.process_time() - cpu0
-      out, _, timing = ev.run(params, norm, starts, chunk=n, progress=False)
-      wall = time.perf_counter() - t0
-      run_s = timing["run_s"]
+      mem = _xla_bytes(ev._compiled[n].loop)
+      try:
+        out, _, timing = ev.run(params, norm, starts, chunk=n, progress=False)
+        run_s = timing["run_s"]
+      except Exception as e:  # e.g. RESOURCE_EXHAUSTED: the plan does not fit the device
+        out, run_s = None, None
+        print(f"  {type(e).__name__}: {str(e).splitlines()[0][:300]}", flush=True)
       # The full rows print before the components run, so a time limit that cuts the components
       # (three more compiles) still leaves the headline numbers.
-      temp = _temp_bytes(ev._compiled[n])
-      print(f"{'JAX full (' + dev['platform'] + ')':<30}{n:>6}{compile_s:>11.1f}{run_s:>17.2f}"
-            f"{n * 60 / run_s:>14,.0f}   XLA temp {temp / n / 2**20:.2f} MiB/world", flush=True)
+      row(f"JAX full ({dev['platform']})", n, compile_s, run_s, mem)
       loop_text = lowered.loop.as_text()  # converted once, counted twice
-      print(f"{'JAX full+compile':<30}{n:>6}{'':>11}{wall:>17.2f}{n * 60 / wall:>14,.0f}"
-            f"   compile: {compile_s:.1f} s wall, {compile_cpu:.1f} s CPU; "
+      if run_s is not None:
+        row("JAX full+compile", n, compile_s, compile_s + run_s, mem)
+      print(f"  compile: {compile_s:.1f} s wall, {compile_cpu:.1f} s CPU; "
             f"{core.stablehlo_ops(loop_text):,} StableHLO ops in the loop, {core.stablehlo_ops(lowered.reset.as_text()):,} + "
             f"{core.stablehlo_ops(lowered.finish.as_text()):,} in the reset + finish ({'host CPU' if ev.ends_on_host else 'devices'}); "
-            f"{core.gemm_shaped_dots(loop_text)} GEMM-shaped dots in the loop",
-            flush=True)
-      if out["failed"].any():
+            f"{core.gemm_shaped_dots(loop_text)} GEMM-shaped dots in the loop", flush=True)
+      if out is not None and out["failed"].any():
         print(f"  note: {int(out['failed'].sum())} worlds went non-finite")
-    comp = {}  # part -> (run s, compile s, temp bytes)
+      ev._compiled.pop(n, None)  # its executable's memory back before the next program
+    comp = {}  # part -> (run s, compile s, XLA bytes)
     if not args.no_components:
       s0, _ = jax.jit(jax.vmap(task.reset_from_init))(jax.tree.map(jnp.asarray, starts.init),
                                                        jax.random.split(jax.random.PRNGKey(0), n))
@@ -348,13 +396,16 @@ def main(argv=None) -> int:
 
       def pol_step(c):
         img, acc = c
-        o = infer(params, img, arm0[:, :10], arm0[:, 10:], norm)
-        return jnp.clip(img + 1e-3 * o["action"][:, :1, None, None], 0, 1), acc + o["action"].sum()
+
+        def one(x):
+          im, a = x
+          return infer(params, im, a[:, :10], a[:, 10:], norm)["action"]
+        act = core.map_worlds(one, (img, arm0), ev.policy_worlds)  # as the evaluator calls it
+        return jnp.clip(img + 1e-3 * act[:, :1, None, None], 0, 1), acc + act.sum()
       comp["policy"] = _scan_time(pol_step, (img0, jnp.zeros(())), args.steps, args.reps, options)
     tot = sum(v[0] for v in comp.values()) or np.nan
-    for k, (v, c_s, temp) in comp.items():
-      print(f"{'  ' + k + ' alone':<30}{n:>6}{c_s:>11.1f}{v:>17.2f}{n * 60 / v:>14,.0f}{100 * v / tot:>7.0f}% of the three"
-            f"; XLA temp {temp / n / 2**20:.2f} MiB/world", flush=True)
+    for k, (v, c_s, mem) in comp.items():
+      row(f"  {k} alone", n, c_s, v, mem, v / tot)
   for n in (args.cpu_worlds or []):
     starts, _ = inputs.random_starts(task, 0, n)
     s0, _ = jax.jit(jax.vmap(task.reset_from_init))(jax.tree.map(jnp.asarray, starts.init),
@@ -363,12 +414,14 @@ def main(argv=None) -> int:
     per = cpu_peer(task, infer, params, norm, qpos0, args.cpu_steps, min(args.workers, n), S)
     ep_s = per.sum() * args.steps
     f = per / per.sum()
-    print(f"{'CPU MuJoCo peer (' + str(min(args.workers, n)) + ' proc)':<30}{n:>6}{'-':>11}{ep_s:>17.2f}"
-          f"{n * 60 / ep_s:>14,.0f}{100 * f[0]:>7.0f}%{100 * f[1]:>6.0f}%{100 * f[2]:>6.0f}%", flush=True)
+    print(f"{'CPU MuJoCo peer (' + str(min(args.workers, n)) + ' proc)':<30}{n:>6}{'-':>11}{ep_s:>10.2f}"
+          f"{n * args.steps / ep_s:>13,.0f}{n * 60 / ep_s:>14,.0f}   physics {100 * f[0]:.0f}%, camera {100 * f[1]:.0f}%, "
+          f"policy {100 * f[2]:.0f}% of its step", flush=True)
   print()
-  print("JAX '... alone' rows: % = share of the sum of the three components timed alone. "
-        "phys/cam/pol % of the CPU peer = share of its measured step time (camera + policy on the JAX CPU backend, "
-        "physics in worker processes); CPU peer times scaled from --cpu-steps to --steps.")
+  print("JAX '... alone' rows: share = of the sum of the three parts timed alone. XLA MiB/w, XLA GiB: the loop's "
+        "memory_analysis (arguments + outputs + temporaries); peak GiB: memory_stats peak_bytes_in_use so far. "
+        "CPU peer: shares of its measured step time (camera + policy on the JAX CPU backend, physics in worker "
+        "processes), times scaled from --cpu-steps to --steps.")
   return 0
 
 

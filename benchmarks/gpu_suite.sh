@@ -204,5 +204,21 @@ case "${1:-core}" in
     (cd "$w" && tar czf - --exclude=./data --exclude=./pretrained --exclude='*/checkpoints/best' . | \
         split -b 15m - "$out/pick1_work.tgz.part-")
     ;;
-  *) echo "unknown section $1 (core|tasks|all|s3|short|s4|s5|s6|s7|s9|mini|pick1)"; exit 2;;
+  mem42)  # issue 42 sections 1 and 3 in one call of <= 4 min: the Pick closed loop (256 px, MEM42_STEPS = 100
+          # steps) at 1,024 and 4,096 worlds in one chunk each (compile, run, env-steps/s, XLA's plan per
+          # world, memory_stats peak: does 4,096 fit one card?); the program as it was before the policy
+          # ran in chunks (--policy-worlds 0) at 1,024 on the same card; XLA's largest buffers of the
+          # 4,096-world loop; then the parts alone at 1,024 in what is left of MEM42_BUDGET.
+          # MEM42_*_S=0 skips a row.
+    st=${MEM42_STEPS:-100}
+    run evaluate_mem "${MEM42_FULL_S:-135}" python3 benchmarks/evaluate.py --sizes 1024,4096 --steps "$st" \
+        --cpu-worlds '' --reps 1 --no-components
+    run evaluate_old "${MEM42_OLD_S:-50}" python3 benchmarks/evaluate.py --sizes 1024 --steps "$st" \
+        --cpu-worlds '' --reps 1 --no-components --policy-worlds 0
+    run eval_memory "${MEM42_BUF_S:-45}" python3 benchmarks/eval_memory.py --image 256 --worlds 4096 --steps "$st" --buffers 10
+    left=$(( ${MEM42_BUDGET:-235} - SECONDS ))
+    [ "$left" -gt 20 ] && run evaluate_parts "$left" python3 benchmarks/evaluate.py --sizes 1024 --steps "$st" \
+        --cpu-worlds '' --reps 1 --no-full
+    ;;
+  *) echo "unknown section $1 (core|tasks|all|s3|short|s4|s5|s6|s7|s9|mini|pick1|mem42)"; exit 2;;
 esac
