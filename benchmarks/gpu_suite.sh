@@ -211,11 +211,11 @@ case "${1:-core}" in
           # 4,096-world loop; then the parts alone at 1,024 in what is left of MEM42_BUDGET.
           # MEM42_*_S=0 skips a row.
     st=${MEM42_STEPS:-100}
-    run evaluate_mem "${MEM42_FULL_S:-135}" python3 benchmarks/evaluate.py --sizes 1024,4096 --steps "$st" \
+    run evaluate_mem "${MEM42_FULL_S:-130}" python3 benchmarks/evaluate.py --sizes 1024,4096 --steps "$st" \
         --cpu-worlds '' --reps 1 --no-components
-    run evaluate_old "${MEM42_OLD_S:-50}" python3 benchmarks/evaluate.py --sizes 1024 --steps "$st" \
+    run evaluate_old "${MEM42_OLD_S:-45}" python3 benchmarks/evaluate.py --sizes 1024 --steps "$st" \
         --cpu-worlds '' --reps 1 --no-components --policy-worlds 0
-    run eval_memory "${MEM42_BUF_S:-45}" python3 benchmarks/eval_memory.py --image 256 --worlds 4096 --steps "$st" --buffers 10
+    run eval_memory "${MEM42_BUF_S:-55}" python3 benchmarks/eval_memory.py --image 256 --worlds 4096 --steps "$st" --buffers 10
     left=$(( ${MEM42_BUDGET:-235} - SECONDS ))
     [ "$left" -gt 20 ] && run evaluate_parts "$left" python3 benchmarks/evaluate.py --sizes 1024 --steps "$st" \
         --cpu-worlds '' --reps 1 --no-full
