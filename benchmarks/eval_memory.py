@@ -76,6 +76,11 @@ def main(argv=None) -> int:
   print(f"device: {dev['platform']} x{dev['count']} ({', '.join(dev['kinds'])}); jax {dev['jax']}; Pick Transformer "
         f"(paper widths), random init; camera {args.render_worlds} worlds x {args.render_block} rays per call; "
         f"policy {args.policy_worlds if args.policy_worlds is not None else core.POLICY_WORLDS} worlds per call; video {args.video}")
+  try:
+    limit = jax.devices()[0].memory_stats()["bytes_limit"]
+    print(f"device bytes_limit {limit / 2**30:.2f} GiB (choose_chunk plans with {core.MEMORY_FRACTION:.0%} of it)")
+  except Exception:  # the CPU keeps no memory stats
+    pass
   print(f"{'image':>5}{'N':>6}{'T':>5}{'compile s':>11}{'args MiB':>10}{'out MiB':>9}{'temp MiB':>10}"
         f"{'total MiB':>11}{'MiB/world':>11}")
   for size in args.image:
