@@ -57,6 +57,11 @@ from dail_jax.train_data import TRAIN_KEYS, TrainData, epoch_order, open_train_d
 METRIC_KEYS = ("loss", "gaze_nll", "policy", "l2", "l1", "angular", "bce")
 
 
+class TrainConfigError(ValueError):
+    """A config value, dataset or workdir that training cannot run or resume with; one line that
+    says what to change (the CLI prints it as is)."""
+
+
 class TrainingDiverged(RuntimeError):
     """A non-finite loss or gradient; the message says where the last good checkpoint is."""
 
@@ -97,7 +102,7 @@ def lr_schedule(ocfg, total_steps: int):
     elif ocfg.schedule == "cosine":
         main = optax.cosine_decay_schedule(ocfg.lr, max(int(total_steps) - warm, 1))
     else:
-        raise ValueError(f"optim.schedule {ocfg.schedule!r} is not supported; use constant or cosine")
+        raise TrainConfigError(f"optim.schedule {ocfg.schedule!r} is not supported; use constant or cosine")
     if warm > 0:
         return optax.join_schedules([optax.linear_schedule(0.0, ocfg.lr, warm), main], [warm])
     return main
@@ -106,7 +111,7 @@ def lr_schedule(ocfg, total_steps: int):
 def make_optimizer(cfg, total_steps: int) -> optax.GradientTransformation:
     o = cfg.optim
     if o.name != "radam":
-        raise ValueError(f"optim.name {o.name!r} is not supported; use 'radam' (the paper's)")
+        raise TrainConfigError(f"optim.name {o.name!r} is not supported; use 'radam' (the paper's)")
     tx = optax.radam(lr_schedule(o, total_steps), b1=o.b1, b2=o.b2, eps=o.eps)
     if o.grad_clip > 0:
         tx = optax.chain(optax.clip_by_global_norm(o.grad_clip), tx)
@@ -455,12 +460,12 @@ def data_on_device(cfg, data: TrainData, par: "Parallel") -> bool:
     validation splits in at most half of it."""
     mode = str(cfg.train.get("data_on_device", "auto")).lower()
     if mode not in DATA_ON_DEVICE:
-        raise ValueError(f"train.data_on_device must be one of {', '.join(DATA_ON_DEVICE)}, got {mode!r}")
+        raise TrainConfigError(f"train.data_on_device must be one of {', '.join(DATA_ON_DEVICE)}, got {mode!r}")
     if mode == "no":
         return False
     if jax.process_count() > 1:  # each process reads only its rows; the arrays would be global
         if mode == "yes":
-            raise ValueError("train.data_on_device=yes is single-process only; use auto or no with train.distributed")
+            raise TrainConfigError("train.data_on_device=yes is single-process only; use auto or no with train.distributed")
         return False
     if mode == "yes":
         return True
@@ -555,12 +560,12 @@ def _check_resume(meta: dict, data: TrainData, cfg) -> list[str]:
     """Refuse a resume on other data or with another config (one line naming the fields);
     ``train.allow_config_change`` accepts the changes, which are returned to be recorded."""
     if meta["dataset"]["hash"] != data.hash:
-        raise ValueError(f"the workdir's run was trained on {meta['dataset']['name']} "
+        raise TrainConfigError(f"the workdir's run was trained on {meta['dataset']['name']} "
                          f"(hash {meta['dataset']['hash']}), not {data.name} (hash {data.hash}); "
                          f"use a fresh --workdir")
     changes = config_changes(meta["config"], _config_json(cfg))
     if changes and not bool(cfg.train.get("allow_config_change", False)):
-        raise ValueError(f"the workdir's run used other config values: {'; '.join(changes)}; use a fresh "
+        raise TrainConfigError(f"the workdir's run used other config values: {'; '.join(changes)}; use a fresh "
                          f"--workdir, the same values, or --config.train.allow_config_change=true "
                          f"(recorded in config_changes.jsonl)")
     return changes
@@ -666,12 +671,12 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None, close
     t = cfg.train
     accum = int(t.get("grad_accum_steps", 1))
     if accum < 1:
-        raise ValueError(f"train.grad_accum_steps must be >= 1, got {accum}")
+        raise TrainConfigError(f"train.grad_accum_steps must be >= 1, got {accum}")
     gbs = int(t.batch_size_per_device) * par.num_devices * accum
     lbs = int(t.batch_size_per_device) * par.num_local_devices * accum
     spe = data.train.num_steps // gbs
     if spe < 1:
-        raise ValueError(f"the training split has {data.train.num_steps} steps, fewer than one global "
+        raise TrainConfigError(f"the training split has {data.train.num_steps} steps, fewer than one global "
                          f"batch of {gbs}; lower --config.train.batch_size_per_device")
     total = int(t.num_epochs) * spe
     if t.max_steps > 0:
@@ -679,11 +684,11 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None, close
 
     best_by = str(t.get("best_by", "val_loss"))
     if best_by not in ("val_loss", "success"):
-        raise ValueError(f"train.best_by must be val_loss or success, got {best_by!r}")
+        raise TrainConfigError(f"train.best_by must be val_loss or success, got {best_by!r}")
     eval_every = int(t.get("eval_every", 0))
     max_seconds = float(t.get("max_seconds", 0.0))
     if best_by == "success" and (eval_every <= 0 or closed_loop is None):
-        raise ValueError("train.best_by=success needs closed-loop evaluation: set --config.train.eval_every=N (> 0)")
+        raise TrainConfigError("train.best_by=success needs closed-loop evaluation: set --config.train.eval_every=N (> 0)")
     tx = make_optimizer(cfg, total)
     on_device = data_on_device(cfg, data, par)
     train_step, eval_step = compile_steps(cfg, tx, par, total, on_device)

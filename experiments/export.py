@@ -41,20 +41,25 @@ def _main(argv) -> int:
     from tqdm import tqdm
 
     from dail_jax import deploy
-    from dail_jax.export import check_out, export_checkpoint
+    from dail_jax.export import check_out, export_policy, load_checkpoint
 
+    # a refused --out or a bad checkpoint: one line from the guard (dail_jax.cli), exit 2, before
+    # the progress bar is drawn
     check_out(args.out, args.force)
-    bar = tqdm(total=4, desc=f"export {args.format}", unit="stage", dynamic_ncols=True)
+    cfg, params, norm, source = load_checkpoint(args.checkpoint, args.which)
+    bar = tqdm(total=3, desc=f"export {args.format}", unit="stage", dynamic_ncols=True)
+    started = []
 
-    def progress(stage):
+    def progress(stage):  # called as each stage starts: serialize, check, write
+        if started:
+            bar.update(1)
+        started.append(stage)
         bar.set_postfix_str(stage)
-        bar.update(1)
 
-    try:  # a bad checkpoint or a failed check: one line from the guard (dail_jax.cli), exit 2
-        bar.set_postfix_str("restore")
-        meta = export_checkpoint(args.checkpoint, args.out, args.format, which=args.which,
-                                 attention=args.attention, tolerance=args.tolerance, force=args.force,
-                                 platforms=tuple(x for x in args.platforms.split(",") if x), progress=progress)
+    try:  # a failed numerical check: one line from the guard, exit 2, nothing written
+        meta = export_policy(cfg, params, norm, args.out, args.format, attention=args.attention, source=source,
+                             tolerance=args.tolerance, force=args.force,
+                             platforms=tuple(x for x in args.platforms.split(",") if x), progress=progress)
         bar.update(1)
     finally:
         bar.close()

@@ -8,9 +8,11 @@ ordinary permissions (the umask's), not mkstemp's 0600 / mkdtemp's 0700.
 
 from __future__ import annotations
 
+import concurrent.futures
 import hashlib
 import json
 import os
+import shutil
 import stat
 import subprocess
 import sys
@@ -18,11 +20,11 @@ import sys
 import numpy as np
 import pytest
 
-from dail_jax import cli, io
+from dail_jax import cli, io, train
 from dail_jax.data import DatasetMeta, Episode
 from dail_jax.data.hdf5 import DatasetWriter, is_dataset_file, open_dataset, write_dataset
 
-from _helpers import ROOT, cpu_env
+from _helpers import ROOT, SMOKE, cpu_env, smoke
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -397,3 +399,112 @@ def test_subprocess_refusal_is_one_line_and_changes_nothing(tmp_path, user_files
                       "--out", f, "--debug"], cwd=ROOT, env=cpu_env(), capture_output=True, text=True, timeout=120)
   assert r.returncode == 1 and "Traceback" in r.stderr and "OutputError" in r.stderr  # --debug: the traceback
   assert (tree(d), tree(f)) == before
+
+
+# ----------------------------------------------------------------------------- bad input, in subprocesses
+
+# Each case runs one CLI as a user would (python -m ..., its own process) on bad input, in its own
+# workspace: an unrelated directory notes/ and file notes.txt, and where the case names them a
+# small training run ({run}) and a copy of it with truncated array files ({corrupt}). Each must
+# exit with the code shown, print exactly one line on stderr ("error: ..." holding the text
+# shown) and leave every file of the workspace byte-identical, with nothing added. All fail
+# before anything is compiled or simulated (a few seconds each, two at a time).
+BAD_INPUT = {
+    # evaluate
+    "evaluate --out a user's directory": (2, "did not write", ["experiments.evaluate", "--task", "pick", "--policy", "zero", "--initial-positions", "random", "--out", "{ws}/notes"]),
+    "evaluate --out a user's file": (2, "did not write", ["experiments.evaluate", "--task", "pick", "--policy", "zero", "--initial-positions", "random", "--out", "{ws}/notes.txt"]),
+    "evaluate --steps 0": (2, "--steps must be >= 1, got 0", ["experiments.evaluate", "--task", "pick", "--policy", "zero", "--initial-positions", "random", "--steps", "0", "--out", "{ws}/o"]),
+    "evaluate --num-episodes 0": (2, "--num-episodes must be >= 1", ["experiments.evaluate", "--task", "pick", "--policy", "zero", "--initial-positions", "random", "--num-episodes", "0", "--out", "{ws}/o"]),
+    "evaluate an unknown task": (2, "unknown task 'nosuch'", ["experiments.evaluate", "--task", "nosuch", "--policy", "zero", "--out", "{ws}/o"]),
+    "evaluate a missing checkpoint": (2, "not found", ["experiments.evaluate", "--task", "pick", "--checkpoint", "{ws}/nope", "--out", "{ws}/o"]),
+    "evaluate a damaged checkpoint": (2, "checkpoint step 1 in {corrupt}/checkpoints/latest is incomplete or corrupt: delete it", ["experiments.evaluate", "--task", "pick", "--checkpoint", "{corrupt}", "--out", "{ws}/o"]),
+    "evaluate a checkpoint of another task": (2, "trained for task 'pick', not 'change_hands'", ["experiments.evaluate", "--task", "change_hands", "--checkpoint", "{run}", "--out", "{ws}/o"]),
+    "evaluate a missing dataset": (2, "nope.h5: file not found", ["experiments.evaluate", "--task", "pick", "--policy", "zero", "--dataset", "{ws}/nope.h5", "--out", "{ws}/o"]),
+    "evaluate a dataset that is a text file": (2, "not a readable HDF5 file", ["experiments.evaluate", "--task", "pick", "--policy", "zero", "--dataset", "{ws}/notes.txt", "--out", "{ws}/o"]),
+    # attention
+    "attention --out a user's directory": (2, "experiments.attention did not write", ["experiments.attention", "--checkpoint", "{run}", "--task", "pick", "--out", "{ws}/notes"]),
+    "attention --steps -1": (2, "--steps must be >= 1", ["experiments.attention", "--checkpoint", "{run}", "--task", "pick", "--steps", "-1", "--out", "{ws}/o"]),
+    "attention a missing checkpoint": (2, "not found", ["experiments.attention", "--checkpoint", "{ws}/nope", "--task", "pick", "--out", "{ws}/o"]),
+    # generate_demos
+    "generate_demos --out a user's file": (2, "experiments.generate_demos did not write", ["experiments.generate_demos", "--task", "pick", "--num", "1", "--out", "{ws}/notes.txt"]),
+    "generate_demos --num 0": (2, "--num must be >= 1, got 0", ["experiments.generate_demos", "--task", "pick", "--num", "0", "--out", "{ws}/d.h5"]),
+    "generate_demos an unknown task": (2, "unknown task 'nosuch'", ["experiments.generate_demos", "--task", "nosuch", "--num", "1", "--out", "{ws}/d.h5"]),
+    "generate_demos --image-size 0": (2, "--image-size must be >= 8", ["experiments.generate_demos", "--task", "pick", "--num", "1", "--image-size", "0", "--out", "{ws}/d.h5"]),
+    "generate_demos --batch-size 0": (2, "--batch-size must be >= 1", ["experiments.generate_demos", "--task", "pick", "--num", "1", "--batch-size", "0", "--out", "{ws}/d.h5"]),
+    "generate_demos --set an unknown key": (2, "unknown pick config key 'nosuch'", ["experiments.generate_demos", "--task", "pick", "--num", "1", "--set", "nosuch=1", "--out", "{ws}/d.h5"]),
+    # export
+    "export --out a user's directory": (2, "experiments.export did not write", ["experiments.export", "--checkpoint", "{run}", "--out", "{ws}/notes"]),
+    "export a missing checkpoint": (2, "not found", ["experiments.export", "--checkpoint", "{ws}/nope", "--out", "{ws}/e"]),
+    "export a damaged checkpoint": (2, "checkpoint step 1 in {corrupt}/checkpoints/latest is incomplete or corrupt: delete it or pass --which best", ["experiments.export", "--checkpoint", "{corrupt}", "--which", "latest", "--out", "{ws}/e"]),
+    # train
+    "train --workdir a user's directory": (2, "experiments.train did not write", ["experiments.train", "--config", SMOKE, "--workdir", "{ws}/notes"]),
+    "train --workdir a user's file": (2, "experiments.train did not write", ["experiments.train", "--config", SMOKE, "--workdir", "{ws}/notes.txt"]),
+    "train a config key typo": (2, "unknown config key 'train.num_epoch'", ["experiments.train", "--config", SMOKE, "--config.train.num_epoch=3", "--workdir", "{ws}/w"]),
+    "train batch_size_per_device=0": (2, "train.batch_size_per_device must be >= 1", ["experiments.train", "--config", SMOKE, "--config.train.batch_size_per_device=0", "--workdir", "{ws}/w"]),
+    "train a missing config file": (2, "config file 'nope.py' not found", ["experiments.train", "--config", "nope.py", "--workdir", "{ws}/w"]),
+    "train a missing dataset": (1, "nope.h5: file not found", ["experiments.train", "--config", SMOKE, "--config.dataset.path={ws}/nope.h5", "--workdir", "{ws}/w"]),
+    "train a dataset that is a text file": (1, "not a readable HDF5 file", ["experiments.train", "--config", SMOKE, "--config.dataset.path={ws}/notes.txt", "--workdir", "{ws}/w"]),
+    "train resumed with another optim.lr": (1, "the workdir's run used other config values: optim.lr", ["experiments.train", "--config", SMOKE, "--config.optim.lr=0.5", "--config.train.max_steps=2", "--workdir", "{run}"]),
+    "train resumed from a damaged checkpoint": (1, "checkpoint step 1 in {corrupt}/checkpoints/latest is incomplete or corrupt: delete it to start again", ["experiments.train", "--config", SMOKE, "--config.train.max_steps=2", "--workdir", "{corrupt}"]),
+    # the others
+    "make_pretrained --out a user's directory": (2, "experiments.make_pretrained did not write", ["experiments.make_pretrained", "--run", "{run}", "--out", "{ws}/notes"]),
+    "make_pretrained a damaged checkpoint": (2, "incomplete or corrupt", ["experiments.make_pretrained", "--run", "{corrupt}", "--which", "latest", "--out", "{ws}/p"]),
+    "lerobot_convert a missing dataset": (1, "nope.h5: file not found", ["experiments.lerobot_convert", "export", "{ws}/nope.h5", "{ws}/lr"]),
+    "diagnose replay a missing dataset": (2, "nope.h5: file not found", ["experiments.diagnose", "replay", "--dataset", "{ws}/nope.h5"]),
+    "robot_loop a missing artifact": (2, "artifact directory", ["experiments.robot_loop", "--artifact", "{ws}/nope"]),
+    "robot_loop an artifact that is a user's directory": (2, "is not an exported policy", ["experiments.robot_loop", "--artifact", "{ws}/notes"]),
+    "dataset_info a text file": (1, "not a readable HDF5 file", ["experiments.dataset_info", "{ws}/notes.txt"]),
+    "reproduce an unknown model": (2, "unknown model 'nosuch'", ["experiments.reproduce", "--models", "nosuch"]),
+}
+
+
+def _truncate_arrays(run_dir: str) -> None:
+  for r, _, fs in os.walk(os.path.join(run_dir, "checkpoints")):
+    if os.path.basename(r) == "d":
+      for f in fs:
+        with open(os.path.join(r, f), "r+b") as fh:
+          fh.truncate(10)
+
+
+@pytest.fixture(scope="module")
+def bad_input_results(tmp_path_factory):
+  """case -> (returncode, stderr lines, workspace tree before, after): all cases, two at a time."""
+  base = tmp_path_factory.mktemp("bad_input")
+  run = base / "run"
+  train.run(smoke(**{"train.max_steps": 1}), str(run))  # one step: a latest checkpoint, no best
+  corrupt = base / "corrupt"
+  shutil.copytree(run, corrupt)
+  _truncate_arrays(str(corrupt))
+
+  def case(name):
+    code, must, argv = BAD_INPUT[name]
+    ws = base / name.replace(" ", "_").replace("'", "").replace("/", "_")
+    (ws / "notes" / "sub").mkdir(parents=True)
+    (ws / "notes" / "todo.md").write_text("buy milk\n")
+    (ws / "notes" / "sub" / "data.bin").write_bytes(bytes(range(256)))
+    (ws / "notes.txt").write_text("my notes\n")
+    paths = {"ws": str(ws), "run": str(ws / "run"), "corrupt": str(ws / "corrupt")}
+    joined = " ".join(argv)
+    for key, src in (("run", run), ("corrupt", corrupt)):
+      if "{" + key + "}" in joined:
+        shutil.copytree(src, paths[key])
+    before = tree(ws)
+    r = subprocess.run([sys.executable, "-m"] + [a.format(**paths) for a in argv], cwd=ROOT, env=cpu_env(),
+                       capture_output=True, text=True, timeout=180)
+    return name, (r.returncode, r.stderr.strip().splitlines(), before, tree(ws), must.format(**paths))
+
+  with concurrent.futures.ThreadPoolExecutor(2) as pool:
+    return dict(pool.map(case, BAD_INPUT))
+
+
+def test_bad_input_cases_are_at_least_30():
+  assert len(BAD_INPUT) >= 30
+
+
+@pytest.mark.parametrize("name", list(BAD_INPUT))
+def test_bad_input_subprocess(bad_input_results, name):
+  rc, err, before, after, must = bad_input_results[name]
+  assert rc == BAD_INPUT[name][0], (rc, err)
+  assert len(err) == 1 and err[0].startswith("error: ") and "Traceback" not in err[0], err
+  assert must in err[0], (must, err[0])
+  assert after == before  # the user's files, and the run directories, byte-identical; nothing added
