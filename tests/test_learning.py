@@ -100,3 +100,14 @@ def test_learning_curve_inside_training_picks_best_by_success(demo_file, tmp_pat
   os.makedirs(tmp_path / "notes")
   with pytest.raises(FileExistsError, match="not a pretrained checkpoint"):
     train.save_pretrained(work, str(tmp_path / "notes"), which="latest")
+
+
+@pytest.mark.parametrize("task_name", ["box_push", "change_hands", "knot_tying"])
+def test_every_task_replays_its_recorded_actions(task_name, tmp_path):
+  """Label replay for the other three tasks: one recorded episode (8 px), what was executed fed
+  through the evaluator's action path, scores as recorded."""
+  path = str(tmp_path / f"{task_name}.h5")
+  demos.generate(task_name, 1, path, batch_size=1, image_size=8, seed=9, progress=False)
+  res = replay.replay(tasks.get_task(task_name), path, which="executed")
+  assert res["recorded_success"].all()
+  np.testing.assert_array_equal(res["replayed_success"], res["recorded_success"])
