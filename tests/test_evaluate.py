@@ -153,7 +153,8 @@ def test_task_override_hook_release_and_switches():
   task = FakeKnot()
   st, seeds = inputs.random_starts(task, 7, 2)
   ev = core.Evaluator(task, "zero", steps=12)
-  assert ev.switch_names == ("final_tie", "release")
+  # Pick has an idle arm, so the distraction partner's switches follow the task's own (off by default)
+  assert ev.switch_names == ("final_tie", "release", "idle_partner", "idle_scale")
   on = ev.run(None, None, st, {"final_tie": True, "release": True}, progress=False)[0]
   no_rel = ev.run(None, None, st, {"final_tie": True, "release": False}, progress=False)[0]
   off = ev.run(None, None, st, {"final_tie": False, "release": False}, progress=False)[0]

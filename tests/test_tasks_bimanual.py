@@ -158,4 +158,5 @@ def test_knot_tying_programmed_override_by_range():
   cfg.last_subtask = "grasp"
   early = core.task_override(tasks.get_task("knot_tying", cfg))
   assert early.switches == ("release",)
-  assert core.task_override(tasks.get_task("pick")) is None
+  # Pick programs nothing; its override is the distraction partner alone (Pick has an idle arm)
+  assert core.task_override(tasks.get_task("pick")).switches == ("idle_partner", "idle_scale")
