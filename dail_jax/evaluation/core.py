@@ -36,10 +36,15 @@ import numpy as np
 from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from dail_jax.sim import constants as C
 from dail_jax.sim import render as render_lib
 from dail_jax.tasks import base
 from dail_jax.tasks import gaze as gaze_lib
+# The action-override protocol lives with the tasks (tasks/overrides.py; KnotTying's two next to
+# its release rule), so tasks never import the evaluator; re-exported so evaluation.core.<name> works.
+from dail_jax.tasks.knot_tying import ReleaseOverride, StretchTieOverride  # noqa: F401
+from dail_jax.tasks.overrides import (  # noqa: F401
+    ActionOverride, ComposedOverride, IdlePartnerOverride, switch_values, task_override,
+)
 
 try:
   from jax.extend.core import Var as _JaxprVar
@@ -94,209 +99,6 @@ def take(starts: Starts, idx) -> Starts:
 
 def num_worlds(starts: Starts) -> int:
   return int(np.shape(starts.key)[0])
-
-
-# ------------------------------------------------------------------------------------ overrides
-
-class ActionOverride:
-  """Task-provided programmed actions applied on top of ANY action source (the paper's KnotTying
-  release and final tie). A task opts in by defining ``programmed_override() -> ActionOverride``.
-
-  ``switches`` names the runtime on/off flags (passed to every call, so switching does not
-  recompile); ``init`` gives one world's carry; ``apply`` edits one world's (action (14,),
-  close (2,)) and returns the new carry; ``events`` maps the final carry to per-world int32
-  "first step it fired" (-1 = never), reported per episode.
-  """
-
-  switches: tuple[str, ...] = ()
-
-  @property
-  def switch_defaults(self) -> dict:
-    """Each switch's value when a call does not give it; its type (bool or float) is the switch's."""
-    return {k: True for k in self.switches}
-
-  def init(self, env_state, task_state):
-    raise NotImplementedError
-
-  def apply(self, on: dict, env_state, task_state, carry, action, close):
-    raise NotImplementedError
-
-  def events(self, carry) -> dict:
-    return {}
-
-
-@dataclasses.dataclass(frozen=True)
-class ReleaseOverride(ActionOverride):
-  """The paper's programmed release (Sec. V-C), as ``deploy.ReleaseRule`` but in JAX per world:
-  open the right hand ONCE per episode when both hands are closed (measured angle below
-  ``closed_deg``) and the right TCP is right of the left one (``y_left - y_right > margin_m``);
-  hold it open for ``hold_steps`` steps so a lingering close signal cannot re-close it at once.
-  """
-
-  env: Any = None  # the task's Env (arm states from the sim state)
-  margin_m: float = 0.05
-  closed_deg: float = 15.0
-  hold_steps: int = 10
-  switch: str = "release"
-
-  @property
-  def switches(self):
-    return (self.switch,)
-
-  def init(self, env_state, task_state):
-    return {"fired": jnp.full((), -1, jnp.int32), "hold": jnp.zeros((), jnp.int32)}
-
-  def apply(self, on, env_state, task_state, carry, action, close):
-    from dail_jax.tasks.knot_tying import programmed_release  # the one JAX copy of the rule
-
-    arm = self.env.arm_states(env_state.data)
-    blocked = (carry["fired"] >= 0) | ~on[self.switch]  # fired already, or switched off
-    active, fired, hold = programmed_release(arm[:10], arm[10:], blocked, carry["hold"], self.margin_m,
-                                             self.closed_deg, self.hold_steps)
-    action = jnp.where(active, action.at[13].set(C.GRIPPER_OPEN_DEG), action)
-    close = jnp.where(active, close.at[1].set(0.0), close)
-    carry = {"fired": jnp.where(fired & ~blocked, env_state.step, carry["fired"]).astype(jnp.int32),
-             "hold": hold}
-    return action, close, carry
-
-  def events(self, carry):
-    return {self.switch: carry["fired"]}
-
-
-@dataclasses.dataclass(frozen=True)
-class ComposedOverride(ActionOverride):
-  """Several overrides applied in order (e.g. release, then the final tie)."""
-
-  parts: tuple
-
-  @property
-  def switches(self):
-    return tuple(s for p in self.parts for s in p.switches)
-
-  @property
-  def switch_defaults(self):
-    return {k: v for p in self.parts for k, v in p.switch_defaults.items()}
-
-  def init(self, env_state, task_state):
-    return tuple(p.init(env_state, task_state) for p in self.parts)
-
-  def apply(self, on, env_state, task_state, carry, action, close):
-    new = []
-    for p, c in zip(self.parts, carry):
-      action, close, c = p.apply(on, env_state, task_state, c, action, close)
-      new.append(c)
-    return action, close, tuple(new)
-
-  def events(self, carry):
-    out = {}
-    for p, c in zip(self.parts, carry):
-      out.update(p.events(c))
-    return out
-
-
-@dataclasses.dataclass(frozen=True)
-class StretchTieOverride(ActionOverride):
-  """The paper's programmed final tie: once the task's last subtask has counted (KnotTying: both
-  rope ends held for ``success_hold_steps``, tasks.base.score_step), both hands stretch apart for ``steps`` steps, whatever the policy outputs: the
-  left to +y, the right to -y by the task's ``stretch_dy`` at ``stretch_z``, grippers closed,
-  orientation kept. The same motion as the expert's ``stretch`` phase; it comes after the last
-  scored subtask, so it changes no success rate, only the tie metrics."""
-
-  task: Any = None  # needs .config.stretch_dy/.stretch_z, .tcp(env_state), .move_action(...)
-  steps: int = 15
-  switch: str = "final_tie"
-
-  @property
-  def switches(self):
-    return (self.switch,)
-
-  def init(self, env_state, task_state):
-    return {"fired": jnp.full((), -1, jnp.int32), "target": jnp.zeros((2, 3), jnp.float32)}
-
-  def apply(self, on, env_state, task_state, carry, action, close):
-    cfg = self.task.config
-    pos, eul, _, _ = self.task.tcp(env_state)
-    start = on[self.switch] & (carry["fired"] < 0) & task_state.success[-1]
-    dy = jnp.asarray([cfg.stretch_dy, -cfg.stretch_dy], jnp.float32)
-    tgt_new = jnp.stack([pos[:, 0], pos[:, 1] + dy, jnp.full((2,), cfg.stretch_z, jnp.float32)], axis=-1)
-    target = jnp.where(start, tgt_new, carry["target"])
-    fired = jnp.where(start, env_state.step, carry["fired"]).astype(jnp.int32)
-    active = (fired >= 0) & (env_state.step - fired < self.steps)
-    a, c = self.task.move_action(env_state, target, eul, jnp.full((2,), C.GRIPPER_CLOSE_CMD_DEG, jnp.float32),
-                                 jnp.ones((2,), jnp.float32))
-    return jnp.where(active, a, action), jnp.where(active, c, close), {"fired": fired, "target": target}
-
-  def events(self, carry):
-    return {self.switch: carry["fired"]}
-
-
-@dataclasses.dataclass(frozen=True)
-class IdlePartnerOverride(ActionOverride):
-  """The paper's distraction made a knob: with ``idle_partner`` on, a scripted partner drives the
-  arm the task calls idle (``Task.idle_arms``) with the experts' idle motion (``Task.idle_offset``)
-  at ``idle_scale`` times the default demonstrations' offsets and amplitudes (``config.idle`` at
-  scale 1), whatever the policy outputs for that arm; the policy still reads that arm's states.
-  A waiting arm rests about its home pose, gripper open; an arm that finished with an object
-  keeps it closed about its hold pose, without tilting (as the experts). Off (the default), the
-  policy drives both arms. Event: the first step the partner drove an arm."""
-
-  task: Any = None
-
-  @property
-  def switches(self):
-    return ("idle_partner", "idle_scale")
-
-  @property
-  def switch_defaults(self):
-    return {"idle_partner": False, "idle_scale": 1.0}
-
-  def init(self, env_state, task_state):
-    return {"idle": jnp.zeros((2,), bool), "anchor": jnp.zeros((2, 3), jnp.float32),
-            "fired": jnp.full((), -1, jnp.int32)}
-
-  def apply(self, on, env_state, task_state, carry, action, close):
-    task = self.task
-    cfg = task.config
-    idle, holding, anchor_now = task.idle_arms(env_state, task_state)
-    idle = idle & on["idle_partner"]
-    new = idle & ~carry["idle"]
-    anchor = jnp.where(new[:, None], anchor_now, carry["anchor"])
-    dp, de = task.idle_offset(task_state, on["idle_scale"])
-    eul0 = jnp.broadcast_to(jnp.asarray(C.HOME_EULER, jnp.float32), (2, 3))
-    tgt_eul = jnp.where(holding[:, None], eul0, eul0 + de)
-    grip = jnp.where(holding, C.GRIPPER_CLOSE_CMD_DEG, cfg.get("open_deg", C.GRIPPER_OPEN_DEG))
-    a, c = task.move_action(env_state, anchor + dp, tgt_eul, grip, holding.astype(jnp.float32),
-                            cfg.idle.max_dpos, cfg.idle.max_drot)
-    action = jnp.where(idle[:, None], a.reshape(2, 7), action.reshape(2, 7)).reshape(14)
-    close = jnp.where(idle, c, close)
-    fired = jnp.where((carry["fired"] < 0) & jnp.any(idle), env_state.step, carry["fired"]).astype(jnp.int32)
-    return action, close, {"idle": idle, "anchor": anchor, "fired": fired}
-
-  def events(self, carry):
-    return {"idle_partner": carry["fired"]}
-
-
-def switch_values(defaults: dict, given: dict | None) -> dict:
-  """One call's override switches: each given value in its switch's type, the default otherwise.
-  Keys this evaluator does not have are ignored, so one dict serves every task's evaluator."""
-  out = {}
-  for k, d in defaults.items():
-    v = (given or {}).get(k, d)
-    out[k] = np.asarray(bool(v)) if isinstance(d, (bool, np.bool_)) else np.asarray(float(v), np.float32)
-  return out
-
-
-def task_override(task) -> ActionOverride | None:
-  """The task's programmed actions (``programmed_override``), then, for a task with an idle arm,
-  the distraction partner (off unless switched on)."""
-  hook = getattr(task, "programmed_override", None)
-  parts = [hook()] if callable(hook) else []
-  if getattr(task, "HAS_IDLE_ARM", False):
-    parts.append(IdlePartnerOverride(task=task))
-  parts = [p for p in parts if p is not None]
-  if not parts:
-    return None
-  return parts[0] if len(parts) == 1 else ComposedOverride(tuple(parts))
 
 
 # ------------------------------------------------------------------------------------ evaluator

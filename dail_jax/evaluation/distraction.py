@@ -1,10 +1,11 @@
 """Success vs. the idle arm's distraction: the paper's claim made measurable.
 
 The paper's thesis is that self-attention lets a dual-arm policy ignore the arm that is not
-working. Here a scripted partner (``core.IdlePartnerOverride``) drives that arm with the experts'
-idle motion at K times the default demonstrations' amplitude, while the policy drives the working
-arm and reads both arms' states. A policy that ignores the idle arm keeps its success as K grows;
-one that reads it degrades. K = 1 is what the demonstrations held; K = 0 holds the idle arm still.
+working. Here a scripted partner (``tasks.overrides.IdlePartnerOverride``) drives that arm with
+the experts' idle motion at K times the default demonstrations' amplitude, while the policy drives
+the working arm and reads both arms' states. A policy that ignores the idle arm keeps its success
+as K grows; one that reads it degrades. K = 1 is what the demonstrations held; K = 0 holds the
+idle arm still.
 
 Every checkpoint is compiled once; K is a runtime switch, so the sweep costs one compile per model
 configuration, and every (model, K) runs on the same initial positions. Reported per model and K:

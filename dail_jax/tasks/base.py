@@ -320,7 +320,7 @@ class Task:
     """(2, 3) position (m) and (2, 3) Euler (rad) offsets of each arm's idle pose at this step.
     A task's expert adds them to the hold/home target of an arm that is not working. ``scale``
     (default ``config.idle.scale``) multiplies the config's offsets and amplitudes (the
-    evaluator's distraction ablation, ``evaluation.core.IdlePartnerOverride``)."""
+    evaluator's distraction ablation, ``tasks.overrides.IdlePartnerOverride``)."""
     c = self.config.idle
     off, freq, phase = ts.idle[:, :6], ts.idle[:, 6:12], ts.idle[:, 12:]
     t = ts.step.astype(jnp.float32) * C.CONTROL_DT

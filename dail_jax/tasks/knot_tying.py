@@ -33,7 +33,9 @@ from the sampled layout until it reaches that subtask's first phase, and the epi
 
 from __future__ import annotations
 
+import dataclasses
 import os
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -44,6 +46,7 @@ from dail_jax.sim import constants as C
 from dail_jax.sim import kinematics as K
 from dail_jax.tasks import base
 from dail_jax.tasks import gaze as gaze_lib
+from dail_jax.tasks import overrides
 
 KNOT_TYING_XML = os.path.join(C.ASSETS_DIR, "knot_tying.xml")
 ALL_SUBTASKS = ("pick_up", "grasp", "pull_out", "release_and_pick")
@@ -135,6 +138,78 @@ def programmed_release(left_state, right_state, fired, hold_left, margin=0.05, c
   return force_open, fired | trigger, jnp.maximum(hold - 1, 0).astype(jnp.int32)
 
 
+@dataclasses.dataclass(frozen=True)
+class ReleaseOverride(overrides.ActionOverride):
+  """The paper's programmed release (Sec. V-C), as ``deploy.ReleaseRule`` but in JAX per world:
+  open the right hand ONCE per episode when both hands are closed (measured angle below
+  ``closed_deg``) and the right TCP is right of the left one (``y_left - y_right > margin_m``);
+  hold it open for ``hold_steps`` steps so a lingering close signal cannot re-close it at once.
+  """
+
+  env: Any = None  # the task's Env (arm states from the sim state)
+  margin_m: float = 0.05
+  closed_deg: float = 15.0
+  hold_steps: int = 10
+  switch: str = "release"
+
+  @property
+  def switches(self):
+    return (self.switch,)
+
+  def init(self, env_state, task_state):
+    return {"fired": jnp.full((), -1, jnp.int32), "hold": jnp.zeros((), jnp.int32)}
+
+  def apply(self, on, env_state, task_state, carry, action, close):
+    arm = self.env.arm_states(env_state.data)
+    blocked = (carry["fired"] >= 0) | ~on[self.switch]  # fired already, or switched off
+    active, fired, hold = programmed_release(arm[:10], arm[10:], blocked, carry["hold"], self.margin_m,
+                                             self.closed_deg, self.hold_steps)
+    action = jnp.where(active, action.at[13].set(C.GRIPPER_OPEN_DEG), action)
+    close = jnp.where(active, close.at[1].set(0.0), close)
+    carry = {"fired": jnp.where(fired & ~blocked, env_state.step, carry["fired"]).astype(jnp.int32),
+             "hold": hold}
+    return action, close, carry
+
+  def events(self, carry):
+    return {self.switch: carry["fired"]}
+
+
+@dataclasses.dataclass(frozen=True)
+class StretchTieOverride(overrides.ActionOverride):
+  """The paper's programmed final tie: once the task's last subtask has counted (KnotTying: both
+  rope ends held for ``success_hold_steps``, tasks.base.score_step), both hands stretch apart for ``steps`` steps, whatever the policy outputs: the
+  left to +y, the right to -y by the task's ``stretch_dy`` at ``stretch_z``, grippers closed,
+  orientation kept. The same motion as the expert's ``stretch`` phase; it comes after the last
+  scored subtask, so it changes no success rate, only the tie metrics."""
+
+  task: Any = None  # needs .config.stretch_dy/.stretch_z, .tcp(env_state), .move_action(...)
+  steps: int = 15
+  switch: str = "final_tie"
+
+  @property
+  def switches(self):
+    return (self.switch,)
+
+  def init(self, env_state, task_state):
+    return {"fired": jnp.full((), -1, jnp.int32), "target": jnp.zeros((2, 3), jnp.float32)}
+
+  def apply(self, on, env_state, task_state, carry, action, close):
+    cfg = self.task.config
+    pos, eul, _, _ = self.task.tcp(env_state)
+    start = on[self.switch] & (carry["fired"] < 0) & task_state.success[-1]
+    dy = jnp.asarray([cfg.stretch_dy, -cfg.stretch_dy], jnp.float32)
+    tgt_new = jnp.stack([pos[:, 0], pos[:, 1] + dy, jnp.full((2,), cfg.stretch_z, jnp.float32)], axis=-1)
+    target = jnp.where(start, tgt_new, carry["target"])
+    fired = jnp.where(start, env_state.step, carry["fired"]).astype(jnp.int32)
+    active = (fired >= 0) & (env_state.step - fired < self.steps)
+    a, c = self.task.move_action(env_state, target, eul, jnp.full((2,), C.GRIPPER_CLOSE_CMD_DEG, jnp.float32),
+                                 jnp.ones((2,), jnp.float32))
+    return jnp.where(active, a, action), jnp.where(active, c, close), {"fired": fired, "target": target}
+
+  def events(self, carry):
+    return {self.switch: carry["fired"]}
+
+
 def loop_layout(end_xy, yaw, bends, link_len):
   """Centres (N, 2) and headings (N,) of the links for a layout starting at end_xy."""
   heading = yaw + np.pi / 2 + jnp.cumsum(bends)
@@ -180,13 +255,12 @@ class KnotTying(base.Task):
     (switched off with ``--no-programmed-release`` / ``--no-programmed-tie``): the right-hand
     release, and the final tie when this episode's range ends with release_and_pick (the tie waits
     on the range's last subtask, so it must not run for an earlier one)."""
-    from dail_jax.evaluation import core  # lazy: the evaluation package imports the tasks
     cfg = self.config
-    parts = [core.ReleaseOverride(env=self.env, margin_m=float(cfg.release_margin),
-                                  closed_deg=float(cfg.release_closed_deg), hold_steps=int(cfg.release_hold_steps))]
+    parts = [ReleaseOverride(env=self.env, margin_m=float(cfg.release_margin),
+                             closed_deg=float(cfg.release_closed_deg), hold_steps=int(cfg.release_hold_steps))]
     if self.sub_range[1] == len(ALL_SUBTASKS):
-      parts.append(core.StretchTieOverride(task=self, steps=STRETCH_STEPS))
-    return core.ComposedOverride(tuple(parts))
+      parts.append(StretchTieOverride(task=self, steps=STRETCH_STEPS))
+    return overrides.ComposedOverride(tuple(parts))
 
   # ------------------------------------------------------------- sampler
   def sample_init(self, key):
