@@ -41,6 +41,9 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from dail_jax import runtime  # noqa: E402
+
+runtime.setup_xla()  # XLA:CPU's scheduler off before JAX's first computation (dail_jax/runtime.py)
 
 import numpy as np  # noqa: E402
 

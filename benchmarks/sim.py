@@ -22,6 +22,9 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from dail_jax import runtime  # noqa: E402
+
+runtime.setup_xla()  # XLA:CPU's scheduler off before JAX's first computation (dail_jax/runtime.py)
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402

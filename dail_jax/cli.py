@@ -1,18 +1,7 @@
 """Small helpers for the command-line entry points (``python -m experiments.*``).
 
-``quiet_mjx_warp()``: importing ``mujoco.mjx`` without NVIDIA Warp installed makes
-``mujoco/mjx/warp/__init__.py`` ``print()`` two lines to *stdout* ("Failed to import warp: ...",
-"Failed to import mujoco_warp: ..."). Our CLIs run MJX's JAX backend, never the Warp one, so the
-lines are noise, and they land in front of a one-line error or a ``--json`` summary. The hook
-drops exactly those two lines, only while that one module executes, and passes any other output
-through; warnings and logging are untouched. It is lazy: nothing is imported until a CLI itself
-imports MJX (the deploy runtime and dataset tools never do).
-
-``use_compile_cache()``: JAX's persistent compilation cache for every CLI, so a second run with
-the same config and shapes loads its compiled programs instead of compiling them again (the
-closed-loop evaluator's 1,024-world program took 48 s to trace and compile on an H200,
-docs/EVALUATION.md). It only sets environment variables, which JAX reads when it is imported,
-so a CLI that never imports JAX pays nothing.
+The process set-up every CLI runs first (XLA flags, compile cache, the MJX Warp hook) lives in
+``dail_jax.runtime``; ``experiments/__init__.py`` calls ``runtime.setup()``.
 
 ``guard(fn, argv)``: the one error shell of every CLI's ``main``. Expected failures (a bad value,
 a refused or unwritable output path, an unreadable checkpoint or dataset: ``ValueError``, which
@@ -23,75 +12,11 @@ stderr and exit status 2; a real bug keeps its traceback, and ``--debug`` (or
 
 from __future__ import annotations
 
-import contextlib
-import importlib.abc
-import importlib.machinery
-import io
 import os
 import sys
 
-WARP_MODULE = "mujoco.mjx.warp"
-WARP_MESSAGES = ("Failed to import warp:", "Failed to import mujoco_warp:")
-
-
-def _filtered_stdout(text: str) -> str:
-  return "".join(line for line in text.splitlines(keepends=True) if not line.startswith(WARP_MESSAGES))
-
-
-class _QuietLoader(importlib.abc.Loader):
-  """Wraps the real loader of ``mujoco.mjx.warp``: runs it with stdout captured and filtered."""
-
-  def __init__(self, loader):
-    self._loader = loader
-
-  def __getattr__(self, name):  # get_resource_reader, is_package, ...: the real loader's
-    return getattr(self._loader, name)
-
-  def create_module(self, spec):
-    return self._loader.create_module(spec)
-
-  def exec_module(self, module):
-    buf = io.StringIO()
-    try:
-      with contextlib.redirect_stdout(buf):
-        self._loader.exec_module(module)
-    finally:
-      sys.stdout.write(_filtered_stdout(buf.getvalue()))
-
-
-class _QuietFinder(importlib.abc.MetaPathFinder):
-  def find_spec(self, fullname, path, target=None):
-    if fullname != WARP_MODULE:
-      return None
-    spec = importlib.machinery.PathFinder.find_spec(fullname, path)
-    if spec is not None and spec.loader is not None:
-      spec.loader = _QuietLoader(spec.loader)
-    return spec
-
-
-def quiet_mjx_warp() -> None:
-  """Install the hook (idempotent); a no-op once ``mujoco.mjx.warp`` has been imported."""
-  if WARP_MODULE in sys.modules or any(isinstance(f, _QuietFinder) for f in sys.meta_path):
-    return
-  sys.meta_path.insert(0, _QuietFinder())
-
-
-CACHE_SWITCH = "DAIL_JAX_COMPILE_CACHE"  # 0 / false / off: no persistent cache
-
-
-def use_compile_cache(environ=os.environ) -> str | None:
-  """Point JAX's persistent compilation cache at ``$XDG_CACHE_HOME/dail_jax/jax`` (default
-  ``~/.cache``) unless ``JAX_COMPILATION_CACHE_DIR`` is already set (it wins) or
-  ``DAIL_JAX_COMPILE_CACHE=0``. Returns the directory in use, or None. Call it before JAX is
-  imported; after that it changes nothing."""
-  if environ.get(CACHE_SWITCH, "1").strip().lower() in ("0", "false", "off", "no"):
-    return None
-  if "JAX_COMPILATION_CACHE_DIR" in environ:
-    return environ["JAX_COMPILATION_CACHE_DIR"] or None
-  base = environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-  path = os.path.join(base, "dail_jax", "jax")
-  environ["JAX_COMPILATION_CACHE_DIR"] = path  # JAX keeps programs that took >= 1 s to compile
-  return path
+# moved to dail_jax.runtime; still importable from here (benchmarks/evaluate.py uses it)
+from dail_jax.runtime import quiet_mjx_warp, use_compile_cache  # noqa: F401
 
 
 # ----------------------------------------------------------------------------- the error guard

@@ -34,7 +34,7 @@ import numpy as np
 
 import dail_jax
 from dail_jax import deploy, io
-from dail_jax.logs import quiet_loggers
+from dail_jax.runtime import quiet_loggers
 from dail_jax.models.pipeline import make_infer
 from dail_jax.models.transformer import ACTION_DIM, GRIPPER_DIM
 

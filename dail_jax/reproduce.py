@@ -26,7 +26,7 @@ import time
 
 import numpy as np
 
-from dail_jax import add_xla_flags, io, stats
+from dail_jax import io, runtime, stats
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SEEDS = (0, 1)
@@ -900,7 +900,7 @@ def main(argv=None) -> int:
                       "finished stages are skipped, a checkpointed training continues")
   a = p.parse_args(sys.argv[1:] if argv is None else argv)
   if SCALES[a.scale].fast_compile and not a.no_fast_compile:
-    add_xla_flags(FAST_COMPILE_XLA_FLAGS, unless="xla_backend_optimization_level")
+    runtime.add_xla_flags(FAST_COMPILE_XLA_FLAGS, unless="xla_backend_optimization_level")
   out = a.out or os.path.join("out", f"reproduce_{a.scale}")
   results = a.results or (os.path.join("docs", "RESULTS.md") if a.scale == "full" else None)
   task_names = [t for t in (a.tasks or "").split(",") if t] or None

@@ -48,7 +48,7 @@ from tensorboardX.summary import scalar as scalar_summary
 
 from dail_jax import io, losses
 from dail_jax.data.loader import prefetch
-from dail_jax.logs import quiet_loggers
+from dail_jax.runtime import quiet_loggers
 from dail_jax.models import get_model
 from dail_jax.models.foveation import foveate
 from dail_jax.models.pipeline import gaze_inputs, normalize_action, normalize_state, to_float_image

@@ -5,6 +5,12 @@ import os
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MUJOCO_GL", "disable")
 
+from dail_jax import runtime  # noqa: E402
+
+# The XLA flags of every dail_jax process (XLA:CPU's scheduler off: MJX batches of >= 32 worlds
+# hang without it), before the first JAX computation; subprocesses inherit them.
+runtime.setup_xla()
+
 import jax  # noqa: E402
 
 _CACHE = os.environ.get(

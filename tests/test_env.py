@@ -138,7 +138,8 @@ def test_targets_from_action(env):
 
 _STEP_32 = """
 import jax, jax.numpy as jnp, numpy as np
-from dail_jax import tasks
+from dail_jax import runtime, tasks
+runtime.setup_xla()
 from dail_jax.evaluation import inputs
 task = tasks.get_task("pick")
 starts, _ = inputs.random_starts(task, 0, 32)
@@ -151,7 +152,7 @@ print("FINITE", bool(np.isfinite(np.asarray(s1.data.qpos)).all()))
 
 def test_step_at_32_worlds_returns_on_cpu():
   # jaxlib 0.10.2's XLA:CPU concurrency-optimized scheduler left this exact call waiting forever
-  # (every thread idle) at >= 32 worlds; importing dail_jax turns the scheduler off. A subprocess
+  # (every thread idle) at >= 32 worlds; runtime.setup_xla() turns the scheduler off. A subprocess
   # without XLA_FLAGS, so the package's own setting is what is tested; the timeout is the assertion.
   import os
   import subprocess
@@ -163,5 +164,5 @@ def test_step_at_32_worlds_returns_on_cpu():
                      timeout=300, env=env)
   assert r.returncode == 0, r.stderr[-3000:]
   assert "FINITE True" in r.stdout
-  import dail_jax
-  assert f"{dail_jax.CPU_SCHEDULER_FLAG}=false" in os.environ["XLA_FLAGS"]
+  from dail_jax import runtime
+  assert f"{runtime.CPU_SCHEDULER_FLAG}=false" in os.environ["XLA_FLAGS"]  # tests/conftest.py's

@@ -76,3 +76,51 @@ def test_xla_pass_times_follow_threads_and_pipelines_are_timed_by_the_clock():
     assert walls[0][2] == {"gemm_fusion_dot": (2, 3), "cudnn-conv": (1, 1)}  # (modules, pipelines run)
     assert walls[1][2] == {}
     assert mod.family("gemm_fusion_dot.12_computation") == "gemm_fusion_dot" and mod.family("jit__program") == "jit__program"
+
+
+# A fresh interpreter: first every third-party module dail_jax imports at module level (some set
+# environment variables of their own, e.g. tensorboardX's CRC32C_SW_MODE), then every dail_jax
+# module; the environment must not change in the second part.
+_IMPORT_ALL = r"""
+import ast, importlib, json, os, pkgutil, sys
+root = sys.argv[1]
+third = set()
+for d, _, files in os.walk(os.path.join(root, "dail_jax")):
+    for f in files:
+        if f.endswith(".py"):
+            for node in ast.parse(open(os.path.join(d, f)).read()).body:
+                if isinstance(node, ast.Import):
+                    third.update(a.name for a in node.names)
+                elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                    third.update(f"{node.module}.{a.name}" for a in node.names)
+                    third.add(node.module)
+for name in sorted(n for n in third if n.split(".")[0] != "dail_jax"):
+    try:
+        importlib.import_module(name)
+    except ImportError:  # ``from X import function``: X itself is in the list
+        pass
+before = dict(os.environ)
+sys.path.insert(0, root)
+import dail_jax
+names = [m.name for m in pkgutil.walk_packages(dail_jax.__path__, "dail_jax.")]
+for name in names:
+    importlib.import_module(name)
+changed = sorted(k for k in set(before) | set(os.environ) if before.get(k) != os.environ.get(k))
+print("RESULT " + json.dumps({"modules": names, "changed": changed}))
+"""
+
+
+def test_importing_dail_jax_changes_no_environment_variable():
+    """No import-time side effects: XLA_FLAGS and friends are set by entry points (runtime.setup)."""
+    import json
+    import os
+    import subprocess
+    import sys
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}  # tests/conftest.py set it here
+    r = subprocess.run([sys.executable, "-c", _IMPORT_ALL, root], cwd=root, env=env, capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    out = json.loads([line for line in r.stdout.splitlines() if line.startswith("RESULT ")][-1][7:])
+    assert {"dail_jax.runtime", "dail_jax.evaluation.core", "dail_jax.tasks.overrides"} <= set(out["modules"])
+    assert out["changed"] == []

@@ -54,7 +54,7 @@ except ImportError:  # jax before jax.extend.core
 SOURCES = ("model", "expert", "random", "zero", "replay")
 GAZE_SOURCES = ("model", "true")  # model: the MDN's prediction; true: the task's synthetic operator gaze
 SCRIPTED = ("expert", "random", "zero")  # one compiled program; the source is a runtime switch
-CPU_CHUNK = 64  # CPU MJX batches stay small; hangs seen at >= 32 were XLA:CPU's scheduler (dail_jax/__init__.py)
+CPU_CHUNK = 64  # CPU MJX batches stay small; hangs seen at >= 32 were XLA:CPU's scheduler (dail_jax/runtime.py)
 MAX_CHUNK_PER_DEVICE = 4096
 MEMORY_FRACTION = 0.6  # of the device's bytes_limit a chunk may plan to use
 # Worlds per gaze-MDN + policy call inside a step (``Evaluator.policy_worlds``, ``map_worlds``):
