@@ -192,3 +192,35 @@ def test_env_option_switches_back_to_mjx():
   assert fast.mjx_step is FK.step and plain.mjx_step is mjx.step
   s_fast, s_plain = fast.reset(jax.random.PRNGKey(0)), plain.reset(jax.random.PRNGKey(0))
   np.testing.assert_allclose(s_fast.data.site_xpos, s_plain.data.site_xpos, atol=2e-6, rtol=0)
+
+
+def test_version_check_names_the_tested_range():
+  FK.check_version("4.2.0")
+  FK.check_version("4.2.7")
+  for untested in ("4.3.0", "3.2.7", "5.0", "dev"):
+    with pytest.raises(FK.UntestedMJXError, match=r"tested with mujoco-mjx 4\.2\.x, not " + untested):
+      FK.check_version(untested)
+
+
+def test_import_patches_nothing_and_an_untested_mjx_is_refused_before_patching():
+  import subprocess
+  import sys
+  code = """
+from mujoco.mjx._src import smooth
+import dail_jax.sim.env
+from dail_jax.sim import fast_mjx as FK
+assert not hasattr(smooth.kinematics, "mjx_original"), "patched at import"
+FK._mjx_version = lambda: "9.9.0"
+try:
+  dail_jax.sim.env.Env()
+except FK.UntestedMJXError:
+  pass
+else:
+  raise AssertionError("no error")
+assert not hasattr(smooth.kinematics, "mjx_original"), "patched on an untested version"
+FK._mjx_version = lambda: "4.2.0"
+dail_jax.sim.env.Env()
+assert smooth.kinematics.mjx_original is FK._MJX["kinematics"]
+"""
+  out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+  assert out.returncode == 0, out.stderr[-2000:]

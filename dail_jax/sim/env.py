@@ -104,6 +104,8 @@ class Env:
     self.mj_model = m
     self.mjx_model = put_model(m)
     fast = cfg.fast_mjx
+    if fast:
+      fast_mjx.install()  # patches MJX's private stages; fails here, before any compile, on an untested MJX
     self.kinematics = fast_mjx.kinematics if fast else mjx.kinematics
     self.mjx_step = fast_mjx.step if fast else mjx.step
     joint = mujoco.mjtObj.mjOBJ_JOINT

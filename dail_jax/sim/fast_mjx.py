@@ -25,10 +25,16 @@ and no springs on ball or free joints, ``camlight`` only cameras fixed to their 
 models go to MJX's own stages. ``step(m, d)`` is ``mjx.step(m, d)`` with these stages in place of
 MJX's: while it traces, MJX's modules call them (through a thread-local switch, so other threads
 tracing plain ``mjx.step`` at the same time are unaffected).
+
+The dispatchers go onto MJX's modules when ``install()`` runs -- ``Env`` calls it for
+``fast_mjx=True`` and ``step`` on its first call -- not at import. This module reaches into MJX's
+private ``_src`` modules, so ``install()`` first checks that the installed mujoco-mjx is a minor
+version the equality tests passed on (``TESTED_MJX``; pyproject.toml pins the same range).
 """
 
 from __future__ import annotations
 
+import importlib.metadata
 import threading
 
 import jax
@@ -542,6 +548,53 @@ _STAGES = {"kinematics": mjx_smooth, "com_pos": mjx_smooth, "camlight": mjx_smoo
            "com_vel": mjx_smooth, "rne": mjx_smooth, "passive": mjx_passive, "_advance": mjx_forward}
 _MJX = {name: getattr(getattr(mod, name), "mjx_original", getattr(mod, name)) for name, mod in _STAGES.items()}
 _switch = threading.local()
+_installed = False
+_install_lock = threading.Lock()
+
+# mujoco-mjx minor versions whose private stages (the names in _STAGES, their signatures and the
+# fields they write) tests/test_fast_mjx.py found equal to the ones here.
+TESTED_MJX = ((4, 2),)
+
+
+class UntestedMJXError(RuntimeError):
+  """The installed mujoco-mjx is not a version this module was tested with."""
+
+
+def _mjx_version() -> str:
+  try:
+    return importlib.metadata.version("mujoco-mjx")
+  except importlib.metadata.PackageNotFoundError:  # a source build of mujoco with mjx inside
+    return mujoco.__version__
+
+
+def check_version(version: str | None = None) -> None:
+  """Raise ``UntestedMJXError`` unless ``version`` (default: the installed mujoco-mjx) is in
+  ``TESTED_MJX``: on another MJX the private stages replaced here may differ silently."""
+  version = _mjx_version() if version is None else version
+  try:
+    minor = tuple(int(p) for p in version.split(".")[:2])
+  except ValueError:
+    minor = None
+  if minor not in TESTED_MJX:
+    tested = ", ".join(f"{a}.{b}.x" for a, b in TESTED_MJX)
+    raise UntestedMJXError(
+        f"dail_jax.sim.fast_mjx replaces private MJX stages and is tested with mujoco-mjx {tested}, "
+        f"not {version}: install the pinned versions (pip install -e .) or turn it off with the "
+        f"task config's fast_mjx=False (Env(fast_mjx=False)) to use MJX's own stages")
+
+
+def install() -> None:
+  """Put the dispatchers on MJX's modules, once (idempotent, thread-safe); checks the MJX
+  version first, so nothing is patched on an untested one. Plain ``mjx.step`` is unchanged by
+  it: the dispatchers call MJX's own stages unless ``step`` is tracing on the same thread."""
+  global _installed
+  with _install_lock:
+    if _installed:
+      return
+    check_version()
+    for name in _STAGES:
+      _install(name, globals()[name])
+    _installed = True
 
 
 def _install(name, ours):
@@ -557,12 +610,9 @@ def _install(name, ours):
   setattr(_STAGES[name], name, dispatch)
 
 
-for _name in _STAGES:
-  _install(_name, globals()[_name])
-
-
 def step(m: mjx.Model, d: mjx.Data) -> mjx.Data:
   """``mjx.step(m, d)`` with the stages above in place of MJX's (models ``supported`` covers)."""
+  install()
   was = getattr(_switch, "on", False)
   _switch.on = True
   try:
