@@ -3,6 +3,7 @@
 # table under $OUT (or ./out/gpu). Sections keep one call under 10 minutes:
 #   bash benchmarks/gpu_suite.sh core    # sim, render, train, latency
 #   bash benchmarks/gpu_suite.sh tasks   # expert bar, demo generation, evaluation
+#   bash benchmarks/gpu_suite.sh SECTION # the others: see the case below (unknown prints the list)
 # Each benchmark has its own time limit so one slow piece cannot eat the call.
 set -u
 out=${OUT:-out/gpu}
@@ -13,10 +14,13 @@ run() {  # run NAME SECONDS CMD...
   local name=$1 secs=$2; shift 2
   if [ "$secs" -le 0 ]; then echo "=== $name skipped (0 s)"; return; fi
   echo "=== $name ($(date -u +%FT%TZ)): $*" | tee -a "$out/$name.txt"
-  timeout "$secs" "$@" 2>&1 | grep -v -E "Failed to import (warp|mujoco_warp)" | tee -a "$out/$name.txt"
+  # timeout makes itself a process-group leader (without --foreground): the row's command and all
+  # it starts share the group id = timeout's pid. Once it exits, what is left of that group
+  # (torch.compile's inductor workers outlive their parent, load the host for the next row and
+  # hold the pipe open) is killed, and nothing else.
+  sh -c 'timeout "$@" & t=$!; wait $t; rc=$?; kill -9 "-$t" 2>/dev/null; exit $rc' sh "$secs" "$@" 2>&1 \
+      | grep -v -E "Failed to import (warp|mujoco_warp)" | tee -a "$out/$name.txt"
   echo "=== $name exit ${PIPESTATUS[0]}" | tee -a "$out/$name.txt"
-  # torch.compile's inductor workers can outlive a timed-out row and load the host for the next
-  pkill -9 -f "_inductor/compile_worker" 2>/dev/null || true
 }
 render_sweep() {  # render_sweep "W:B[:split] ..." SECONDS: times each 1,024-world camera call and sets
                   # $camera_args to the benchmarks/evaluate.py flags of the fastest
@@ -65,8 +69,8 @@ case "${1:-core}" in
     run expert_bar 90 python3 benchmarks/expert_bar.py --task pick --num 1000 --batch-size 1000
     run latency 60 python3 benchmarks/latency.py --formats stablehlo
     ;;
-  s3)  # what issues 2, 3, 5, 6 still lacked after session 2 (one call): the 1,024-world camera with
-       # render_batch, like-for-like train precision, both latency formats, 1,024 closed-loop episodes
+  formats)  # the train step at float32 vs tf32 matmuls, Policy.act latency of the StableHLO and ONNX
+            # artifacts in $ARTIFACTS, with the 1,024-world closed loop and camera (64-world calls)
     python3 -c "import onnxruntime as o; print('onnxruntime', o.__version__, o.get_available_providers())" | tee -a "$out/device.txt"
     run evaluate 270 python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds 256 --workers 16 --reps 1
     run render 75 python3 benchmarks/render.py --res 256 --batch 1024 --worlds-per-call 64
@@ -74,8 +78,8 @@ case "${1:-core}" in
     run latency 45 python3 benchmarks/latency.py --artifacts "${ARTIFACTS:-out/lat_art/stablehlo,out/lat_art/onnx}"
     run train_tf32 60 python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --matmul-precision tf32
     ;;
-  short)  # issue 4's 1,030-demo generation timed through the CLI, then reproduce --scale short (Pick,
-          # one seed, 2,000 steps) in the same call; results (no data, no checkpoints) under $out/short
+  short)  # the 1,030-demo generation timed through the CLI, then reproduce --scale short (Pick, one
+          # seed, 2,000 steps) in the same call; results (no data, no checkpoints) under $out/short
     w=${SHORT_WORK:-/tmp/repro_short}
     run short_demos 200 python3 -m experiments.generate_demos --task pick --out "$w/data/pick.h5" \
         --batch-size 256 --compression none --no-progress
@@ -85,92 +89,94 @@ case "${1:-core}" in
     (cd "$w" && find eval attention runs \( -name '*.json' -o -name '*.png' -o -name '*.md' -o -name '*.jsonl' \) \
         -not -path '*/checkpoints/*' | tar cf - -T - | tar xf - -C "$out/short/work")
     ;;
-  s4)  # session 3: the camera's GPU compile grew with worlds x rays per call (35.5 s at 64 x 4096, not
-       # done at 1024 with 64-world chunks in 75 s): sweep smaller calls, then evaluate with the best
-    render_sweep "${S4_CFGS:-32:4096 64:2048 128:1024}" "${S4_RENDER_S:-40}"
-    run train_fp32 "${S4_TRAIN_S:-100}" python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --no-full \
+  camera_sweep)  # the camera's GPU compile grows with worlds x rays per call (docs/RENDER.md): three
+                 # call shapes at 1,024 worlds, the fp32 train step, then the closed loop with the
+                 # fastest shape in what is left of CAMERA_SWEEP_BUDGET
+    render_sweep "${CAMERA_SWEEP_CFGS:-32:4096 64:2048 128:1024}" "${CAMERA_SWEEP_RENDER_S:-40}"
+    run train_fp32 "${CAMERA_SWEEP_TRAIN_S:-100}" python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --no-full \
         --matmul-precision float32
-    left=$(( ${S4_BUDGET:-500} - SECONDS ))
+    left=$(( ${CAMERA_SWEEP_BUDGET:-500} - SECONDS ))
     [ "$left" -gt 20 ] && run evaluate "$left" python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds 256 --workers 16 --reps 1 \
         --no-components $camera_args
     ;;
-  s5)  # session 4, one call for what issues 2-5 still lack, most needed first: the camera at 1,024
-       # worlds (three call shapes; S5_*_S=0 skips a row), 1,024 closed-loop episodes, then the
-       # components and the CPU peer, the 1,030-demo generation through the CLI, the fp32 train ratio
-    render_sweep "${S5_CFGS:-32:4096 32:4096:split 128:1024}" "${S5_RENDER_S:-35}"
+  closed_loop)  # the camera at 1,024 worlds (three call shapes), 1,024 closed-loop episodes with the
+                # fastest, then the loop's parts and the CPU peer, the 1,030-demo generation through
+                # the CLI, the fp32 train step; CLOSED_LOOP_*_S=0 skips a row
+    render_sweep "${CLOSED_LOOP_CFGS:-32:4096 32:4096:split 128:1024}" "${CLOSED_LOOP_RENDER_S:-35}"
     # the closed loop and its parts in separate rows, so a slow full compile cannot also take the
-    # components and the CPU peer (session 3's full row did not compile in 270 s)
+    # parts and the CPU peer
     # (JAX_LOG_COMPILES: trace, lowering and XLA compile times are printed as each ends)
-    run evaluate "${S5_EVAL_S:-110}" env JAX_LOG_COMPILES=1 python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds '' \
+    run evaluate "${CLOSED_LOOP_EVAL_S:-110}" env JAX_LOG_COMPILES=1 python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds '' \
         --reps 1 --no-components $camera_args
-    run evaluate_parts "${S5_PARTS_S:-110}" python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds 256 --workers 16 \
+    run evaluate_parts "${CLOSED_LOOP_PARTS_S:-110}" python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds 256 --workers 16 \
         --reps 1 --no-full $camera_args
-    run short_demos "${S5_DEMO_S:-130}" python3 -m experiments.generate_demos --task pick --out /tmp/demos/pick.h5 \
+    run short_demos "${CLOSED_LOOP_DEMO_S:-130}" python3 -m experiments.generate_demos --task pick --out /tmp/demos/pick.h5 \
         --batch-size 256 --compression none --no-progress
     rm -rf /tmp/demos
-    run train_fp32 "${S5_TRAIN_S:-90}" python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --no-full \
+    run train_fp32 "${CLOSED_LOOP_TRAIN_S:-90}" python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --no-full \
         --matmul-precision float32
     ;;
-  s6)  # the camera and the 1,030 demos again, for an H100 (session 6 measured them on an H200); the
-       # closed-loop rows s6 had (cold, warm, no autotuning) are s7's default rows, run in session 7
-    run render "${S6_RENDER_S:-45}" python3 benchmarks/render.py --res 256 --batch 1024 --iters 2 --worlds-per-call 32 --block-size 4096
-    run short_demos "${S6_DEMO_S:-130}" python3 -m experiments.generate_demos --task pick --out /tmp/demos/pick.h5 \
+  camera_demos)  # the 1,024-world camera (32-world calls) and the 1,030 demos through the CLI
+    run render "${CAMERA_DEMOS_RENDER_S:-45}" python3 benchmarks/render.py --res 256 --batch 1024 --iters 2 --worlds-per-call 32 --block-size 4096
+    run short_demos "${CAMERA_DEMOS_DEMO_S:-130}" python3 -m experiments.generate_demos --task pick --out /tmp/demos/pick.h5 \
         --batch-size 256 --compression none --no-progress
     rm -rf /tmp/demos
     ;;
-  s7)  # session 7: XLA compile options for the 1,024-world closed loop (issue 5's cold <= 60 s).
-       # One cold process per row: S7_ROWS="NAME:KEY=VALUE/KEY=VALUE ..." (none=0 = no options);
-       # a NAME with "cache" uses the persistent cache in a fresh directory shared by such rows (so a
-       # second one is the warm start). Row limit S7_ROW_S (130 s) each.
-    export XDG_CACHE_HOME=/tmp/s7_cache; rm -rf "$XDG_CACHE_HOME"
-    for row in ${S7_ROWS:-cold_cache:none=0 warm_cache:none=0 autotune0:xla_gpu_autotune_level=0 notriton:xla_gpu_enable_triton_gemm=false}; do
+  compile_options)  # XLA compile options for the 1,024-world closed loop (cold, with its compile).
+                    # One cold process per row: COMPILE_OPTIONS_ROWS="NAME:KEY=VALUE/KEY=VALUE ..."
+                    # (none=0 = no options); a NAME with "cache" uses the persistent cache in a fresh
+                    # directory shared by such rows (so a second one is the warm start). Row limit
+                    # COMPILE_OPTIONS_ROW_S (130 s) each.
+    export XDG_CACHE_HOME=/tmp/compile_options_cache; rm -rf "$XDG_CACHE_HOME"
+    for row in ${COMPILE_OPTIONS_ROWS:-cold_cache:none=0 warm_cache:none=0 autotune0:xla_gpu_autotune_level=0 notriton:xla_gpu_enable_triton_gemm=false}; do
       name=${row%%:*}; opts=()
       IFS=/ read -ra kvs <<< "${row#*:}"
       for kv in "${kvs[@]}"; do opts+=(--xla-option "$kv"); done
-      run "evaluate_$name" "${S7_ROW_S:-130}" env JAX_LOG_COMPILES=1 python3 benchmarks/evaluate.py --sizes 1024 \
+      run "evaluate_$name" "${COMPILE_OPTIONS_ROW_S:-130}" env JAX_LOG_COMPILES=1 python3 benchmarks/evaluate.py --sizes 1024 \
           --cpu-worlds '' --reps 1 --no-components "${opts[@]}" $([[ $name == *cache* ]] && echo --cache)
     done
     ;;
-  s9)  # session 9: the 1,024-world program of this tree and of older trees, one cold process each, on
-       # one machine. S9_ROWS picks and orders the rows (default all); row limit S9_ROW_S (110 s).
-       #   plain      this tree, the headline command exactly (no cache, no XLA logging)
-       #   new_cold   this tree, persistent cache on (empty), XLA's scoped timers and per-pass times on
-       #   new_warm   this tree from new_cold's cache
-       #   tree_NAME  the tree in .whl/NAME.tgz (git archive REV dail_jax benchmarks experiments assets
-       #              pyproject.toml | gzip > .whl/NAME.tgz), no cache, XLA's timers as new_cold
-       #   gemm_any   this tree + xla_gpu_triton_gemm_any;  nopar  this tree without forced parallelism
-       #   opt:K=V[,K=V]  this tree, the default GPU options plus these (e.g. opt:xla_gpu_enable_triton_gemm=false,
-       #              opt:xla_gpu_autotune_level=2), no cache, XLA's timers as new_cold
-       #   fast_mjx   benchmarks/fast_mjx.py: MJX's stages vs ours, 1,024 Pick worlds, compile and ms/step
+  compile)  # what the 1,024-world closed-loop program costs to compile, on this tree, older trees and
+            # other XLA options, one cold process each, on one machine. COMPILE_ROWS picks and orders
+            # the rows; row limit COMPILE_ROW_S (110 s).
+            #   plain      this tree, the headline command exactly (no cache, no XLA logging)
+            #   new_cold   this tree, persistent cache on (empty), XLA's scoped timers and per-pass times on
+            #   new_warm   this tree from new_cold's cache
+            #   tree_NAME  the tree in .whl/NAME.tgz (git archive REV dail_jax benchmarks experiments assets
+            #              pyproject.toml | gzip > .whl/NAME.tgz), no cache, XLA's timers as new_cold
+            #   gemm_any   this tree + xla_gpu_triton_gemm_any;  nopar  this tree without forced parallelism
+            #   opt:K=V[,K=V]  this tree, the default GPU options plus these (e.g. opt:xla_gpu_enable_triton_gemm=false,
+            #              opt:xla_gpu_autotune_level=2), no cache, XLA's timers as new_cold
+            #   fast_mjx   benchmarks/fast_mjx.py: MJX's stages vs ours, 1,024 Pick worlds, compile and ms/step
     eval_args=(--sizes 1024 --cpu-worlds '' --reps 1 --no-components)
     # XLA's scoped timers and per-pass times (benchmarks/xla_passes.py reads them)
     xla_log=(env TF_CPP_MIN_LOG_LEVEL=0
              TF_CPP_VMODULE=gpu_compiler=1,nvptx_compiler=1,gemm_fusion_autotuner=1,hlo_pass_pipeline=1)
-    export JAX_LOG_COMPILES=1 XDG_CACHE_HOME=/tmp/s9_cache; rm -rf "$XDG_CACHE_HOME"
+    export JAX_LOG_COMPILES=1 XDG_CACHE_HOME=/tmp/compile_cache; rm -rf "$XDG_CACHE_HOME"
     par=$(nproc)
     # core.COMPILER_OPTIONS["gpu"] spelled out: --xla-option replaces the defaults, it does not add
     gpu_defaults=(--xla-option xla_llvm_disable_expensive_passes=true --xla-option xla_gpu_force_compilation_parallelism="$par")
-    for row in ${S9_ROWS:-new_cold tree_s8 tree_base new_warm gemm_any nopar}; do
+    for row in ${COMPILE_ROWS:-new_cold new_warm gemm_any nopar}; do
       case $row in
-        plain) run evaluate_plain "${S9_ROW_S:-110}" python3 benchmarks/evaluate.py "${eval_args[@]}";;
-        new_cold) run evaluate_new_cold "${S9_ROW_S:-110}" "${xla_log[@]}" \
+        plain) run evaluate_plain "${COMPILE_ROW_S:-110}" python3 benchmarks/evaluate.py "${eval_args[@]}";;
+        new_cold) run evaluate_new_cold "${COMPILE_ROW_S:-110}" "${xla_log[@]}" \
             python3 benchmarks/evaluate.py "${eval_args[@]}" --cache;;
-        new_warm) run evaluate_new_warm "${S9_ROW_S:-110}" python3 benchmarks/evaluate.py "${eval_args[@]}" --cache;;
+        new_warm) run evaluate_new_warm "${COMPILE_ROW_S:-110}" python3 benchmarks/evaluate.py "${eval_args[@]}" --cache;;
         tree_*) t=${row#tree_}; [ -f ".whl/$t.tgz" ] || { echo "=== $row: no .whl/$t.tgz"; continue; }
           rm -rf "/tmp/$t" && mkdir -p "/tmp/$t" && tar xzf ".whl/$t.tgz" -C "/tmp/$t"
-          (cd "/tmp/$t" && PYTHONPATH="/tmp/site:/tmp/$t" run "evaluate_$row" "${S9_ROW_S:-110}" \
+          (cd "/tmp/$t" && PYTHONPATH="/tmp/site:/tmp/$t" run "evaluate_$row" "${COMPILE_ROW_S:-110}" \
               "${xla_log[@]}" python3 benchmarks/evaluate.py "${eval_args[@]}");;
-        gemm_any) run evaluate_gemm_any "${S9_ROW_S:-110}" python3 benchmarks/evaluate.py "${eval_args[@]}" \
+        gemm_any) run evaluate_gemm_any "${COMPILE_ROW_S:-110}" python3 benchmarks/evaluate.py "${eval_args[@]}" \
             "${gpu_defaults[@]}" --xla-option xla_gpu_triton_gemm_any=true;;
-        fast_mjx) run fast_mjx "${S9_ROW_S:-110}" python3 benchmarks/fast_mjx.py --scenes pick --batch 1024 \
+        fast_mjx) run fast_mjx "${COMPILE_ROW_S:-110}" python3 benchmarks/fast_mjx.py --scenes pick --batch 1024 \
             --steps 20 --reps 2;;
         opt:*) extra=(); IFS=, read -ra kvs <<< "${row#opt:}"
           for kv in "${kvs[@]}"; do extra+=(--xla-option "$kv"); done
-          run "evaluate_opt_$(echo "${row#opt:}" | tr -c 'A-Za-z0-9_\n' _)" "${S9_ROW_S:-110}" "${xla_log[@]}" \
+          run "evaluate_opt_$(echo "${row#opt:}" | tr -c 'A-Za-z0-9_\n' _)" "${COMPILE_ROW_S:-110}" "${xla_log[@]}" \
               python3 benchmarks/evaluate.py "${eval_args[@]}" "${gpu_defaults[@]}" "${extra[@]}";;
-        nopar) run evaluate_nopar "${S9_ROW_S:-110}" python3 benchmarks/evaluate.py "${eval_args[@]}" \
+        nopar) run evaluate_nopar "${COMPILE_ROW_S:-110}" python3 benchmarks/evaluate.py "${eval_args[@]}" \
             --xla-option xla_llvm_disable_expensive_passes=true;;
-        *) echo "=== unknown s9 row $row";;
+        *) echo "=== unknown compile row $row";;
       esac
     done
     # the per-pass logs are too large to come back as they are: a summary beside each, the log gzipped
@@ -185,7 +191,7 @@ case "${1:-core}" in
     run sim 90 python3 benchmarks/sim.py --batch 4096 --control-steps 5 --cpu-worlds 4096 --threads 16
     run train 80 python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --no-full
     ;;
-  pick1)  # issue 38 in one call: the full train step fed by the HDF5 loader vs from device memory
+  pick1)  # in one call: the full train step fed by the HDF5 loader vs from device memory
           # (batch 64, 512), then the paper-scale Pick Transformer end to end (1,030 demos at 256 px,
           # global batch 512, a learning curve, 1,024 evaluation positions); back under $out: the logs,
           # the float16 pretrained copy, and the work directory without data (for --resume-from).
@@ -204,10 +210,10 @@ case "${1:-core}" in
     (cd "$w" && tar czf - --exclude=./data --exclude=./pretrained --exclude='*/checkpoints/best' . | \
         split -b 15m - "$out/pick1_work.tgz.part-")
     ;;
-  mem42)  # issue 42 sections 1 and 3 in one call of <= 4 min: the Pick closed loop (256 px, MEM42_STEPS = 100
+  mem42)  # closed-loop memory in one call of <= 4 min: the Pick closed loop (256 px, MEM42_STEPS = 100
           # steps) at 1,024 and 4,096 worlds in one chunk each (compile, run, env-steps/s, XLA's plan per
-          # world, memory_stats peak: does 4,096 fit one card?); the program as it was before the policy
-          # ran in chunks (--policy-worlds 0) at 1,024 on the same card; XLA's largest buffers of the
+          # world, memory_stats peak: does 4,096 fit one card?); the policy over all worlds at once
+          # (--policy-worlds 0) at 1,024 on the same card; XLA's largest buffers of the
           # 4,096-world loop; then the parts alone at 1,024 in what is left of MEM42_BUDGET.
           # MEM42_*_S=0 skips a row.
     st=${MEM42_STEPS:-100}
@@ -220,5 +226,5 @@ case "${1:-core}" in
     [ "$left" -gt 20 ] && run evaluate_parts "$left" python3 benchmarks/evaluate.py --sizes 1024 --steps "$st" \
         --cpu-worlds '' --reps 1 --no-full
     ;;
-  *) echo "unknown section $1 (core|tasks|all|s3|short|s4|s5|s6|s7|s9|mini|pick1|mem42)"; exit 2;;
+  *) echo "unknown section $1 (core|tasks|all|mini|formats|short|camera_sweep|closed_loop|camera_demos|compile_options|compile|pick1|mem42)"; exit 2;;
 esac

@@ -6,11 +6,11 @@
     python benchmarks/xla_passes.py log.txt --module jit__program --top 40
 
 Why: on a GPU, XLA's HLO passes (which include the GEMM/convolution autotuners) were most of
-the evaluation loop's compile (11.5 of 15.8 s on an H200, session 11), and which pass dominates
-decides what to cut. XLA logs each pipeline (``Running HLO pass pipeline on module M: P``) and
-times nested pipelines and passes with the same ``HLO pass: NAME time:`` line, so nested
-pipelines are left out of the sum (a naive total counts their passes twice). ``gpu_suite.sh s9``'s ``new_cold`` row
-writes such a log.
+the evaluation loop's compile (11.5 of 15.8 s on an H200, benchmarks/results/2026-12-16_h200_s11/),
+and which pass dominates decides what to cut. XLA logs each pipeline (``Running HLO pass pipeline
+on module M: P``) and times nested pipelines and passes with the same ``HLO pass: NAME time:``
+line, so nested pipelines are left out of the sum (a naive total counts their passes twice).
+``gpu_suite.sh compile``'s ``new_cold`` row writes such a log.
 
 XLA compiles other modules while a pass runs (the autotuners compile each candidate kernel as
 its own module, on a pool of threads), so a pass line belongs to the module its *thread* last
