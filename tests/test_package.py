@@ -124,3 +124,124 @@ def test_importing_dail_jax_changes_no_environment_variable():
     out = json.loads([line for line in r.stdout.splitlines() if line.startswith("RESULT ")][-1][7:])
     assert {"dail_jax.runtime", "dail_jax.evaluation.core", "dail_jax.tasks.overrides"} <= set(out["modules"])
     assert out["changed"] == []
+
+
+# ------------------------------------------------------------------------------ import graph
+# The package's layers, lowest first (docs/ARCHITECTURE.md): a module imports from its own layer
+# or a lower one, never a higher one. "base" is what every layer may use (process set-up, atomic
+# file writes, the CLI error guard). A new module must be given a layer here.
+LAYERS = (
+    ("base", ("dail_jax", "dail_jax.runtime", "dail_jax.io", "dail_jax.cli")),
+    ("sim", ("dail_jax.sim",)),
+    ("tasks", ("dail_jax.tasks",)),
+    ("data", ("dail_jax.data", "dail_jax.demos", "dail_jax.video")),
+    ("models", ("dail_jax.models",)),
+    ("training", ("dail_jax.train", "dail_jax.train_data", "dail_jax.losses", "dail_jax.config")),
+    ("evaluation", ("dail_jax.evaluation", "dail_jax.stats")),
+    ("analysis/deploy", ("dail_jax.attention", "dail_jax.attention_analysis", "dail_jax.export",
+                         "dail_jax.deploy", "dail_jax.robot")),
+    ("reproduce", ("dail_jax.reproduce",)),
+)
+# Upward imports tolerated for now, as (importer, imported); empty: there are none. A new one fails.
+KNOWN_UPWARD: set[tuple[str, str]] = set()
+
+
+def _package_modules(root: str) -> dict[str, str]:
+    import os
+    out = {}
+    for d, _, files in os.walk(os.path.join(root, "dail_jax")):
+        for f in files:
+            if f.endswith(".py"):
+                parts = os.path.relpath(os.path.join(d, f), root)[:-3].split(os.sep)
+                out[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = os.path.join(d, f)
+    return out
+
+
+def _import_graph(root: str):
+    """{module: (module-level dail_jax imports, in-function ones)}, each name resolved to a module
+    of the package (``from dail_jax.x import y``: ``dail_jax.x.y`` if that is a module, else
+    ``dail_jax.x``). Module level = anywhere outside a function body (also under try/if)."""
+    import ast
+    mods = _package_modules(root)
+
+    def resolve(name, sub=None):
+        if sub and f"{name}.{sub}" in mods:
+            return f"{name}.{sub}"
+        while name not in mods:
+            name = name.rsplit(".", 1)[0]
+        return name
+
+    graph = {}
+    for mod, path in mods.items():
+        top, inner = set(), set()
+
+        def visit(node, in_function):
+            for ch in ast.iter_child_nodes(node):
+                f = in_function or isinstance(ch, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda))
+                found = []
+                if isinstance(ch, ast.Import):
+                    found = [resolve(a.name) for a in ch.names if a.name.split(".")[0] == "dail_jax"]
+                elif isinstance(ch, ast.ImportFrom) and ch.level == 0 and (ch.module or "").split(".")[0] == "dail_jax":
+                    found = [resolve(ch.module, a.name) for a in ch.names]
+                (inner if f else top).update(m for m in found if m != mod)
+                visit(ch, f)
+
+        with open(path) as fh:
+            visit(ast.parse(fh.read()), False)
+        graph[mod] = (top, inner - top)
+    return graph
+
+
+def _layer(mod: str) -> int:
+    for i, (_, prefixes) in enumerate(LAYERS):
+        if any(mod == p or (p != "dail_jax" and mod.startswith(p + ".")) for p in prefixes):
+            return i
+    raise AssertionError(f"{mod} has no layer: add it to LAYERS in tests/test_package.py")
+
+
+def _root() -> str:
+    import os
+    return os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_module_level_imports_form_no_circle():
+    graph = {m: top for m, (top, _) in _import_graph(_root()).items()}
+    state, circles = {}, []
+
+    def walk(m, path):
+        state[m] = "open"
+        for n in sorted(graph[m]):
+            if state.get(n) == "open":
+                circles.append(path[path.index(n):] + [n])
+            elif n not in state:
+                walk(n, path + [n])
+        state[m] = "done"
+
+    for m in sorted(graph):
+        if m not in state:
+            walk(m, [m])
+    assert circles == [], "import circles: " + "; ".join(" -> ".join(c) for c in circles)
+
+
+def test_imports_follow_the_layers():
+    """sim -> tasks -> data -> models -> training -> evaluation -> analysis/deploy -> reproduce:
+    no module imports from a higher layer, at module level or inside a function (an in-function
+    import is a dependency too, only a hidden one)."""
+    upward = set()
+    for mod, (top, inner) in _import_graph(_root()).items():
+        for n in top | inner:
+            if _layer(n) > _layer(mod):
+                upward.add((mod, n))
+    names = lambda pairs: ", ".join(f"{a} -> {b} ({LAYERS[_layer(a)][0]} -> {LAYERS[_layer(b)][0]})"
+                                    for a, b in sorted(pairs))
+    assert not upward - KNOWN_UPWARD, "upward imports: " + names(upward - KNOWN_UPWARD)
+    assert not KNOWN_UPWARD - upward, "fixed, drop from KNOWN_UPWARD: " + names(KNOWN_UPWARD - upward)
+
+
+def test_the_graph_sees_the_imports():
+    """The checks above read what they should: known edges of both kinds are in the graph."""
+    graph = _import_graph(_root())
+    assert "dail_jax.tasks.overrides" in graph["dail_jax.tasks.knot_tying"][0]
+    assert "dail_jax.tasks.knot_tying" in graph["dail_jax.evaluation.core"][0]
+    assert "dail_jax.models.pipeline" in graph["dail_jax.evaluation.core"][1]  # in a function
+    assert "dail_jax.evaluation.core" not in graph["dail_jax.tasks.knot_tying"][0] | graph["dail_jax.tasks.knot_tying"][1]
