@@ -10,16 +10,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import tempfile
 import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from dail_jax import runtime  # noqa: E402
-
-runtime.setup_xla()  # XLA:CPU's scheduler off before JAX's first computation (dail_jax/runtime.py)
+import _common  # noqa: F401  first: the checkout on sys.path, XLA's flags before JAX
+# isort: split
 
 from dail_jax.data import BatchLoader, DatasetMeta, DatasetWriter, Episode, open_dataset  # noqa: E402
 

@@ -25,14 +25,8 @@ import sys
 import tempfile
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from dail_jax import runtime  # noqa: E402
-
-runtime.setup_xla()  # XLA:CPU's scheduler off before JAX's first computation (dail_jax/runtime.py)
-
-
-def ints(s: str) -> list[int]:
-  return [int(x) for x in s.split(",") if x]
+import _common  # noqa: F401  first: the checkout on sys.path, XLA's flags before JAX
+# isort: split
 
 
 def largest_buffers(dump_dir: str, k: int) -> list[str]:
@@ -55,9 +49,9 @@ def largest_buffers(dump_dir: str, k: int) -> list[str]:
 
 def main(argv=None) -> int:
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--image", type=ints, default=ints("256"), help="global image side(s): 256 = paper, 64 = cpu/smoke scale")
-  p.add_argument("--worlds", type=ints, default=ints("8,16"))
-  p.add_argument("--steps", type=ints, default=ints("5"))
+  p.add_argument("--image", type=_common.ints, default=[256], help="global image side(s): 256 = paper, 64 = cpu/smoke scale")
+  p.add_argument("--worlds", type=_common.ints, default=[8, 16])
+  p.add_argument("--steps", type=_common.ints, default=[5])
   p.add_argument("--video", type=int, default=0, help="worlds recorded for video (their frames are kept per step)")
   p.add_argument("--buffers", type=int, default=0, help="print the K largest buffers of each program")
   p.add_argument("--render-worlds", type=int, default=32)
@@ -73,7 +67,6 @@ def main(argv=None) -> int:
   from dail_jax.evaluation import core, inputs
   from dail_jax.models import get_model
 
-  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
   task = tasks.get_task("pick")
   dev = core.device_info()
   print(f"device: {dev['platform']} x{dev['count']} ({', '.join(dev['kinds'])}); jax {dev['jax']}; Pick Transformer "
@@ -87,7 +80,7 @@ def main(argv=None) -> int:
   print(f"{'image':>5}{'N':>6}{'T':>5}{'compile s':>11}{'args MiB':>10}{'out MiB':>9}{'temp MiB':>10}"
         f"{'total MiB':>11}{'MiB/world':>11}")
   for size in args.image:
-    cfg = load_config(os.path.join(root, "experiments", "configs", "pick.py"))
+    cfg = load_config(os.path.join(_common.ROOT, "experiments", "configs", "pick.py"))
     if size != 256:
       cfg.dataset.image_size = size
       cfg.model.crop_size = max(1, size // 4)  # the paper's 256 -> 64 ratio (the cpu scale: 64 -> 16)

@@ -40,22 +40,10 @@ import os
 import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from dail_jax import runtime  # noqa: E402
-
-runtime.setup_xla()  # XLA:CPU's scheduler off before JAX's first computation (dail_jax/runtime.py)
+import _common  # noqa: F401  first: the checkout on sys.path, XLA's flags before JAX
+# isort: split
 
 import numpy as np  # noqa: E402
-
-
-def ints(s: str) -> list[int]:
-  try:
-    out = [int(x) for x in s.split(",") if x]
-  except ValueError:
-    raise argparse.ArgumentTypeError(f"expected comma-separated integers like 64,256, got {s!r}") from None
-  if out and min(out) < 1:
-    raise argparse.ArgumentTypeError(f"sizes must be >= 1, got {s!r}")
-  return out
 
 
 def xla_option(s: str) -> tuple[str, object]:
@@ -260,11 +248,11 @@ def _scan_time(fn, carry, steps, reps=2, options=None):
 
 def main(argv=None) -> int:
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--sizes", type=ints, default=None,
+  p.add_argument("--sizes", type=_common.sizes, default=None,
                  help="worlds N (JAX rows); default 256,1024,4096 on an accelerator, 8,16 on the CPU")
   p.add_argument("--steps", type=int, default=None, help="control steps per episode (default 300; 5 on the CPU)")
   p.add_argument("--smoke", action="store_true", help="smoke model config (64 px images, tiny widths)")
-  p.add_argument("--cpu-worlds", type=ints, default=ints("64,256"), help="worlds for the CPU peer ('' = skip)")
+  p.add_argument("--cpu-worlds", type=_common.sizes, default=[64, 256], help="worlds for the CPU peer ('' = skip)")
   p.add_argument("--cpu-steps", type=int, default=10, help="timed control steps of the CPU peer")
   p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="CPU peer worker processes")
   p.add_argument("--no-components", action="store_true", help="skip the physics/camera/policy-alone rows")
@@ -302,8 +290,7 @@ def main(argv=None) -> int:
   from dail_jax.models.pipeline import make_infer
   from dail_jax.sim import render as render_lib
 
-  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-  cfg = load_config(os.path.join(root, "experiments", "configs", "pick.py" + (":smoke" if args.smoke else "")))
+  cfg = load_config(os.path.join(_common.ROOT, "experiments", "configs", "pick.py" + (":smoke" if args.smoke else "")))
   task = tasks.get_task("pick")
   env = task.env
   params = {"gaze": get_model("gaze_mdn", cfg).init(jax.random.PRNGKey(0)),

@@ -19,14 +19,11 @@ from __future__ import annotations
 
 import argparse
 import ast
-import os
 import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from dail_jax import runtime  # noqa: E402
-
-runtime.setup_xla()  # XLA:CPU's scheduler off before JAX's first computation (dail_jax/runtime.py)
+import _common  # noqa: F401  first: the checkout on sys.path, XLA's flags before JAX
+# isort: split
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402

@@ -19,10 +19,8 @@ import os
 import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from dail_jax import runtime  # noqa: E402
-
-runtime.setup_xla()  # XLA:CPU's scheduler off before JAX's first computation (dail_jax/runtime.py)
+import _common  # noqa: F401  first: the checkout on sys.path, XLA's flags before JAX
+# isort: split
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -48,7 +46,7 @@ def main(argv=None) -> int:
   args = p.parse_args(argv)
   if args.batch < 1 or args.steps < 1 or args.reps < 1:
     p.error("--batch, --steps and --reps must be >= 1")
-  scenes = [s for s in args.scenes.split(",") if s]
+  scenes = _common.names(args.scenes)
   missing = [s for s in scenes if not os.path.exists(os.path.join(C.ASSETS_DIR, f"{s}.xml"))]
   if missing:
     print(f"error: no scene assets/{missing[0]}.xml; --scenes takes names of assets/*.xml", file=sys.stderr)

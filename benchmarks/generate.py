@@ -16,18 +16,12 @@ import os
 import sys
 import tempfile
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from dail_jax import runtime  # noqa: E402
-
-runtime.setup_xla()  # XLA:CPU's scheduler off before JAX's first computation (dail_jax/runtime.py)
+import _common  # noqa: F401  first: the checkout on sys.path, XLA's flags before JAX
+# isort: split
 
 import jax  # noqa: E402
 
 from dail_jax import demos  # noqa: E402
-
-
-def ints(s):
-  return [int(x) for x in s.split(",") if x]
 
 
 def main(argv=None) -> int:
@@ -35,8 +29,8 @@ def main(argv=None) -> int:
                               formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--task", default="pick")
   p.add_argument("--num", type=int, default=64)
-  p.add_argument("--image-size", type=ints, default=[256])
-  p.add_argument("--batch-size", type=ints, default=[64])
+  p.add_argument("--image-size", type=_common.ints, default=[256])
+  p.add_argument("--batch-size", type=_common.ints, default=[64])
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--dir", default=None, help="where the temporary files go (default: system temp)")
   args = p.parse_args(argv)

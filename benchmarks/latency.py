@@ -23,10 +23,8 @@ import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from dail_jax import runtime  # noqa: E402
-
-runtime.setup_xla()  # XLA:CPU's scheduler off before JAX's first computation (dail_jax/runtime.py)
+import _common  # noqa: F401  first: the checkout on sys.path, XLA's flags before JAX
+# isort: split
 
 
 def _cpu_name() -> str:
@@ -98,10 +96,10 @@ def main(argv=None) -> int:
 
     tmp = tempfile.mkdtemp(prefix="dail_latency_")
     if args.artifacts:
-        paths = [x for x in args.artifacts.split(",") if x]
+        paths = _common.names(args.artifacts)
     else:
         paths = []
-        for fmt in tqdm([f for f in args.formats.split(",") if f], desc="export", unit="format"):
+        for fmt in tqdm(_common.names(args.formats), desc="export", unit="format"):
             t = time.perf_counter()
             paths.append(export_random(args.task, fmt, os.path.join(tmp, fmt), args.smoke))
             tqdm.write(f"exported {fmt} in {time.perf_counter() - t:.1f} s")

@@ -14,16 +14,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import tempfile
 import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from dail_jax import runtime  # noqa: E402
-
-runtime.setup_xla()  # XLA:CPU's scheduler off before JAX's first computation (dail_jax/runtime.py)
+import _common  # noqa: F401  first: the checkout on sys.path, XLA's flags before JAX
+# isort: split
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -31,8 +28,7 @@ import mujoco  # noqa: E402
 
 from dail_jax.sim import render  # noqa: E402
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-PICK = os.path.join(ROOT, "assets", "pick.xml")
+PICK = os.path.join(_common.ROOT, "assets", "pick.xml")
 
 # Fallback scene (no cylinders: mjx.ray has none) used when assets/pick.xml does not exist.
 BENCH_XML = """
@@ -55,13 +51,6 @@ BENCH_XML = """
   </worldbody>
 </mujoco>
 """
-
-
-def ints(s: str) -> list[int]:
-    try:
-        return [int(x) for x in s.split(",") if x]
-    except ValueError:
-        raise SystemExit(f"error: expected comma-separated integers, got {s!r}")
 
 
 def load(scene: str | None) -> tuple[mujoco.MjModel, str]:
@@ -110,8 +99,8 @@ def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--scene", default=None, help="MJCF path (default: assets/pick.xml if present)")
     p.add_argument("--camera", default=None, help="camera name (default: head_left, else camera 0)")
-    p.add_argument("--res", default="64,256", help="square resolutions, comma-separated")
-    p.add_argument("--batch", default=None, help="batch sizes (default: 1,8,32 on CPU, 1,64,256,1024 on GPU)")
+    p.add_argument("--res", type=_common.ints, default="64,256", help="square resolutions, comma-separated")
+    p.add_argument("--batch", type=_common.ints, default=None, help="batch sizes (default: 1,8,32 on CPU, 1,64,256,1024 on GPU)")
     p.add_argument("--block-size", type=int, default=4096, help="rays per lax.map block (0 = all pixels)")
     p.add_argument("--worlds-per-call", type=int, default=0,
                    help="render.render_batch: lax.map over chunks of this many worlds (0 = one vmap; "
@@ -131,8 +120,8 @@ def main():
 
     dev = jax.devices()[0]
     on_cpu = dev.platform == "cpu"
-    batches = ints(a.batch) if a.batch else ([1, 8, 32] if on_cpu else [1, 64, 256, 1024])
-    res = ints(a.res)
+    batches = a.batch or ([1, 8, 32] if on_cpu else [1, 64, 256, 1024])
+    res = a.res
     max_pix = a.max_pixels or (3e6 if on_cpu else 1e9)
     m, scene_name = load(a.scene)
     cam_name = a.camera or ("head_left" if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "head_left") >= 0 else 0)

@@ -21,10 +21,8 @@ import os
 import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from dail_jax import runtime  # noqa: E402
-
-runtime.setup_xla()  # XLA:CPU's scheduler off before JAX's first computation (dail_jax/runtime.py)
+import _common  # noqa: F401  first: the checkout on sys.path, XLA's flags before JAX
+# isort: split
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -35,16 +33,6 @@ from mujoco import rollout  # noqa: E402
 from dail_jax.sim import constants as C  # noqa: E402
 from dail_jax.sim import mujoco_cpu  # noqa: E402
 from dail_jax.sim.env import Env  # noqa: E402
-
-
-def ints(s: str) -> list[int]:
-  try:
-    out = [int(x) for x in s.split(",") if x]
-  except ValueError:
-    raise argparse.ArgumentTypeError(f"expected comma-separated integers like 1,8,32, got {s!r}") from None
-  if not out or min(out) < 1:
-    raise argparse.ArgumentTypeError(f"batch sizes must be >= 1, got {s!r}")
-  return out
 
 
 def bench_mjx(env: Env, batch: int, control_steps: int, with_controller: bool, reps: int):
@@ -94,7 +82,8 @@ def bench_cpu(m: mujoco.MjModel, worlds: int, nstep: int, threads: int):
 def main(argv=None) -> int:
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--xml", default=C.PICK_XML, help="scene XML (default: assets/pick.xml)")
-  p.add_argument("--batch", type=ints, default=ints("1,8,32,128,512,1024,4096"), help="MJX batch sizes")
+  p.add_argument("--batch", type=lambda s: _common.ints(s, minimum=1, nonempty=True),
+                 default=[1, 8, 32, 128, 512, 1024, 4096], help="MJX batch sizes")
   p.add_argument("--control-steps", type=int, default=5, help="10 Hz control steps per timed call")
   p.add_argument("--reps", type=int, default=3, help="timed calls per batch size (best is reported)")
   p.add_argument("--with-controller", action="store_true", help="time env.step (IK + physics) instead of physics only")

@@ -33,10 +33,8 @@ import os
 import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from dail_jax import runtime  # noqa: E402
-
-runtime.setup_xla()  # XLA:CPU's scheduler off before JAX's first computation (dail_jax/runtime.py)
+import _common  # noqa: F401  first: the checkout on sys.path, XLA's flags before JAX
+# isort: split
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
@@ -50,7 +48,7 @@ from dail_jax.train_data import synthetic_episode  # noqa: E402
 
 
 def make_config(args, model_name):
-    cfg = load_config(os.path.join(os.path.dirname(__file__), "..", "experiments", "configs",
+    cfg = load_config(os.path.join(_common.ROOT, "experiments", "configs",
                                    f"{args.task}.py" + (":pick_up" if args.task == "knot_tying" else "")))
     cfg.model.name = model_name
     cfg.model.dtype = args.dtype
@@ -372,7 +370,7 @@ def main(argv=None):
 
     dev = jax.devices()[0]
     jax_dev = f"{dev.platform}:{dev.device_kind}"
-    models = [m for m in args.models.split(",") if m]
+    models = _common.names(args.models)
     for name in models:
         cfg = make_config(args, name)
         inputs = policy_inputs(cfg, args.batch)
@@ -382,10 +380,10 @@ def main(argv=None):
         if not args.no_policy:
             dt = bench_jax_policy(cfg, args, inputs)
             emit(("jax " + jax.__version__, jax_dev, name, "policy", args.batch, dt))
-        modes = [m for m in args.data.split(",") if m]
+        modes = _common.names(args.data)
         if modes:
             import tempfile
-            batches = [int(b) for b in args.data_batches.split(",") if b]
+            batches = _common.ints(args.data_batches)
             with tempfile.TemporaryDirectory(prefix="bench_train_") as tmp:
                 t0 = time.perf_counter()
                 path = write_synthetic_hdf5(cfg, os.path.join(tmp, "bench.h5"),

@@ -408,8 +408,9 @@ def test_unknown_default_compiler_option_is_dropped_with_a_warning(pick, monkeyp
   assert float(compiled(1.0)) == 2.0 and ev.compiler_options == {}
 
 
-def test_benchmark_xla_option_parsing():
+def test_benchmark_xla_option_parsing(monkeypatch):
   import importlib.util
+  monkeypatch.syspath_prepend(os.path.join(ROOT, "benchmarks"))  # its `import _common`, as when run as a script
   spec = importlib.util.spec_from_file_location("bench_evaluate", os.path.join(ROOT, "benchmarks", "evaluate.py"))
   bench = importlib.util.module_from_spec(spec)
   spec.loader.exec_module(bench)
