@@ -186,6 +186,7 @@ def _check_out(out, mode, n, null_seed=aa.NULL_SEED):
   return res
 
 
+@pytest.mark.slow
 def test_cli_offline_on_validation_episodes(ckpt, tmp_path, capsys):
   path = _dataset(str(tmp_path / "d.h5"), n=10)
   out = str(tmp_path / "off")
@@ -201,6 +202,7 @@ def test_cli_offline_on_validation_episodes(ckpt, tmp_path, capsys):
   assert len(err) == 1 and "synthetic data" in err[0] and not os.path.exists(bad)
 
 
+@pytest.mark.slow
 def test_cli_closed_loop_few_steps(ckpt, tmp_path):
   out = str(tmp_path / "cl")
   assert aa.main(["--checkpoint", ckpt, "--task", "pick", "--initial-positions", "random", "--seed", "3",
@@ -214,6 +216,7 @@ def test_cli_closed_loop_few_steps(ckpt, tmp_path):
   assert res["sources"][0].startswith("random:")
 
 
+@pytest.mark.slow
 def test_a_random_model_does_not_pass(ckpt, tmp_path):
   """A random-initialised tiny Transformer analysed as if it were trained, on episodes in which
   one arm moves at a time: its working-arm contrast does not beat the nulls."""

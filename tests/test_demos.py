@@ -1,9 +1,12 @@
 """Demo generator output: the executed (noise-perturbed) actions are stored next to the labels."""
 
 import numpy as np
+import pytest
 
 from dail_jax.data import open_dataset
 from dail_jax.tasks import rollout
+
+pytestmark = pytest.mark.slow  # generates demonstrations (pyproject.toml's slow marker)
 
 
 def test_generated_file_stores_executed_actions(tmp_path):

@@ -57,6 +57,7 @@ def _same(a, b):
 
 # ------------------------------------------------------------------------- scripted policies
 
+@pytest.mark.slow
 def test_expert_succeeds_zero_fails_same_seed_identical(pick, scripted, starts, expert_out):
   st, seeds = starts
   s = report.summarize(pick, expert_out, seeds)
@@ -75,6 +76,7 @@ def test_expert_succeeds_zero_fails_same_seed_identical(pick, scripted, starts, 
   assert report.summarize(pick, rnd, seeds)["all"]["successes"] < B
 
 
+@pytest.mark.slow
 def test_nan_world_reported_and_rest_scored(pick, scripted, starts, expert_out):
   st, seeds = starts
   bad = jax.tree.map(np.array, st)
@@ -91,6 +93,7 @@ def test_nan_world_reported_and_rest_scored(pick, scripted, starts, expert_out):
   json.dumps(report.json_clean(recs), allow_nan=False)  # NaN metrics of the broken world -> null
 
 
+@pytest.mark.slow
 def test_dataset_initial_positions_are_the_validation_episodes(pick, scripted, starts, expert_out, tmp_path):
   st, seeds = starts
   s0, _ = jax.jit(jax.vmap(pick.reset_from_init))(st.init, jax.vmap(lambda k: jax.random.split(k, 4)[1])(st.key))
@@ -192,6 +195,7 @@ def _one_line_error(capsys, argv):
   return err[0]
 
 
+@pytest.mark.slow
 def test_bad_inputs_give_one_line_errors(ckpts, capsys, tmp_path, monkeypatch):
   out = str(tmp_path / "o")
   msg = _one_line_error(capsys, ["--checkpoint", ckpts[0], "--task", "box_push", "--out", out])
@@ -229,6 +233,7 @@ def test_cli_exit_code_subprocess(tmp_path):
   assert len(lines) == 1 and "not found" in lines[0]
 
 
+@pytest.mark.slow
 def test_smoke_checkpoints_end_to_end(ckpts, tmp_path, capsys):
   out = str(tmp_path / "res")
   argv = ["--checkpoint", ckpts[0], "--checkpoint", ckpts[1] + "/", "--task", "pick", "--num-episodes", "3",
@@ -297,6 +302,7 @@ def test_choose_chunk_halves_until_the_program_fits(monkeypatch):
   assert ev.choose_chunk({}, {}, None, 3000) == 4096 and asked == [4096]
 
 
+@pytest.mark.slow
 def test_policy_in_world_chunks_same_actions_less_memory(pick):
   """The model's step in lax.map chunks of Evaluator.policy_worlds (core.map_worlds, padded when
   the batch is not a multiple) returns what one call on all worlds returns, each world's own
@@ -333,6 +339,7 @@ def test_policy_in_world_chunks_same_actions_less_memory(pick):
   np.testing.assert_array_equal(out[8][2], g)  # the given gaze is the crop's
 
 
+@pytest.mark.slow
 def test_episode_ends_run_on_the_host_unless_the_reset_steps_the_physics(pick, scripted, starts, expert_out):
   """The reset and the final metrics are programs of their own, on the host's CPU by default;
   on the devices they give the same episodes (here both are this CPU, so bit for bit).
@@ -348,6 +355,7 @@ def test_episode_ends_run_on_the_host_unless_the_reset_steps_the_physics(pick, s
   assert later.preroll_steps > 0 and not core.Evaluator(later, "zero", steps=1).ends_on_host
 
 
+@pytest.mark.slow
 def test_episode_ends_stay_on_the_devices_without_a_cpu_backend(pick, monkeypatch):
   devices = jax.devices
 
@@ -373,6 +381,7 @@ print("RESULT", out["steps_run"].tolist(), out["failed"].tolist())
 """
 
 
+@pytest.mark.slow
 def test_evaluates_with_the_scene_on_another_device_and_simplified_constants():
   # mjx.put_model commits the scene's arrays to a device; with jax's simplified jaxpr constants
   # (constants passed as arguments) a program elsewhere -- the host-side reset on a GPU machine,
@@ -385,6 +394,7 @@ def test_evaluates_with_the_scene_on_another_device_and_simplified_constants():
   assert "RESULT [2, 2] [False, False]" in r.stdout
 
 
+@pytest.mark.slow
 def test_bad_compiler_option_is_a_one_line_eval_error(pick):
   """compiler_options reach XLA (a misspelt one fails at compile, before anything runs) and the
   failure is one actionable line; the default is the platform's entry of COMPILER_OPTIONS."""

@@ -16,6 +16,8 @@ from dail_jax import demos, tasks
 from dail_jax.data import compute_stats, open_dataset
 from dail_jax.evaluation import core, inputs, replay
 
+pytestmark = pytest.mark.slow  # generates demonstrations, trains, replays (pyproject.toml's slow marker)
+
 N = 3
 
 

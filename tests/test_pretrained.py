@@ -14,6 +14,7 @@ from _helpers import ROOT
 SHIPPED = os.path.join(ROOT, "assets", "pretrained", "pick_cpu_transformer")
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not os.path.isdir(SHIPPED), reason="no shipped checkpoint")
 def test_shipped_checkpoint_loads_and_succeeds():
   ck = inputs.load_checkpoint(SHIPPED, "pick")

@@ -12,6 +12,8 @@ import pytest
 from dail_jax import reproduce as rp
 from dail_jax import stats
 
+pytestmark = pytest.mark.slow  # every test here runs the pipeline (pyproject.toml's slow marker)
+
 
 def test_claim_verdict_rule():
   c = lambda lo, hi: {"ci95": [lo, hi], "diff": (lo + hi) / 2}

@@ -386,6 +386,7 @@ def test_guard_one_line_for_expected_errors_traceback_for_bugs(capsys, monkeypat
     cli.guard(bad_value, [])
 
 
+@pytest.mark.slow
 def test_subprocess_refusal_is_one_line_and_changes_nothing(tmp_path, user_files):
   d, f = user_files
   before = (tree(d), tree(f))
@@ -502,6 +503,7 @@ def test_bad_input_cases_are_at_least_30():
 
 
 @pytest.mark.parametrize("name", list(BAD_INPUT))
+@pytest.mark.slow
 def test_bad_input_subprocess(bad_input_results, name):
   rc, err, before, after, must = bad_input_results[name]
   assert rc == BAD_INPUT[name][0], (rc, err)

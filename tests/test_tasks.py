@@ -30,6 +30,7 @@ def pick_noisy_rollout(pick):
   return r.run(rollout.episode_seeds(123, 0, B))
 
 
+@pytest.mark.slow
 def test_pick_expert_succeeds_under_noise(pick_noisy_rollout):
   out = pick_noisy_rollout
   assert not out["failed"].any()
@@ -46,6 +47,7 @@ def test_pick_expert_succeeds_under_noise(pick_noisy_rollout):
     assert (sub[:t_apple] == 0).all() and (sub[t_apple:t_orange] == 1).all() and (sub[t_orange:] == -1).all()
 
 
+@pytest.mark.slow
 def test_box_push_expert_succeeds():
   task = tasks.get_task("box_push")
   out = rollout.Rollout(task, image_size=None).run(rollout.episode_seeds(0, 0, B))
@@ -91,6 +93,7 @@ def test_box_push_metrics_are_corner_errors():
   assert not det[1]  # 10 deg > success_deg
 
 
+@pytest.mark.slow
 def test_noise_changes_executed_not_labels(pick, pick_noisy_rollout):
   out = pick_noisy_rollout
   diff = np.abs(out["executed"] - out["action"]).max(-1)  # (B, T)
@@ -194,6 +197,7 @@ def _sha(path):
   return hashlib.sha256(open(path, "rb").read()).hexdigest()
 
 
+@pytest.mark.slow
 def test_generate_demos_file_readable_and_repeatable(tmp_path):
   from experiments import generate_demos
   p1, p2 = str(tmp_path / "a.h5"), str(tmp_path / "b.h5")

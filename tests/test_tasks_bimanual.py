@@ -32,6 +32,7 @@ def change_hands():
   return tasks.get_task("change_hands")
 
 
+@pytest.mark.slow
 def test_change_hands_expert_all_subtasks(change_hands):
   t = change_hands
   out = rollout.Rollout(t, image_size=None).run(rollout.episode_seeds(11, 0, B))
@@ -95,6 +96,7 @@ def knot():
   return tasks.get_task("knot_tying")
 
 
+@pytest.mark.slow
 def test_knot_tying_expert_all_subtasks(knot):
   t = knot
   out = rollout.Rollout(t, image_size=None).run(rollout.episode_seeds(5, 0, B))
@@ -122,6 +124,7 @@ def test_knot_tying_detectors_false_at_reset(knot):
   assert (gaps > 0.85 * t.link_len).all() and (gaps <= t.link_len + 1e-5).all()
 
 
+@pytest.mark.slow
 def test_knot_tying_starts_at_a_later_subtask():
   """init_subtask='pull_out': reset pre-rolls the expert; the episode starts with the knot lifted
   in the right hand and end A in the left, at step 0 with nothing achieved. (That the subtask then

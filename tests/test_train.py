@@ -42,6 +42,7 @@ def _same(a, b):
 
 # ----------------------------------------------------------------------------- learning
 
+@pytest.mark.slow
 def test_small_model_overfits_two_episodes():
     # 3 synthetic episodes -> the 90/10 episode split keeps 2 for training (24 steps).
     cfg = smoke(**{"dataset.synthetic.num_episodes": 3, "model.d_model": 32, "model.mlp_hidden": 128,
@@ -78,6 +79,7 @@ def first_run(tmp_path_factory):
     return cfg, wd, train.run(cfg, wd)
 
 
+@pytest.mark.slow
 def test_checkpoint_holds_full_state_and_restores_bit_identical(first_run):
     cfg, wd, summary = first_run
     assert summary["step"] == 6 and summary["best_step"] == 4
@@ -111,6 +113,7 @@ def straight_8(tmp_path_factory):
     return dict(s, state=jax.device_get(s["state"]))
 
 
+@pytest.mark.slow
 def test_same_seed_same_run_and_resume_continues(first_run, straight_8, tmp_path):
     cfg, wd, summary = first_run
     again = train.run(smoke(**{"train.max_steps": 6}), str(tmp_path / "b"))
@@ -121,6 +124,7 @@ def test_same_seed_same_run_and_resume_continues(first_run, straight_8, tmp_path
     assert _same(jax.device_get(resumed["state"]), straight_8["state"])
 
 
+@pytest.mark.slow
 def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path):
     cfg = smoke(**{"train.max_steps": 12, "train.checkpoint_every": 2, "train.log_every": 1})
     data = open_train_data(cfg)
@@ -151,6 +155,7 @@ def _truncate_arrays(step_dir: str) -> None:
                     fh.truncate(10)
 
 
+@pytest.mark.slow
 def test_damaged_latest_checkpoint_is_one_line_and_deleting_it_resumes(tmp_path):
     wd = str(tmp_path / "run")
     train.run(smoke(**{"train.max_steps": 2, "train.checkpoint_every": 1}), wd)
@@ -197,6 +202,7 @@ def _scalars(tb_dir: str, tag: str) -> dict:
     return shown
 
 
+@pytest.mark.slow
 def test_sigkill_mid_epoch_resumes_from_last_checkpoint(tmp_path):
     wd = str(tmp_path / "killed")
     latest = os.path.join(wd, "checkpoints", "latest")
@@ -248,6 +254,7 @@ def _catches(pid: int, signum: int) -> bool:
 
 
 @pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="reads /proc/PID/status")
+@pytest.mark.slow
 def test_sigint_checkpoints_the_step_and_the_same_command_resumes(tmp_path, straight_8):
     """Ctrl-C: the current step finishes and is checkpointed, one line says where, exit 130;
     rerunning the same command ends where an uninterrupted run ends, with the same losses."""
@@ -289,6 +296,7 @@ def test_sigint_checkpoints_the_step_and_the_same_command_resumes(tmp_path, stra
     np.testing.assert_allclose(val[8], straight_8["val"]["loss"], rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_sigterm_in_process_raises_after_a_checkpoint_and_restores_handlers(tmp_path):
     """Library use: SIGTERM during run() -> TrainingInterrupted after the step's checkpoint; the
     caller's handlers are back afterwards."""
@@ -373,6 +381,7 @@ _MULTI = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_data_parallel_over_4_devices_matches_single_device():
     # 4 forced CPU devices x 2 per device (subprocess) vs 1 device x 8 (here): same global batch.
     r = subprocess.run([sys.executable, "-c", _MULTI], cwd=ROOT, capture_output=True, text=True,
@@ -388,6 +397,7 @@ def test_data_parallel_over_4_devices_matches_single_device():
 
 # ----------------------------------------------------------------------------- real dataset files
 
+@pytest.mark.slow
 def test_trains_from_dail_jax_data_hdf5(tmp_path, monkeypatch):
     from dail_jax.data import DatasetMeta, Episode, write_dataset
     from dail_jax.train_data import synthetic_episode
@@ -423,6 +433,7 @@ def test_trains_from_dail_jax_data_hdf5(tmp_path, monkeypatch):
 
 # ----------------------------------------------------------------------------- data on the device
 
+@pytest.mark.slow
 def test_device_resident_data_and_gradient_accumulation_match_the_host_loader(tmp_path):
     """train.data_on_device=yes gathers the same rows inside the step as the host loader does
     (same params); 2 accumulated batches of 4 take the step one batch of 8 takes."""
@@ -449,6 +460,7 @@ def test_device_resident_data_and_gradient_accumulation_match_the_host_loader(tm
         train.run(smoke(**{"train.data_on_device": "maybe"}), str(tmp_path / "bad"))
 
 
+@pytest.mark.slow
 def test_max_seconds_stops_with_a_checkpoint_and_resumes(tmp_path):
     wd = str(tmp_path / "run")
     s = train.run(smoke(**{"train.max_steps": 40, "train.max_seconds": 1e-3}), wd)
@@ -458,6 +470,7 @@ def test_max_seconds_stops_with_a_checkpoint_and_resumes(tmp_path):
     assert train.run(smoke(**{"train.max_steps": 3}), wd)["step"] == 3  # continues from step 1
 
 
+@pytest.mark.slow
 def test_resume_refuses_a_changed_config_before_restoring(tmp_path):
     """A different optim.lr on resume: one line naming it, checked before the restore; with
     train.allow_config_change it continues and is recorded; config.json is never rewritten."""
