@@ -507,27 +507,8 @@ class Evaluator:
     return result, rec0, timing
 
 
-def map_worlds(fn, xs, worlds: int | None):
-  """``fn(xs)`` for a batch pytree ``xs`` (leading axis = world; None leaves allowed), in ``lax.map``
-  steps of ``worlds`` worlds, as ``render.render_batch`` chunks the camera: strided chunks (chunk j
-  = worlds j, j + nc, ...) so a world-sharded batch stays sharded inside each step; a batch that is
-  not a multiple is padded with copies of world 0 and the padding dropped. ``worlds`` None/0 or
-  >= the batch: one call, the same program as without chunking."""
-  n = jax.tree.leaves(xs)[0].shape[0]
-  w = int(worlds or 0)
-  if not w or n <= w:
-    return fn(xs)
-  nc = -(-n // w)
-
-  def chunked(x):
-    if nc * w != n:
-      x = jnp.concatenate([x, jnp.broadcast_to(x[:1], (nc * w - n,) + x.shape[1:])])
-    return jnp.swapaxes(x.reshape((w, nc) + x.shape[1:]), 0, 1)
-
-  def unchunked(y):
-    return jnp.swapaxes(y, 0, 1).reshape((nc * w,) + y.shape[2:])[:n]
-
-  return jax.tree.map(unchunked, jax.lax.map(fn, jax.tree.map(chunked, xs)))
+# the camera's world chunking, shared with the model's step (``Evaluator.policy_worlds``)
+map_worlds = render_lib.map_worlds
 
 
 def _bytes_limit(devices):

@@ -602,14 +602,22 @@ def render_batch(cam: Camera, scene: Scene, data, block_size: int | None = 4096,
     one = jax.vmap(lambda d: render(cam, scene, d, block_size))
     poses = Poses(geom_xpos=data.geom_xpos, geom_xmat=data.geom_xmat, cam_xpos=data.cam_xpos,
                   cam_xmat=data.cam_xmat, xpos=data.xpos, xmat=data.xmat)  # only what the camera reads
-    n = poses.geom_xpos.shape[0]
-    w = int(worlds_per_call or 0)
+    return map_worlds(one, poses, worlds_per_call)
+
+
+def map_worlds(fn, xs, worlds: int | None):
+    """``fn(xs)`` for a batch pytree ``xs`` (leading axis = world; None leaves allowed) in
+    ``lax.map`` steps of ``worlds`` worlds: strided chunks (chunk j = worlds j, j + nc, ...), so
+    the world axis stays the minor one and a world-sharded batch keeps its sharding inside each
+    step; a batch that is not a multiple is padded with copies of world 0 and the padding
+    dropped. ``worlds`` None/0 or >= the batch: one call, the same program as without chunking.
+    The camera (``render_batch``) and the evaluator's model step use it."""
+    n = jax.tree.leaves(xs)[0].shape[0]
+    w = int(worlds or 0)
     if not w or n <= w:
-        return one(poses)
+        return fn(xs)
     nc = -(-n // w)
 
-    # Strided chunks (chunk j = worlds j, j + nc, ...): the world axis stays the minor one, so a
-    # world-sharded batch (evaluation over several devices) keeps its sharding inside each step.
     def chunked(x):
         if nc * w != n:
             x = jnp.concatenate([x, jnp.broadcast_to(x[:1], (nc * w - n,) + x.shape[1:])])
@@ -618,5 +626,4 @@ def render_batch(cam: Camera, scene: Scene, data, block_size: int | None = 4096,
     def unchunked(y):
         return jnp.swapaxes(y, 0, 1).reshape((nc * w,) + y.shape[2:])[:n]
 
-    rgb, seg = jax.lax.map(one, jax.tree.map(chunked, poses))
-    return unchunked(rgb), unchunked(seg)
+    return jax.tree.map(unchunked, jax.lax.map(fn, jax.tree.map(chunked, xs)))
