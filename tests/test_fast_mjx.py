@@ -129,7 +129,7 @@ def test_dynamics_stages_match_mjx(scene):
     assert want.size and np.any(want), f  # every compared quantity is exercised
     np.testing.assert_allclose(_get(new, f), want, rtol=0, atol=2e-6 * max(1.0, np.abs(want).max()), err_msg=f)
   if scene == C.PICK_XML:
-    dd = jax.vmap(lambda x: _stages(m, x, lambda n: FK._MJX[n]))(d)
+    dd = ref  # the worlds after MJX's stages: what each stage's program is lowered for
     ours = sum(_ops(lambda x, n=n: getattr(FK, n)(m, x), dd) for n in STAGES[1:])
     theirs = sum(_ops(lambda x, n=n: FK._MJX[n](m, x), dd) for n in STAGES[1:])
     assert ours * 3 < theirs, (ours, theirs)
@@ -137,7 +137,7 @@ def test_dynamics_stages_match_mjx(scene):
 
 def test_advance_integrates_every_joint_type_as_mjx_does():
   m, d = _worlds(mujoco.MjModel.from_xml_string(MIXED_XML), 8, seed=6)
-  d = jax.vmap(lambda x: mjx.forward(m, x))(d)
+  d = jax.jit(jax.vmap(lambda x: mjx.forward(m, x)))(d)  # one program (op by op it took ~100 s)
   ref = jax.jit(jax.vmap(lambda x: FK._MJX["_advance"](m, x, x.act_dot, x.qacc)))(d)
   new = jax.jit(jax.vmap(lambda x: FK._advance(m, x, x.act_dot, x.qacc)))(d)
   assert np.abs(np.asarray(new.qpos) - np.asarray(d.qpos)).max() > 1e-3  # it moved
@@ -165,14 +165,15 @@ def test_passive_falls_back_to_mjx_where_it_does_not_cover(what):
   mj = mujoco.MjModel.from_xml_string(MIXED_XML.replace(*extra))
   m, d = _worlds(mj, 4, seed=5)
   assert FK.supported(m) and not FK._passive_supported(m)
-  d = jax.vmap(lambda x: FK.com_vel(m, FK.com_pos(m, FK.kinematics(m, x))))(d)
-  d = jax.vmap(lambda x: mjx_smooth.tendon(m, x))(d)  # tendon lengths and velocities, if any
+  # tendon lengths and velocities, if any; jitted: op by op this took most of the test's time
+  d = jax.jit(jax.vmap(lambda x: mjx_smooth.tendon(m, FK.com_vel(m, FK.com_pos(m, FK.kinematics(m, x))))))(d)
   ref = jax.jit(jax.vmap(lambda x: FK._MJX["passive"](m, x)))(d)
   new = jax.jit(jax.vmap(lambda x: FK.passive(m, x)))(d)
   for f in ("qfrc_passive", "qfrc_gravcomp"):
     np.testing.assert_array_equal(_get(new, f), _get(ref, f), err_msg=f)
 
 
+@pytest.mark.slow
 def test_step_uses_it_and_plain_mjx_step_is_left_alone():
   env = E.Env(xml_path=C.PICK_XML)
   m, d = _worlds(env.mj_model, 2, seed=3)
@@ -187,6 +188,7 @@ def test_step_uses_it_and_plain_mjx_step_is_left_alone():
     np.testing.assert_allclose(getattr(one, f), getattr(ref, f), atol=1e-4, rtol=0, err_msg=f)
 
 
+@pytest.mark.slow
 def test_env_option_switches_back_to_mjx():
   fast, plain = E.Env(xml_path=C.PICK_XML), E.Env(xml_path=C.PICK_XML, fast_mjx=False)
   assert fast.mjx_step is FK.step and plain.mjx_step is mjx.step
