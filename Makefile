@@ -28,8 +28,8 @@ run: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest
 
-# The unit tier: every test not marked slow (no demo generation, training, closed-loop evaluator
-# compiles or pipeline runs); make test, which CI runs, is still the whole suite.
+# The unit tier: every test not marked slow (pyproject.toml says which are); make test, which CI
+# runs, is still the whole suite.
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -m "not slow"
 

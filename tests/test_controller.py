@@ -47,6 +47,7 @@ def random_targets(seed):
   return pos, eul
 
 
+@pytest.mark.slow
 def test_closed_loop_reaches_targets():
   env = Env()
   pos, eul = random_targets(0)

@@ -44,6 +44,7 @@ def _roll(task, on):
   return np.swapaxes(np.asarray(pos), 0, 1), np.swapaxes(np.asarray(actions), 0, 1)
 
 
+@pytest.mark.slow
 def test_partner_drives_only_the_idle_arm_at_its_amplitude(pick):
   on = {"idle_partner": jnp.array([False, True, True]), "idle_scale": jnp.array([1.0, 0.0, 3.0], jnp.float32)}
   pos, actions = _roll(pick, on)
@@ -61,6 +62,7 @@ def test_partner_drives_only_the_idle_arm_at_its_amplitude(pick):
   assert (tail[2, :, 1] < home[1]).all()
 
 
+@pytest.mark.slow
 def test_pick_idle_arm_switches_when_the_apple_is_lifted(pick):
   s, ts = pick.reset(jax.random.PRNGKey(0))
   idle, holding, _ = pick.idle_arms(s, ts)

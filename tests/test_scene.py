@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from dail_jax.sim import constants as C
 from dail_jax.sim import demo
@@ -26,6 +27,7 @@ def test_collision_filter():
   assert len(pairs) == 4 * 2 + 2 + 1
 
 
+@pytest.mark.slow
 def test_grippers_lift_fruit():
   env = Env(object_xy_noise=0.015)
   s0 = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(5), B))
