@@ -24,6 +24,7 @@ from ml_collections import config_dict
 
 TASKS = ("pick", "box_push", "change_hands", "knot_tying")
 KNOT_TYING_SUBTASKS = ("pick_up", "grasp", "pull_out", "release_and_pick")
+FULL_EPISODES = "full"  # KnotTying config arg: one policy on full-episode demonstrations (every step)
 
 
 class ConfigError(ValueError):
@@ -363,17 +364,18 @@ def task_config(task: str, arg: str | None, mlp_hidden: int = 200,
     ``arg`` is a comma list of: ``smoke``, a model name (transformer, baseline,
     baseline_gap) and, for knot tying, the subtask dataset (required).
     """
-    allowed = ("smoke", "cpu") + MODEL_ARGS + tuple(subtasks)
+    datasets = tuple(subtasks) + ((FULL_EPISODES,) if subtasks else ())
+    allowed = ("smoke", "cpu") + MODEL_ARGS + datasets
     parts = parse_arg(arg, allowed)
     name = task
     if subtasks:
-        chosen = [p for p in parts if p in subtasks]
+        chosen = [p for p in parts if p in datasets]
         if len(chosen) != 1:
-            raise ConfigError(f"{task} needs exactly one subtask dataset, e.g. {task}.py:{subtasks[0]}; "
-                              f"valid: {', '.join(subtasks)}")
+            raise ConfigError(f"{task} needs exactly one subtask dataset, e.g. {task}.py:{subtasks[0]}, or "
+                              f"{task}.py:{FULL_EPISODES} (one policy on full episodes); valid: {', '.join(datasets)}")
         name = f"{task}/{chosen[0]}"
     c = base_config(task, name, mlp_hidden=mlp_hidden)
-    if subtasks:
+    if subtasks and chosen[0] != FULL_EPISODES:
         c.dataset.subtask = chosen[0]
     models = [p for p in parts if p in MODEL_ARGS]
     if len(models) > 1:

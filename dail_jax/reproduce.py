@@ -32,6 +32,11 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SEEDS = (0, 1)
 EVAL_SEED = 1000  # sampler seed of the evaluation initial positions (disjoint from demo seeds 0..)
 KNOT_SUBTASKS = ("pick_up", "grasp", "pull_out", "release_and_pick")
+# KnotTying as one task: one policy trained on full-episode demonstrations (each holds all four
+# subtasks, so the file is the union of the four subtask datasets) and evaluated in full episodes
+# from the initial layout; reported as its own section, KNOT_ONE (claim c3)
+KNOT_FULL = "full"
+KNOT_ONE = "knot_tying_one"
 # XLA's backend optimisation off (as train.xla_fast_compile): ~2x faster CPU compiles of the MJX
 # programs, ~3.5x slower physics; the smoke scale is compile-bound, so it wins there.
 FAST_COMPILE_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
@@ -52,12 +57,17 @@ PAPER = {
     "knot_tying": {"trials": 12, "numbers": None,
                    "text": "Fig. 12 (bar chart, 12 trials): Transformer above baseline; the text gives the Transformer's "
                            "failures: 1 at PickUp, 3 at Grasp, 3 at ReleaseAndPick; no rates in the tex"},
+    KNOT_ONE: {"trials": 12, "numbers": None,
+               "text": "Fig. 12 as above, read as one KnotTying policy run through a whole trial (the paper's MLP of 400 "
+                       "'because KnotTying requires a more complicated policy')"},
 }
 CLAIMS = {
     "a": ("pick", "the Transformer has higher Pick subtask success than the baseline and baseline-GAP"),
     "b": ("box_push", "the Transformer has lower BoxPush orientation and corner errors than the baseline"),
     "c": ("change_hands", "the Transformer has higher ChangeHands subtask success than the baseline"),
     "c2": ("knot_tying", "the Transformer has higher KnotTying subtask success than the baseline"),
+    "c3": (KNOT_ONE, "one KnotTying policy in full episodes: the Transformer has higher subtask success than "
+                     "the baseline"),
     "d": (None, "attention goes to the working arm (Pick: left while picking the apple, right while picking "
                 "the orange; one statistic, counted once) and, in BoxPush, to the arms while setting and to the "
                 "image while pushing (one statistic), beyond a random-initialised Transformer and shuffled subtask "
@@ -167,11 +177,16 @@ class Unit:
 
   @property
   def task_overrides(self) -> dict:
-    return {} if self.subtask is None else {"init_subtask": self.subtask, "last_subtask": self.subtask}
+    if self.subtask in (None, KNOT_FULL):  # the whole task (KnotTying: all four subtasks)
+      return {}
+    return {"init_subtask": self.subtask, "last_subtask": self.subtask}
 
 
 def units_for(task: str) -> list:
-  return [Unit(task, s) for s in KNOT_SUBTASKS] if task == "knot_tying" else [Unit(task)]
+  """A task's datasets: one, or for KnotTying one per subtask plus the full-episode one (KNOT_FULL)."""
+  if task == "knot_tying":
+    return [Unit(task, s) for s in KNOT_SUBTASKS] + [Unit(task, KNOT_FULL)]
+  return [Unit(task)]
 
 
 def eval_groups(scale: Scale, task: str) -> list:
@@ -481,7 +496,7 @@ def unit_numbers(scale: Scale, out: str, unit: Unit) -> dict:
 def task_numbers(scale: Scale, out: str, task_name: str) -> dict:
   """unit_numbers of a task; KnotTying's four subtask units merged into one table (its 'all'
   column is undefined: each subtask is evaluated in its own episodes)."""
-  units = units_for(task_name)
+  units = [u for u in units_for(task_name) if u.subtask != KNOT_FULL]  # the one-policy unit: one_policy_numbers
   if len(units) == 1:
     return unit_numbers(scale, out, units[0])
   parts = {u.subtask: unit_numbers(scale, out, u) for u in units}
@@ -497,6 +512,12 @@ def task_numbers(scale: Scale, out: str, task_name: str) -> dict:
           "device": one["device"], "models": models,
           "programmed_switches": {s: parts[s]["programmed_switches"] for s in parts},
           "comparisons": [c for s in parts for c in parts[s]["comparisons"]], "metric_names": []}
+
+
+def one_policy_numbers(scale: Scale, out: str) -> dict:
+  """KnotTying as one task (KNOT_ONE): the full-episode unit's numbers, subtasks scored cumulatively."""
+  nb = unit_numbers(scale, out, Unit("knot_tying", KNOT_FULL))
+  return dict(nb, task=KNOT_ONE)
 
 
 def attention_numbers(out: str, task_name: str, seeds=SEEDS) -> list:
@@ -574,6 +595,8 @@ def build_report(scale: Scale, out: str, task_names, stage_log: list, json_name:
   """RESULTS.md text and the JSON it is computed from: every number in the tables and every
   verdict is read from the stage outputs under ``out``."""
   numbers = {t: task_numbers(scale, out, t) for t in task_names}
+  if "knot_tying" in task_names:
+    numbers[KNOT_ONE] = one_policy_numbers(scale, out)
   train_info = {}
   for t in task_names:
     for u in units_for(t):
@@ -629,7 +652,12 @@ def build_report(scale: Scale, out: str, task_names, stage_log: list, json_name:
       L += ["One dataset and one model per subtask (as the paper recorded them); each subtask is evaluated in its "
             "own episodes, started from the scripted expert's pre-rolled state at the start of that subtask (the "
             "paper ran the subtask models one after another in one trial), so there is no 'all' rate. Programmed "
-            f"actions applied on top of the policy (the paper's release and final tie): {', '.join(sw) or 'none'}.", ""]
+            f"actions applied on top of the policy (the paper's release and final tie): {', '.join(sw) or 'none'}. "
+            f"One policy for the whole task is the next section ({KNOT_ONE}).", ""]
+    if t == KNOT_ONE:
+      L += ["One policy per model for all four subtasks, trained on full-episode demonstrations (each holds all four "
+            "subtasks: the union of the four subtask datasets) and evaluated in full episodes from the initial layout, "
+            "subtasks scored cumulatively, with the programmed release and final tie.", ""]
     if figures and t in figures:
       L += [f"![{t} success]({figures[t]})", ""]
     L += ["Success rate (95% Wilson interval):", "",

@@ -6,7 +6,8 @@
 
 Defaults are the paper's counts (Pick 1,030; BoxPush 460; ChangeHands 256; KnotTying per
 subtask with --set init_subtask=X --set last_subtask=X: PickUp 1,858, Grasp 2,251,
-PullOut 607, ReleaseAndPick 1,950; 100 otherwise). Worlds run --batch-size
+PullOut 607, ReleaseAndPick 1,950; full episodes of all four, the training data of one
+KnotTying policy: 2,251, so each subtask has at least the paper's count). Worlds run --batch-size
 at a time in MJX (images rendered in the same jit); only episodes where every
 subtask succeeded are kept unless --keep-failures. Same arguments -> same file.
 On CPU use a small --image-size (e.g. 32-64) and --batch-size <= 64 (128 hung on the 2-core CPU).

@@ -315,3 +315,25 @@ def test_one_call_full_pick_stages_and_resume_from(tmp_path):
   assert rp.resume_from(str(src), str(out)) == 0  # nothing replaced
   todo = [n for n, done, _ in rp.stages(sc, str(out), ["pick"], False) if not os.path.exists(done)]
   assert todo == ["pick/evaluate/transformer"]
+
+
+def test_knot_tying_one_policy_unit_and_its_claim(tmp_path):
+  """KnotTying as one task: a full-episode unit beside the four subtask units (its config trains on
+  every step, its task is the whole range), reported as its own section with claim c3."""
+  out, n = str(tmp_path), 20
+  rng = np.random.default_rng(2)
+  scale = rp.SCALES["smoke"]
+  full = rp.Unit("knot_tying", rp.KNOT_FULL)
+  assert rp.units_for("knot_tying")[-1] == full and full.task_overrides == {}
+  assert rp.unit_task(full).config.init_subtask == "pick_up"
+  cfg = rp.train_config(scale, full, "baseline", 0, str(tmp_path / "k.h5"))
+  assert cfg.dataset.subtask is None and cfg.dataset.name == "knot_tying/full" and cfg.model.name == "baseline"
+  labels = [lb for _, _, lb in rp.labels_for("knot_tying")]
+  for u in rp.units_for("knot_tying"):
+    sub = u.subtask if u.subtask != rp.KNOT_FULL else "pick_up"
+    good = {lb: rng.random(n) < (0.9 if lb.startswith("transformer") else 0.2) for lb in labels}
+    _fake_unit_eval(rp.Paths(out, u).eval("all"), labels, sub, good, n)
+  nb = rp.one_policy_numbers(scale, out)
+  assert nb["task"] == rp.KNOT_ONE and len(nb["comparisons"]) == 2  # one subtask in the fake, x 2 seeds
+  assert [c["what"] for c in rp.task_numbers(scale, out, "knot_tying")["comparisons"]].count("pick_up success") == 2
+  assert "c3" in rp.CLAIMS and rp.CLAIMS["c3"][0] == rp.KNOT_ONE

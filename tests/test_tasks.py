@@ -235,6 +235,7 @@ def test_generate_demos_bad_args_one_line(tmp_path, capsys):
   assert "unknown pick config key 'no_such_key'" in capsys.readouterr().err
   assert tasks.paper_demo_count("pick") == 1030
   assert tasks.paper_demo_count("knot_tying", {"init_subtask": "pull_out", "last_subtask": "pull_out"}) == 607
+  assert tasks.paper_demo_count("knot_tying") == 2251  # full episodes: each subtask at least the paper's count
   assert not os.path.exists(tmp_path / "x.h5")
 
 

@@ -23,13 +23,15 @@ KNOT_TYING_DEMO_COUNTS = {"pick_up": 1858, "grasp": 2251, "pull_out": 607, "rele
 
 
 def paper_demo_count(task: str, overrides=None) -> int:
-  """The paper's count for a task (KnotTying: for the subtask chosen by init_subtask == last_subtask)."""
+  """The paper's count for a task (KnotTying: for the subtask chosen by init_subtask == last_subtask;
+  for another range, the largest subtask count, 2,251: a full episode holds every subtask once, so
+  that many episodes give each subtask at least as many demonstrations as the paper had)."""
   o = overrides or {}
   if task == "knot_tying":
     sub = o.get("init_subtask")
     if sub is not None and sub == o.get("last_subtask") and sub in KNOT_TYING_DEMO_COUNTS:
       return KNOT_TYING_DEMO_COUNTS[sub]
-    return 100
+    return max(KNOT_TYING_DEMO_COUNTS.values())
   return PAPER_DEMO_COUNTS.get(task, 100)
 
 
