@@ -113,3 +113,33 @@ def test_every_task_replays_its_recorded_actions(task_name, tmp_path):
   res = replay.replay(tasks.get_task(task_name), path, which="executed")
   assert res["recorded_success"].all()
   np.testing.assert_array_equal(res["replayed_success"], res["recorded_success"])
+
+
+def test_trace_records_every_step_and_asks_the_expert(demo_file, tmp_path, capsys):
+  """diagnose trace: per-step records of a tiny policy closed loop, one summary line per world,
+  the detectors' per-step condition consistent with the latch, and an .npz only over a trace."""
+  from dail_jax import train
+  from dail_jax.evaluation import diagnose
+  from _helpers import smoke
+  cfg = smoke(**{"dataset.path": demo_file, "dataset.image_size": 16, "model.crop_size": 8,
+                 "dataset.val_fraction": 0.0, "train.batch_size_per_device": 4, "train.max_steps": 1})
+  work = str(tmp_path / "run")
+  train.run(cfg, work)
+  npz = str(tmp_path / "trace.npz")
+  args = ["trace", "--checkpoint", work, "--which", "latest", "--episodes", "2", "--steps", "6", "--seed", "3"]
+  assert diagnose.main(args + ["--npz", npz]) == 0
+  lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("world ")]
+  assert len(lines) == 2 and all("apple:" in ln and "orange:" in ln for ln in lines)
+  with np.load(npz) as z:
+    assert z["arm"].shape == (2, 6, 20) and z["expert_action"].shape == z["action"].shape == (2, 6, 14)
+    assert z["condition"].shape == z["latched"].shape == (2, 6, 2)
+    # the latch at step t is every detection after steps 0..t-1, i.e. the conditions seen at 1..t
+    seen = np.logical_or.accumulate(z["condition"][:, 1:], axis=1)
+    np.testing.assert_array_equal(z["latched"][:, 1:], seen)
+    assert not z["expert_close"][:, 0].any()  # the expert does not grasp from the initial pose
+  assert diagnose.main(args + ["--npz", npz]) == 0  # a previous trace is replaced
+  other = tmp_path / "mine.npz"
+  np.savez(other, x=np.zeros(2))
+  before = other.read_bytes()
+  assert diagnose.main(args + ["--npz", str(other)]) == 2 and other.read_bytes() == before
+  assert "did not write" in capsys.readouterr().err

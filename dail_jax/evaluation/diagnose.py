@@ -6,9 +6,11 @@ import argparse
 import os
 import json
 
+import numpy as np
+
 from dail_jax import tasks
 from dail_jax.data import open_dataset
-from dail_jax.evaluation import inputs, offline, replay
+from dail_jax.evaluation import inputs, offline, replay, trace
 from dail_jax.evaluation.core import EvalError
 from dail_jax.train_data import open_train_data
 
@@ -21,6 +23,8 @@ USAGE = """The learning ladder's diagnostics (docs/TRAINING.md, "Why a policy fa
     # (4) open-loop errors on the validation frames (gaze px, action per dim, gripper accuracy)
     python -m experiments.diagnose open-loop --checkpoint runs/pick/t
     # (3) closed loop with the true gaze instead of the MDN's: python -m experiments.evaluate ... --gaze-source true
+    # where, closed loop, the policy leaves the demonstrations: per-step records of 8 fresh worlds
+    python -m experiments.diagnose trace --checkpoint runs/pick/t --episodes 8 --seed 1000 --npz trace.npz
 """
 
 
@@ -42,7 +46,19 @@ def build_parser() -> argparse.ArgumentParser:
   o.add_argument("--split", default="val", choices=("val", "train"))
   o.add_argument("--frames", type=int, default=2048, help="frames evaluated, evenly spaced (default 2048)")
   o.add_argument("--which", default="best", choices=("best", "latest"))
-  for q in (r, o):
+  t = sub.add_parser("trace", help="per-step closed-loop records of a few worlds, with the expert's action at "
+                     "every state the policy visits")
+  t.add_argument("--checkpoint", required=True, help="training run directory")
+  t.add_argument("--episodes", type=int, default=8, help="worlds, from fresh initial positions (default 8)")
+  t.add_argument("--seed", type=int, default=1000, help="initial-position sampler seed (default 1000, as evaluate's "
+                 "reports)")
+  t.add_argument("--steps", type=int, default=None, help="control steps (default: the task's)")
+  t.add_argument("--gaze-source", default="model", choices=("model", "true"),
+                 help="crop at the MDN's gaze (model) or at the operator gaze (true)")
+  t.add_argument("--which", default="best", choices=("best", "latest"))
+  t.add_argument("--npz", default=None, help="write every per-step record (worlds x steps x ...) to this .npz "
+                 "(replaces only a previous trace unless --force)")
+  for q in (r, o, t):
     q.add_argument("--json", default=None, help="also write the numbers to this JSON file (replaces only a "
                    "previous diagnose JSON unless --force)")
     q.add_argument("--force", action="store_true", help="replace --json even if it is not a previous diagnose JSON")
@@ -65,6 +81,16 @@ def check_args(args) -> None:
     raise EvalError(f"--steps must be >= 1, got {args.steps} (leave it out for the task's episode length)")
   if args.cmd == "open-loop" and args.frames < 1:
     raise EvalError(f"--frames must be >= 1, got {args.frames}")
+  if args.cmd == "trace":
+    if args.episodes < 1:
+      raise EvalError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.steps is not None and args.steps < 1:
+      raise EvalError(f"--steps must be >= 1, got {args.steps} (leave it out for the task's episode length)")
+    if args.npz:
+      if not args.npz.endswith(".npz"):
+        raise EvalError(f"--npz {args.npz!r} must end in .npz")
+      io.check_output(args.npz, own=_is_trace_npz, kind="file", force=args.force, flag="--npz",
+                      tool="experiments.diagnose")
   if args.json:
     io.check_output(args.json, own=_is_diagnose_json, kind="file", force=args.force, flag="--json",
                     tool="experiments.diagnose")
@@ -96,6 +122,36 @@ def _open_loop(args) -> dict:
   return res
 
 
+def _is_trace_npz(path: str) -> bool:
+  try:
+    with np.load(path) as z:
+      return TRACE_MARKER in z.files
+  except (OSError, ValueError):
+    return False
+
+
+TRACE_MARKER = "trace_of"  # the array naming the checkpoint in every --npz (its overwrite marker)
+
+
+def _trace(args) -> dict:
+  from dail_jax import io
+  name = _task_of(args.checkpoint)
+  task = tasks.get_task(name)
+  ck = inputs.load_checkpoint(args.checkpoint, name, which=args.which)
+  starts, _ = inputs.random_starts(task, args.seed, args.episodes)
+  rec = trace.trace(task, ck, starts, steps=args.steps, gaze_source=args.gaze_source)
+  summary = trace.summarize(task, rec)
+  for line in trace.format_summary(task, summary):
+    print(line)
+  if args.npz:
+    with io.atomic_file(args.npz) as tmp:
+      with open(tmp, "wb") as f:
+        np.savez_compressed(f, **{TRACE_MARKER: np.asarray(os.path.abspath(args.checkpoint))},
+                            **{k.replace("/", "."): x for k, x in rec.items()})
+  return {"checkpoint": os.path.abspath(args.checkpoint), "seed": args.seed, "gaze_source": args.gaze_source,
+          "worlds": summary}
+
+
 def _task_of(run_dir: str) -> str:
   path = os.path.join(run_dir, "config.json")
   if not os.path.isfile(path):
@@ -113,7 +169,7 @@ def _main(argv) -> int:
   from dail_jax import io
   args = build_parser().parse_args(argv)
   check_args(args)
-  res = _replay(args) if args.cmd == "replay" else _open_loop(args)
+  res = {"replay": _replay, "open-loop": _open_loop, "trace": _trace}[args.cmd](args)
   if args.json:
     io.write_text(args.json, json.dumps({MARKER: args.cmd, **res}, indent=1))
   return 0
