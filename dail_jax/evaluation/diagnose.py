@@ -153,11 +153,14 @@ def _trace(args) -> dict:
 
 
 def _task_of(run_dir: str) -> str:
-  path = os.path.join(run_dir, "config.json")
-  if not os.path.isfile(path):
-    raise EvalError(f"{run_dir} has no config.json; pass a training --workdir")
-  with open(path) as f:
-    return json.load(f)["task"]
+  """The task a training run (config.json) or a pretrained copy (pretrained.json) was trained on."""
+  for name, get in (("config.json", lambda d: d["task"]), ("pretrained.json", lambda d: d["config"]["task"])):
+    path = os.path.join(run_dir, name)
+    if os.path.isfile(path):
+      with open(path) as f:
+        return get(json.load(f))
+  raise EvalError(f"{run_dir} has neither config.json nor pretrained.json; pass a training --workdir or a "
+                  f"pretrained checkpoint")
 
 
 def main(argv=None) -> int:

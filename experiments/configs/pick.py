@@ -11,10 +11,10 @@ Run:
 Arg (comma list): ``smoke`` (64x64 images, 16x16 crop, tiny widths, synthetic data,
 2 epochs: a few seconds of training on CPU after ~20 s of compiling), ``cpu`` (the CPU
 learning scale, dail_jax.config.apply_cpu: 64 px images of real demos from
-``generate_demos --image-size 64``, 16 px crop, the paper's widths, lr 1e-3 cosine, 2,500
-steps, 1 px gaze augmentation, a closed-loop learning curve every 500 steps; ~13 min on two
-CPU cores; expect the closed-loop success to rise from 0 after ~1,000 steps, numbers in
-docs/TRAINING.md) and/or a model name (transformer | baseline | baseline_gap; same as
+``generate_demos --image-size 64``, 16 px crop, the paper's widths, lr 1e-3 cosine, 3,000
+steps, 1 px gaze augmentation, a closed-loop learning curve every 600 steps on 32 positions;
+~15 min on two CPU cores (~4.4 steps/s and five curve points); expect the closed-loop success
+to rise from 0 after ~1,200 steps, numbers in docs/TRAINING.md) and/or a model name (transformer | baseline | baseline_gap; same as
 --config.model.name=...).
 Real data: --config.dataset.path=data/pick (HDF5 episodes from dail_jax.data);
 without it the synthetic provider is used. Expect the policy loss to fall steadily
