@@ -243,5 +243,6 @@ def test_the_graph_sees_the_imports():
     graph = _import_graph(_root())
     assert "dail_jax.tasks.overrides" in graph["dail_jax.tasks.knot_tying"][0]
     assert "dail_jax.tasks.knot_tying" in graph["dail_jax.evaluation.core"][0]
-    assert "dail_jax.models.pipeline" in graph["dail_jax.evaluation.core"][1]  # in a function
+    assert "dail_jax.models.pipeline" in graph["dail_jax.evaluation.core"][0]
+    assert "dail_jax.models" in graph["dail_jax.evaluation.inputs"][1]  # in a function
     assert "dail_jax.evaluation.core" not in graph["dail_jax.tasks.knot_tying"][0] | graph["dail_jax.tasks.knot_tying"][1]

@@ -35,6 +35,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from tqdm import tqdm
+
+from dail_jax.models.pipeline import denormalize_action, make_infer, normalize_action
 
 from dail_jax.sim import render as render_lib
 from dail_jax.tasks import base
@@ -197,7 +200,6 @@ class Evaluator:
     self.render_worlds = render_worlds  # worlds per camera call (render.render_batch: bounds its compile)
     self.model_config = model_config
     if source == "model":
-      from dail_jax.models.pipeline import make_infer
       self.image_size = int(model_config.dataset.image_size)
       # ``infer`` replaces the model's own step (same signature as make_infer's), e.g. a
       # lax.switch over several models so one compiled program serves them all (reproduce)
@@ -291,7 +293,6 @@ class Evaluator:
     """Recorded labels (``params``: action (B, T, 14) physical units, close (B, T, 2)) through a
     policy's output path: normalised with the checkpoint's statistics when ``norm`` is given and
     mapped back, as the model's output is; after the recording ends the arms hold still."""
-    from dail_jax.models.pipeline import denormalize_action, normalize_action
     T = params["action"].shape[1]
     inside = t < T
     ti = jnp.minimum(t, T - 1)
@@ -459,7 +460,6 @@ class Evaluator:
     """Evaluate every world of ``starts``; returns (host numpy results, recordings, timing).
 
     ``source``: for a scripted evaluator, any of SCRIPTED (same compiled program)."""
-    from tqdm import tqdm
     source = source or self.source
     if (source == "model") != (self.source == "model"):
       raise EvalError(f"this evaluator was built for {self.source!r}; build another for {source!r}")

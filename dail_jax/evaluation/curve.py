@@ -17,6 +17,7 @@ import time
 import numpy as np
 
 from dail_jax import io, stats
+from dail_jax import tasks
 from dail_jax.evaluation import inputs
 from dail_jax.evaluation.core import Evaluator
 
@@ -26,7 +27,6 @@ CURVE_PNG = "learning_curve.png"
 
 def curve_task(cfg):
   """The task object a run's closed loop is scored with (KnotTying: the run's subtask alone)."""
-  from dail_jax import tasks
   tcfg = tasks.default_config(cfg.task)
   sub = cfg.dataset.get("subtask")
   if sub:

@@ -8,7 +8,8 @@ import json
 
 import numpy as np
 
-from dail_jax import tasks
+from dail_jax import io, tasks
+from dail_jax.cli import guard
 from dail_jax.data import open_dataset
 from dail_jax.evaluation import inputs, offline, replay, trace
 from dail_jax.evaluation.core import EvalError
@@ -76,7 +77,6 @@ def _is_diagnose_json(path: str) -> bool:
 
 def check_args(args) -> None:
   """Values and the --json path, before any dataset is read or program compiled."""
-  from dail_jax import io
   if args.cmd == "replay" and args.steps is not None and args.steps < 1:
     raise EvalError(f"--steps must be >= 1, got {args.steps} (leave it out for the task's episode length)")
   if args.cmd == "open-loop" and args.frames < 1:
@@ -134,7 +134,6 @@ TRACE_MARKER = "trace_of"  # the array naming the checkpoint in every --npz (its
 
 
 def _trace(args) -> dict:
-  from dail_jax import io
   name = _task_of(args.checkpoint)
   task = tasks.get_task(name)
   ck = inputs.load_checkpoint(args.checkpoint, name, which=args.which)
@@ -164,12 +163,10 @@ def _task_of(run_dir: str) -> str:
 
 
 def main(argv=None) -> int:
-  from dail_jax.cli import guard
   return guard(_main, argv)  # a bad value, path or checkpoint: one line, exit 2
 
 
 def _main(argv) -> int:
-  from dail_jax import io
   args = build_parser().parse_args(argv)
   check_args(args)
   res = {"replay": _replay, "open-loop": _open_loop, "trace": _trace}[args.cmd](args)

@@ -32,6 +32,8 @@ import time
 import numpy as np
 
 from dail_jax import io, stats
+from dail_jax import tasks
+from dail_jax.evaluation import inputs
 from dail_jax.evaluation import plots, report
 from dail_jax.evaluation.core import EvalError, Evaluator, device_info
 from dail_jax.evaluation.run import (Policy, _evaluator_key, _labels, check_args, check_partner, cli_starts,
@@ -239,8 +241,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run_cli(argv) -> dict:
-  from dail_jax import tasks
-  from dail_jax.evaluation import inputs
   args = build_parser().parse_args(argv)
   scales = parse_scales(args.scales)
   check_args(args, check_out=check_out)

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from dail_jax.data import realised_action
+from dail_jax.data import open_dataset, realised_action
 from dail_jax.evaluation import inputs
 from dail_jax.evaluation.core import EvalError, Evaluator
 
@@ -58,7 +58,6 @@ def replay(task, path: str, episodes=None, *, which: str = "executed", norm=None
 
   Returns {"episodes", "recorded_success" (N, S), "replayed_success" (N, S), "agree" (N, S),
   "rate_recorded", "rate_replayed" (S,), "subtasks"}."""
-  from dail_jax.data import open_dataset
   ds = open_dataset(path)
   try:
     if ds.meta.task != task.name:

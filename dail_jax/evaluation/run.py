@@ -13,8 +13,9 @@ import time
 
 import numpy as np
 
-from dail_jax import io
-from dail_jax.evaluation import plots, report
+from dail_jax import io, tasks
+from dail_jax.cli import guard
+from dail_jax.evaluation import inputs, plots, report
 from dail_jax.evaluation.core import (GAZE_SOURCES, SOURCES, EvalError, Evaluator, Starts, device_info, num_worlds,
                                       switch_values)
 
@@ -167,7 +168,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def check_partner(task_name: str, partner: bool, scales) -> None:
   """One EvalError line for a distraction partner the task cannot have or a negative scale."""
-  from dail_jax import tasks
   if partner and not tasks.has_idle_arm(task_name):
     have = [t for t in tasks.task_names() if tasks.has_idle_arm(t)]
     raise EvalError(f"task {task_name!r} has no idle arm for the distraction partner (both arms work); "
@@ -189,7 +189,6 @@ def _labels(paths):
 def check_args(args, check_out=check_out) -> None:
   """Argument checks shared by the evaluate and attention CLIs (one EvalError / OutputError line
   each), before anything is loaded or compiled; ``check_out(args.out, args.force)`` checks --out."""
-  from dail_jax import tasks
   if args.task not in tasks.task_names():
     raise EvalError(f"unknown task {args.task!r}; available: {', '.join(tasks.task_names())}")
   if args.num_episodes < 1:
@@ -206,7 +205,6 @@ def cli_starts(task, mode: str, n: int, seed: int, path, split_seed: int, val_fr
 
   ``why`` says why ``path`` may be missing; it ends the error raised when it is.
   """
-  from dail_jax.evaluation import inputs
   if mode == "random":
     starts, seeds = inputs.random_starts(task, seed, n)
     return starts, seeds, [f"random:{int(s)}" for s in seeds], {"source": "random", "seed": seed, "distinct": n}
@@ -221,8 +219,6 @@ def cli_starts(task, mode: str, n: int, seed: int, path, split_seed: int, val_fr
 
 def run_cli(argv) -> dict:
   args = build_parser().parse_args(argv)
-  from dail_jax import tasks
-  from dail_jax.evaluation import inputs
   if args.video < 0:
     raise EvalError(f"--video must be >= 0, got {args.video}")
   if args.video_size < 16:
@@ -259,7 +255,6 @@ def guarded_main(run_cli, summary, argv=None) -> int:
   """CLI shell shared with the attention CLI: ``run_cli(argv)``, then print ``summary(result)``'s
   lines, through the CLIs' error guard (dail_jax.cli.guard): an EvalError, a refused --out or
   another expected failure becomes one ``error: ...`` line on stderr and exit status 2."""
-  from dail_jax.cli import guard
 
   def body(args):
     for line in summary(run_cli(args)):
