@@ -50,7 +50,10 @@ import numpy as np
 from tqdm import tqdm
 
 from dail_jax import attention as att
+from dail_jax import io, tasks
 from dail_jax.evaluation import inputs
+from dail_jax.evaluation.report import json_clean
+from dail_jax.evaluation.run import check_args, cli_starts, guarded_main
 from dail_jax.evaluation.core import EvalError, Evaluator, Starts, num_worlds, switch_values, take
 from dail_jax.models import get_model
 from dail_jax.models.pipeline import make_infer
@@ -408,15 +411,12 @@ ATTENTION_JSON = "attention.json"
 
 def check_out(out_dir: str, force: bool = False) -> str:
   """Refuse (one line) an --out that is not a previous attention analysis (attention.json)."""
-  from dail_jax import io
   return io.check_output(out_dir, own=io.has_files(ATTENTION_JSON), force=force, tool="experiments.attention")
 
 
 def write_outputs(result: dict, out_dir: str, *, force: bool = False) -> list[str]:
   """attention.json + PNGs, atomically (dail_jax.io.AtomicDir, renamed over ``out_dir``), which
   may be new, empty or a previous analysis; anything else only with ``force``."""
-  from dail_jax import io
-  from dail_jax.evaluation.report import json_clean
   check_out(out_dir, force)
   with io.AtomicDir(out_dir) as tmp:
     with open(tmp.path(ATTENTION_JSON), "w") as f:
@@ -457,9 +457,6 @@ def build_parser():
 
 def run_cli(argv) -> dict:
   args = build_parser().parse_args(argv)
-  from dail_jax import tasks
-  from dail_jax.evaluation import inputs
-  from dail_jax.evaluation.run import check_args, cli_starts
   check_args(args, check_out)
   ckpt = inputs.load_checkpoint(args.checkpoint, args.task, "transformer", args.which)
   cfg = ckpt["config"]
@@ -494,5 +491,4 @@ def summary_line(result: dict) -> str:
 
 
 def main(argv=None) -> int:
-  from dail_jax.evaluation.run import guarded_main
   return guarded_main(run_cli, lambda result: [summary_line(result)], argv)

@@ -35,7 +35,11 @@ import numpy as np
 import dail_jax
 from dail_jax import deploy, io
 from dail_jax.runtime import quiet_loggers
-from dail_jax.models.pipeline import make_infer
+from dail_jax.models import get_model
+from dail_jax.models.foveation import foveate
+from dail_jax.models.pipeline import denormalize_action, make_infer, normalize_state, to_float_image
+from dail_jax.sim import constants as C
+from dail_jax.train import CheckpointError, config_from_meta, restore_checkpoint
 from dail_jax.models.transformer import ACTION_DIM, GRIPPER_DIM
 
 NUM_TOKENS = 23
@@ -191,10 +195,6 @@ def make_policy_at_gaze(config, params, norm, attention: bool = False):
     runtimes' arithmetic from that conditioning. Built from the pipeline's own pieces
     (foveate, normalize_state, the policy's apply, denormalize_action).
     """
-    from dail_jax.models import get_model
-    from dail_jax.models.foveation import foveate
-    from dail_jax.models.pipeline import denormalize_action, normalize_state, to_float_image
-
     policy = get_model(config.model.name, config)
     crop_size = int(config.model.crop_size)
     norm = {k: jnp.asarray(np.asarray(v, np.float32)) for k, v in norm.items()}
@@ -247,8 +247,6 @@ def _jsonable_config(config) -> dict:
 
 
 def _sim_constants() -> dict:
-    from dail_jax.sim import constants as C
-
     return {"gripper_open_deg": float(C.GRIPPER_OPEN_DEG), "gripper_close_cmd_deg": float(C.GRIPPER_CLOSE_CMD_DEG),
             "control_dt_s": float(C.CONTROL_DT), "policy_camera": C.POLICY_CAMERA}
 
@@ -340,8 +338,6 @@ def load_checkpoint(checkpoint: str, which: str = "best"):
     if not os.path.isdir(checkpoint):
         raise ExportError(f"checkpoint run directory {checkpoint!r} not found; pass the --workdir of a "
                           f"training run (it holds checkpoints/best and checkpoints/latest)")
-    from dail_jax.train import CheckpointError, config_from_meta, restore_checkpoint
-
     try:
         state, meta = restore_checkpoint(checkpoint, which=which)
     except FileNotFoundError as e:

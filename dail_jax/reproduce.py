@@ -26,6 +26,8 @@ import time
 
 import numpy as np
 
+# The rest of dail_jax is imported inside the stage functions on purpose: the CLI sets the XLA flags of the
+# scale (runtime.setup, FAST_COMPILE_XLA_FLAGS) before anything imports JAX.
 from dail_jax import io, runtime, stats
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
