@@ -77,15 +77,13 @@ def _is_diagnose_json(path: str) -> bool:
 
 def check_args(args) -> None:
   """Values and the --json path, before any dataset is read or program compiled."""
-  if args.cmd == "replay" and args.steps is not None and args.steps < 1:
+  if args.cmd in ("replay", "trace") and args.steps is not None and args.steps < 1:
     raise EvalError(f"--steps must be >= 1, got {args.steps} (leave it out for the task's episode length)")
   if args.cmd == "open-loop" and args.frames < 1:
     raise EvalError(f"--frames must be >= 1, got {args.frames}")
   if args.cmd == "trace":
     if args.episodes < 1:
       raise EvalError(f"--episodes must be >= 1, got {args.episodes}")
-    if args.steps is not None and args.steps < 1:
-      raise EvalError(f"--steps must be >= 1, got {args.steps} (leave it out for the task's episode length)")
     if args.npz:
       if not args.npz.endswith(".npz"):
         raise EvalError(f"--npz {args.npz!r} must end in .npz")
@@ -140,7 +138,7 @@ def _trace(args) -> dict:
   starts, _ = inputs.random_starts(task, args.seed, args.episodes)
   rec = trace.trace(task, ck, starts, steps=args.steps, gaze_source=args.gaze_source)
   summary = trace.summarize(task, rec)
-  for line in trace.format_summary(task, summary):
+  for line in trace.format_summary(summary):
     print(line)
   if args.npz:
     with io.atomic_file(args.npz) as tmp:

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dail_jax.evaluation.core import Evaluator, Starts, num_worlds, switch_values
+from dail_jax.evaluation.core import Evaluator, Starts, num_worlds, switch_values, take
 
 
 class TraceEvaluator(Evaluator):
@@ -50,8 +50,7 @@ def trace(task, ckpt: dict, starts: Starts, *, steps: int | None = None, gaze_so
   chunk = int(np.ceil(n / ev.num_devices) * ev.num_devices)
   program = ev.compile(ckpt["params"], ckpt["norm"], starts, chunk)
   if chunk != n:  # pad with copies of the first world (a multiple of the device count)
-    idx = np.concatenate([np.arange(n), np.zeros(chunk - n, int)])
-    starts = jax.tree.map(lambda x: np.asarray(x)[idx], starts)
+    starts = take(starts, np.concatenate([np.arange(n), np.zeros(chunk - n, int)]))
   put = lambda x: jax.device_put(x, ev.replicated)
   _, rec = program(put(ckpt["params"]), put(ckpt["norm"]), starts,
                    put(switch_values(ev.switch_defaults, None)), put(np.int32(0)))
@@ -83,7 +82,7 @@ def summarize(task, rec: dict) -> list[dict]:
   return out
 
 
-def format_summary(task, summary: list[dict]) -> list[str]:
+def format_summary(summary: list[dict]) -> list[str]:
   lines = []
   for s in summary:
     parts = []
