@@ -14,7 +14,7 @@ import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
-  sys.path.insert(0, ROOT)
+    sys.path.insert(0, ROOT)
 
 from dail_jax import runtime  # noqa: E402
 
@@ -22,24 +22,26 @@ runtime.setup_xla()
 
 
 def ints(s: str, minimum: int | None = None, nonempty: bool = False) -> list[int]:
-  """Comma-separated integers (``''`` and empty items skipped: ``''`` is none), for argparse's
-  ``type=``: a bad value is one ``error: argument --X: ...`` line."""
-  try:
-    out = [int(x) for x in s.split(",") if x]
-  except ValueError:
-    raise argparse.ArgumentTypeError(f"expected comma-separated integers like 64,256, got {s!r}") from None
-  if nonempty and not out:
-    raise argparse.ArgumentTypeError(f"expected at least one integer, got {s!r}")
-  if minimum is not None and out and min(out) < minimum:
-    raise argparse.ArgumentTypeError(f"expected integers >= {minimum}, got {s!r}")
-  return out
+    """Comma-separated integers (``''`` and empty items skipped: ``''`` is none), for argparse's
+    ``type=``: a bad value is one ``error: argument --X: ...`` line."""
+    try:
+        out = [int(x) for x in s.split(",") if x]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated integers like 64,256, got {s!r}"
+        ) from None
+    if nonempty and not out:
+        raise argparse.ArgumentTypeError(f"expected at least one integer, got {s!r}")
+    if minimum is not None and out and min(out) < minimum:
+        raise argparse.ArgumentTypeError(f"expected integers >= {minimum}, got {s!r}")
+    return out
 
 
 def sizes(s: str) -> list[int]:
-  """``ints`` of batch or world sizes, each >= 1 (``''`` = none)."""
-  return ints(s, minimum=1)
+    """``ints`` of batch or world sizes, each >= 1 (``''`` = none)."""
+    return ints(s, minimum=1)
 
 
 def names(s: str) -> list[str]:
-  """Comma-separated names, empty items skipped."""
-  return [x for x in s.split(",") if x]
+    """Comma-separated names, empty items skipped."""
+    return [x for x in s.split(",") if x]

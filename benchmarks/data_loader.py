@@ -24,12 +24,24 @@ from dail_jax.data import BatchLoader, DatasetMeta, DatasetWriter, Episode, open
 def episode(rng, T, H, W):
     y, x = np.mgrid[0:H, 0:W] / H
     c = rng.uniform(size=(T, 1, 1, 3))
-    img = (255 * (0.5 + 0.4 * np.sin(2 * np.pi * (x[None, ..., None] * c * 4 + y[None, ..., None])))).astype(np.uint8)
-    img = np.clip(img.astype(np.int16) + rng.integers(-3, 4, img.shape), 0, 255).astype(np.uint8)  # sensor-like noise
-    return Episode(images=img, state=rng.normal(size=(T, 22)), gaze=rng.uniform(size=(T, 2)),
-                   action=rng.normal(size=(T, 14)), gripper_close=rng.integers(0, 2, (T, 2)),
-                   subtask=rng.integers(-1, 2, T), success=[True, True], seed=0,
-                   initial_qpos=np.zeros(30), initial_qvel=np.zeros(28))
+    img = (
+        255 * (0.5 + 0.4 * np.sin(2 * np.pi * (x[None, ..., None] * c * 4 + y[None, ..., None])))
+    ).astype(np.uint8)
+    img = np.clip(img.astype(np.int16) + rng.integers(-3, 4, img.shape), 0, 255).astype(
+        np.uint8
+    )  # sensor-like noise
+    return Episode(
+        images=img,
+        state=rng.normal(size=(T, 22)),
+        gaze=rng.uniform(size=(T, 2)),
+        action=rng.normal(size=(T, 14)),
+        gripper_close=rng.integers(0, 2, (T, 2)),
+        subtask=rng.integers(-1, 2, T),
+        success=[True, True],
+        seed=0,
+        initial_qpos=np.zeros(30),
+        initial_qvel=np.zeros(28),
+    )
 
 
 def main():
@@ -72,8 +84,10 @@ def main():
         print(f"| file size | {size / 2**20:.1f} MiB ({size / steps / 1024:.1f} KiB/step) |")
         print(f"| open + validate | {t_open * 1e3:.0f} ms |")
         for prefetch, workers, dt in rows:
-            print(f"| batch {a.batch}, prefetch {prefetch}, inflate workers {workers} | "
-                  f"{dt * 1e3:.1f} ms/batch ({a.batch / dt:.0f} steps/s) |")
+            print(
+                f"| batch {a.batch}, prefetch {prefetch}, inflate workers {workers} | "
+                f"{dt * 1e3:.1f} ms/batch ({a.batch / dt:.0f} steps/s) |"
+            )
         print(f"(cpu count {os.cpu_count()})")
         ds.close()
 

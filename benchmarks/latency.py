@@ -45,7 +45,9 @@ def _device(policy) -> str:
         d = jax.devices()[0]
         return f"jax {d.platform}: {d.device_kind if d.platform != 'cpu' else _cpu_name()}"
     prov = policy._backend._sess.get_providers()[0]
-    return f"onnxruntime {prov.replace('ExecutionProvider', '')}" + (f": {_cpu_name()}" if prov.startswith("CPU") else "")
+    return f"onnxruntime {prov.replace('ExecutionProvider', '')}" + (
+        f": {_cpu_name()}" if prov.startswith("CPU") else ""
+    )
 
 
 def export_random(task: str, fmt: str, out: str, smoke: bool) -> str:
@@ -55,11 +57,22 @@ def export_random(task: str, fmt: str, out: str, smoke: bool) -> str:
     from dail_jax.export import export_policy
     from dail_jax.models import get_model
 
-    cfg = task_config(task, ("smoke" if smoke else None) if task != "knot_tying" else ("grasp,smoke" if smoke else "grasp"))
-    params = {"gaze": get_model("gaze_mdn", cfg).init(jax.random.PRNGKey(0)),
-              "policy": get_model(cfg.model.name, cfg).init(jax.random.PRNGKey(1))}
-    norm = {"state_mean": np.zeros(22, np.float32), "state_std": np.ones(22, np.float32),
-            "action_mean": np.zeros(14, np.float32), "action_std": np.full(14, 0.01, np.float32)}
+    cfg = task_config(
+        task,
+        ("smoke" if smoke else None)
+        if task != "knot_tying"
+        else ("grasp,smoke" if smoke else "grasp"),
+    )
+    params = {
+        "gaze": get_model("gaze_mdn", cfg).init(jax.random.PRNGKey(0)),
+        "policy": get_model(cfg.model.name, cfg).init(jax.random.PRNGKey(1)),
+    }
+    norm = {
+        "state_mean": np.zeros(22, np.float32),
+        "state_std": np.ones(22, np.float32),
+        "action_mean": np.zeros(14, np.float32),
+        "action_std": np.full(14, 0.01, np.float32),
+    }
     export_policy(cfg, params, norm, out, fmt)
     return out
 
@@ -82,12 +95,18 @@ def measure(policy, iters: int, warmup: int, seed: int = 0) -> np.ndarray:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--formats", default="stablehlo,onnx")
-    p.add_argument("--artifacts", default=None, help="comma list of existing artifact dirs (skips export)")
+    p.add_argument(
+        "--artifacts", default=None, help="comma list of existing artifact dirs (skips export)"
+    )
     p.add_argument("--task", default="pick")
-    p.add_argument("--smoke", action="store_true", help="small config (64x64 image) instead of the paper's")
+    p.add_argument(
+        "--smoke", action="store_true", help="small config (64x64 image) instead of the paper's"
+    )
     p.add_argument("--iters", type=int, default=300)
     p.add_argument("--warmup", type=int, default=20)
-    p.add_argument("--onnx-threads", type=int, default=None, help="onnxruntime intra-op threads (default: all)")
+    p.add_argument(
+        "--onnx-threads", type=int, default=None, help="onnxruntime intra-op threads (default: all)"
+    )
     args = p.parse_args(argv)
 
     from tqdm import tqdm
@@ -111,15 +130,32 @@ def main(argv=None) -> int:
         ms = measure(pol, args.iters, args.warmup)
         h, w, _ = pol.image_shape
         crop = pol.metadata["config"]["model"]["crop_size"]
-        rows.append((pol.format, _device(pol), f"{w}x{h}/{crop}", load_s, np.percentile(ms, 50), np.percentile(ms, 99),
-                     ms.mean(), ms.max(), int(np.sum(ms > 100.0))))
+        rows.append(
+            (
+                pol.format,
+                _device(pol),
+                f"{w}x{h}/{crop}",
+                load_s,
+                np.percentile(ms, 50),
+                np.percentile(ms, 99),
+                ms.mean(),
+                ms.max(),
+                int(np.sum(ms > 100.0)),
+            )
+        )
     load = os.getloadavg()
-    print(f"\nPolicy.act batch-1 latency, {args.iters} calls after {args.warmup} warm-up; host {os.cpu_count()} CPUs, "
-          f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
-    print(f"{'format':<10} {'device':<48} {'image/crop':<11} {'load s':>7} {'p50 ms':>8} {'p99 ms':>8} "
-          f"{'mean ms':>8} {'max ms':>8} {'>100ms':>7}")
+    print(
+        f"\nPolicy.act batch-1 latency, {args.iters} calls after {args.warmup} warm-up; host {os.cpu_count()} CPUs, "
+        f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}"
+    )
+    print(
+        f"{'format':<10} {'device':<48} {'image/crop':<11} {'load s':>7} {'p50 ms':>8} {'p99 ms':>8} "
+        f"{'mean ms':>8} {'max ms':>8} {'>100ms':>7}"
+    )
     for r in rows:
-        print(f"{r[0]:<10} {r[1][:48]:<48} {r[2]:<11} {r[3]:>7.2f} {r[4]:>8.2f} {r[5]:>8.2f} {r[6]:>8.2f} {r[7]:>8.2f} {r[8]:>7d}")
+        print(
+            f"{r[0]:<10} {r[1][:48]:<48} {r[2]:<11} {r[3]:>7.2f} {r[4]:>8.2f} {r[5]:>8.2f} {r[6]:>8.2f} {r[7]:>8.2f} {r[8]:>7d}"
+        )
     return 0
 
 

@@ -74,7 +74,7 @@ def random_worlds(m: mujoco.MjModel, n: int, seed: int = 0) -> list[mujoco.MjDat
                 lo, hi = m.jnt_range[j] if m.jnt_limited[j] else (-0.5, 0.5)
                 d.qpos[a] = rng.uniform(lo, hi)
             elif m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE:
-                d.qpos[a:a + 3] += rng.uniform(-0.05, 0.05, 3)
+                d.qpos[a : a + 3] += rng.uniform(-0.05, 0.05, 3)
         mujoco.mj_kinematics(m, d)
         mujoco.mj_camlight(m, d)
         out.append(d)
@@ -99,23 +99,51 @@ def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--scene", default=None, help="MJCF path (default: assets/pick.xml if present)")
     p.add_argument("--camera", default=None, help="camera name (default: head_left, else camera 0)")
-    p.add_argument("--res", type=_common.ints, default="64,256", help="square resolutions, comma-separated")
-    p.add_argument("--batch", type=_common.ints, default=None, help="batch sizes (default: 1,8,32 on CPU, 1,64,256,1024 on GPU)")
-    p.add_argument("--block-size", type=int, default=4096, help="rays per lax.map block (0 = all pixels)")
-    p.add_argument("--worlds-per-call", type=int, default=0,
-                   help="render.render_batch: lax.map over chunks of this many worlds (0 = one vmap; "
-                        "the evaluator uses 32)")
+    p.add_argument(
+        "--res", type=_common.ints, default="64,256", help="square resolutions, comma-separated"
+    )
+    p.add_argument(
+        "--batch",
+        type=_common.ints,
+        default=None,
+        help="batch sizes (default: 1,8,32 on CPU, 1,64,256,1024 on GPU)",
+    )
+    p.add_argument(
+        "--block-size", type=int, default=4096, help="rays per lax.map block (0 = all pixels)"
+    )
+    p.add_argument(
+        "--worlds-per-call",
+        type=int,
+        default=0,
+        help="render.render_batch: lax.map over chunks of this many worlds (0 = one vmap; "
+        "the evaluator uses 32)",
+    )
     p.add_argument("--shadows", action="store_true", help="shadow rays for lights with castshadow")
-    p.add_argument("--split-groups", action=argparse.BooleanOptionalAction, default=render.SPLIT_GROUPS,
-                   help="render.Scene.split_groups: one fused kernel per geom type (the default; "
-                        "--no-split-groups fuses all types into one kernel)")
+    p.add_argument(
+        "--split-groups",
+        action=argparse.BooleanOptionalAction,
+        default=render.SPLIT_GROUPS,
+        help="render.Scene.split_groups: one fused kernel per geom type (the default; "
+        "--no-split-groups fuses all types into one kernel)",
+    )
     p.add_argument("--seg-only", action="store_true", help="time render_seg (no shading) instead")
     p.add_argument("--iters", type=int, default=3)
-    p.add_argument("--max-pixels", type=float, default=None,
-                   help="skip (res, batch) with more total pixels than this (default 3e6 CPU, 1e9 GPU)")
-    p.add_argument("--compare-mjx", type=int, default=0, metavar="R",
-                   help="also time vmap(mjx.ray) over an R x R image of one world (0 = off)")
-    p.add_argument("--save", default=None, help="write world 0's RGB at the largest resolution as PNG")
+    p.add_argument(
+        "--max-pixels",
+        type=float,
+        default=None,
+        help="skip (res, batch) with more total pixels than this (default 3e6 CPU, 1e9 GPU)",
+    )
+    p.add_argument(
+        "--compare-mjx",
+        type=int,
+        default=0,
+        metavar="R",
+        help="also time vmap(mjx.ray) over an R x R image of one world (0 = off)",
+    )
+    p.add_argument(
+        "--save", default=None, help="write world 0's RGB at the largest resolution as PNG"
+    )
     a = p.parse_args()
 
     dev = jax.devices()[0]
@@ -124,7 +152,9 @@ def main():
     res = a.res
     max_pix = a.max_pixels or (3e6 if on_cpu else 1e9)
     m, scene_name = load(a.scene)
-    cam_name = a.camera or ("head_left" if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "head_left") >= 0 else 0)
+    cam_name = a.camera or (
+        "head_left" if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "head_left") >= 0 else 0
+    )
     try:
         scene = render.Scene.create(m, shadows=a.shadows, split_groups=a.split_groups)
         cams = {r: render.Camera.create(m, cam_name, r, r) for r in res}
@@ -132,10 +162,14 @@ def main():
         raise SystemExit(f"error: {e}")
     block = a.block_size or None
 
-    print(f"device: {dev.device_kind} ({dev.platform}), jax {jax.__version__}, {os.cpu_count()} CPU cores")
-    print(f"scene: {scene_name}; camera {cam_name!r}; {scene.ngeom} visible geoms "
-          f"{[(render._TYPE_NAMES[t], n) for t, _, n in scene.groups]}; lights {scene.light_kind}; "
-          f"shadows {'on' if a.shadows else 'off'}; groups {'split' if a.split_groups else 'fused'}; block {block}; worlds/call {a.worlds_per_call or 'all'}; {'seg only' if a.seg_only else 'rgb+seg'}")
+    print(
+        f"device: {dev.device_kind} ({dev.platform}), jax {jax.__version__}, {os.cpu_count()} CPU cores"
+    )
+    print(
+        f"scene: {scene_name}; camera {cam_name!r}; {scene.ngeom} visible geoms "
+        f"{[(render._TYPE_NAMES[t], n) for t, _, n in scene.groups]}; lights {scene.light_kind}; "
+        f"shadows {'on' if a.shadows else 'off'}; groups {'split' if a.split_groups else 'fused'}; block {block}; worlds/call {a.worlds_per_call or 'all'}; {'seg only' if a.seg_only else 'rgb+seg'}"
+    )
     worlds = random_worlds(m, max(batches))
     poses = [render.Poses.from_data(d) for d in worlds]
 
@@ -152,7 +186,9 @@ def main():
                 continue
             batch = stack(poses[:b])
             if a.worlds_per_call and not a.seg_only:
-                fn = jax.jit(lambda c, pz: render.render_batch(c, scene, pz, block, a.worlds_per_call))
+                fn = jax.jit(
+                    lambda c, pz: render.render_batch(c, scene, pz, block, a.worlds_per_call)
+                )
             else:
                 fn = jax.jit(jax.vmap(one, in_axes=(None, 0)))
             try:
@@ -166,8 +202,10 @@ def main():
                 rows.append((r, b, None, None, msg))
                 continue
             rows.append((r, b, tc, dt, b / dt))
-            print(f"  {r}x{r} batch {b}: compile {tc:.1f}s, {dt * 1e3:.2f} ms/call, {b / dt:,.0f} frames/s",
-                  flush=True)
+            print(
+                f"  {r}x{r} batch {b}: compile {tc:.1f}s, {dt * 1e3:.2f} ms/call, {b / dt:,.0f} frames/s",
+                flush=True,
+            )
 
     print("\n| resolution | batch | compile s | ms / batch | frames/s |")
     print("|---|---|---|---|---|")
@@ -184,6 +222,7 @@ def main():
         r = max(res)
         rgb, _ = jax.jit(lambda pz: render.render(cams[r], scene, pz, block))(poses[0])
         import imageio.v3 as iio
+
         d = os.path.dirname(os.path.abspath(a.save))
         with tempfile.NamedTemporaryFile(dir=d, suffix=".png", delete=False) as f:
             tmp = f.name
@@ -197,7 +236,9 @@ def compare_mjx(m, d_cpu, cam_name, r, scene, block, iters):
     from mujoco import mjx
 
     if m.nmat == 0:
-        print("\nmjx.ray comparison skipped: mujoco-mjx 3.17 mjx.ray raises on a model without <material>")
+        print(
+            "\nmjx.ray comparison skipped: mujoco-mjx 3.17 mjx.ray raises on a model without <material>"
+        )
         return
     mx = mjx.put_model(m)
     dx = mjx.make_data(mx).replace(qpos=jnp.asarray(d_cpu.qpos, jnp.float32))
@@ -221,8 +262,10 @@ def compare_mjx(m, d_cpu, cam_name, r, scene, block, iters):
         dt = timeit(c, dx, iters=iters)
         res[name] = (tc, dt, np.asarray(c(dx)[0]))
     agree = np.mean(res["vmap(mjx.ray)"][2] == res["render_seg (fused)"][2])
-    print(f"\nmjx.ray comparison, one world, {r}x{r} geom-id image (ids agree on {agree:.2%} of pixels;"
-          " mjx.ray has no cylinders):")
+    print(
+        f"\nmjx.ray comparison, one world, {r}x{r} geom-id image (ids agree on {agree:.2%} of pixels;"
+        " mjx.ray has no cylinders):"
+    )
     print("| method | compile s | ms / frame | frames/s |")
     print("|---|---|---|---|")
     for name, (tc, dt, _) in res.items():

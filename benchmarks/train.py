@@ -48,8 +48,14 @@ from dail_jax.train_data import synthetic_episode  # noqa: E402
 
 
 def make_config(args, model_name):
-    cfg = load_config(os.path.join(_common.ROOT, "experiments", "configs",
-                                   f"{args.task}.py" + (":pick_up" if args.task == "knot_tying" else "")))
+    cfg = load_config(
+        os.path.join(
+            _common.ROOT,
+            "experiments",
+            "configs",
+            f"{args.task}.py" + (":pick_up" if args.task == "knot_tying" else ""),
+        )
+    )
     cfg.model.name = model_name
     cfg.model.dtype = args.dtype
     cfg.train.batch_size_per_device = args.batch
@@ -93,13 +99,14 @@ def _time(fn, steps, warmup, sync):
 
 # ----------------------------------------------------------------------------- jax
 
+
 def bench_jax_full(cfg, args):
     par = train.Parallel.over()
     gbs = args.batch * par.num_devices
     b = fake_batch(cfg, gbs)
     norm = train_norm(b)
-    tx = train.make_optimizer(cfg, 10 ** 6)
-    step, _ = train.compile_steps(cfg, tx, par, 10 ** 6)
+    tx = train.make_optimizer(cfg, 10**6)
+    step, _ = train.compile_steps(cfg, tx, par, 10**6)
     fake = type("D", (), {"norm": norm})()
     state = par.put_replicated(train.init_state(cfg, fake, tx))
     batch = par.put_batch({k: b[k] for k in ("image", "state", "gaze", "action", "gripper_close")})
@@ -121,12 +128,26 @@ def write_synthetic_hdf5(cfg, path, rows):
     eps = []
     for i in range(-(-rows // 32)):
         e = synthetic_episode(rng, 32, size)
-        eps.append(Episode(images=e["image"], state=e["state"], gaze=e["gaze"], action=e["action"],
-                           gripper_close=e["gripper_close"].astype(np.uint8),
-                           subtask=np.zeros(32, np.int8), success=np.ones(1, bool), seed=i,
-                           initial_qpos=np.zeros(3), initial_qvel=np.zeros(3)))
-    write_dataset(path, DatasetMeta(task="pick", subtask_names=("pick",), image_size=(size, size)), eps,
-                  compression="none")
+        eps.append(
+            Episode(
+                images=e["image"],
+                state=e["state"],
+                gaze=e["gaze"],
+                action=e["action"],
+                gripper_close=e["gripper_close"].astype(np.uint8),
+                subtask=np.zeros(32, np.int8),
+                success=np.ones(1, bool),
+                seed=i,
+                initial_qpos=np.zeros(3),
+                initial_qvel=np.zeros(3),
+            )
+        )
+    write_dataset(
+        path,
+        DatasetMeta(task="pick", subtask_names=("pick",), image_size=(size, size)),
+        eps,
+        compression="none",
+    )
     return path
 
 
@@ -145,10 +166,12 @@ def bench_jax_data(cfg, args, path, batch, mode):
     gbs = batch * par.num_devices * int(cfg.train.grad_accum_steps)
     spe = data.train.num_steps // gbs
     if spe < 1:
-        raise SystemExit(f"error: the benchmark file has {data.train.num_steps} steps, fewer than a batch of {gbs}")
-    tx = train.make_optimizer(cfg, 10 ** 6)
+        raise SystemExit(
+            f"error: the benchmark file has {data.train.num_steps} steps, fewer than a batch of {gbs}"
+        )
+    tx = train.make_optimizer(cfg, 10**6)
     on_device = mode == "device"
-    step, _ = train.compile_steps(cfg, tx, par, 10 ** 6, on_device)
+    step, _ = train.compile_steps(cfg, tx, par, 10**6, on_device)
     box = {"s": par.put_replicated(train.init_state(cfg, data, tx))}
     order = (0, 0, spe, gbs, gbs, 0)
     t0 = time.perf_counter()
@@ -164,13 +187,18 @@ def bench_jax_data(cfg, args, path, batch, mode):
 
         def one():
             box["s"], _ = step(box["s"], par.put_batch(next(batches)))
+
     load = time.perf_counter() - t0
     return gbs, _time(one, args.steps, args.warmup, lambda: jax.block_until_ready(box["s"])), load
 
 
 def train_norm(b):
-    return {"state_mean": b["state"].mean(0), "state_std": np.maximum(b["state"].std(0), 1e-4),
-            "action_mean": b["action"].mean(0), "action_std": np.maximum(b["action"].std(0), 1e-4)}
+    return {
+        "state_mean": b["state"].mean(0),
+        "state_std": np.maximum(b["state"].std(0), 1e-4),
+        "action_mean": b["action"].mean(0),
+        "action_std": np.maximum(b["action"].std(0), 1e-4),
+    }
 
 
 def jax_policy_step(cfg):
@@ -184,7 +212,9 @@ def jax_policy_step(cfg):
 
         def obj(p):
             out = policy.apply(p, crop, state, train=True, rng=sub)
-            return losses.policy_loss(out["action"], action, out["gripper_logit"], close, w)["total"].mean()
+            return losses.policy_loss(out["action"], action, out["gripper_logit"], close, w)[
+                "total"
+            ].mean()
 
         loss, g = jax.value_and_grad(obj)(params)
         upd, opt_state = tx.update(g, opt_state, params)
@@ -209,6 +239,7 @@ def bench_jax_policy(cfg, args, inputs):
 
 # ----------------------------------------------------------------------------- torch twin
 
+
 def torch_twin(cfg):
     """The Transformer policy of models/transformer.py, layer for layer, in PyTorch."""
     import torch
@@ -225,8 +256,14 @@ def torch_twin(cfg):
             return self.ln(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
 
     def block(cin, c):
-        return nn.Sequential(nn.Conv2d(cin, c, 3, 1, 1), ChannelLN(c), nn.ReLU(),
-                             nn.Conv2d(c, c, 3, 2, 1), ChannelLN(c), nn.ReLU())
+        return nn.Sequential(
+            nn.Conv2d(cin, c, 3, 1, 1),
+            ChannelLN(c),
+            nn.ReLU(),
+            nn.Conv2d(c, c, 3, 2, 1),
+            ChannelLN(c),
+            nn.ReLU(),
+        )
 
     class Layer(nn.Module):
         def __init__(self, d, h, ff, p):
@@ -252,8 +289,9 @@ def torch_twin(cfg):
             chans = [3] + list(m.conv_channels)
             self.conv = nn.Sequential(*[block(a, b) for a, b in zip(chans[:-1], chans[1:])])
             self.embed = nn.Linear(23, m.d_model)
-            self.layers = nn.ModuleList([Layer(m.d_model, m.num_heads, m.d_ff, m.dropout)
-                                         for _ in range(m.num_layers)])
+            self.layers = nn.ModuleList(
+                [Layer(m.d_model, m.num_heads, m.d_ff, m.dropout) for _ in range(m.num_layers)]
+            )
             self.h1 = nn.Linear(23 * m.d_model, m.mlp_hidden)
             self.h2 = nn.Linear(m.mlp_hidden, 16)
             self.register_buffer("eye", torch.eye(22))
@@ -275,12 +313,16 @@ def torch_loss(pred, target, logit, y, w, eps=1e-7):
     import torch
 
     d = pred - target
-    pn = torch.sqrt((pred ** 2).sum(-1) + eps)
-    tn = torch.sqrt((target ** 2).sum(-1) + eps)
+    pn = torch.sqrt((pred**2).sum(-1) + eps)
+    tn = torch.sqrt((target**2).sum(-1) + eps)
     cos = ((pred * target).sum(-1) / (pn * tn)).clamp(-1 + eps, 1 - eps)
     bce = (torch.nn.functional.softplus(logit) - y * logit).sum(-1)
-    return (w["l2"] * (d ** 2).sum(-1) + w["l1"] * d.abs().sum(-1) + w["angular"] * torch.arccos(cos)
-            + w["gripper"] * bce).mean()
+    return (
+        w["l2"] * (d**2).sum(-1)
+        + w["l1"] * d.abs().sum(-1)
+        + w["angular"] * torch.arccos(cos)
+        + w["gripper"] * bce
+    ).mean()
 
 
 def bench_torch(cfg, args, inputs):
@@ -299,8 +341,9 @@ def bench_torch(cfg, args, inputs):
     if dev == "cuda":
         torch.backends.cuda.matmul.allow_tf32 = False  # same precision as jax's default float32
         torch.backends.cudnn.allow_tf32 = False
-    opt = torch.optim.RAdam(model.parameters(), lr=cfg.optim.lr, betas=(cfg.optim.b1, cfg.optim.b2),
-                            eps=cfg.optim.eps)
+    opt = torch.optim.RAdam(
+        model.parameters(), lr=cfg.optim.lr, betas=(cfg.optim.b1, cfg.optim.b2), eps=cfg.optim.eps
+    )
     w = {k: float(cfg.loss[k]) for k in ("l2", "l1", "angular", "gripper")}
     crop, state, action, close = (torch.from_numpy(np.asarray(x)).to(dev) for x in inputs)
     crop = crop.permute(0, 3, 1, 2).contiguous()
@@ -335,35 +378,61 @@ def _format_row(row) -> str:
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--task", default="pick", choices=["pick", "box_push", "change_hands", "knot_tying"])
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument(
+        "--task", default="pick", choices=["pick", "box_push", "change_hands", "knot_tying"]
+    )
     p.add_argument("--models", default="transformer,baseline,baseline_gap")
     p.add_argument("--batch", type=int, default=64, help="per-device batch (paper: 64)")
     p.add_argument("--steps", type=int, default=20, help="timed steps per row")
     p.add_argument("--warmup", type=int, default=3, help="untimed steps (compile) per row")
     p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
-    p.add_argument("--matmul-precision", default="float32", choices=["float32", "tf32"],
-                   help="float32 matmuls for BOTH frameworks (like for like; JAX's GPU default is TF32, "
-                        "torch's is full float32) or TF32 for both")
+    p.add_argument(
+        "--matmul-precision",
+        default="float32",
+        choices=["float32", "tf32"],
+        help="float32 matmuls for BOTH frameworks (like for like; JAX's GPU default is TF32, "
+        "torch's is full float32) or TF32 for both",
+    )
     p.add_argument("--no-torch", action="store_true", help="skip the PyTorch twin")
     p.add_argument("--no-full", action="store_true", help="skip the full (gaze + policy) jax rows")
-    p.add_argument("--torch-eager-opt", action="store_true", help="don't torch.compile the optimizer step")
+    p.add_argument(
+        "--torch-eager-opt", action="store_true", help="don't torch.compile the optimizer step"
+    )
     p.add_argument("--no-policy", action="store_true", help="skip the policy-only jax rows")
-    p.add_argument("--data", default="", help="comma list of hdf5,device: the full step fed from an HDF5 file "
-                   "by the host loader and from device memory (train.data_on_device), side by side")
+    p.add_argument(
+        "--data",
+        default="",
+        help="comma list of hdf5,device: the full step fed from an HDF5 file "
+        "by the host loader and from device memory (train.data_on_device), side by side",
+    )
     p.add_argument("--data-batches", default="64,512", help="per-device batches of the --data rows")
-    p.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
-                   help="config override, e.g. --override model.dropout=0.0 (repeatable)")
+    p.add_argument(
+        "--override",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config override, e.g. --override model.dropout=0.0 (repeatable)",
+    )
     args = p.parse_args(argv)
 
-    jax.config.update("jax_default_matmul_precision", "tensorfloat32" if args.matmul_precision == "tf32" else "float32")
+    jax.config.update(
+        "jax_default_matmul_precision",
+        "tensorfloat32" if args.matmul_precision == "tf32" else "float32",
+    )
     rows = []
 
-    def emit(row):  # print each row as soon as it is measured: a time limit then loses only the rest
+    def emit(
+        row,
+    ):  # print each row as soon as it is measured: a time limit then loses only the rest
         if not rows:
-            print(f"\ntrain-step throughput: task {args.task}, {args.dtype}, matmul {args.matmul_precision}, "
-                  f"per-device batch {args.batch}, "
-                  f"{args.steps} timed steps after {args.warmup} warm-up")
+            print(
+                f"\ntrain-step throughput: task {args.task}, {args.dtype}, matmul {args.matmul_precision}, "
+                f"per-device batch {args.batch}, "
+                f"{args.steps} timed steps after {args.warmup} warm-up"
+            )
             print(HEADER)
         rows.append(row)
         print(_format_row(row), flush=True)
@@ -376,26 +445,53 @@ def main(argv=None):
         inputs = policy_inputs(cfg, args.batch)
         if not args.no_full:
             gbs, dt = bench_jax_full(cfg, args)
-            emit(("jax " + jax.__version__, f"{jax_dev} x{jax.device_count()}", name, "full", gbs, dt))
+            emit(
+                (
+                    "jax " + jax.__version__,
+                    f"{jax_dev} x{jax.device_count()}",
+                    name,
+                    "full",
+                    gbs,
+                    dt,
+                )
+            )
         if not args.no_policy:
             dt = bench_jax_policy(cfg, args, inputs)
             emit(("jax " + jax.__version__, jax_dev, name, "policy", args.batch, dt))
         modes = _common.names(args.data)
         if modes:
             import tempfile
+
             batches = _common.ints(args.data_batches)
             with tempfile.TemporaryDirectory(prefix="bench_train_") as tmp:
                 t0 = time.perf_counter()
-                path = write_synthetic_hdf5(cfg, os.path.join(tmp, "bench.h5"),
-                                            4 * max(batches) * jax.device_count() * int(cfg.train.grad_accum_steps))
-                print(f"benchmark file {path}: {os.path.getsize(path) / 2 ** 30:.2f} GiB written in "
-                      f"{time.perf_counter() - t0:.1f} s", flush=True)
+                path = write_synthetic_hdf5(
+                    cfg,
+                    os.path.join(tmp, "bench.h5"),
+                    4 * max(batches) * jax.device_count() * int(cfg.train.grad_accum_steps),
+                )
+                print(
+                    f"benchmark file {path}: {os.path.getsize(path) / 2**30:.2f} GiB written in "
+                    f"{time.perf_counter() - t0:.1f} s",
+                    flush=True,
+                )
                 for b in batches:
                     for mode in modes:
                         if mode not in ("hdf5", "device"):
-                            raise SystemExit(f"error: --data takes hdf5 and/or device, got {mode!r}")
+                            raise SystemExit(
+                                f"error: --data takes hdf5 and/or device, got {mode!r}"
+                            )
                         gbs, dt, load = bench_jax_data(cfg, args, path, b, mode)
-                        emit(("jax " + jax.__version__, f"{jax_dev} x{jax.device_count()}", name, mode, gbs, dt))
+                        emit(
+                            (
+                                "jax " + jax.__version__,
+                                f"{jax_dev} x{jax.device_count()}",
+                                name,
+                                mode,
+                                gbs,
+                                dt,
+                            )
+                        )
                         if mode == "device":
                             print(f"  (device load {load:.1f} s)", flush=True)
     torch_note = None
@@ -403,12 +499,23 @@ def main(argv=None):
         try:
             import torch
         except ImportError:
-            torch_note = "torch not installed: twin skipped (pip install torch; benchmark-only dependency)"
+            torch_note = (
+                "torch not installed: twin skipped (pip install torch; benchmark-only dependency)"
+            )
         else:
             cfg = make_config(args, "transformer")
             dt, tdev, tver = bench_torch(cfg, args, policy_inputs(cfg, args.batch))
             name = torch.cuda.get_device_name() if tdev == "cuda" else "cpu"
-            emit((f"torch {tver} (compile)", f"{tdev}:{name}", "transformer", "policy", args.batch, dt))
+            emit(
+                (
+                    f"torch {tver} (compile)",
+                    f"{tdev}:{name}",
+                    "transformer",
+                    "policy",
+                    args.batch,
+                    dt,
+                )
+            )
 
     jt = [r for r in rows if r[0].startswith("jax") and r[2] == "transformer" and r[3] == "policy"]
     tt = [r for r in rows if r[0].startswith("torch")]

@@ -24,7 +24,9 @@ from ml_collections import config_dict
 
 TASKS = ("pick", "box_push", "change_hands", "knot_tying")
 KNOT_TYING_SUBTASKS = ("pick_up", "grasp", "pull_out", "release_and_pick")
-FULL_EPISODES = "full"  # KnotTying config arg: one policy on full-episode demonstrations (every step)
+FULL_EPISODES = (
+    "full"  # KnotTying config arg: one policy on full-episode demonstrations (every step)
+)
 
 
 class ConfigError(ValueError):
@@ -215,8 +217,10 @@ def load_config(spec: str) -> ml_collections.ConfigDict:
     """Load ``path/to/file.py[:arg]`` by calling its ``get_config(arg)``."""
     path, _, arg = spec.partition(":")
     if not path.endswith(".py") or not os.path.isfile(path):
-        raise ConfigError(f"config file {path!r} not found; pass e.g. "
-                          f"--config experiments/configs/pick.py[:smoke]")
+        raise ConfigError(
+            f"config file {path!r} not found; pass e.g. "
+            f"--config experiments/configs/pick.py[:smoke]"
+        )
     name = "_dail_config_" + os.path.splitext(os.path.basename(path))[0]
     spec_ = importlib.util.spec_from_file_location(name, path)
     mod = importlib.util.module_from_spec(spec_)
@@ -262,16 +266,22 @@ def set_override(cfg: ml_collections.ConfigDict, dotted: str, text: str) -> None
     for k in keys[:-1]:
         if k not in node or not isinstance(node[k], ml_collections.ConfigDict):
             where = ".".join(walked) or "the config"
-            raise ConfigError(f"unknown config key {dotted!r}: {k!r} is not a section of {where}; "
-                              f"valid keys: {_valid_keys(node)}")
+            raise ConfigError(
+                f"unknown config key {dotted!r}: {k!r} is not a section of {where}; "
+                f"valid keys: {_valid_keys(node)}"
+            )
         node = node[k]
         walked.append(k)
     leaf = keys[-1]
     if leaf not in node:
         where = ".".join(walked) or "the config"
-        raise ConfigError(f"unknown config key {dotted!r}; valid keys in {where}: {_valid_keys(node)}")
+        raise ConfigError(
+            f"unknown config key {dotted!r}; valid keys in {where}: {_valid_keys(node)}"
+        )
     if isinstance(node[leaf], ml_collections.ConfigDict):
-        raise ConfigError(f"{dotted!r} is a section, not a field; set one of: {_valid_keys(node[leaf])}")
+        raise ConfigError(
+            f"{dotted!r} is a section, not a field; set one of: {_valid_keys(node[leaf])}"
+        )
     current = node[leaf]
     value = _parse_value(text, current)
     try:
@@ -279,7 +289,9 @@ def set_override(cfg: ml_collections.ConfigDict, dotted: str, text: str) -> None
             setattr(node, leaf, value)
     except (TypeError, ValueError) as e:
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
-        raise ConfigError(f"bad value {text!r} for {dotted} (currently {current!r}): {msg}") from None
+        raise ConfigError(
+            f"bad value {text!r} for {dotted} (currently {current!r}): {msg}"
+        ) from None
 
 
 def parse_command_line(argv: Sequence[str], extra: Sequence[str] = ("workdir",)):
@@ -293,8 +305,10 @@ def parse_command_line(argv: Sequence[str], extra: Sequence[str] = ("workdir",))
     while i < len(args):
         a = args[i]
         if not a.startswith("--"):
-            raise ConfigError(f"unexpected argument {a!r}; use --config SPEC, --config.KEY=VALUE"
-                              + "".join(f", --{e} VALUE" for e in extra))
+            raise ConfigError(
+                f"unexpected argument {a!r}; use --config SPEC, --config.KEY=VALUE"
+                + "".join(f", --{e} VALUE" for e in extra)
+            )
         name, eq, value = a[2:].partition("=")
         if not eq:
             if i + 1 >= len(args):
@@ -304,12 +318,14 @@ def parse_command_line(argv: Sequence[str], extra: Sequence[str] = ("workdir",))
         if name == "config":
             spec = value
         elif name.startswith("config."):
-            overrides.append((name[len("config."):], value))
+            overrides.append((name[len("config.") :], value))
         elif name in extra:
             extras[name] = value
         else:
-            raise ConfigError(f"unknown flag --{name}; valid: --config, --config.KEY"
-                              + "".join(f", --{e}" for e in extra))
+            raise ConfigError(
+                f"unknown flag --{name}; valid: --config, --config.KEY"
+                + "".join(f", --{e}" for e in extra)
+            )
         i += 1
     if spec is None:
         raise ConfigError("missing --config; e.g. --config experiments/configs/pick.py:smoke")
@@ -322,6 +338,7 @@ def parse_command_line(argv: Sequence[str], extra: Sequence[str] = ("workdir",))
 def check_config(cfg: ml_collections.ConfigDict) -> None:
     """Values a run cannot start with, before any data is read or program compiled (ConfigError,
     one line naming the --config.KEY to change)."""
+
     def need(ok, key, value, what):
         if not ok:
             raise ConfigError(f"--config.{key} must be {what}, got {value!r}")
@@ -330,18 +347,34 @@ def check_config(cfg: ml_collections.ConfigDict) -> None:
     for key in ("batch_size_per_device", "eval_batch_size_per_device", "grad_accum_steps"):
         if key in t:
             need(int(t[key]) >= 1, f"train.{key}", t[key], ">= 1")
-    need(int(t.num_epochs) >= 1 or int(t.max_steps) >= 1, "train.num_epochs", t.num_epochs,
-         ">= 1 (or set train.max_steps >= 1)")
+    need(
+        int(t.num_epochs) >= 1 or int(t.max_steps) >= 1,
+        "train.num_epochs",
+        t.num_epochs,
+        ">= 1 (or set train.max_steps >= 1)",
+    )
     need(int(t.max_steps) >= 0, "train.max_steps", t.max_steps, ">= 0 (0: num_epochs decides)")
     need(int(d.image_size) >= 8, "dataset.image_size", d.image_size, ">= 8 pixels")
-    need(1 <= int(m.crop_size) <= int(d.image_size), "model.crop_size", m.crop_size,
-         f"between 1 and dataset.image_size ({d.image_size}): the crop is a window of the image")
+    need(
+        1 <= int(m.crop_size) <= int(d.image_size),
+        "model.crop_size",
+        m.crop_size,
+        f"between 1 and dataset.image_size ({d.image_size}): the crop is a window of the image",
+    )
     need(0.0 <= float(d.val_fraction) < 1.0, "dataset.val_fraction", d.val_fraction, "in [0, 1)")
-    need(d.get("label", "command") in ("command", "realised"), "dataset.label", d.get("label"),
-         "'command' or 'realised' (data.LABELS)")
+    need(
+        d.get("label", "command") in ("command", "realised"),
+        "dataset.label",
+        d.get("label"),
+        "'command' or 'realised' (data.LABELS)",
+    )
     if m.name == "transformer":
-        need(int(m.num_heads) >= 1 and int(m.d_model) % int(m.num_heads) == 0, "model.num_heads", m.num_heads,
-             f">= 1 and divide model.d_model ({m.d_model})")
+        need(
+            int(m.num_heads) >= 1 and int(m.d_model) % int(m.num_heads) == 0,
+            "model.num_heads",
+            m.num_heads,
+            f">= 1 and divide model.d_model ({m.d_model})",
+        )
 
 
 def main_guard(fn, argv=None):
@@ -357,8 +390,9 @@ def main_guard(fn, argv=None):
 MODEL_ARGS = ("transformer", "baseline", "baseline_gap")
 
 
-def task_config(task: str, arg: str | None, mlp_hidden: int = 200,
-                subtasks: Sequence[str] = ()) -> ml_collections.ConfigDict:
+def task_config(
+    task: str, arg: str | None, mlp_hidden: int = 200, subtasks: Sequence[str] = ()
+) -> ml_collections.ConfigDict:
     """Shared body of experiments/configs/<task>.py.
 
     ``arg`` is a comma list of: ``smoke``, a model name (transformer, baseline,
@@ -371,8 +405,10 @@ def task_config(task: str, arg: str | None, mlp_hidden: int = 200,
     if subtasks:
         chosen = [p for p in parts if p in datasets]
         if len(chosen) != 1:
-            raise ConfigError(f"{task} needs exactly one subtask dataset, e.g. {task}.py:{subtasks[0]}, or "
-                              f"{task}.py:{FULL_EPISODES} (one policy on full episodes); valid: {', '.join(datasets)}")
+            raise ConfigError(
+                f"{task} needs exactly one subtask dataset, e.g. {task}.py:{subtasks[0]}, or "
+                f"{task}.py:{FULL_EPISODES} (one policy on full episodes); valid: {', '.join(datasets)}"
+            )
         name = f"{task}/{chosen[0]}"
     c = base_config(task, name, mlp_hidden=mlp_hidden)
     if subtasks and chosen[0] != FULL_EPISODES:

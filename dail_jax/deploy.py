@@ -86,29 +86,37 @@ def seal_metadata(meta: dict) -> bytes:
     field = f'"{METADATA_HASH_KEY}": "{_UNSEALED}"'.encode()
     if text.count(field) != 1:
         raise ArtifactError(f"cannot seal the metadata: {METADATA_HASH_KEY} must occur once")
-    return text.replace(field, f'"{METADATA_HASH_KEY}": "{hashlib.sha256(text).hexdigest()}"'.encode())
+    return text.replace(
+        field, f'"{METADATA_HASH_KEY}": "{hashlib.sha256(text).hexdigest()}"'.encode()
+    )
 
 
 def verify_metadata(mpath: str, raw: bytes) -> None:
     """Refuse (one line) a ``metadata.json`` whose bytes are not the ones ``seal_metadata`` wrote."""
     found = _HASH_FIELD.findall(raw)
     if len(found) != 1:
-        raise ArtifactError(f"{mpath} has {'no' if not found else 'more than one'} {METADATA_HASH_KEY} "
-                            f"entry, so its task, control_dt_s and statistics cannot be checked; re-export the artifact")
+        raise ArtifactError(
+            f"{mpath} has {'no' if not found else 'more than one'} {METADATA_HASH_KEY} "
+            f"entry, so its task, control_dt_s and statistics cannot be checked; re-export the artifact"
+        )
     start, end = _HASH_FIELD.search(raw).span(1)
     got = hashlib.sha256(raw[:start] + _UNSEALED.encode() + raw[end:]).hexdigest()
     if got != found[0].decode():
-        raise ArtifactError(f"{mpath} was edited or is corrupt: sha256 {got[:16]}... != {found[0].decode()[:16]}... "
-                            f"recorded in it (task, control_dt_s, statistics and the payload hash are all covered); "
-                            f"re-export the artifact")
+        raise ArtifactError(
+            f"{mpath} was edited or is corrupt: sha256 {got[:16]}... != {found[0].decode()[:16]}... "
+            f"recorded in it (task, control_dt_s, statistics and the payload hash are all covered); "
+            f"re-export the artifact"
+        )
 
 
 def check_task(meta: dict, task: str | None, force: bool = False, where: str = "artifact") -> None:
     """Refuse (one line) to run an artifact on another task than it was exported for, unless ``force``."""
     if task is None or force or task == meta.get("task"):
         return
-    raise ArtifactError(f"{where} was exported for task {meta.get('task')!r}, not {task!r}; pass --task "
-                        f"{meta.get('task')} (or --force to run it on {task!r} anyway)")
+    raise ArtifactError(
+        f"{where} was exported for task {meta.get('task')!r}, not {task!r}; pass --task "
+        f"{meta.get('task')} (or --force to run it on {task!r} anyway)"
+    )
 
 
 def read_metadata(path: str) -> dict:
@@ -116,20 +124,28 @@ def read_metadata(path: str) -> dict:
     sha256 (no payload read)."""
     mpath = os.path.join(path, METADATA_FILE)
     if not os.path.isdir(path):
-        raise ArtifactError(f"artifact directory {path!r} not found; export one with "
-                            f"python -m experiments.export --checkpoint RUN --out {path}")
+        raise ArtifactError(
+            f"artifact directory {path!r} not found; export one with "
+            f"python -m experiments.export --checkpoint RUN --out {path}"
+        )
     if not os.path.isfile(mpath):
-        raise ArtifactError(f"{mpath} missing: {path!r} is not an exported policy "
-                            f"(python -m experiments.export writes one)")
+        raise ArtifactError(
+            f"{mpath} missing: {path!r} is not an exported policy "
+            f"(python -m experiments.export writes one)"
+        )
     with open(mpath, "rb") as f:
         raw = f.read()
     try:
         meta = json.loads(raw)
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ArtifactError(f"{mpath} is not valid JSON ({e.msg if hasattr(e, 'msg') else e}); "
-                            f"re-export the artifact") from None
+        raise ArtifactError(
+            f"{mpath} is not valid JSON ({e.msg if hasattr(e, 'msg') else e}); "
+            f"re-export the artifact"
+        ) from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT_NAME:
-        raise ArtifactError(f"{mpath} is not a {FORMAT_NAME} artifact (format={meta.get('format') if isinstance(meta, dict) else None!r})")
+        raise ArtifactError(
+            f"{mpath} is not a {FORMAT_NAME} artifact (format={meta.get('format') if isinstance(meta, dict) else None!r})"
+        )
     check_version(meta.get("format_version"), mpath)
     verify_metadata(mpath, raw)
     return meta
@@ -142,10 +158,12 @@ def check_version(v, where: str = "artifact") -> None:
         raise ArtifactError(f"{where}: bad format_version {v!r}; expected 'MAJOR.MINOR'") from None
     ours = format_version_string()
     if major != FORMAT_VERSION[0] or minor > FORMAT_VERSION[1]:
-        raise ArtifactError(f"incompatible artifact format_version {major}.{minor} in {where}: this "
-                            f"runtime reads {FORMAT_VERSION[0]}.0-{ours}; re-export the checkpoint with "
-                            f"this dail_jax version or use the dail_jax that wrote it "
-                            f"({'newer' if (major, minor) > FORMAT_VERSION else 'older'})")
+        raise ArtifactError(
+            f"incompatible artifact format_version {major}.{minor} in {where}: this "
+            f"runtime reads {FORMAT_VERSION[0]}.0-{ours}; re-export the checkpoint with "
+            f"this dail_jax version or use the dail_jax that wrote it "
+            f"({'newer' if (major, minor) > FORMAT_VERSION else 'older'})"
+        )
 
 
 def verify_payload(path: str, meta: dict) -> str:
@@ -161,8 +179,10 @@ def verify_payload(path: str, meta: dict) -> str:
         raise ArtifactError(f"payload {ppath} missing; re-export the artifact")
     got = sha256_file(ppath)
     if got != rec.get("sha256"):
-        raise ArtifactError(f"payload {ppath} is tampered or corrupt: sha256 {got[:16]}... != "
-                            f"{str(rec.get('sha256'))[:16]}... recorded in {METADATA_FILE}; re-export it")
+        raise ArtifactError(
+            f"payload {ppath} is tampered or corrupt: sha256 {got[:16]}... != "
+            f"{str(rec.get('sha256'))[:16]}... recorded in {METADATA_FILE}; re-export it"
+        )
     return ppath
 
 
@@ -183,12 +203,16 @@ class _StableHLOBackend:
             self._exp = jax.export.deserialize(blob)
         except Exception as e:  # flatbuffer / version errors from jax
             msg = str(e).splitlines()[0] if str(e) else type(e).__name__
-            raise ArtifactError(f"cannot deserialize {payload} with jax {jax.__version__}: {msg}") from None
+            raise ArtifactError(
+                f"cannot deserialize {payload} with jax {jax.__version__}: {msg}"
+            ) from None
         platform = jax.default_backend()  # "cpu" | "gpu" | "tpu"; export names GPUs "cuda" / "rocm"
         names = {"gpu": ("cuda", "rocm")}.get(platform, (platform,))
         if not any(n in self._exp.platforms for n in names):
-            raise ArtifactError(f"{payload} was lowered for {', '.join(self._exp.platforms)}, "
-                                f"not for this machine's {platform!r}; re-export with that platform")
+            raise ArtifactError(
+                f"{payload} was lowered for {', '.join(self._exp.platforms)}, "
+                f"not for this machine's {platform!r}; re-export with that platform"
+            )
         self._call = jax.jit(self._exp.call)
         self._device_get = jax.device_get
 
@@ -219,7 +243,9 @@ class _OnnxBackend:
         self._out = [o.name for o in self._sess.get_outputs()]
 
     def __call__(self, image, left, right):
-        return tuple(self._sess.run(self._out, {"image": image, "left_state": left, "right_state": right}))
+        return tuple(
+            self._sess.run(self._out, {"image": image, "left_state": left, "right_state": right})
+        )
 
 
 # --------------------------------------------------------------------------- command + rules
@@ -308,8 +334,13 @@ class _Timer:
         out = {}
         for k, v in self.samples.items():
             a = np.asarray(v)
-            out[k] = {"n": int(a.size), "mean": float(a.mean()), "p50": float(np.percentile(a, 50)),
-                      "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+            out[k] = {
+                "n": int(a.size),
+                "mean": float(a.mean()),
+                "p50": float(np.percentile(a, 50)),
+                "p99": float(np.percentile(a, 99)),
+                "max": float(a.max()),
+            }
         return out
 
 
@@ -341,9 +372,17 @@ class Policy:
 
     # ------------------------------------------------------------------ loading
     @classmethod
-    def load(cls, path: str, *, release_rule: bool | ReleaseRule | None = None,
-             onnx_threads: int | None = None, onnx_providers=None, warmup: bool = True,
-             task: str | None = None, force_task: bool = False) -> "Policy":
+    def load(
+        cls,
+        path: str,
+        *,
+        release_rule: bool | ReleaseRule | None = None,
+        onnx_threads: int | None = None,
+        onnx_providers=None,
+        warmup: bool = True,
+        task: str | None = None,
+        force_task: bool = False,
+    ) -> "Policy":
         """Verify (format version, metadata and payload sha256) and load an artifact directory.
 
         ``release_rule``: None = on iff the artifact's task is knot_tying; True/False force it;
@@ -356,8 +395,11 @@ class Policy:
         check_task(meta, task, force_task, where=f"artifact {path}")
         payload = verify_payload(path, meta)
         fmt = meta["payload"]["format"]
-        backend = (_StableHLOBackend(payload) if fmt == "stablehlo"
-                   else _OnnxBackend(payload, onnx_threads, onnx_providers))
+        backend = (
+            _StableHLOBackend(payload)
+            if fmt == "stablehlo"
+            else _OnnxBackend(payload, onnx_threads, onnx_providers)
+        )
         if release_rule is None:
             release_rule = meta.get("task") == "knot_tying"
         if release_rule is True:
@@ -390,17 +432,25 @@ class Policy:
         want = self.image_shape
         lead = "(B, " if batched else "("
         if image.dtype != np.uint8:
-            raise InputError(f"image must be uint8 RGB {lead}{', '.join(map(str, want))}), got dtype "
-                             f"{image.dtype}; convert with (img * 255).round().astype(np.uint8)")
+            raise InputError(
+                f"image must be uint8 RGB {lead}{', '.join(map(str, want))}), got dtype "
+                f"{image.dtype}; convert with (img * 255).round().astype(np.uint8)"
+            )
         ishape = image.shape[1:] if batched else image.shape
         if ishape != want or (batched and image.ndim != 4):
-            raise InputError(f"image must have shape {lead}{', '.join(map(str, want))}) (head_left RGB, "
-                             f"as exported), got {image.shape}; resize the camera image to {want[1]}x{want[0]}")
+            raise InputError(
+                f"image must have shape {lead}{', '.join(map(str, want))}) (head_left RGB, "
+                f"as exported), got {image.shape}; resize the camera image to {want[1]}x{want[0]}"
+            )
         for name, s in (("left_state", left), ("right_state", right)):
             sshape = s.shape[1:] if batched else s.shape
-            if sshape != (ARM_STATE_DIM,) or (batched and (s.ndim != 2 or s.shape[0] != image.shape[0])):
-                raise InputError(f"{name} must have shape {lead}{ARM_STATE_DIM}) = [x y z cos a sin a cos b "
-                                 f"sin b cos g sin g g] (world frame, deg), got {s.shape}")
+            if sshape != (ARM_STATE_DIM,) or (
+                batched and (s.ndim != 2 or s.shape[0] != image.shape[0])
+            ):
+                raise InputError(
+                    f"{name} must have shape {lead}{ARM_STATE_DIM}) = [x y z cos a sin a cos b "
+                    f"sin b cos g sin g g] (world frame, deg), got {s.shape}"
+                )
             if not np.all(np.isfinite(s)):
                 raise InputError(f"{name} contains NaN/inf: {s.tolist()}")
         f32 = lambda x: np.ascontiguousarray(x, np.float32)
@@ -435,12 +485,24 @@ class Policy:
             released = True
         grip = np.where(close, self.gripper_close_cmd_deg, grip)
         t3 = time.perf_counter()
-        timing = {"preprocess": (t1 - t0) * 1e3, "infer": (t2 - t1) * 1e3,
-                  "postprocess": (t3 - t2) * 1e3, "total": (t3 - t0) * 1e3}
+        timing = {
+            "preprocess": (t1 - t0) * 1e3,
+            "infer": (t2 - t1) * 1e3,
+            "postprocess": (t3 - t2) * 1e3,
+            "total": (t3 - t0) * 1e3,
+        }
         self._timer.add(timing)
-        return Command(tcp_pos=pos, tcp_euler=euler, gripper_deg=grip, close=close,
-                       gaze=np.asarray(outs["gaze"][0], np.float64), action=action,
-                       gripper_prob=1.0 / (1.0 + np.exp(-logit)), released=released, timing_ms=timing)
+        return Command(
+            tcp_pos=pos,
+            tcp_euler=euler,
+            gripper_deg=grip,
+            close=close,
+            gaze=np.asarray(outs["gaze"][0], np.float64),
+            action=action,
+            gripper_prob=1.0 / (1.0 + np.exp(-logit)),
+            released=released,
+            timing_ms=timing,
+        )
 
 
 def describe(meta: dict) -> str:
@@ -449,10 +511,28 @@ def describe(meta: dict) -> str:
     ins = ", ".join(f"{i['name']} {i['dtype']}{tuple(i['shape'])}" for i in meta["inputs"])
     outs = ", ".join(f"{o['name']}{tuple(o['shape'])}" for o in meta["outputs"])
     size = p.get("bytes", 0) / 1e6
-    return (f"{meta.get('task')}/{meta.get('model')} {p['format']} ({size:.2f} MB, sha256 {p['sha256'][:12]}), "
-            f"format {meta['format_version']}, dail_jax {meta.get('dail_jax_version')}; in: {ins}; out: {outs}")
+    return (
+        f"{meta.get('task')}/{meta.get('model')} {p['format']} ({size:.2f} MB, sha256 {p['sha256'][:12]}), "
+        f"format {meta['format_version']}, dail_jax {meta.get('dail_jax_version')}; in: {ins}; out: {outs}"
+    )
 
 
-__all__ = ["ArtifactError", "InputError", "Command", "Policy", "ReleaseRule", "read_metadata",
-           "verify_payload", "verify_metadata", "seal_metadata", "check_task", "sha256_file", "FORMAT_VERSION", "FORMATS", "INPUT_NAMES", "OUTPUT_NAMES",
-           "ATTENTION_OUTPUT", "describe"]
+__all__ = [
+    "ArtifactError",
+    "InputError",
+    "Command",
+    "Policy",
+    "ReleaseRule",
+    "read_metadata",
+    "verify_payload",
+    "verify_metadata",
+    "seal_metadata",
+    "check_task",
+    "sha256_file",
+    "FORMAT_VERSION",
+    "FORMATS",
+    "INPUT_NAMES",
+    "OUTPUT_NAMES",
+    "ATTENTION_OUTPUT",
+    "describe",
+]

@@ -80,15 +80,20 @@ def make_step(config, params, norm, attention: bool = False):
     ``params`` / ``norm`` are closed over, so tracing bakes them in as constants.
     """
     if attention and config.model.name != "transformer":
-        raise ExportError(f"--attention needs the transformer policy; this checkpoint is {config.model.name!r}")
+        raise ExportError(
+            f"--attention needs the transformer policy; this checkpoint is {config.model.name!r}"
+        )
     infer = make_infer(config)
     params = jax.tree.map(lambda x: jnp.asarray(x, jnp.asarray(x).dtype), params)
     norm = {k: jnp.asarray(np.asarray(v, np.float32)) for k, v in norm.items()}
 
     def step(image, left_state, right_state):
         out = infer(params, image, left_state, right_state, norm, return_attention=attention)
-        res = (out["gaze"].astype(jnp.float32), out["action"].astype(jnp.float32),
-               out["gripper_logit"].astype(jnp.float32))
+        res = (
+            out["gaze"].astype(jnp.float32),
+            out["action"].astype(jnp.float32),
+            out["gripper_logit"].astype(jnp.float32),
+        )
         if attention:
             res = res + (rollout_jnp(out["attention"]),)
         return res
@@ -100,28 +105,51 @@ def io_spec(config, attention: bool) -> tuple[list, list]:
     """Input/output records for metadata.json: name, shape (b = symbolic batch), dtype, units."""
     s = int(config.dataset.image_size)
     b = BATCH_DIM
-    arm_units = ("world frame: [x y z (m), cos a, sin a, cos b, sin b, cos g, sin g "
-                 "(extrinsic XYZ Euler), gripper angle g (deg, 0 = closed, 60 = open)]")
+    arm_units = (
+        "world frame: [x y z (m), cos a, sin a, cos b, sin b, cos g, sin g "
+        "(extrinsic XYZ Euler), gripper angle g (deg, 0 = closed, 60 = open)]"
+    )
     inputs = [
-        {"name": "image", "shape": [b, s, s, 3], "dtype": "uint8",
-         "units": "head_left RGB, 0-255, row 0 = top"},
+        {
+            "name": "image",
+            "shape": [b, s, s, 3],
+            "dtype": "uint8",
+            "units": "head_left RGB, 0-255, row 0 = top",
+        },
         {"name": "left_state", "shape": [b, 10], "dtype": "float32", "units": arm_units},
         {"name": "right_state", "shape": [b, 10], "dtype": "float32", "units": arm_units},
     ]
     outputs = [
-        {"name": "gaze", "shape": [b, 2], "dtype": "float32",
-         "units": "normalised image coords [x = column / W, y = row / H] of the image, clipped to [0, 1]"},
-        {"name": "action", "shape": [b, ACTION_DIM], "dtype": "float32",
-         "units": "per arm [dx dy dz (m), dalpha dbeta dgamma (rad, extrinsic XYZ), dg (deg)], "
-                  "left then right; denormalised; next state minus current state"},
-        {"name": "gripper_logit", "shape": [b, GRIPPER_DIM], "dtype": "float32",
-         "units": "logit of the binary close signal [left, right]; > 0 = close"},
+        {
+            "name": "gaze",
+            "shape": [b, 2],
+            "dtype": "float32",
+            "units": "normalised image coords [x = column / W, y = row / H] of the image, clipped to [0, 1]",
+        },
+        {
+            "name": "action",
+            "shape": [b, ACTION_DIM],
+            "dtype": "float32",
+            "units": "per arm [dx dy dz (m), dalpha dbeta dgamma (rad, extrinsic XYZ), dg (deg)], "
+            "left then right; denormalised; next state minus current state",
+        },
+        {
+            "name": "gripper_logit",
+            "shape": [b, GRIPPER_DIM],
+            "dtype": "float32",
+            "units": "logit of the binary close signal [left, right]; > 0 = close",
+        },
     ]
     if attention:
-        outputs.append({"name": deploy.ATTENTION_OUTPUT, "shape": [b, NUM_TOKENS, NUM_TOKENS],
-                        "dtype": "float32",
-                        "units": "attention rollout (query rows sum to 1); tokens 0 image, 1-2 gaze, "
-                                 "3-12 left arm, 13-22 right arm"})
+        outputs.append(
+            {
+                "name": deploy.ATTENTION_OUTPUT,
+                "shape": [b, NUM_TOKENS, NUM_TOKENS],
+                "dtype": "float32",
+                "units": "attention rollout (query rows sum to 1); tokens 0 image, 1-2 gaze, "
+                "3-12 left arm, 13-22 right arm",
+            }
+        )
     return inputs, outputs
 
 
@@ -130,16 +158,21 @@ def io_spec(config, attention: bool) -> tuple[list, list]:
 
 def _arg_specs(config, batch):
     s = int(config.dataset.image_size)
-    return (jax.ShapeDtypeStruct((batch, s, s, 3), jnp.uint8),
-            jax.ShapeDtypeStruct((batch, 10), jnp.float32),
-            jax.ShapeDtypeStruct((batch, 10), jnp.float32))
+    return (
+        jax.ShapeDtypeStruct((batch, s, s, 3), jnp.uint8),
+        jax.ShapeDtypeStruct((batch, 10), jnp.float32),
+        jax.ShapeDtypeStruct((batch, 10), jnp.float32),
+    )
 
 
 def serialize_stablehlo(step, config, platforms=("cpu", "cuda")) -> tuple[bytes, dict]:
-    b, = jax.export.symbolic_shape(BATCH_DIM)
+    (b,) = jax.export.symbolic_shape(BATCH_DIM)
     exp = jax.export.export(jax.jit(step), platforms=tuple(platforms))(*_arg_specs(config, b))
-    info = {"platforms": list(exp.platforms), "jax_version": jax.__version__,
-            "calling_convention_version": int(exp.calling_convention_version)}
+    info = {
+        "platforms": list(exp.platforms),
+        "jax_version": jax.__version__,
+        "calling_convention_version": int(exp.calling_convention_version),
+    }
     return bytes(exp.serialize()), info
 
 
@@ -147,14 +180,25 @@ def serialize_onnx(step, config, attention: bool, opset: int = ONNX_OPSET) -> tu
     try:
         import jax2onnx
     except ImportError:
-        raise ExportError("--format onnx needs jax2onnx and onnxruntime: pip install -e '.[export]'") from None
+        raise ExportError(
+            "--format onnx needs jax2onnx and onnxruntime: pip install -e '.[export]'"
+        ) from None
     with quiet_loggers("onnx_ir", "onnx_ir.serde", "jax2onnx"):
-        model = jax2onnx.to_onnx(step, inputs=list(_arg_specs(config, BATCH_DIM)), model_name="dail_jax_policy",
-                                 opset=opset, input_names=list(deploy.INPUT_NAMES),
-                                 output_names=list(output_names(attention)))
+        model = jax2onnx.to_onnx(
+            step,
+            inputs=list(_arg_specs(config, BATCH_DIM)),
+            model_name="dail_jax_policy",
+            opset=opset,
+            input_names=list(deploy.INPUT_NAMES),
+            output_names=list(output_names(attention)),
+        )
     import importlib.metadata as md
 
-    info = {"opset": opset, "jax2onnx_version": md.version("jax2onnx"), "jax_version": jax.__version__}
+    info = {
+        "opset": opset,
+        "jax2onnx_version": md.version("jax2onnx"),
+        "jax_version": jax.__version__,
+    }
     return model.SerializeToString(), info
 
 
@@ -203,9 +247,16 @@ def make_policy_at_gaze(config, params, norm, attention: bool = False):
     def at_gaze(image, gaze, left, right):
         img = to_float_image(image)
         state = jnp.concatenate([gaze, left, right], axis=-1).astype(jnp.float32)
-        out = policy.apply(params["policy"], foveate(img, gaze, crop_size), normalize_state(state, norm),
-                           return_attention=attention)
-        res = {"action": denormalize_action(out["action"], norm), "gripper_logit": out["gripper_logit"]}
+        out = policy.apply(
+            params["policy"],
+            foveate(img, gaze, crop_size),
+            normalize_state(state, norm),
+            return_attention=attention,
+        )
+        res = {
+            "action": denormalize_action(out["action"], norm),
+            "gripper_logit": out["gripper_logit"],
+        }
         if attention:
             res["attention"] = out["attention"]
         return res
@@ -213,8 +264,9 @@ def make_policy_at_gaze(config, params, norm, attention: bool = False):
     return at_gaze
 
 
-def compare(fn_a, fn_b, config, norm, names, batch_sizes=CHECK_BATCH_SIZES, seed: int = 0,
-            at_gaze=None) -> tuple[dict, dict]:
+def compare(
+    fn_a, fn_b, config, norm, names, batch_sizes=CHECK_BATCH_SIZES, seed: int = 0, at_gaze=None
+) -> tuple[dict, dict]:
     """Max |a - b| per output over random inputs at each batch size.
 
     Returns (end_to_end, conditioned): ``conditioned`` has gaze end to end and action /
@@ -228,7 +280,9 @@ def compare(fn_a, fn_b, config, norm, names, batch_sizes=CHECK_BATCH_SIZES, seed
         for n, a, b in zip(names, outs_a, fn_b(*args)):
             b = np.asarray(b)
             if a.shape != b.shape:
-                raise ExportError(f"output {n}: shape {a.shape} != reference {b.shape} at batch {bsz}")
+                raise ExportError(
+                    f"output {n}: shape {a.shape} != reference {b.shape} at batch {bsz}"
+                )
             err[n] = max(err[n], float(np.max(np.abs(a.astype(np.float64) - b))))
         if at_gaze is not None:
             got = dict(zip(names, outs_a))
@@ -243,12 +297,20 @@ def compare(fn_a, fn_b, config, norm, names, batch_sizes=CHECK_BATCH_SIZES, seed
 
 
 def _jsonable_config(config) -> dict:
-    return json.loads(config.to_json_best_effort()) if hasattr(config, "to_json_best_effort") else dict(config)
+    return (
+        json.loads(config.to_json_best_effort())
+        if hasattr(config, "to_json_best_effort")
+        else dict(config)
+    )
 
 
 def _sim_constants() -> dict:
-    return {"gripper_open_deg": float(C.GRIPPER_OPEN_DEG), "gripper_close_cmd_deg": float(C.GRIPPER_CLOSE_CMD_DEG),
-            "control_dt_s": float(C.CONTROL_DT), "policy_camera": C.POLICY_CAMERA}
+    return {
+        "gripper_open_deg": float(C.GRIPPER_OPEN_DEG),
+        "gripper_close_cmd_deg": float(C.GRIPPER_CLOSE_CMD_DEG),
+        "control_dt_s": float(C.CONTROL_DT),
+        "policy_camera": C.POLICY_CAMERA,
+    }
 
 
 def is_artifact(path: str) -> bool:
@@ -265,9 +327,20 @@ def check_out(out: str, force: bool = False) -> str:
     return io.check_output(out, own=is_artifact, force=force, tool="experiments.export")
 
 
-def export_policy(config, params, norm, out: str, fmt: str = "stablehlo", *, attention: bool = False,
-                  source: dict | None = None, tolerance: float = 1e-4, force: bool = False,
-                  platforms=("cpu", "cuda"), progress=None) -> dict:
+def export_policy(
+    config,
+    params,
+    norm,
+    out: str,
+    fmt: str = "stablehlo",
+    *,
+    attention: bool = False,
+    source: dict | None = None,
+    tolerance: float = 1e-4,
+    force: bool = False,
+    platforms=("cpu", "cuda"),
+    progress=None,
+) -> dict:
     """Serialise, check against ``infer``, and write ``out/{model.*, metadata.json}``. Returns metadata.
 
     ``progress(stage)`` (optional) is called before each of: serialize, check, write.
@@ -289,13 +362,21 @@ def export_policy(config, params, norm, out: str, fmt: str = "stablehlo", *, att
         blob, info = serialize_onnx(step, config, attention)
     progress("check")
     ref = jax.jit(step)
-    err, cond = compare(run_payload(fmt, blob), lambda *a: tuple(np.asarray(x) for x in ref(*a)), config, norm,
-                        names, at_gaze=make_policy_at_gaze(config, params, norm))
+    err, cond = compare(
+        run_payload(fmt, blob),
+        lambda *a: tuple(np.asarray(x) for x in ref(*a)),
+        config,
+        norm,
+        names,
+        at_gaze=make_policy_at_gaze(config, params, norm),
+    )
     checked = {**cond, **{k: v for k, v in err.items() if k not in cond}}
     worst = max(checked.values())
     if not np.isfinite(worst) or worst > tolerance:
-        raise ExportError(f"{fmt} payload differs from the in-framework infer by {worst:.3g} "
-                          f"(> tolerance {tolerance:g}) in {max(checked, key=checked.get)}; nothing written")
+        raise ExportError(
+            f"{fmt} payload differs from the in-framework infer by {worst:.3g} "
+            f"(> tolerance {tolerance:g}) in {max(checked, key=checked.get)}; nothing written"
+        )
 
     progress("write")
     inputs, outputs = io_spec(config, attention)
@@ -309,58 +390,101 @@ def export_policy(config, params, norm, out: str, fmt: str = "stablehlo", *, att
             "format": deploy.FORMAT_NAME,
             "format_version": deploy.format_version_string(),
             "dail_jax_version": dail_jax.__version__,
-            "created_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            "created_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(
+                timespec="seconds"
+            ),
             "task": str(config.task),
             "model": str(config.model.name),
-            "payload": {"format": fmt, "file": fname, "sha256": deploy.sha256_file(os.path.join(tmp, fname)),
-                        "bytes": len(blob), "params": "baked into the graph as constants",
-                        "symbolic_batch": BATCH_DIM, **info},
+            "payload": {
+                "format": fmt,
+                "file": fname,
+                "sha256": deploy.sha256_file(os.path.join(tmp, fname)),
+                "bytes": len(blob),
+                "params": "baked into the graph as constants",
+                "symbolic_batch": BATCH_DIM,
+                **info,
+            },
             "inputs": inputs,
             "outputs": outputs,
             "constants": _sim_constants(),
             "norm": {k: [float(x) for x in v] for k, v in norm.items()},
             "config": _jsonable_config(config),
             "source": source or {},
-            "check": {"reference": "dail_jax.models.pipeline.make_infer (jit, float32)",
-                      "batch_sizes": list(CHECK_BATCH_SIZES), "inputs": "uniform uint8 noise images, "
-                      "states ~ N(state_mean, state_std)", "max_abs_err": err,
-                      "max_abs_err_at_artifact_gaze": cond, "tolerance": tolerance,
-                      "tolerance_applies_to": "max_abs_err_at_artifact_gaze (+ attention_rollout end to end)",
-                      "runtime": "onnxruntime CPU" if fmt == "onnx" else f"jax.export.deserialize ({jax.default_backend()})"},
+            "check": {
+                "reference": "dail_jax.models.pipeline.make_infer (jit, float32)",
+                "batch_sizes": list(CHECK_BATCH_SIZES),
+                "inputs": "uniform uint8 noise images, states ~ N(state_mean, state_std)",
+                "max_abs_err": err,
+                "max_abs_err_at_artifact_gaze": cond,
+                "tolerance": tolerance,
+                "tolerance_applies_to": "max_abs_err_at_artifact_gaze (+ attention_rollout end to end)",
+                "runtime": "onnxruntime CPU"
+                if fmt == "onnx"
+                else f"jax.export.deserialize ({jax.default_backend()})",
+            },
         }
         with open(os.path.join(tmp, deploy.METADATA_FILE), "wb") as f:
-            f.write(deploy.seal_metadata(meta))  # its own sha256 inside: every byte is checked on load
+            f.write(
+                deploy.seal_metadata(meta)
+            )  # its own sha256 inside: every byte is checked on load
     return meta
 
 
 def load_checkpoint(checkpoint: str, which: str = "best"):
     """(config, params, norm, source) from a training run directory (dail_jax.train's orbax layout)."""
     if not os.path.isdir(checkpoint):
-        raise ExportError(f"checkpoint run directory {checkpoint!r} not found; pass the --workdir of a "
-                          f"training run (it holds checkpoints/best and checkpoints/latest)")
+        raise ExportError(
+            f"checkpoint run directory {checkpoint!r} not found; pass the --workdir of a "
+            f"training run (it holds checkpoints/best and checkpoints/latest)"
+        )
     try:
         state, meta = restore_checkpoint(checkpoint, which=which)
     except FileNotFoundError as e:
         raise ExportError(str(e).splitlines()[0] + " (try --which latest)") from None
     except CheckpointError:  # one line naming the step and what to do
         raise
-    except Exception as e:  # a corrupt or incomplete orbax directory: the storage library's own error
-        raise ExportError(f"cannot restore the {which} checkpoint of {checkpoint}: {type(e).__name__}: "
-                          f"{(str(e).splitlines() or [''])[0][:200]} (delete that step or try --which "
-                          f"{'latest' if which == 'best' else 'best'})") from None
+    except (
+        Exception
+    ) as e:  # a corrupt or incomplete orbax directory: the storage library's own error
+        raise ExportError(
+            f"cannot restore the {which} checkpoint of {checkpoint}: {type(e).__name__}: "
+            f"{(str(e).splitlines() or [''])[0][:200]} (delete that step or try --which "
+            f"{'latest' if which == 'best' else 'best'})"
+        ) from None
     cfg = config_from_meta(meta)
     norm = state.get("norm") or {k: np.asarray(v, np.float32) for k, v in meta["norm"].items()}
-    source = {"checkpoint": os.path.abspath(checkpoint), "which": which, "step": meta.get("step"),
-              "epoch": meta.get("epoch"), "dataset": meta.get("dataset"), "val": meta.get("val")}
+    source = {
+        "checkpoint": os.path.abspath(checkpoint),
+        "which": which,
+        "step": meta.get("step"),
+        "epoch": meta.get("epoch"),
+        "dataset": meta.get("dataset"),
+        "val": meta.get("val"),
+    }
     return cfg, state["params"], norm, source
 
 
-def export_checkpoint(checkpoint: str, out: str, fmt: str = "stablehlo", *, which: str = "best",
-                      **kw) -> dict:
+def export_checkpoint(
+    checkpoint: str, out: str, fmt: str = "stablehlo", *, which: str = "best", **kw
+) -> dict:
     check_out(out, kw.get("force", False))  # before the restore
     cfg, params, norm, source = load_checkpoint(checkpoint, which)
     return export_policy(cfg, params, norm, out, fmt, source=source, **kw)
 
 
-__all__ = ["ExportError", "export_policy", "is_artifact", "check_out", "export_checkpoint", "load_checkpoint", "make_step", "rollout_jnp",
-           "io_spec", "compare", "make_policy_at_gaze", "random_inputs", "run_payload", "output_names"]
+__all__ = [
+    "ExportError",
+    "export_policy",
+    "is_artifact",
+    "check_out",
+    "export_checkpoint",
+    "load_checkpoint",
+    "make_step",
+    "rollout_jnp",
+    "io_spec",
+    "compare",
+    "make_policy_at_gaze",
+    "random_inputs",
+    "run_payload",
+    "output_names",
+]

@@ -28,10 +28,15 @@ def mdn_nll(mu, sigma, rho, log_p, target, sigma_min: float = 1e-4, rho_max: flo
     rho = jnp.clip(rho, -rho_max, rho_max)
     d = (target[:, None, :] - mu) / sigma
     dx, dy = d[..., 0], d[..., 1]
-    one_m_r2 = 1.0 - rho ** 2
-    z = dx ** 2 + dy ** 2 - 2.0 * rho * dx * dy
-    log_n = (-LOG_2PI - jnp.log(sigma[..., 0]) - jnp.log(sigma[..., 1])
-             - 0.5 * jnp.log(one_m_r2) - z / (2.0 * one_m_r2))
+    one_m_r2 = 1.0 - rho**2
+    z = dx**2 + dy**2 - 2.0 * rho * dx * dy
+    log_n = (
+        -LOG_2PI
+        - jnp.log(sigma[..., 0])
+        - jnp.log(sigma[..., 1])
+        - 0.5 * jnp.log(one_m_r2)
+        - z / (2.0 * one_m_r2)
+    )
     return -jax.scipy.special.logsumexp(log_p + log_n, axis=-1)
 
 
@@ -52,11 +57,11 @@ def policy_loss(pred, target, gripper_logit, gripper_target, weights, eps: float
     """
     w = weights
     diff = pred - target
-    l2 = jnp.sum(diff ** 2, axis=-1)
+    l2 = jnp.sum(diff**2, axis=-1)
     l1 = jnp.sum(jnp.abs(diff), axis=-1)
     # Norms with an epsilon inside the sqrt: finite gradients at a zero vector.
-    pn = jnp.sqrt(jnp.sum(pred ** 2, axis=-1) + eps)
-    tn = jnp.sqrt(jnp.sum(target ** 2, axis=-1) + eps)
+    pn = jnp.sqrt(jnp.sum(pred**2, axis=-1) + eps)
+    tn = jnp.sqrt(jnp.sum(target**2, axis=-1) + eps)
     cos = jnp.sum(pred * target, axis=-1) / (pn * tn)
     ang = jnp.arccos(jnp.clip(cos, -1.0 + eps, 1.0 - eps))
     # BCE from logits: softplus(x) - y x = -[y log s(x) + (1 - y) log(1 - s(x))].

@@ -52,12 +52,16 @@ class LoopStats:
 
     period_s: float
     realtime: bool
-    cycle_ms: list = dataclasses.field(default_factory=list)  # read + act + send (the work of a cycle)
+    cycle_ms: list = dataclasses.field(
+        default_factory=list
+    )  # read + act + send (the work of a cycle)
     act_ms: list = dataclasses.field(default_factory=list)  # Policy.act alone
     io_ms: list = dataclasses.field(default_factory=list)  # robot reads + sends
     jitter_ms: list = dataclasses.field(default_factory=list)  # cycle start - scheduled start
     missed: int = 0  # cycles whose work overran the period (the next deadline was missed)
-    released_at: list = dataclasses.field(default_factory=list)  # steps where the release rule fired
+    released_at: list = dataclasses.field(
+        default_factory=list
+    )  # steps where the release rule fired
     wall_s: float = 0.0
 
     @property
@@ -68,30 +72,64 @@ class LoopStats:
         def s(v):
             a = np.asarray(v, np.float64)
             if a.size == 0:
-                return {"mean": float("nan"), "p50": float("nan"), "p99": float("nan"), "max": float("nan")}
-            return {"mean": float(a.mean()), "p50": float(np.percentile(a, 50)),
-                    "p99": float(np.percentile(a, 99)), "max": float(a.max())}
-        return {"steps": self.steps, "period_ms": self.period_s * 1e3, "realtime": self.realtime,
-                "missed_deadlines": self.missed, "wall_s": self.wall_s,
-                "achieved_hz": self.steps / self.wall_s if self.wall_s > 0 else float("nan"),
-                "cycle": s(self.cycle_ms), "act": s(self.act_ms), "io": s(self.io_ms),
-                "jitter": s(self.jitter_ms)}
+                return {
+                    "mean": float("nan"),
+                    "p50": float("nan"),
+                    "p99": float("nan"),
+                    "max": float("nan"),
+                }
+            return {
+                "mean": float(a.mean()),
+                "p50": float(np.percentile(a, 50)),
+                "p99": float(np.percentile(a, 99)),
+                "max": float(a.max()),
+            }
+
+        return {
+            "steps": self.steps,
+            "period_ms": self.period_s * 1e3,
+            "realtime": self.realtime,
+            "missed_deadlines": self.missed,
+            "wall_s": self.wall_s,
+            "achieved_hz": self.steps / self.wall_s if self.wall_s > 0 else float("nan"),
+            "cycle": s(self.cycle_ms),
+            "act": s(self.act_ms),
+            "io": s(self.io_ms),
+            "jitter": s(self.jitter_ms),
+        }
 
     def table(self) -> str:
         m = self.summary()
-        lines = [f"{m['steps']} steps at {1e3 / m['period_ms']:.0f} Hz ({'real time' if self.realtime else 'as fast as possible'}): "
-                 f"{m['missed_deadlines']} missed deadlines, {m['wall_s']:.2f} s wall, {m['achieved_hz']:.2f} Hz achieved",
-                 f"{'ms':<28}{'mean':>9}{'p50':>9}{'p99':>9}{'max':>9}"]
-        for key, label in (("act", "Policy.act"), ("io", "robot read + send"), ("cycle", "cycle (read+act+send)"),
-                           ("jitter", "start jitter")):
+        lines = [
+            f"{m['steps']} steps at {1e3 / m['period_ms']:.0f} Hz ({'real time' if self.realtime else 'as fast as possible'}): "
+            f"{m['missed_deadlines']} missed deadlines, {m['wall_s']:.2f} s wall, {m['achieved_hz']:.2f} Hz achieved",
+            f"{'ms':<28}{'mean':>9}{'p50':>9}{'p99':>9}{'max':>9}",
+        ]
+        for key, label in (
+            ("act", "Policy.act"),
+            ("io", "robot read + send"),
+            ("cycle", "cycle (read+act+send)"),
+            ("jitter", "start jitter"),
+        ):
             r = m[key]
-            lines.append(f"{label:<28}{r['mean']:>9.2f}{r['p50']:>9.2f}{r['p99']:>9.2f}{r['max']:>9.2f}")
+            lines.append(
+                f"{label:<28}{r['mean']:>9.2f}{r['p50']:>9.2f}{r['p99']:>9.2f}{r['max']:>9.2f}"
+            )
         return "\n".join(lines)
 
 
-def run_loop(policy, robot: Robot, steps: int, *, period_s: float | None = None, realtime: bool = True,
-             on_step: Callable | None = None, progress: bool = False,
-             clock: Callable[[], float] = time.perf_counter, sleep: Callable[[float], None] = time.sleep) -> LoopStats:
+def run_loop(
+    policy,
+    robot: Robot,
+    steps: int,
+    *,
+    period_s: float | None = None,
+    realtime: bool = True,
+    on_step: Callable | None = None,
+    progress: bool = False,
+    clock: Callable[[], float] = time.perf_counter,
+    sleep: Callable[[float], None] = time.sleep,
+) -> LoopStats:
     """Run ``steps`` control cycles: read -> ``policy.act`` -> send, at ``period_s`` (default: the artifact's 0.1 s).
 
     Deadlines are absolute (start + k * period), so per-cycle jitter does not accumulate.

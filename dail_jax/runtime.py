@@ -48,17 +48,17 @@ CPU_SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler"
 
 
 def add_xla_flags(flags: str, unless: str, environ=os.environ) -> None:
-  """Appends ``flags`` to ``XLA_FLAGS`` unless ``unless`` already appears there (the user's
-  setting wins). XLA reads XLA_FLAGS once, when JAX creates a backend, so call this before the
-  first JAX computation; afterwards it changes nothing."""
-  current = environ.get("XLA_FLAGS", "")
-  if unless not in current:
-    environ["XLA_FLAGS"] = f"{current} {flags}".strip()
+    """Appends ``flags`` to ``XLA_FLAGS`` unless ``unless`` already appears there (the user's
+    setting wins). XLA reads XLA_FLAGS once, when JAX creates a backend, so call this before the
+    first JAX computation; afterwards it changes nothing."""
+    current = environ.get("XLA_FLAGS", "")
+    if unless not in current:
+        environ["XLA_FLAGS"] = f"{current} {flags}".strip()
 
 
 def setup_xla(environ=os.environ) -> None:
-  """The XLA flags every dail_jax process runs with (today: XLA:CPU's scheduler off, see above)."""
-  add_xla_flags(f"{CPU_SCHEDULER_FLAG}=false", unless=CPU_SCHEDULER_FLAG, environ=environ)
+    """The XLA flags every dail_jax process runs with (today: XLA:CPU's scheduler off, see above)."""
+    add_xla_flags(f"{CPU_SCHEDULER_FLAG}=false", unless=CPU_SCHEDULER_FLAG, environ=environ)
 
 
 # ---------------------------------------------------------------------------- the compile cache
@@ -67,18 +67,18 @@ CACHE_SWITCH = "DAIL_JAX_COMPILE_CACHE"  # 0 / false / off: no persistent cache
 
 
 def use_compile_cache(environ=os.environ) -> str | None:
-  """Point JAX's persistent compilation cache at ``$XDG_CACHE_HOME/dail_jax/jax`` (default
-  ``~/.cache``) unless ``JAX_COMPILATION_CACHE_DIR`` is already set (it wins) or
-  ``DAIL_JAX_COMPILE_CACHE=0``. Returns the directory in use, or None. Call it before JAX is
-  imported; after that it changes nothing."""
-  if environ.get(CACHE_SWITCH, "1").strip().lower() in ("0", "false", "off", "no"):
-    return None
-  if "JAX_COMPILATION_CACHE_DIR" in environ:
-    return environ["JAX_COMPILATION_CACHE_DIR"] or None
-  base = environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-  path = os.path.join(base, "dail_jax", "jax")
-  environ["JAX_COMPILATION_CACHE_DIR"] = path  # JAX keeps programs that took >= 1 s to compile
-  return path
+    """Point JAX's persistent compilation cache at ``$XDG_CACHE_HOME/dail_jax/jax`` (default
+    ``~/.cache``) unless ``JAX_COMPILATION_CACHE_DIR`` is already set (it wins) or
+    ``DAIL_JAX_COMPILE_CACHE=0``. Returns the directory in use, or None. Call it before JAX is
+    imported; after that it changes nothing."""
+    if environ.get(CACHE_SWITCH, "1").strip().lower() in ("0", "false", "off", "no"):
+        return None
+    if "JAX_COMPILATION_CACHE_DIR" in environ:
+        return environ["JAX_COMPILATION_CACHE_DIR"] or None
+    base = environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    path = os.path.join(base, "dail_jax", "jax")
+    environ["JAX_COMPILATION_CACHE_DIR"] = path  # JAX keeps programs that took >= 1 s to compile
+    return path
 
 
 # ------------------------------------------------------------------------- third-party noise
@@ -88,71 +88,74 @@ WARP_MESSAGES = ("Failed to import warp:", "Failed to import mujoco_warp:")
 
 
 def _filtered_stdout(text: str) -> str:
-  return "".join(line for line in text.splitlines(keepends=True) if not line.startswith(WARP_MESSAGES))
+    return "".join(
+        line for line in text.splitlines(keepends=True) if not line.startswith(WARP_MESSAGES)
+    )
 
 
 class _QuietLoader(importlib.abc.Loader):
-  """Wraps the real loader of ``mujoco.mjx.warp``: runs it with stdout captured and filtered."""
+    """Wraps the real loader of ``mujoco.mjx.warp``: runs it with stdout captured and filtered."""
 
-  def __init__(self, loader):
-    self._loader = loader
+    def __init__(self, loader):
+        self._loader = loader
 
-  def __getattr__(self, name):  # get_resource_reader, is_package, ...: the real loader's
-    return getattr(self._loader, name)
+    def __getattr__(self, name):  # get_resource_reader, is_package, ...: the real loader's
+        return getattr(self._loader, name)
 
-  def create_module(self, spec):
-    return self._loader.create_module(spec)
+    def create_module(self, spec):
+        return self._loader.create_module(spec)
 
-  def exec_module(self, module):
-    buf = io.StringIO()
-    try:
-      with contextlib.redirect_stdout(buf):
-        self._loader.exec_module(module)
-    finally:
-      sys.stdout.write(_filtered_stdout(buf.getvalue()))
+    def exec_module(self, module):
+        buf = io.StringIO()
+        try:
+            with contextlib.redirect_stdout(buf):
+                self._loader.exec_module(module)
+        finally:
+            sys.stdout.write(_filtered_stdout(buf.getvalue()))
 
 
 class _QuietFinder(importlib.abc.MetaPathFinder):
-  def find_spec(self, fullname, path, target=None):
-    if fullname != WARP_MODULE:
-      return None
-    spec = importlib.machinery.PathFinder.find_spec(fullname, path)
-    if spec is not None and spec.loader is not None:
-      spec.loader = _QuietLoader(spec.loader)
-    return spec
+    def find_spec(self, fullname, path, target=None):
+        if fullname != WARP_MODULE:
+            return None
+        spec = importlib.machinery.PathFinder.find_spec(fullname, path)
+        if spec is not None and spec.loader is not None:
+            spec.loader = _QuietLoader(spec.loader)
+        return spec
 
 
 def quiet_mjx_warp() -> None:
-  """Install the hook (idempotent); a no-op once ``mujoco.mjx.warp`` has been imported."""
-  if WARP_MODULE in sys.modules or any(isinstance(f, _QuietFinder) for f in sys.meta_path):
-    return
-  sys.meta_path.insert(0, _QuietFinder())
+    """Install the hook (idempotent); a no-op once ``mujoco.mjx.warp`` has been imported."""
+    if WARP_MODULE in sys.modules or any(isinstance(f, _QuietFinder) for f in sys.meta_path):
+        return
+    sys.meta_path.insert(0, _QuietFinder())
 
 
 @contextlib.contextmanager
 def quiet_loggers(*names: str, level: int = logging.ERROR):
-  """Raise the named loggers to ``level`` for the block, then restore their levels.
+    """Raise the named loggers to ``level`` for the block, then restore their levels.
 
-  Why: orbax logs "Given directory is read only" (absl, WARNING) for every read-only restore,
-  and jax2onnx/onnx_ir log per-op notices during export; both buried real messages in
-  ``make run`` and the reproduce log.
-  """
-  old = [(n, logging.getLogger(n).level) for n in names]
-  for n in names:
-    logging.getLogger(n).setLevel(level)
-  try:
-    yield
-  finally:
-    for n, lvl in old:
-      logging.getLogger(n).setLevel(lvl)
+    Why: orbax logs "Given directory is read only" (absl, WARNING) for every read-only restore,
+    and jax2onnx/onnx_ir log per-op notices during export; both buried real messages in
+    ``make run`` and the reproduce log.
+    """
+    old = [(n, logging.getLogger(n).level) for n in names]
+    for n in names:
+        logging.getLogger(n).setLevel(level)
+    try:
+        yield
+    finally:
+        for n, lvl in old:
+            logging.getLogger(n).setLevel(lvl)
 
 
 # ------------------------------------------------------------------------------- entry points
 
+
 def setup(compile_cache: bool = True) -> None:
-  """What a CLI process needs before it imports MJX or computes with JAX: the MJX Warp hook, the
-  persistent compile cache (``compile_cache``) and the XLA flags. Idempotent."""
-  quiet_mjx_warp()  # MJX's "Failed to import warp" stdout lines would precede our one-line errors
-  if compile_cache:
-    use_compile_cache()  # a second run of the same config loads its compiled programs
-  setup_xla()
+    """What a CLI process needs before it imports MJX or computes with JAX: the MJX Warp hook, the
+    persistent compile cache (``compile_cache``) and the XLA flags. Idempotent."""
+    quiet_mjx_warp()  # MJX's "Failed to import warp" stdout lines would precede our one-line errors
+    if compile_cache:
+        use_compile_cache()  # a second run of the same config loads its compiled programs
+    setup_xla()

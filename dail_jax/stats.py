@@ -38,7 +38,9 @@ def paired_difference(a, b, z: float = _Z95):
     a = np.asarray(a, bool)
     b = np.asarray(b, bool)
     if a.shape != b.shape or a.ndim != 1:
-        raise ValueError(f"paired outcomes must be two equal 1-d arrays; got {a.shape} and {b.shape}")
+        raise ValueError(
+            f"paired outcomes must be two equal 1-d arrays; got {a.shape} and {b.shape}"
+        )
     n = a.size
     if n == 0:
         return {"diff": float("nan"), "ci95": [float("nan")] * 2, "a_only": 0, "b_only": 0}
@@ -59,7 +61,12 @@ def paired_difference(a, b, z: float = _Z95):
     d = pa - pb
     dl = math.sqrt(max(0.0, (pa - la) ** 2 - 2 * phi * (pa - la) * (ub - pb) + (ub - pb) ** 2))
     du = math.sqrt(max(0.0, (ua - pa) ** 2 - 2 * phi * (ua - pa) * (pb - lb) + (pb - lb) ** 2))
-    return {"diff": d, "ci95": [max(-1.0, d - dl), min(1.0, d + du)], "a_only": a_only, "b_only": b_only}
+    return {
+        "diff": d,
+        "ci95": [max(-1.0, d - dl), min(1.0, d + du)],
+        "a_only": a_only,
+        "b_only": b_only,
+    }
 
 
 def median_iqr(x):

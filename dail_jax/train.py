@@ -71,10 +71,14 @@ class CheckpointError(ValueError):
     and its directory and says what to do."""
 
 
-def damaged_checkpoint(step: int, directory: str, error: BaseException, fix: str) -> CheckpointError:
+def damaged_checkpoint(
+    step: int, directory: str, error: BaseException, fix: str
+) -> CheckpointError:
     cause = (str(error).strip().splitlines() or [""])[0][:120]
-    return CheckpointError(f"checkpoint step {step} in {directory} is incomplete or corrupt: {fix} "
-                           f"({type(error).__name__}: {cause})")
+    return CheckpointError(
+        f"checkpoint step {step} in {directory} is incomplete or corrupt: {fix} "
+        f"({type(error).__name__}: {cause})"
+    )
 
 
 class TrainingInterrupted(KeyboardInterrupt):
@@ -83,8 +87,10 @@ class TrainingInterrupted(KeyboardInterrupt):
 
     def __init__(self, step: int, checkpoint: int | None, signum: int):
         self.step, self.checkpoint, self.signum = step, checkpoint, signum
-        super().__init__(f"interrupted at step {step}; latest checkpoint "
-                         f"{'none' if checkpoint is None else checkpoint}; rerun the same command to resume")
+        super().__init__(
+            f"interrupted at step {step}; latest checkpoint "
+            f"{'none' if checkpoint is None else checkpoint}; rerun the same command to resume"
+        )
 
 
 def log(msg: str) -> None:
@@ -94,6 +100,7 @@ def log(msg: str) -> None:
 
 # ----------------------------------------------------------------------------- optimiser
 
+
 def lr_schedule(ocfg, total_steps: int):
     """Linear warm-up (optional) then constant (paper) or cosine decay to 0 at ``total_steps``."""
     warm = int(ocfg.warmup_steps)
@@ -102,7 +109,9 @@ def lr_schedule(ocfg, total_steps: int):
     elif ocfg.schedule == "cosine":
         main = optax.cosine_decay_schedule(ocfg.lr, max(int(total_steps) - warm, 1))
     else:
-        raise TrainConfigError(f"optim.schedule {ocfg.schedule!r} is not supported; use constant or cosine")
+        raise TrainConfigError(
+            f"optim.schedule {ocfg.schedule!r} is not supported; use constant or cosine"
+        )
     if warm > 0:
         return optax.join_schedules([optax.linear_schedule(0.0, ocfg.lr, warm), main], [warm])
     return main
@@ -120,18 +129,27 @@ def make_optimizer(cfg, total_steps: int) -> optax.GradientTransformation:
 
 # ----------------------------------------------------------------------------- state
 
+
 def init_state(cfg, data: TrainData, tx) -> dict:
     """Fresh train state (host numpy arrays); a pure function of cfg.seed and the data's stats."""
     key = jax.random.PRNGKey(int(cfg.seed))
     k_gaze, k_policy, k_train = jax.random.split(key, 3)
-    params = {"gaze": get_model("gaze_mdn", cfg).init(k_gaze),
-              "policy": get_model(cfg.model.name, cfg).init(k_policy)}
+    params = {
+        "gaze": get_model("gaze_mdn", cfg).init(k_gaze),
+        "policy": get_model(cfg.model.name, cfg).init(k_policy),
+    }
     opt_state = jax.tree.map(np.asarray, tx.init(params))
-    return {"params": params, "opt_state": opt_state, "step": np.zeros((), np.int32),
-            "rng": np.asarray(k_train), "norm": {k: np.asarray(v, np.float32) for k, v in data.norm.items()}}
+    return {
+        "params": params,
+        "opt_state": opt_state,
+        "step": np.zeros((), np.int32),
+        "rng": np.asarray(k_train),
+        "norm": {k: np.asarray(v, np.float32) for k, v in data.norm.items()},
+    }
 
 
 # ----------------------------------------------------------------------------- steps
+
 
 def make_loss_fn(cfg):
     """losses(params, batch, norm, train, rng) -> dict of per-sample (B,) arrays."""
@@ -139,8 +157,12 @@ def make_loss_fn(cfg):
     policy = get_model(cfg.model.name, cfg)
     crop_size = int(cfg.model.crop_size)
     lc = cfg.loss
-    weights = {"l2": float(lc.l2), "l1": float(lc.l1), "angular": float(lc.angular),
-               "gripper": float(lc.gripper)}
+    weights = {
+        "l2": float(lc.l2),
+        "l1": float(lc.l1),
+        "angular": float(lc.angular),
+        "gripper": float(lc.gripper),
+    }
     w_gaze, w_policy = float(lc.gaze), float(lc.policy)
     aug = float(cfg.train.get("gaze_aug_px", 0.0)) / float(cfg.dataset.image_size)
 
@@ -159,10 +181,22 @@ def make_loss_fn(cfg):
             state_n = normalize_state(batch["state"].at[:, :2].set(gaze), norm)
         crop = foveate(batch["image"], gaze, crop_size) / 255.0
         out = policy.apply(params["policy"], crop, state_n, train=train, rng=rng)
-        pl = losses.policy_loss(out["action"], normalize_action(batch["action"], norm),
-                                out["gripper_logit"], batch["gripper_close"], weights)
-        return {"loss": w_gaze * nll + w_policy * pl["total"], "gaze_nll": nll, "policy": pl["total"],
-                "l2": pl["l2"], "l1": pl["l1"], "angular": pl["angular"], "bce": pl["bce"]}
+        pl = losses.policy_loss(
+            out["action"],
+            normalize_action(batch["action"], norm),
+            out["gripper_logit"],
+            batch["gripper_close"],
+            weights,
+        )
+        return {
+            "loss": w_gaze * nll + w_policy * pl["total"],
+            "gaze_nll": nll,
+            "policy": pl["total"],
+            "l2": pl["l2"],
+            "l1": pl["l1"],
+            "angular": pl["angular"],
+            "bce": pl["bce"],
+        }
 
     return loss_fn
 
@@ -195,7 +229,9 @@ def make_train_step(cfg, tx, total_steps: int, on_device: bool = False):
         if accum == 1:
             grads, metrics = grads_of(state["params"], state["norm"], batch, sub)
         else:
-            micro = jax.tree.map(lambda x: jnp.swapaxes(x.reshape((-1, accum) + x.shape[1:]), 0, 1), batch)
+            micro = jax.tree.map(
+                lambda x: jnp.swapaxes(x.reshape((-1, accum) + x.shape[1:]), 0, 1), batch
+            )
 
             def body(total, xs):
                 g, m = grads_of(state["params"], state["norm"], *xs)
@@ -228,11 +264,14 @@ def make_eval_step(cfg, on_device: bool = False):
         return sums
 
     if on_device:
-        return lambda params, norm, arrays, rows, mask: eval_step(params, norm, gather_rows(arrays, rows), mask)
+        return lambda params, norm, arrays, rows, mask: eval_step(
+            params, norm, gather_rows(arrays, rows), mask
+        )
     return eval_step
 
 
 # ----------------------------------------------------------------------------- devices
+
 
 @dataclasses.dataclass(frozen=True)
 class Parallel:
@@ -259,17 +298,25 @@ class Parallel:
     def put_replicated(self, tree):
         """Host arrays (identical on every process) -> global replicated arrays."""
         return jax.tree.map(
-            lambda x: jax.make_array_from_callback(np.shape(x), self.replicated,
-                                                   lambda idx, x=np.asarray(x): x[idx]), tree)
+            lambda x: jax.make_array_from_callback(
+                np.shape(x), self.replicated, lambda idx, x=np.asarray(x): x[idx]
+            ),
+            tree,
+        )
 
     def put_batch(self, local_batch):
         """This process's rows of a global batch -> one global array sharded along the batch."""
-        return jax.tree.map(lambda x: jax.make_array_from_process_local_data(self.batch, x), local_batch)
+        return jax.tree.map(
+            lambda x: jax.make_array_from_process_local_data(self.batch, x), local_batch
+        )
 
 
 _STEP_CACHE: dict = {}
 # train.xla_fast_compile: skip XLA's backend optimisation passes (CPU smoke runs and tests).
-FAST_COMPILE_OPTIONS = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+FAST_COMPILE_OPTIONS = {
+    "xla_backend_optimization_level": 0,
+    "xla_llvm_disable_expensive_passes": True,
+}
 
 
 def compile_steps(cfg, tx, par: Parallel, total_steps: int, on_device: bool = False):
@@ -278,25 +325,39 @@ def compile_steps(cfg, tx, par: Parallel, total_steps: int, on_device: bool = Fa
     resume, tests) don't retrace."""
     c = _config_json(cfg)
     fast = bool(cfg.train.xla_fast_compile)
-    key = (json.dumps({k: c[k] for k in ("model", "gaze", "loss", "optim")}, sort_keys=True),
-           int(total_steps), tuple(d.id for d in par.mesh.devices.flat), fast,
-           int(cfg.train.get("grad_accum_steps", 1)), bool(on_device))
+    key = (
+        json.dumps({k: c[k] for k in ("model", "gaze", "loss", "optim")}, sort_keys=True),
+        int(total_steps),
+        tuple(d.id for d in par.mesh.devices.flat),
+        fast,
+        int(cfg.train.get("grad_accum_steps", 1)),
+        bool(on_device),
+    )
     if key in _STEP_CACHE:
         return _STEP_CACHE[key]
     opts = FAST_COMPILE_OPTIONS if fast else None
-    data_in = (par.replicated, par.batch) if on_device else (par.batch,)  # (arrays, rows) or (batch,)
-    train_step = jax.jit(make_train_step(cfg, tx, total_steps, on_device),
-                         in_shardings=(par.replicated,) + data_in,
-                         out_shardings=(par.replicated, par.replicated), donate_argnums=(0,),
-                         compiler_options=opts)
-    eval_step = jax.jit(make_eval_step(cfg, on_device),
-                        in_shardings=(par.replicated, par.replicated) + data_in + (par.batch,),
-                        out_shardings=par.replicated, compiler_options=opts)
+    data_in = (
+        (par.replicated, par.batch) if on_device else (par.batch,)
+    )  # (arrays, rows) or (batch,)
+    train_step = jax.jit(
+        make_train_step(cfg, tx, total_steps, on_device),
+        in_shardings=(par.replicated,) + data_in,
+        out_shardings=(par.replicated, par.replicated),
+        donate_argnums=(0,),
+        compiler_options=opts,
+    )
+    eval_step = jax.jit(
+        make_eval_step(cfg, on_device),
+        in_shardings=(par.replicated, par.replicated) + data_in + (par.batch,),
+        out_shardings=par.replicated,
+        compiler_options=opts,
+    )
     _STEP_CACHE[key] = (train_step, eval_step)
     return train_step, eval_step
 
 
 # ----------------------------------------------------------------------------- checkpoints
+
 
 def _config_json(cfg) -> dict:
     return json.loads(cfg.to_json_best_effort())
@@ -319,12 +380,20 @@ class Checkpoints:
         common = dict(enable_async_checkpointing=False, create=True)
         self.best_by = best_by
         self.latest = ocp.CheckpointManager(
-            os.path.join(root, "latest"), item_names=("state", "meta"),
-            options=ocp.CheckpointManagerOptions(max_to_keep=keep_latest, **common))
+            os.path.join(root, "latest"),
+            item_names=("state", "meta"),
+            options=ocp.CheckpointManagerOptions(max_to_keep=keep_latest, **common),
+        )
         self.best = ocp.CheckpointManager(
-            os.path.join(root, "best"), item_names=("state", "meta"),
-            options=ocp.CheckpointManagerOptions(max_to_keep=1, best_fn=lambda m: m[best_by],
-                                                 best_mode="max" if best_by == "success" else "min", **common))
+            os.path.join(root, "best"),
+            item_names=("state", "meta"),
+            options=ocp.CheckpointManagerOptions(
+                max_to_keep=1,
+                best_fn=lambda m: m[best_by],
+                best_mode="max" if best_by == "success" else "min",
+                **common,
+            ),
+        )
 
     @staticmethod
     def _args(state, meta):
@@ -342,8 +411,12 @@ class Checkpoints:
     def restore(manager, step, like):
         """Restore ``step`` into arrays shaped and sharded like the pytree ``like``."""
         abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
-        got = manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract),
-                                                            meta=ocp.args.JsonRestore()))
+        got = manager.restore(
+            step,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
+            ),
+        )
         return got["state"], got["meta"]
 
     def close(self) -> None:
@@ -359,16 +432,21 @@ def restore_checkpoint(path: str, cfg=None, which: str = "best"):
     """
     root = os.path.join(os.path.abspath(path), "checkpoints", which)
     with quiet_loggers("absl"):  # orbax's read-only notice on every restore
-        mgr = ocp.CheckpointManager(root, item_names=("state", "meta"),
-                                    options=ocp.CheckpointManagerOptions(read_only=True))
+        mgr = ocp.CheckpointManager(
+            root, item_names=("state", "meta"), options=ocp.CheckpointManagerOptions(read_only=True)
+        )
     step = mgr.best_step() if which == "best" else mgr.latest_step()
     if step is None:
         raise FileNotFoundError(f"no {which} checkpoint under {path}/checkpoints/{which}")
     try:
-        got = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(),
-                                                        meta=ocp.args.JsonRestore()))
+        got = mgr.restore(
+            step,
+            args=ocp.args.Composite(state=ocp.args.StandardRestore(), meta=ocp.args.JsonRestore()),
+        )
     except Exception as e:  # the storage library's errors for missing, truncated or garbled files
-        raise damaged_checkpoint(step, root, e, f"delete it or pass --which {'latest' if which == 'best' else 'best'}") from e
+        raise damaged_checkpoint(
+            step, root, e, f"delete it or pass --which {'latest' if which == 'best' else 'best'}"
+        ) from e
     finally:
         mgr.close()
     return jax.tree.map(np.asarray, got["state"]), got["meta"]
@@ -380,10 +458,14 @@ PRETRAINED_META = "pretrained.json"
 
 def is_pretrained(path: str) -> bool:
     """A directory written by ``save_pretrained`` (params + meta, no optimiser state)."""
-    return os.path.isfile(os.path.join(path, PRETRAINED_PARAMS)) and os.path.isfile(os.path.join(path, PRETRAINED_META))
+    return os.path.isfile(os.path.join(path, PRETRAINED_PARAMS)) and os.path.isfile(
+        os.path.join(path, PRETRAINED_META)
+    )
 
 
-def save_pretrained(run_dir: str, out_dir: str, which: str = "best", extra: dict | None = None) -> dict:
+def save_pretrained(
+    run_dir: str, out_dir: str, which: str = "best", extra: dict | None = None
+) -> dict:
     """A small, self-contained copy of a run's checkpoint for shipping: the params and the
     normalisation statistics in one ``params.npz`` (params float16, read back as float32;
     ``/``-joined key paths) and the
@@ -391,15 +473,25 @@ def save_pretrained(run_dir: str, out_dir: str, which: str = "best", extra: dict
     No optimiser state, so it is a third of the checkpoint; it cannot be resumed, only evaluated,
     exported or fine-tuned from. Written to a temporary directory and renamed."""
     from flax import traverse_util
+
     if os.path.isdir(out_dir) and not is_pretrained(out_dir):
-        raise FileExistsError(f"{out_dir} exists and is not a pretrained checkpoint; choose another --out")
+        raise FileExistsError(
+            f"{out_dir} exists and is not a pretrained checkpoint; choose another --out"
+        )
     state, meta = restore_checkpoint(run_dir, which=which)
     # params in float16 (half the bytes; git keeps files under 2 MB), the statistics in float32
-    flat = {"params/" + "/".join(k): np.asarray(v, np.float16)
-            for k, v in traverse_util.flatten_dict(state["params"]).items()}
+    flat = {
+        "params/" + "/".join(k): np.asarray(v, np.float16)
+        for k, v in traverse_util.flatten_dict(state["params"]).items()
+    }
     flat.update({f"norm/{k}": np.asarray(v, np.float32) for k, v in state["norm"].items()})
-    doc = dict(meta, step=int(np.asarray(state["step"])), source_run=os.path.abspath(run_dir), which=which,
-               **(extra or {}))
+    doc = dict(
+        meta,
+        step=int(np.asarray(state["step"])),
+        source_run=os.path.abspath(run_dir),
+        which=which,
+        **(extra or {}),
+    )
     os.makedirs(os.path.dirname(os.path.abspath(out_dir)), exist_ok=True)
     with io.AtomicDir(out_dir) as tmp:  # the old copy is replaced only once the new one is complete
         np.savez(tmp.path(PRETRAINED_PARAMS), **flat)
@@ -412,28 +504,40 @@ def load_pretrained(path: str):
     """(state, meta) of a ``save_pretrained`` directory, as ``restore_checkpoint`` returns them
     (``state`` holds params, norm and step only)."""
     from flax import traverse_util
+
     with np.load(os.path.join(path, PRETRAINED_PARAMS)) as z:
         flat = {k: np.asarray(z[k]) for k in z.files}
     with open(os.path.join(path, PRETRAINED_META)) as f:
         meta = json.load(f)
-    params = traverse_util.unflatten_dict({tuple(k.split("/")[1:]): v.astype(np.float32) for k, v in flat.items()
-                                           if k.startswith("params/")})
+    params = traverse_util.unflatten_dict(
+        {
+            tuple(k.split("/")[1:]): v.astype(np.float32)
+            for k, v in flat.items()
+            if k.startswith("params/")
+        }
+    )
     norm = {k.split("/", 1)[1]: v for k, v in flat.items() if k.startswith("norm/")}
     return {"params": params, "norm": norm, "step": np.asarray(meta["step"], np.int32)}, meta
 
 
 def config_from_meta(meta) -> ml_collections.ConfigDict:
     """The run's config as saved in a checkpoint (lists turned back into tuples)."""
+
     def fix(d):
-        return {k: fix(v) if isinstance(v, dict) else tuple(v) if isinstance(v, list) else v
-                for k, v in d.items()}
+        return {
+            k: fix(v) if isinstance(v, dict) else tuple(v) if isinstance(v, list) else v
+            for k, v in d.items()
+        }
+
     return ml_collections.ConfigDict(fix(meta["config"]))
 
 
 # ----------------------------------------------------------------------------- loop helpers
 
-def _train_rows(data: TrainData, seed: int, start_step: int, spe: int, global_bs: int,
-                local_bs: int, proc: int) -> Iterator[np.ndarray]:
+
+def _train_rows(
+    data: TrainData, seed: int, start_step: int, spe: int, global_bs: int, local_bs: int, proc: int
+) -> Iterator[np.ndarray]:
     """This process's training rows of every step from ``start_step`` on: epoch e's order is
     epoch_order(seed, e)."""
     step = start_step
@@ -441,7 +545,9 @@ def _train_rows(data: TrainData, seed: int, start_step: int, spe: int, global_bs
         epoch, b = divmod(step, spe)
         order = epoch_order(seed, epoch, data.train.num_steps)
         for i in range(b, spe):
-            yield order[i * global_bs:(i + 1) * global_bs][proc * local_bs:(proc + 1) * local_bs].astype(np.int32)
+            yield order[i * global_bs : (i + 1) * global_bs][
+                proc * local_bs : (proc + 1) * local_bs
+            ].astype(np.int32)
         step = (epoch + 1) * spe
 
 
@@ -460,12 +566,16 @@ def data_on_device(cfg, data: TrainData, par: "Parallel") -> bool:
     validation splits in at most half of it."""
     mode = str(cfg.train.get("data_on_device", "auto")).lower()
     if mode not in DATA_ON_DEVICE:
-        raise TrainConfigError(f"train.data_on_device must be one of {', '.join(DATA_ON_DEVICE)}, got {mode!r}")
+        raise TrainConfigError(
+            f"train.data_on_device must be one of {', '.join(DATA_ON_DEVICE)}, got {mode!r}"
+        )
     if mode == "no":
         return False
     if jax.process_count() > 1:  # each process reads only its rows; the arrays would be global
         if mode == "yes":
-            raise TrainConfigError("train.data_on_device=yes is single-process only; use auto or no with train.distributed")
+            raise TrainConfigError(
+                "train.data_on_device=yes is single-process only; use auto or no with train.distributed"
+            )
         return False
     if mode == "yes":
         return True
@@ -477,7 +587,9 @@ def data_on_device(cfg, data: TrainData, par: "Parallel") -> bool:
     return limit is not None and need <= 0.5 * float(limit)
 
 
-def evaluate(eval_step, params, norm, data: TrainData, par: Parallel, per_device: int, arrays=None) -> dict:
+def evaluate(
+    eval_step, params, norm, data: TrainData, par: Parallel, per_device: int, arrays=None
+) -> dict:
     """Mean of every metric over the whole validation split (last batch padded and masked);
     ``arrays``: the split in device memory (``eval_step`` then gathers the rows itself)."""
     gbs = per_device * par.num_devices
@@ -491,9 +603,17 @@ def evaluate(eval_step, params, norm, data: TrainData, par: Parallel, per_device
         rows = np.minimum(rows, n - 1)
         sl = slice(proc * lbs, (proc + 1) * lbs)
         if arrays is not None:
-            out = eval_step(params, norm, arrays, par.put_batch(rows[sl].astype(np.int32)), par.put_batch(mask[sl]))
+            out = eval_step(
+                params,
+                norm,
+                arrays,
+                par.put_batch(rows[sl].astype(np.int32)),
+                par.put_batch(mask[sl]),
+            )
         else:
-            out = eval_step(params, norm, par.put_batch(data.val.gather(rows[sl])), par.put_batch(mask[sl]))
+            out = eval_step(
+                params, norm, par.put_batch(data.val.gather(rows[sl])), par.put_batch(mask[sl])
+            )
         sums = out if sums is None else jax.tree.map(jnp.add, sums, out)
     sums = jax.device_get(sums)
     count = float(sums.pop("count"))
@@ -515,22 +635,40 @@ class _Metrics:
         for s, m in got:
             bad = [k for k in ("loss", "grad_norm") if not math.isfinite(float(m[k]))]
             if bad:
-                where = (f"last good checkpoint: step {last_good} in {ckpt_dir}" if last_good is not None
-                         else "no checkpoint was saved yet")
+                where = (
+                    f"last good checkpoint: step {last_good} in {ckpt_dir}"
+                    if last_good is not None
+                    else "no checkpoint was saved yet"
+                )
                 raise TrainingDiverged(
                     f"{bad[0]} became {float(m[bad[0]])} at step {s}; {where}; try a lower "
-                    f"--config.optim.lr or --config.optim.grad_clip, and check the data for NaN/inf")
+                    f"--config.optim.lr or --config.optim.grad_clip, and check the data for NaN/inf"
+                )
         return got
 
 
 # Fields a resumed run may change: how long and how it is run, logged and checked, not what it
 # learns (the model, data, optimiser, schedule, losses and seed must stay as they were).
-RESUME_MAY_CHANGE = ("train.max_steps", "train.num_epochs", "train.max_seconds", "train.progress",
-                     "train.log_every", "train.checkpoint_every", "train.keep_latest", "train.eval_every",
-                     "train.eval_episodes", "train.eval_steps", "train.eval_seed", "train.eval_gaze",
-                     "train.eval_batch_size_per_device",
-                     "train.data_on_device", "train.xla_fast_compile", "train.distributed",
-                     "train.allow_config_change", "dataset.path")
+RESUME_MAY_CHANGE = (
+    "train.max_steps",
+    "train.num_epochs",
+    "train.max_seconds",
+    "train.progress",
+    "train.log_every",
+    "train.checkpoint_every",
+    "train.keep_latest",
+    "train.eval_every",
+    "train.eval_episodes",
+    "train.eval_steps",
+    "train.eval_seed",
+    "train.eval_gaze",
+    "train.eval_batch_size_per_device",
+    "train.data_on_device",
+    "train.xla_fast_compile",
+    "train.distributed",
+    "train.allow_config_change",
+    "dataset.path",
+)
 
 
 def _flat(d: dict, prefix: str = "") -> dict:
@@ -545,7 +683,11 @@ def _flat(d: dict, prefix: str = "") -> dict:
 
 # Fields younger than some checkpoints, with the value those checkpoints ran with: a saved
 # config without the field is read as having it (so their resumes compare like for like).
-FIELDS_ADDED = {"model.baseline_dropout": 0.0, "model.baseline_gap_dropout": 0.0, "dataset.label": "command"}
+FIELDS_ADDED = {
+    "model.baseline_dropout": 0.0,
+    "model.baseline_gap_dropout": 0.0,
+    "dataset.label": "command",
+}
 
 
 def config_changes(saved: dict, now: dict) -> list[str]:
@@ -560,14 +702,18 @@ def _check_resume(meta: dict, data: TrainData, cfg) -> list[str]:
     """Refuse a resume on other data or with another config (one line naming the fields);
     ``train.allow_config_change`` accepts the changes, which are returned to be recorded."""
     if meta["dataset"]["hash"] != data.hash:
-        raise TrainConfigError(f"the workdir's run was trained on {meta['dataset']['name']} "
-                         f"(hash {meta['dataset']['hash']}), not {data.name} (hash {data.hash}); "
-                         f"use a fresh --workdir")
+        raise TrainConfigError(
+            f"the workdir's run was trained on {meta['dataset']['name']} "
+            f"(hash {meta['dataset']['hash']}), not {data.name} (hash {data.hash}); "
+            f"use a fresh --workdir"
+        )
     changes = config_changes(meta["config"], _config_json(cfg))
     if changes and not bool(cfg.train.get("allow_config_change", False)):
-        raise TrainConfigError(f"the workdir's run used other config values: {'; '.join(changes)}; use a fresh "
-                         f"--workdir, the same values, or --config.train.allow_config_change=true "
-                         f"(recorded in config_changes.jsonl)")
+        raise TrainConfigError(
+            f"the workdir's run used other config values: {'; '.join(changes)}; use a fresh "
+            f"--workdir, the same values, or --config.train.allow_config_change=true "
+            f"(recorded in config_changes.jsonl)"
+        )
     return changes
 
 
@@ -604,7 +750,9 @@ class StopSignals:
 
     def restore(self) -> None:
         for s, h in self._previous.items():
-            signal.signal(s, signal.SIG_DFL if h is None else h)  # None: a handler set outside Python
+            signal.signal(
+                s, signal.SIG_DFL if h is None else h
+            )  # None: a handler set outside Python
         self._previous = {}
 
     def __enter__(self):
@@ -631,12 +779,18 @@ class ScalarLog:
         os.makedirs(logdir, exist_ok=True)
         self._writer = EventsWriter(os.path.join(logdir, "events"), f".{os.getpid()}")
         if resumed_at:
-            self._writer.write_event(Event(wall_time=time.time(), step=int(resumed_at) + 1,
-                                           session_log=SessionLog(status=SessionLog.START)))
+            self._writer.write_event(
+                Event(
+                    wall_time=time.time(),
+                    step=int(resumed_at) + 1,
+                    session_log=SessionLog(status=SessionLog.START),
+                )
+            )
 
     def add_scalar(self, tag: str, value, step: int) -> None:
-        self._writer.write_event(Event(wall_time=time.time(), step=int(step),
-                                       summary=scalar_summary(tag, float(value))))
+        self._writer.write_event(
+            Event(wall_time=time.time(), step=int(step), summary=scalar_summary(tag, float(value)))
+        )
 
     def flush(self) -> None:
         self._writer.flush()
@@ -647,7 +801,10 @@ class ScalarLog:
 
 # ----------------------------------------------------------------------------- run
 
-def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None, closed_loop=None) -> dict:
+
+def run(
+    cfg, workdir: str, *, data: TrainData | None = None, devices=None, closed_loop=None
+) -> dict:
     """Train to the end of the configured schedule, resuming from ``workdir`` if it has a run.
 
     ``closed_loop``: called as ``closed_loop(params, norm, step) -> {"success": {subtask: rate},
@@ -676,8 +833,10 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None, close
     lbs = int(t.batch_size_per_device) * par.num_local_devices * accum
     spe = data.train.num_steps // gbs
     if spe < 1:
-        raise TrainConfigError(f"the training split has {data.train.num_steps} steps, fewer than one global "
-                         f"batch of {gbs}; lower --config.train.batch_size_per_device")
+        raise TrainConfigError(
+            f"the training split has {data.train.num_steps} steps, fewer than one global "
+            f"batch of {gbs}; lower --config.train.batch_size_per_device"
+        )
     total = int(t.num_epochs) * spe
     if t.max_steps > 0:
         total = min(total, int(t.max_steps))
@@ -688,7 +847,9 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None, close
     eval_every = int(t.get("eval_every", 0))
     max_seconds = float(t.get("max_seconds", 0.0))
     if best_by == "success" and (eval_every <= 0 or closed_loop is None):
-        raise TrainConfigError("train.best_by=success needs closed-loop evaluation: set --config.train.eval_every=N (> 0)")
+        raise TrainConfigError(
+            "train.best_by=success needs closed-loop evaluation: set --config.train.eval_every=N (> 0)"
+        )
     tx = make_optimizer(cfg, total)
     on_device = data_on_device(cfg, data, par)
     train_step, eval_step = compile_steps(cfg, tx, par, total, on_device)
@@ -699,13 +860,21 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None, close
     last_saved = ckpt.latest.latest_step()
     cfg_json = _config_json(cfg)
     if cfg_json["dataset"].get("path"):  # absolute: the run can be evaluated from any directory
-        cfg_json["dataset"]["path"] = os.path.abspath(os.path.expanduser(cfg_json["dataset"]["path"]))
+        cfg_json["dataset"]["path"] = os.path.abspath(
+            os.path.expanduser(cfg_json["dataset"]["path"])
+        )
     if last_saved is not None:
         earlier = [s for s in ckpt.latest.all_steps() if s < last_saved]
-        fix = f"delete it to resume from step {max(earlier)}" if earlier else "delete it to start again"
+        fix = (
+            f"delete it to resume from step {max(earlier)}"
+            if earlier
+            else "delete it to start again"
+        )
         # the readable check first (from the checkpoint's JSON meta alone), then the restore
         try:
-            saved_meta = ckpt.latest.restore(last_saved, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+            saved_meta = ckpt.latest.restore(
+                last_saved, args=ocp.args.Composite(meta=ocp.args.JsonRestore())
+            )["meta"]
         except Exception as e:
             raise damaged_checkpoint(last_saved, ckpt_dir, e, fix) from e
         changes = _check_resume(saved_meta, data, cfg)
@@ -719,24 +888,46 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None, close
         log(f"resumed from checkpoint at step {last_saved} ({ckpt_dir})")
     step = int(jax.device_get(state["step"]))
 
-    if jax.process_index() == 0 and (last_saved is None or not os.path.exists(os.path.join(workdir, "config.json"))):
+    if jax.process_index() == 0 and (
+        last_saved is None or not os.path.exists(os.path.join(workdir, "config.json"))
+    ):
         # written once, by the run that started; a resume never rewrites it
         io.write_text(os.path.join(workdir, "config.json"), json.dumps(cfg_json, indent=2))
 
     def meta(epoch, val=None):
-        return {"config": cfg_json, "dataset": {"name": data.name, "hash": data.hash},
-                "norm": {k: [float(x) for x in v] for k, v in data.norm.items()},
-                "step": step, "epoch": epoch, "val": val, "num_devices": par.num_devices,
-                "global_batch": gbs, "grad_accum_steps": accum}
+        return {
+            "config": cfg_json,
+            "dataset": {"name": data.name, "hash": data.hash},
+            "norm": {k: [float(x) for x in v] for k, v in data.norm.items()},
+            "step": step,
+            "epoch": epoch,
+            "val": val,
+            "num_devices": par.num_devices,
+            "global_batch": gbs,
+            "grad_accum_steps": accum,
+        }
 
-    writer = ScalarLog(os.path.join(workdir, "tb"), resumed_at=step) if jax.process_index() == 0 else None
+    writer = (
+        ScalarLog(os.path.join(workdir, "tb"), resumed_at=step)
+        if jax.process_index() == 0
+        else None
+    )
     from tqdm import tqdm
-    bar = tqdm(total=total, initial=step, desc=f"train {cfg.model.name}", unit="step", dynamic_ncols=True,
-               disable=not (t.progress and jax.process_index() == 0))
-    log(f"{data.name}: {data.train.num_steps} train / {data.val.num_steps} val steps; "
+
+    bar = tqdm(
+        total=total,
+        initial=step,
+        desc=f"train {cfg.model.name}",
+        unit="step",
+        dynamic_ncols=True,
+        disable=not (t.progress and jax.process_index() == 0),
+    )
+    log(
+        f"{data.name}: {data.train.num_steps} train / {data.val.num_steps} val steps; "
         f"{par.num_devices} device(s), global batch {gbs}"
         + (f" ({accum} accumulated batches of {gbs // accum})" if accum > 1 else "")
-        + f", {spe} steps/epoch, {total} steps")
+        + f", {spe} steps/epoch, {total} steps"
+    )
 
     metrics = _Metrics()
     last = {"train": None, "val": None}
@@ -748,11 +939,14 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None, close
         dev_train = par.put_replicated(data.train.arrays())
         dev_val = par.put_replicated(data.val.arrays()) if data.val.num_steps > 0 else None
         jax.block_until_ready(dev_train)
-        gib = (data.train.nbytes(data.image_size) + data.val.nbytes(data.image_size)) / 2 ** 30
+        gib = (data.train.nbytes(data.image_size) + data.val.nbytes(data.image_size)) / 2**30
         log(f"training data in device memory: {gib:.2f} GiB in {time.perf_counter() - t0:.1f} s")
         batches = (par.put_batch(rows) for rows in _train_rows(data, *order))
     else:
-        batches = (par.put_batch(b) for b in prefetch(_train_batches(data, *order), name="dail_jax-train-prefetch"))
+        batches = (
+            par.put_batch(b)
+            for b in prefetch(_train_batches(data, *order), name="dail_jax-train-prefetch")
+        )
     t_log, step_log = time.perf_counter(), step
 
     def flush_logs():
@@ -784,10 +978,14 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None, close
             writer.add_scalar("closed_loop/success_mean", res["mean"], step)
             writer.flush()  # before the best checkpoint below
         if t.progress:
-            bar.write(f"step {step}: closed-loop success " + ", ".join(
-                f"{k} {100 * v:.0f}%" for k, v in res["success"].items()))
+            bar.write(
+                f"step {step}: closed-loop success "
+                + ", ".join(f"{k} {100 * v:.0f}%" for k, v in res["success"].items())
+            )
         if best_by == "success":
-            ckpt.save_best(step, state, meta(step // spe, last["val"]) | {"closed_loop": res}, res["mean"])
+            ckpt.save_best(
+                step, state, meta(step // spe, last["val"]) | {"closed_loop": res}, res["mean"]
+            )
 
     def save_latest(epoch, val=None):
         """The "latest" checkpoint of this step, TensorBoard flushed first: the scalars up to every
@@ -820,12 +1018,21 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None, close
                 epoch = step // spe - 1
                 val = None
                 if data.val.num_steps > 0:
-                    val = evaluate(eval_step, state["params"], state["norm"], data, par,
-                                   int(t.eval_batch_size_per_device), dev_val)
+                    val = evaluate(
+                        eval_step,
+                        state["params"],
+                        state["norm"],
+                        data,
+                        par,
+                        int(t.eval_batch_size_per_device),
+                        dev_val,
+                    )
                     last["val"] = val
                     if not math.isfinite(val["loss"]):
-                        raise TrainingDiverged(f"validation loss became {val['loss']} after epoch {epoch}; "
-                                               f"last good checkpoint: step {last_saved} in {ckpt_dir}")
+                        raise TrainingDiverged(
+                            f"validation loss became {val['loss']} after epoch {epoch}; "
+                            f"last good checkpoint: step {last_saved} in {ckpt_dir}"
+                        )
                     if writer is not None:
                         for k, v in val.items():
                             writer.add_scalar(f"val/{k}", v, step)
@@ -833,17 +1040,21 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None, close
                 if val is not None and best_by == "val_loss":
                     ckpt.save_best(step, state, meta(epoch, val), val["loss"])
                 if t.progress and val is not None:
-                    bar.write(f"epoch {epoch}: step {step} train loss {last['train']['loss']:.5g} "
-                              f"val loss {val['loss']:.5g} (policy {val['policy']:.5g}, "
-                              f"gaze nll {val['gaze_nll']:.5g})")
+                    bar.write(
+                        f"epoch {epoch}: step {step} train loss {last['train']['loss']:.5g} "
+                        f"val loss {val['loss']:.5g} (policy {val['policy']:.5g}, "
+                        f"gaze nll {val['gaze_nll']:.5g})"
+                    )
             elif step % t.checkpoint_every == 0 or final:
                 flush_logs()  # never checkpoint a state whose steps were not checked finite
                 save_latest(step // spe)
             if curve and (step % eval_every == 0 or final):
                 closed_loop_eval()
             if out_of_time:
-                log(f"train.max_seconds={max_seconds:g} reached at step {step} of {total}; latest checkpoint "
-                    f"{step} in {ckpt_dir} (raise max_seconds and rerun to continue)")
+                log(
+                    f"train.max_seconds={max_seconds:g} reached at step {step} of {total}; latest checkpoint "
+                    f"{step} in {ckpt_dir} (raise max_seconds and rerun to continue)"
+                )
                 break
         if stop.received is not None and step < total:
             if last_saved != step:
@@ -859,6 +1070,13 @@ def run(cfg, workdir: str, *, data: TrainData | None = None, devices=None, close
             writer.close()
         ckpt.close()
     best = ckpt.best.best_step() if ckpt.best.all_steps() else None
-    return {"step": step, "total_steps": total, "dataset_hash": data.hash, "train": last["train"], "val": last["val"],
-            "best_step": best,
-            "history": history, "state": state}
+    return {
+        "step": step,
+        "total_steps": total,
+        "dataset_hash": data.hash,
+        "train": last["train"],
+        "val": last["val"],
+        "best_step": best,
+        "history": history,
+        "state": state,
+    }

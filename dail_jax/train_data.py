@@ -53,7 +53,10 @@ class Split:
             rows = np.arange(start, min(start + chunk, self.num_steps))
             b = self.gather(rows)
             if out is None:
-                out = {k: np.empty((self.num_steps,) + np.shape(b[k])[1:], np.asarray(b[k]).dtype) for k in TRAIN_KEYS}
+                out = {
+                    k: np.empty((self.num_steps,) + np.shape(b[k])[1:], np.asarray(b[k]).dtype)
+                    for k in TRAIN_KEYS
+                }
             for k in TRAIN_KEYS:
                 out[k][rows] = b[k]
         return out or {}
@@ -75,21 +78,37 @@ class TrainData:
 
 def epoch_order(seed: int, epoch: int, n: int) -> np.ndarray:
     """The training order of epoch ``epoch``: a pure function of (seed, epoch)."""
-    return np.random.default_rng(np.random.SeedSequence([int(seed), int(epoch), 0x7EA1])).permutation(n)
+    return np.random.default_rng(
+        np.random.SeedSequence([int(seed), int(epoch), 0x7EA1])
+    ).permutation(n)
 
 
 def _norm_from(state: np.ndarray, action: np.ndarray) -> dict:
-    return {"state_mean": state.mean(0).astype(np.float32),
-            "state_std": np.maximum(state.std(0), np.maximum(STD_FLOOR, STATE_STD_FLOOR)).astype(np.float32),
-            "action_mean": action.mean(0).astype(np.float32),
-            "action_std": np.maximum(action.std(0), STD_FLOOR).astype(np.float32)}
+    return {
+        "state_mean": state.mean(0).astype(np.float32),
+        "state_std": np.maximum(state.std(0), np.maximum(STD_FLOOR, STATE_STD_FLOOR)).astype(
+            np.float32
+        ),
+        "action_mean": action.mean(0).astype(np.float32),
+        "action_std": np.maximum(action.std(0), STD_FLOOR).astype(np.float32),
+    }
 
 
 # ----------------------------------------------------------------------------- synthetic
 
+
 def _euler_to_state(e):
-    return np.stack([np.cos(e[..., 0]), np.sin(e[..., 0]), np.cos(e[..., 1]), np.sin(e[..., 1]),
-                     np.cos(e[..., 2]), np.sin(e[..., 2])], -1)
+    return np.stack(
+        [
+            np.cos(e[..., 0]),
+            np.sin(e[..., 0]),
+            np.cos(e[..., 1]),
+            np.sin(e[..., 1]),
+            np.cos(e[..., 2]),
+            np.sin(e[..., 2]),
+        ],
+        -1,
+    )
 
 
 def synthetic_episode(rng: np.random.Generator, T: int, size: int) -> dict:
@@ -125,20 +144,27 @@ def synthetic_episode(rng: np.random.Generator, T: int, size: int) -> dict:
         grip = np.where(t < close_at, 45.0, 5.0)
         arms.append((pos, euler, grip))
         closes.append((t >= close_at).astype(np.float32))
-    state = np.concatenate([gaze] + [np.concatenate([p, _euler_to_state(e), g[:, None]], -1)
-                                     for p, e, g in arms], -1).astype(np.float32)
+    state = np.concatenate(
+        [gaze] + [np.concatenate([p, _euler_to_state(e), g[:, None]], -1) for p, e, g in arms], -1
+    ).astype(np.float32)
     action = np.zeros((T, 14), np.float32)
     for k, (p, e, g) in enumerate(arms):
         a = np.concatenate([p, e, g[:, None]], -1)
-        action[:-1, 7 * k:7 * k + 7] = a[1:] - a[:-1]  # a_t = s_{t+1} - s_t
-    return {"image": images, "state": state, "gaze": gaze, "action": action,
-            "gripper_close": np.stack(closes, -1)}
+        action[:-1, 7 * k : 7 * k + 7] = a[1:] - a[:-1]  # a_t = s_{t+1} - s_t
+    return {
+        "image": images,
+        "state": state,
+        "gaze": gaze,
+        "action": action,
+        "gripper_close": np.stack(closes, -1),
+    }
 
 
 def _split_episodes(n: int, seed: int, val_fraction: float):
     """Episode split, identical to dail_jax.data.loader.split_episodes when that is importable."""
     try:
         from dail_jax.data.loader import split_episodes
+
         return split_episodes(n, seed, val_fraction)
     except ImportError:  # pragma: no cover - the data package is part of the repo
         n_val = max(int(round(val_fraction * n)), 1 if (val_fraction > 0 and n >= 2) else 0)
@@ -159,23 +185,39 @@ def synthetic_data(cfg) -> TrainData:
     size = int(cfg.dataset.image_size)
     n, T = int(s.num_episodes), int(s.episode_len)
     if n < 2 or T < 2:
-        raise ConfigError(f"dataset.synthetic needs num_episodes >= 2 and episode_len >= 2, got {n}, {T}")
+        raise ConfigError(
+            f"dataset.synthetic needs num_episodes >= 2 and episode_len >= 2, got {n}, {T}"
+        )
     rng = np.random.default_rng(int(s.seed))
     eps = [synthetic_episode(rng, T, size) for _ in range(n)]
-    train_ids, val_ids = _split_episodes(n, int(cfg.dataset.split_seed), float(cfg.dataset.val_fraction))
+    train_ids, val_ids = _split_episodes(
+        n, int(cfg.dataset.split_seed), float(cfg.dataset.val_fraction)
+    )
     cat = lambda ids: {k: np.concatenate([eps[i][k] for i in ids]) for k in TRAIN_KEYS}
     train = cat(train_ids)
     val = cat(val_ids) if len(val_ids) else None
-    spec = {"kind": "synthetic", "num_episodes": n, "episode_len": T, "seed": int(s.seed), "size": size}
+    spec = {
+        "kind": "synthetic",
+        "num_episodes": n,
+        "episode_len": T,
+        "seed": int(s.seed),
+        "size": size,
+    }
     h = hashlib.sha256(json.dumps(spec, sort_keys=True).encode())
     h.update(train["state"].tobytes())
     h.update(train["action"].tobytes())
-    return TrainData(name=f"synthetic/{cfg.dataset.name}", hash=h.hexdigest()[:16],
-                     norm=_norm_from(train["state"], train["action"]),
-                     train=_array_split(train), val=_array_split(val) if val else NO_VAL, image_size=size)
+    return TrainData(
+        name=f"synthetic/{cfg.dataset.name}",
+        hash=h.hexdigest()[:16],
+        norm=_norm_from(train["state"], train["action"]),
+        train=_array_split(train),
+        val=_array_split(val) if val else NO_VAL,
+        image_size=size,
+    )
 
 
 # ----------------------------------------------------------------------------- HDF5 (dail_jax.data)
+
 
 def _hdf5_hash(ds) -> str:
     """sha256 over the file's metadata and every episode's low-dim arrays (images skipped: speed)."""
@@ -195,10 +237,19 @@ def hdf5_data(cfg) -> TrainData:
         ds = open_dataset(d.path, label=d.get("label", "command"))
         h, w = ds.meta.image_size
         if (h, w) != (int(d.image_size), int(d.image_size)):
-            raise ConfigError(f"{d.path} has {h}x{w} images but dataset.image_size is {d.image_size}; "
-                              f"pass --config.dataset.image_size={h}")
-        kw = dict(batch_size=1, seed=int(d.split_seed), val_fraction=float(d.val_fraction),
-                  subtask=d.subtask or None, shuffle=False, drop_last=False, prefetch=0)
+            raise ConfigError(
+                f"{d.path} has {h}x{w} images but dataset.image_size is {d.image_size}; "
+                f"pass --config.dataset.image_size={h}"
+            )
+        kw = dict(
+            batch_size=1,
+            seed=int(d.split_seed),
+            val_fraction=float(d.val_fraction),
+            subtask=d.subtask or None,
+            shuffle=False,
+            drop_last=False,
+            prefetch=0,
+        )
         tr = BatchLoader(ds, split="train", **kw)
         va = BatchLoader(ds, split="val", **kw) if float(d.val_fraction) > 0 else None
         stats = compute_stats(ds, tr.episodes)
@@ -209,13 +260,21 @@ def hdf5_data(cfg) -> TrainData:
         def gather(rows):
             b = loader.gather(loader.index[np.asarray(rows)])
             return {k: b[k] for k in TRAIN_KEYS}
+
         return Split(loader.num_steps, gather)
 
-    norm = {k: np.asarray(getattr(stats, k), np.float32)
-            for k in ("state_mean", "state_std", "action_mean", "action_std")}
-    return TrainData(name=d.name, hash=_hdf5_hash(ds), norm=norm, train=split(tr),
-                     val=split(va) if va is not None else NO_VAL,
-                     image_size=int(d.image_size))
+    norm = {
+        k: np.asarray(getattr(stats, k), np.float32)
+        for k in ("state_mean", "state_std", "action_mean", "action_std")
+    }
+    return TrainData(
+        name=d.name,
+        hash=_hdf5_hash(ds),
+        norm=norm,
+        train=split(tr),
+        val=split(va) if va is not None else NO_VAL,
+        image_size=int(d.image_size),
+    )
 
 
 def open_train_data(cfg) -> TrainData:

@@ -19,4 +19,4 @@ import sys
 from dail_jax.attention_analysis import main
 
 if __name__ == "__main__":
-  sys.exit(main())
+    sys.exit(main())

@@ -22,12 +22,22 @@ def main(argv=None) -> int:
 
 
 def _main(argv) -> int:
-    p = argparse.ArgumentParser(prog="python -m experiments.dataset_info", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(
+        prog="python -m experiments.dataset_info", description=__doc__.splitlines()[0]
+    )
     p.add_argument("paths", nargs="+", help="HDF5 demonstration file(s)")
-    p.add_argument("--sample", type=int, default=256, help="frames sampled for image mean/std (default 256)")
+    p.add_argument(
+        "--sample", type=int, default=256, help="frames sampled for image mean/std (default 256)"
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the frame sample")
-    p.add_argument("--check-images", action="store_true", help="also decompress and checksum every image (slow)")
-    p.add_argument("--json", action="store_true", help="print the summary as JSON instead of a table")
+    p.add_argument(
+        "--check-images",
+        action="store_true",
+        help="also decompress and checksum every image (slow)",
+    )
+    p.add_argument(
+        "--json", action="store_true", help="print the summary as JSON instead of a table"
+    )
     args = p.parse_args(argv)
     rc = 0
     for path in args.paths:

@@ -10,5 +10,6 @@ All logic lives in dail_jax.evaluation.distraction; docs/EVALUATION.md, "Distrac
 import sys
 
 if __name__ == "__main__":
-  from dail_jax.evaluation.distraction import main
-  sys.exit(main())
+    from dail_jax.evaluation.distraction import main
+
+    sys.exit(main())

@@ -13,5 +13,6 @@ All logic lives in dail_jax.evaluation; see docs/EVALUATION.md for the protocol 
 import sys
 
 if __name__ == "__main__":
-  from dail_jax.evaluation.run import main
-  sys.exit(main())
+    from dail_jax.evaluation.run import main
+
+    sys.exit(main())

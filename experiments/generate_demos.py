@@ -24,59 +24,118 @@ from dail_jax.data.hdf5 import COMPRESSIONS
 
 
 def parse_args(argv=None):
-  p = argparse.ArgumentParser(prog="python -m experiments.generate_demos", description=__doc__.split("\n\n")[0],
-                              formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
-  p.add_argument("--task", required=True, help=f"one of {', '.join(tasks.task_names())}")
-  p.add_argument("--num", type=int, default=None, help="episodes to keep (default: the paper's count for the task)")
-  p.add_argument("--out", required=True, help="output .h5 path (written atomically; replaces only a previous "
-                 "demonstration file unless --force)")
-  p.add_argument("--force", action="store_true", help="replace --out even if it is not a demonstration file")
-  p.add_argument("--batch-size", type=int, default=64, help="worlds simulated at once (default 64)")
-  p.add_argument("--image-size", type=int, default=256, help="head_left image side in pixels (default 256)")
-  p.add_argument("--seed", type=int, default=0, help="run seed (default 0)")
-  p.add_argument("--keep-failures", action="store_true", help="also keep episodes where a subtask failed")
-  p.add_argument("--noise-prob", type=float, default=None,
-                 help="per-step probability of an injected perturbation segment (default: the demo noise, 0.05)")
-  p.add_argument("--video", type=int, default=0, metavar="K", help="write MP4s of the first K episodes with the gaze drawn")
-  p.add_argument("--max-attempts", type=int, default=None, help="give up after this many rollouts (default 3 x num)")
-  p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                 help="override a top-level task config field, e.g. --set episode_steps=100 "
-                      "(KnotTying per subtask: --set init_subtask=pull_out --set last_subtask=pull_out)")
-  p.add_argument("--compression", default="gzip", choices=COMPRESSIONS,
-                 help="image chunk compression: gzip (smallest, default), lzf (faster to read), none "
-                      "(fastest when the file fits in RAM; 1,030 Pick demos at 256 px: up to 1,030 x 80 frames x 192 KiB = 16 GB)")
-  p.add_argument("--no-progress", action="store_true", help="no progress bar")
-  return p.parse_args(argv)
+    p = argparse.ArgumentParser(
+        prog="python -m experiments.generate_demos",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=__doc__.split("\n\n", 1)[1],
+    )
+    p.add_argument("--task", required=True, help=f"one of {', '.join(tasks.task_names())}")
+    p.add_argument(
+        "--num",
+        type=int,
+        default=None,
+        help="episodes to keep (default: the paper's count for the task)",
+    )
+    p.add_argument(
+        "--out",
+        required=True,
+        help="output .h5 path (written atomically; replaces only a previous "
+        "demonstration file unless --force)",
+    )
+    p.add_argument(
+        "--force", action="store_true", help="replace --out even if it is not a demonstration file"
+    )
+    p.add_argument(
+        "--batch-size", type=int, default=64, help="worlds simulated at once (default 64)"
+    )
+    p.add_argument(
+        "--image-size", type=int, default=256, help="head_left image side in pixels (default 256)"
+    )
+    p.add_argument("--seed", type=int, default=0, help="run seed (default 0)")
+    p.add_argument(
+        "--keep-failures", action="store_true", help="also keep episodes where a subtask failed"
+    )
+    p.add_argument(
+        "--noise-prob",
+        type=float,
+        default=None,
+        help="per-step probability of an injected perturbation segment (default: the demo noise, 0.05)",
+    )
+    p.add_argument(
+        "--video",
+        type=int,
+        default=0,
+        metavar="K",
+        help="write MP4s of the first K episodes with the gaze drawn",
+    )
+    p.add_argument(
+        "--max-attempts",
+        type=int,
+        default=None,
+        help="give up after this many rollouts (default 3 x num)",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a top-level task config field, e.g. --set episode_steps=100 "
+        "(KnotTying per subtask: --set init_subtask=pull_out --set last_subtask=pull_out)",
+    )
+    p.add_argument(
+        "--compression",
+        default="gzip",
+        choices=COMPRESSIONS,
+        help="image chunk compression: gzip (smallest, default), lzf (faster to read), none "
+        "(fastest when the file fits in RAM; 1,030 Pick demos at 256 px: up to 1,030 x 80 frames x 192 KiB = 16 GB)",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p.parse_args(argv)
 
 
 def main(argv=None) -> int:
-  from dail_jax.cli import guard
-  return guard(_main, argv)  # a bad value or path: one line, exit 2 (--debug: the traceback)
+    from dail_jax.cli import guard
+
+    return guard(_main, argv)  # a bad value or path: one line, exit 2 (--debug: the traceback)
 
 
 def _main(argv) -> int:
-  args = parse_args(argv)
-  from dail_jax import demos  # heavy imports after --help
-  overrides = {}
-  for kv in args.set:
-    k, sep, v = kv.partition("=")
-    if not sep or not k:
-      print(f"error: --set expects KEY=VALUE, got '{kv}'", file=sys.stderr)
-      return 2
-    try:
-      overrides[k] = ast.literal_eval(v)
-    except (ValueError, SyntaxError):
-      overrides[k] = v  # a bare string such as pull_out
-  num = args.num if args.num is not None else tasks.paper_demo_count(args.task, overrides)
-  s = demos.generate(args.task, num, args.out, batch_size=args.batch_size, image_size=args.image_size,
-                     seed=args.seed, keep_failures=args.keep_failures, noise_prob=args.noise_prob,
-                     video=args.video, max_attempts=args.max_attempts, progress=not args.no_progress,
-                     config_overrides=overrides, compression=args.compression, force=args.force)
-  print(s.line())
-  for v in s.videos:
-    print(f"video: {v}")
-  return 0
+    args = parse_args(argv)
+    from dail_jax import demos  # heavy imports after --help
+
+    overrides = {}
+    for kv in args.set:
+        k, sep, v = kv.partition("=")
+        if not sep or not k:
+            print(f"error: --set expects KEY=VALUE, got '{kv}'", file=sys.stderr)
+            return 2
+        try:
+            overrides[k] = ast.literal_eval(v)
+        except (ValueError, SyntaxError):
+            overrides[k] = v  # a bare string such as pull_out
+    num = args.num if args.num is not None else tasks.paper_demo_count(args.task, overrides)
+    s = demos.generate(
+        args.task,
+        num,
+        args.out,
+        batch_size=args.batch_size,
+        image_size=args.image_size,
+        seed=args.seed,
+        keep_failures=args.keep_failures,
+        noise_prob=args.noise_prob,
+        video=args.video,
+        max_attempts=args.max_attempts,
+        progress=not args.no_progress,
+        config_overrides=overrides,
+        compression=args.compression,
+        force=args.force,
+    )
+    print(s.line())
+    for v in s.videos:
+        print(f"video: {v}")
+    return 0
 
 
 if __name__ == "__main__":
-  sys.exit(main())
+    sys.exit(main())

@@ -11,8 +11,15 @@ from __future__ import annotations
 import os
 import sys
 
-SPECS = ["pick.py", "box_push.py", "change_hands.py", "knot_tying.py:pick_up", "knot_tying.py:grasp",
-         "knot_tying.py:pull_out", "knot_tying.py:release_and_pick"]
+SPECS = [
+    "pick.py",
+    "box_push.py",
+    "change_hands.py",
+    "knot_tying.py:pick_up",
+    "knot_tying.py:grasp",
+    "knot_tying.py:pull_out",
+    "knot_tying.py:release_and_pick",
+]
 
 
 def main(argv):
@@ -25,8 +32,10 @@ def main(argv):
     overrides = []
     for a in argv:
         if not a.startswith("--config.") or "=" not in a:
-            raise ConfigError(f"unexpected argument {a!r}; only --config.KEY=VALUE overrides are accepted")
-        k, v = a[len("--config."):].split("=", 1)
+            raise ConfigError(
+                f"unexpected argument {a!r}; only --config.KEY=VALUE overrides are accepted"
+            )
+        k, v = a[len("--config.") :].split("=", 1)
         overrides.append((k, v))
     rows = []
     for spec in SPECS:
@@ -36,9 +45,17 @@ def main(argv):
         t = count_model_params("transformer", cfg)
         for name in POLICY_NAMES:
             n = count_model_params(name, cfg)
-            width = (cfg.model.mlp_hidden if name == "transformer" else resolved_hidden(name, cfg))
+            width = cfg.model.mlp_hidden if name == "transformer" else resolved_hidden(name, cfg)
             rows.append((cfg.dataset.name, name, width, n, n / t))
-        rows.append((cfg.dataset.name, "gaze_mdn", cfg.gaze.hidden, count_model_params("gaze_mdn", cfg), None))
+        rows.append(
+            (
+                cfg.dataset.name,
+                "gaze_mdn",
+                cfg.gaze.hidden,
+                count_model_params("gaze_mdn", cfg),
+                None,
+            )
+        )
     print(f"{'dataset':<28} {'model':<13} {'hidden':>6} {'params':>10} {'vs transformer':>15}")
     for ds, name, width, n, r in rows:
         rs = f"{r:.4f}" if r is not None else "-"

@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import sys
 
-USAGE = __doc__ + """
+USAGE = (
+    __doc__
+    + """
 flags:
   --config PATH[:ARG]        config file (experiments/configs/*.py); ARG e.g. smoke, baseline, pick_up
   --config.KEY=VALUE         override one config field (e.g. --config.train.num_epochs=10)
@@ -30,13 +32,19 @@ examples:
   python -m experiments.train --config experiments/configs/pick.py:cpu \
       --config.dataset.path=data/pick_cpu.h5 --config.train.eval_every=500 --workdir runs/pick_cpu/t
 """
+)
 
 
-RUN_MARKERS = ("config.json", "checkpoints", "learning_curve.json")  # what dail_jax.train writes first
+RUN_MARKERS = (
+    "config.json",
+    "checkpoints",
+    "learning_curve.json",
+)  # what dail_jax.train writes first
 
 
 def is_run_dir(path: str) -> bool:
     import os
+
     return os.path.isdir(path) and any(os.path.exists(os.path.join(path, m)) for m in RUN_MARKERS)
 
 
@@ -48,9 +56,15 @@ def check_run(cfg, workdir: str) -> None:
 
     from dail_jax import io
     from dail_jax.config import check_config
+
     check_config(cfg)
-    io.check_output(workdir, own=is_run_dir, flag="--workdir", tool="experiments.train",
-                    hint="choose another --workdir (a run directory holds config.json and checkpoints/)")
+    io.check_output(
+        workdir,
+        own=is_run_dir,
+        flag="--workdir",
+        tool="experiments.train",
+        hint="choose another --workdir (a run directory holds config.json and checkpoints/)",
+    )
     if cfg.dataset.path:
         cfg.dataset.path = os.path.abspath(os.path.expanduser(cfg.dataset.path))
 
@@ -69,6 +83,7 @@ def main(argv):
 
     try:
         from dail_jax.evaluation.curve import learning_curve_hook  # closed-loop learning curve
+
         hook = learning_curve_hook(cfg, extra["workdir"], progress=bool(cfg.train.progress))
         summary = run(cfg, extra["workdir"], closed_loop=hook)
     except TrainingDiverged as e:
@@ -79,14 +94,21 @@ def main(argv):
         return 130
     except (ValueError, OSError) as e:  # a run that cannot go on (data, resume): one line, exit 1
         from dail_jax.cli import debugging, error_line
+
         if debugging():
             raise
         print(f"error: {error_line(e)}", file=sys.stderr)
         return 1
     val = summary["val"]
-    print(f"done: step {summary['step']}"
-          + (f", val loss {val['loss']:.5g}" if val else "")
-          + (f", best checkpoint at step {summary['best_step']}" if summary["best_step"] is not None else ""))
+    print(
+        f"done: step {summary['step']}"
+        + (f", val loss {val['loss']:.5g}" if val else "")
+        + (
+            f", best checkpoint at step {summary['best_step']}"
+            if summary["best_step"] is not None
+            else ""
+        )
+    )
     return 0
 
 

@@ -21,19 +21,31 @@ def smoke_config(task: str = "pick"):
 def smoke_params(cfg):
     from dail_jax.models import get_model
 
-    return {"gaze": get_model("gaze_mdn", cfg).init(jax.random.PRNGKey(0)),
-            "policy": get_model(cfg.model.name, cfg).init(jax.random.PRNGKey(1))}
+    return {
+        "gaze": get_model("gaze_mdn", cfg).init(jax.random.PRNGKey(0)),
+        "policy": get_model(cfg.model.name, cfg).init(jax.random.PRNGKey(1)),
+    }
 
 
 def smoke_norm():
     """Non-trivial statistics (so that a missing (de)normalisation in the graph would show)."""
     rng = np.random.default_rng(3)
-    state_mean = np.concatenate([[0.5, 0.5], [0.4, 0.2, 0.25, -1, 0, 1, 0, 1, 0, 30],
-                                 [0.4, -0.2, 0.25, -1, 0, 1, 0, 1, 0, 30]]).astype(np.float32)
-    state_std = np.concatenate([[0.1, 0.1], np.tile([0.05, 0.05, 0.05, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 20], 2)])
-    return {"state_mean": state_mean, "state_std": state_std.astype(np.float32),
-            "action_mean": (rng.normal(size=14) * 1e-3).astype(np.float32),
-            "action_std": np.abs(rng.normal(size=14) * 0.5 + 1.0).astype(np.float32)}
+    state_mean = np.concatenate(
+        [
+            [0.5, 0.5],
+            [0.4, 0.2, 0.25, -1, 0, 1, 0, 1, 0, 30],
+            [0.4, -0.2, 0.25, -1, 0, 1, 0, 1, 0, 30],
+        ]
+    ).astype(np.float32)
+    state_std = np.concatenate(
+        [[0.1, 0.1], np.tile([0.05, 0.05, 0.05, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 20], 2)]
+    )
+    return {
+        "state_mean": state_mean,
+        "state_std": state_std.astype(np.float32),
+        "action_mean": (rng.normal(size=14) * 1e-3).astype(np.float32),
+        "action_std": np.abs(rng.normal(size=14) * 0.5 + 1.0).astype(np.float32),
+    }
 
 
 def artifact(tmp_path_factory, fmt: str) -> str:

@@ -22,9 +22,13 @@ def smoke(**overrides):
 def cpu_env(**extra) -> dict:
     """Environment for a CLI subprocess: CPU, no GL, the suite's persistent XLA cache."""
     env = dict(os.environ)
-    env.update(JAX_PLATFORMS="cpu", MUJOCO_GL="disable",
-               JAX_COMPILATION_CACHE_DIR=os.environ.get("JAX_COMPILATION_CACHE_DIR",
-                                                        os.path.join(ROOT, ".jax_cache")),
-               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="1")
+    env.update(
+        JAX_PLATFORMS="cpu",
+        MUJOCO_GL="disable",
+        JAX_COMPILATION_CACHE_DIR=os.environ.get(
+            "JAX_COMPILATION_CACHE_DIR", os.path.join(ROOT, ".jax_cache")
+        ),
+        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="1",
+    )
     env.update(extra)
     return env

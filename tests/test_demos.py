@@ -11,10 +11,24 @@ pytestmark = pytest.mark.slow  # generates demonstrations (pyproject.toml's slow
 
 def test_generated_file_stores_executed_actions(tmp_path):
     from experiments import generate_demos
+
     p = str(tmp_path / "a.h5")
     # the same arguments as tests/test_tasks.py's generator test, so the compiled rollout is cached
-    args = ["--task", "pick", "--num", "2", "--batch-size", "2", "--image-size", "32", "--seed", "7",
-            "--no-progress", "--out", p]
+    args = [
+        "--task",
+        "pick",
+        "--num",
+        "2",
+        "--batch-size",
+        "2",
+        "--image-size",
+        "32",
+        "--seed",
+        "7",
+        "--no-progress",
+        "--out",
+        p,
+    ]
     assert generate_demos.main(args) == 0
     noise = rollout.demo_noise_config()
     with open_dataset(p) as ds:
@@ -27,6 +41,11 @@ def test_generated_file_stores_executed_actions(tmp_path):
             perturbed += int(moved.sum())
             assert np.all(diff[..., 6] == 0)  # gripper angle is not perturbed (grip_sd = 0)
             # offsets are Gaussian with the configured sd: nothing near 8 sd
-            assert np.abs(diff[..., :3]).max() < 8 * noise.pos_sd and np.abs(diff[..., 3:6]).max() < 8 * noise.rot_sd
+            assert (
+                np.abs(diff[..., :3]).max() < 8 * noise.pos_sd
+                and np.abs(diff[..., 3:6]).max() < 8 * noise.rot_sd
+            )
             assert moved.mean() < 0.9  # most steps run the label as is
-        assert perturbed > 0, "the demo noise (prob 0.05 per step) perturbed no step of two episodes"
+        assert perturbed > 0, (
+            "the demo noise (prob 0.05 per step) perturbed no step of two episodes"
+        )

@@ -66,8 +66,12 @@ def test_edited_metadata_is_refused(tmp_path, tmp_path_factory):
     deploy.read_metadata(str(d))  # as exported: accepted
     meta = json.loads(good)
     edits = {
-        "control_dt_s": json.dumps({**meta, "constants": {**meta["constants"], "control_dt_s": 0.01}}, indent=2).encode(),
-        "norm": json.dumps({**meta, "norm": {**meta["norm"], "action_std": [1.0] * 14}}, indent=2).encode(),
+        "control_dt_s": json.dumps(
+            {**meta, "constants": {**meta["constants"], "control_dt_s": 0.01}}, indent=2
+        ).encode(),
+        "norm": json.dumps(
+            {**meta, "norm": {**meta["norm"], "action_std": [1.0] * 14}}, indent=2
+        ).encode(),
         "whitespace": good.replace(b'"task": ', b'"task":  ', 1),
     }
     for what, raw in edits.items():
@@ -76,7 +80,9 @@ def test_edited_metadata_is_refused(tmp_path, tmp_path_factory):
         with pytest.raises(deploy.ArtifactError) as e:
             deploy.Policy.load(str(d))
         assert "metadata.json was edited or is corrupt" in _one_line(e), what
-    mpath.write_text(json.dumps({k: v for k, v in meta.items() if k != deploy.METADATA_HASH_KEY}, indent=2))
+    mpath.write_text(
+        json.dumps({k: v for k, v in meta.items() if k != deploy.METADATA_HASH_KEY}, indent=2)
+    )
     with pytest.raises(deploy.ArtifactError) as e:
         deploy.read_metadata(str(d))
     assert "has no metadata_sha256 entry" in _one_line(e)
@@ -88,12 +94,18 @@ def test_task_mismatch_is_refused_unless_forced(tmp_path_factory, capsys):
     path = artifact(tmp_path_factory, "stablehlo")  # exported for pick
     with pytest.raises(deploy.ArtifactError) as e:
         deploy.Policy.load(path, task="change_hands", warmup=False)
-    assert "exported for task 'pick', not 'change_hands'" in _one_line(e) and "--force" in str(e.value)
-    assert deploy.Policy.load(path, task="change_hands", force_task=True, warmup=False).task == "pick"
+    assert "exported for task 'pick', not 'change_hands'" in _one_line(e) and "--force" in str(
+        e.value
+    )
+    assert (
+        deploy.Policy.load(path, task="change_hands", force_task=True, warmup=False).task == "pick"
+    )
     assert deploy.Policy.load(path, task="pick", warmup=False).task == "pick"
     assert main(["--artifact", path, "--task", "change_hands", "--steps", "1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("error: artifact") and "not 'change_hands'" in err[0], err
+    assert (
+        len(err) == 1 and err[0].startswith("error: artifact") and "not 'change_hands'" in err[0]
+    ), err
 
 
 def test_missing_and_foreign_artifacts(tmp_path):
@@ -111,16 +123,22 @@ def test_wrong_input_shape(tmp_path_factory, fmt):
     policy = deploy.Policy.load(artifact(tmp_path_factory, fmt))
     img = np.zeros((64, 64, 3), np.uint8)
     s = np.zeros(10, np.float32)
-    bad = [(np.zeros((32, 32, 3), np.uint8), s, s, "image must have shape"),
-           (img.astype(np.float32), s, s, "uint8"),
-           (img, np.zeros(9, np.float32), s, "left_state must have shape"),
-           (img, s, np.full(10, np.nan, np.float32), "NaN")]
+    bad = [
+        (np.zeros((32, 32, 3), np.uint8), s, s, "image must have shape"),
+        (img.astype(np.float32), s, s, "uint8"),
+        (img, np.zeros(9, np.float32), s, "left_state must have shape"),
+        (img, s, np.full(10, np.nan, np.float32), "NaN"),
+    ]
     for i, l, r, want in bad:
         with pytest.raises(deploy.InputError) as e:
             policy.act(i, l, r)
         assert want in _one_line(e)
     with pytest.raises(deploy.InputError) as e:  # batched: batch sizes must agree
-        policy.run(np.zeros((2, 64, 64, 3), np.uint8), np.zeros((3, 10), np.float32), np.zeros((2, 10), np.float32))
+        policy.run(
+            np.zeros((2, 64, 64, 3), np.uint8),
+            np.zeros((3, 10), np.float32),
+            np.zeros((2, 10), np.float32),
+        )
     _one_line(e)
 
 
@@ -143,14 +161,20 @@ print('BAD', bad)
 print('JAX', 'jax' in sys.modules, 'ORT', 'onnxruntime' in sys.modules)
 """
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
-    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True, timeout=120
+    )
     assert out.returncode == 0, out.stderr[-2000:]
     lines = out.stdout.splitlines()
     bad = [l for l in lines if l.startswith("BAD")][0]
-    assert "flax" not in bad and "optax" not in bad and "orbax" not in bad and "mujoco" not in bad, bad
+    assert (
+        "flax" not in bad and "optax" not in bad and "orbax" not in bad and "mujoco" not in bad
+    ), bad
     # Each format pulls in only its own backend.
     backends = [l for l in lines if l.startswith("JAX")][0]
-    assert backends == ("JAX True ORT False" if fmt == "stablehlo" else "JAX False ORT True"), backends
+    assert backends == ("JAX True ORT False" if fmt == "stablehlo" else "JAX False ORT True"), (
+        backends
+    )
 
 
 # ---------------------------------------------------------------------------- command rules
@@ -164,7 +188,11 @@ class _FixedBackend:
 
     def __call__(self, image, left, right):
         b = image.shape[0]
-        return (np.full((b, 2), 0.5, np.float32), np.tile(self.action, (b, 1)), np.tile(self.logit, (b, 1)))
+        return (
+            np.full((b, 2), 0.5, np.float32),
+            np.tile(self.action, (b, 1)),
+            np.tile(self.logit, (b, 1)),
+        )
 
 
 def _fake_policy(tmp_path_factory, action, logit, release=None):
@@ -175,12 +203,31 @@ def _fake_policy(tmp_path_factory, action, logit, release=None):
 
 def _state(pos, euler, g):
     e = np.asarray(euler, np.float64)
-    return np.concatenate([pos, np.stack([np.cos(e), np.sin(e)], -1).reshape(-1), [g]]).astype(np.float32)
+    return np.concatenate([pos, np.stack([np.cos(e), np.sin(e)], -1).reshape(-1), [g]]).astype(
+        np.float32
+    )
 
 
 def test_command_targets_and_gripper_rule(tmp_path_factory):
-    action = np.array([0.01, -0.02, 0.03, 0.1, -0.05, 0.2, -4.0,   # left: open a bit more
-                       0.0, 0.0, -0.01, 0.2, 0.0, 0.0, 10.0], np.float32)
+    action = np.array(
+        [
+            0.01,
+            -0.02,
+            0.03,
+            0.1,
+            -0.05,
+            0.2,
+            -4.0,  # left: open a bit more
+            0.0,
+            0.0,
+            -0.01,
+            0.2,
+            0.0,
+            0.0,
+            10.0,
+        ],
+        np.float32,
+    )
     policy = _fake_policy(tmp_path_factory, action, [2.0, -3.0])  # left close, right not
     left = _state([0.4, 0.2, 0.25], [3.1, 0.0, -0.5], 30.0)
     right = _state([0.4, -0.2, 0.25], [np.pi - 0.05, 0.1, 0.0], 55.0)
@@ -190,7 +237,9 @@ def test_command_targets_and_gripper_rule(tmp_path_factory):
     np.testing.assert_allclose(c.tcp_euler[0], [3.2 - 2 * np.pi, -0.05, -0.3], atol=1e-6)
     np.testing.assert_allclose(c.tcp_euler[1], [np.pi + 0.15 - 2 * np.pi, 0.1, 0.0], atol=1e-6)
     assert c.close.tolist() == [True, False]
-    np.testing.assert_allclose(c.gripper_deg, [5.0, 60.0])  # close -> 5 deg; right 55 + 10 clipped to open
+    np.testing.assert_allclose(
+        c.gripper_deg, [5.0, 60.0]
+    )  # close -> 5 deg; right 55 + 10 clipped to open
     np.testing.assert_allclose(c.gaze, [0.5, 0.5])
     assert set(c.timing_ms) == {"preprocess", "infer", "postprocess", "total"} and not c.released
     for _ in range(4):
@@ -201,7 +250,9 @@ def test_command_targets_and_gripper_rule(tmp_path_factory):
 
 def test_knot_tying_release_rule(tmp_path_factory):
     rule = deploy.ReleaseRule(margin_m=0.05, closed_deg=15.0, hold_steps=3)
-    policy = _fake_policy(tmp_path_factory, np.zeros(14), [5.0, 5.0], release=rule)  # policy: close both
+    policy = _fake_policy(
+        tmp_path_factory, np.zeros(14), [5.0, 5.0], release=rule
+    )  # policy: close both
     img = np.zeros((64, 64, 3), np.uint8)
     eul = [np.pi, 0, 0]
     left = _state([0.4, 0.10, 0.25], eul, 6.0)
@@ -211,7 +262,14 @@ def test_knot_tying_release_rule(tmp_path_factory):
     assert not policy.act(img, left, near).released
     assert not policy.act(img, left, far_open).released
     got = [policy.act(img, left, far) for _ in range(6)]
-    assert [c.released for c in got] == [True, True, True, False, False, False]  # once, held 3 steps
+    assert [c.released for c in got] == [
+        True,
+        True,
+        True,
+        False,
+        False,
+        False,
+    ]  # once, held 3 steps
     np.testing.assert_allclose(got[0].gripper_deg, [5.0, 60.0])
     assert got[0].close.tolist() == [True, False] and got[-1].close.tolist() == [True, True]
     policy.reset()  # new episode: armed again
@@ -231,7 +289,12 @@ class _FakeRobot:
         return np.zeros((64, 64, 3), np.uint8)
 
     def read_arm_states(self):
-        return np.stack([_state([0.4, 0.2, 0.25], [np.pi, 0, 0], 30.0), _state([0.4, -0.2, 0.25], [np.pi, 0, 0], 30.0)])
+        return np.stack(
+            [
+                _state([0.4, 0.2, 0.25], [np.pi, 0, 0], 30.0),
+                _state([0.4, -0.2, 0.25], [np.pi, 0, 0], 30.0),
+            ]
+        )
 
     def send_tcp_targets(self, pos, euler):
         self.sent.append(("tcp", pos.shape, euler.shape))

@@ -42,17 +42,27 @@ def test_artifact_equals_infer(tmp_path_factory, setup, fmt, batch):
     img, left, right = export.random_inputs(cfg, norm, batch, seed=10 + batch)
     got = policy.run(img, left, right)
     ref = infer(img, left, right)
-    at = export.make_policy_at_gaze(cfg, params, norm, attention=True)(img, got["gaze"], left, right)
+    at = export.make_policy_at_gaze(cfg, params, norm, attention=True)(
+        img, got["gaze"], left, right
+    )
     assert got["gaze"].shape == (batch, 2)
-    np.testing.assert_allclose(got["gaze"], np.asarray(ref["gaze"]), rtol=0, atol=TOL, err_msg=f"{fmt} gaze")
+    np.testing.assert_allclose(
+        got["gaze"], np.asarray(ref["gaze"]), rtol=0, atol=TOL, err_msg=f"{fmt} gaze"
+    )
     for name in ("action", "gripper_logit"):
         assert got[name].shape == ref[name].shape, name
-        np.testing.assert_allclose(got[name], np.asarray(at[name]), rtol=0, atol=TOL, err_msg=f"{fmt} {name}")
+        np.testing.assert_allclose(
+            got[name], np.asarray(at[name]), rtol=0, atol=TOL, err_msg=f"{fmt} {name}"
+        )
         end_to_end = TOL if fmt == "stablehlo" else 1e-3
-        np.testing.assert_allclose(got[name], np.asarray(ref[name]), rtol=0, atol=end_to_end, err_msg=f"{fmt} {name}")
+        np.testing.assert_allclose(
+            got[name], np.asarray(ref[name]), rtol=0, atol=end_to_end, err_msg=f"{fmt} {name}"
+        )
     # In-graph (jnp) rollout == the numpy reference rollout (dail_jax.attention) of the attention maps.
     assert got["attention_rollout"].shape == (batch, 23, 23)
-    np.testing.assert_allclose(got["attention_rollout"], attn.rollout(np.asarray(at["attention"])), rtol=0, atol=TOL)
+    np.testing.assert_allclose(
+        got["attention_rollout"], attn.rollout(np.asarray(at["attention"])), rtol=0, atol=TOL
+    )
     # The outputs are not trivially constant (a graph returning zeros would fail here).
     assert np.std(got["action"]) > 1e-3 and np.std(got["attention_rollout"]) > 1e-4
 
@@ -73,15 +83,32 @@ def test_metadata_and_no_pickle(tmp_path_factory, fmt):
     assert sorted(os.listdir(path)) == sorted(["metadata.json", deploy.PAYLOAD_FILES[fmt]])
     with open(os.path.join(path, "metadata.json")) as f:
         meta = json.load(f)
-    for key in ("format", "format_version", "dail_jax_version", "task", "model", "payload", "inputs", "outputs",
-                "constants", "norm", "config", "check"):
+    for key in (
+        "format",
+        "format_version",
+        "dail_jax_version",
+        "task",
+        "model",
+        "payload",
+        "inputs",
+        "outputs",
+        "constants",
+        "norm",
+        "config",
+        "check",
+    ):
         assert key in meta, key
     with open(os.path.join(path, meta["payload"]["file"]), "rb") as f:
         blob = f.read()
     assert meta["payload"]["sha256"] == hashlib.sha256(blob).hexdigest()
     assert not blob.startswith(b"\x80")  # not a pickle stream
     assert [i["name"] for i in meta["inputs"]] == ["image", "left_state", "right_state"]
-    assert [o["name"] for o in meta["outputs"]] == ["gaze", "action", "gripper_logit", "attention_rollout"]
+    assert [o["name"] for o in meta["outputs"]] == [
+        "gaze",
+        "action",
+        "gripper_logit",
+        "attention_rollout",
+    ]
     assert meta["inputs"][0] == {**meta["inputs"][0], "shape": ["b", 64, 64, 3], "dtype": "uint8"}
     assert all(o["units"] for o in meta["inputs"] + meta["outputs"])
     np.testing.assert_allclose(meta["norm"]["action_std"], smoke_norm()["action_std"])
@@ -109,8 +136,14 @@ def _write_checkpoint(workdir, cfg, params, norm):
 
     ck = Checkpoints(str(workdir))
     state = {"params": params, "norm": norm, "step": np.asarray(3, np.int32)}
-    meta = {"config": _config_json(cfg), "dataset": {"name": "pick", "hash": "test"},
-            "norm": {k: [float(x) for x in v] for k, v in norm.items()}, "step": 3, "epoch": 0, "val": None}
+    meta = {
+        "config": _config_json(cfg),
+        "dataset": {"name": "pick", "hash": "test"},
+        "norm": {k: [float(x) for x in v] for k, v in norm.items()},
+        "step": 3,
+        "epoch": 0,
+        "val": None,
+    }
     ck.save_best(3, state, meta, 1.0)
     ck.close()
 

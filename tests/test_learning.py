@@ -16,130 +16,186 @@ from dail_jax import demos, tasks
 from dail_jax.data import compute_stats, open_dataset
 from dail_jax.evaluation import core, inputs, replay
 
-pytestmark = pytest.mark.slow  # generates demonstrations, trains, replays (pyproject.toml's slow marker)
+pytestmark = (
+    pytest.mark.slow
+)  # generates demonstrations, trains, replays (pyproject.toml's slow marker)
 
 N = 3
 
 
 @pytest.fixture(scope="module")
 def demo_file(tmp_path_factory):
-  path = str(tmp_path_factory.mktemp("learn") / "pick.h5")
-  demos.generate("pick", N, path, batch_size=N, image_size=16, seed=7, progress=False)
-  return path
+    path = str(tmp_path_factory.mktemp("learn") / "pick.h5")
+    demos.generate("pick", N, path, batch_size=N, image_size=16, seed=7, progress=False)
+    return path
 
 
 def test_replayed_executed_actions_redo_the_recording(demo_file):
-  task = tasks.get_task("pick")
-  with open_dataset(demo_file) as ds:
-    st = compute_stats(ds, list(range(ds.num_episodes)))
-    norm = {k: np.asarray(getattr(st, k), np.float32) for k in ("state_mean", "state_std", "action_mean", "action_std")}
-  res = replay.replay(task, demo_file, which="executed", norm=norm)
-  assert res["recorded_success"].all()  # the generator keeps successful episodes only
-  np.testing.assert_array_equal(res["replayed_success"], res["recorded_success"])
+    task = tasks.get_task("pick")
+    with open_dataset(demo_file) as ds:
+        st = compute_stats(ds, list(range(ds.num_episodes)))
+        norm = {
+            k: np.asarray(getattr(st, k), np.float32)
+            for k in ("state_mean", "state_std", "action_mean", "action_std")
+        }
+    res = replay.replay(task, demo_file, which="executed", norm=norm)
+    assert res["recorded_success"].all()  # the generator keeps successful episodes only
+    np.testing.assert_array_equal(res["replayed_success"], res["recorded_success"])
 
 
 def test_idle_arm_moves_in_the_demonstrations(demo_file):
-  """The right arm, idle while the left picks the apple, drifts (config.idle): its position std
-  over the apple stretch is ~1.7 cm with the motion and ~0.45 cm with a fixed hold pose."""
-  from dail_jax.data.info import arm_motion, format_summary, summarize
-  rows = {(r["subtask"], r["arm"]): r for r in arm_motion(open_dataset(demo_file))}
-  assert rows[("apple", "right")]["pos_cm_time"] > 1.0, rows
-  assert "arm motion per subtask" in format_summary(summarize(open_dataset(demo_file), image_sample=4))
+    """The right arm, idle while the left picks the apple, drifts (config.idle): its position std
+    over the apple stretch is ~1.7 cm with the motion and ~0.45 cm with a fixed hold pose."""
+    from dail_jax.data.info import arm_motion, format_summary, summarize
+
+    rows = {(r["subtask"], r["arm"]): r for r in arm_motion(open_dataset(demo_file))}
+    assert rows[("apple", "right")]["pos_cm_time"] > 1.0, rows
+    assert "arm motion per subtask" in format_summary(
+        summarize(open_dataset(demo_file), image_sample=4)
+    )
 
 
 def test_replay_source_checks_its_recording_shape(demo_file):
-  task = tasks.get_task("pick")
-  ev = core.Evaluator(task, "replay", steps=4)
-  with open_dataset(demo_file) as ds:
-    starts, _ = inputs.episode_starts(task, ds, [0, 1])
-  with pytest.raises(core.EvalError, match="needs params"):
-    ev.run({"action": np.zeros((1, 4, 14)), "close": np.zeros((1, 4, 2))}, None, starts, progress=False)
+    task = tasks.get_task("pick")
+    ev = core.Evaluator(task, "replay", steps=4)
+    with open_dataset(demo_file) as ds:
+        starts, _ = inputs.episode_starts(task, ds, [0, 1])
+    with pytest.raises(core.EvalError, match="needs params"):
+        ev.run(
+            {"action": np.zeros((1, 4, 14)), "close": np.zeros((1, 4, 2))},
+            None,
+            starts,
+            progress=False,
+        )
 
 
 def test_recorded_actions_hold_still_after_the_episode(demo_file):
-  with open_dataset(demo_file) as ds:
-    T = int(ds.episode_lengths[0])
-    rec = replay.recorded_actions(ds, [0], T + 5)
-    np.testing.assert_array_equal(rec["action"][0, :T], ds.executed_action(0))
-    assert not rec["action"][0, T:].any()
-    np.testing.assert_array_equal(rec["close"][0, T:], np.broadcast_to(ds.lowdim(0)["gripper_close"][-1], (5, 2)))
-  with pytest.raises(core.EvalError, match="unknown replay source"):
-    replay.recorded_actions(None, [0], 3, which="label")
+    with open_dataset(demo_file) as ds:
+        T = int(ds.episode_lengths[0])
+        rec = replay.recorded_actions(ds, [0], T + 5)
+        np.testing.assert_array_equal(rec["action"][0, :T], ds.executed_action(0))
+        assert not rec["action"][0, T:].any()
+        np.testing.assert_array_equal(
+            rec["close"][0, T:], np.broadcast_to(ds.lowdim(0)["gripper_close"][-1], (5, 2))
+        )
+    with pytest.raises(core.EvalError, match="unknown replay source"):
+        replay.recorded_actions(None, [0], 3, which="label")
 
 
 def test_learning_curve_inside_training_picks_best_by_success(demo_file, tmp_path):
-  from dail_jax import train
-  from dail_jax.evaluation.curve import CURVE_JSON, CURVE_PNG, LearningCurve
-  from _helpers import smoke
-  cfg = smoke(**{"dataset.path": demo_file, "dataset.image_size": 16, "model.crop_size": 8,
-                 "dataset.val_fraction": 0.0, "train.batch_size_per_device": 4, "train.max_steps": 2,
-                 "train.eval_every": 1, "train.eval_episodes": 2, "train.eval_steps": 3,
-                 "train.best_by": "success"})
-  work = str(tmp_path / "run")
-  hook = LearningCurve(cfg, work)
-  summary = train.run(cfg, work, closed_loop=hook)
-  doc = json.load(open(os.path.join(work, CURVE_JSON)))
-  assert [p["step"] for p in doc["points"]] == [0, 1, 2]  # the untrained policy, then every step
-  assert set(doc["points"][0]["success"]) == {"apple", "orange"} and doc["episodes"] == 2
-  assert os.path.getsize(os.path.join(work, CURVE_PNG)) > 1000
-  assert summary["best_step"] in (0, 1, 2)
-  # a resumed run continues the same curve file; best_by=success without a hook is refused
-  again = LearningCurve(cfg, work)
-  assert [p["step"] for p in again.points] == [0, 1, 2]
-  with pytest.raises(ValueError, match="eval_every"):
-    train.run(cfg, str(tmp_path / "other"))
-  # a params-only copy for shipping loads like the run itself
-  from dail_jax.evaluation import inputs
-  ship = str(tmp_path / "ship")
-  doc = train.save_pretrained(work, ship, which="latest", extra={"command": "test"})
-  assert doc["command"] == "test" and train.is_pretrained(ship)
-  a, b = inputs.load_checkpoint(work, "pick", which="latest"), inputs.load_checkpoint(ship, "pick")
-  assert a["step"] == b["step"] == 2 and a["config"].to_dict() == b["config"].to_dict()
-  import jax
-  for x, y in zip(jax.tree.leaves(a["params"]), jax.tree.leaves(b["params"])):
-    assert np.asarray(y).dtype == np.float32  # stored as float16, read back as float32
-    np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-3, atol=1e-4)
-  os.makedirs(tmp_path / "notes")
-  with pytest.raises(FileExistsError, match="not a pretrained checkpoint"):
-    train.save_pretrained(work, str(tmp_path / "notes"), which="latest")
+    from dail_jax import train
+    from dail_jax.evaluation.curve import CURVE_JSON, CURVE_PNG, LearningCurve
+    from _helpers import smoke
+
+    cfg = smoke(
+        **{
+            "dataset.path": demo_file,
+            "dataset.image_size": 16,
+            "model.crop_size": 8,
+            "dataset.val_fraction": 0.0,
+            "train.batch_size_per_device": 4,
+            "train.max_steps": 2,
+            "train.eval_every": 1,
+            "train.eval_episodes": 2,
+            "train.eval_steps": 3,
+            "train.best_by": "success",
+        }
+    )
+    work = str(tmp_path / "run")
+    hook = LearningCurve(cfg, work)
+    summary = train.run(cfg, work, closed_loop=hook)
+    doc = json.load(open(os.path.join(work, CURVE_JSON)))
+    assert [p["step"] for p in doc["points"]] == [0, 1, 2]  # the untrained policy, then every step
+    assert set(doc["points"][0]["success"]) == {"apple", "orange"} and doc["episodes"] == 2
+    assert os.path.getsize(os.path.join(work, CURVE_PNG)) > 1000
+    assert summary["best_step"] in (0, 1, 2)
+    # a resumed run continues the same curve file; best_by=success without a hook is refused
+    again = LearningCurve(cfg, work)
+    assert [p["step"] for p in again.points] == [0, 1, 2]
+    with pytest.raises(ValueError, match="eval_every"):
+        train.run(cfg, str(tmp_path / "other"))
+    # a params-only copy for shipping loads like the run itself
+    from dail_jax.evaluation import inputs
+
+    ship = str(tmp_path / "ship")
+    doc = train.save_pretrained(work, ship, which="latest", extra={"command": "test"})
+    assert doc["command"] == "test" and train.is_pretrained(ship)
+    a, b = (
+        inputs.load_checkpoint(work, "pick", which="latest"),
+        inputs.load_checkpoint(ship, "pick"),
+    )
+    assert a["step"] == b["step"] == 2 and a["config"].to_dict() == b["config"].to_dict()
+    import jax
+
+    for x, y in zip(jax.tree.leaves(a["params"]), jax.tree.leaves(b["params"])):
+        assert np.asarray(y).dtype == np.float32  # stored as float16, read back as float32
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-3, atol=1e-4)
+    os.makedirs(tmp_path / "notes")
+    with pytest.raises(FileExistsError, match="not a pretrained checkpoint"):
+        train.save_pretrained(work, str(tmp_path / "notes"), which="latest")
 
 
 @pytest.mark.parametrize("task_name", ["box_push", "change_hands", "knot_tying"])
 def test_every_task_replays_its_recorded_actions(task_name, tmp_path):
-  """Label replay for the other three tasks: one recorded episode (8 px), what was executed fed
-  through the evaluator's action path, scores as recorded."""
-  path = str(tmp_path / f"{task_name}.h5")
-  demos.generate(task_name, 1, path, batch_size=1, image_size=8, seed=9, progress=False)
-  res = replay.replay(tasks.get_task(task_name), path, which="executed")
-  assert res["recorded_success"].all()
-  np.testing.assert_array_equal(res["replayed_success"], res["recorded_success"])
+    """Label replay for the other three tasks: one recorded episode (8 px), what was executed fed
+    through the evaluator's action path, scores as recorded."""
+    path = str(tmp_path / f"{task_name}.h5")
+    demos.generate(task_name, 1, path, batch_size=1, image_size=8, seed=9, progress=False)
+    res = replay.replay(tasks.get_task(task_name), path, which="executed")
+    assert res["recorded_success"].all()
+    np.testing.assert_array_equal(res["replayed_success"], res["recorded_success"])
 
 
 def test_trace_records_every_step_and_asks_the_expert(demo_file, tmp_path, capsys):
-  """diagnose trace: per-step records of a tiny policy closed loop, one summary line per world,
-  the detectors' per-step condition consistent with the latch, and an .npz only over a trace."""
-  from dail_jax import train
-  from dail_jax.evaluation import diagnose
-  from _helpers import smoke
-  cfg = smoke(**{"dataset.path": demo_file, "dataset.image_size": 16, "model.crop_size": 8,
-                 "dataset.val_fraction": 0.0, "train.batch_size_per_device": 4, "train.max_steps": 1})
-  work = str(tmp_path / "run")
-  train.run(cfg, work)
-  npz = str(tmp_path / "trace.npz")
-  args = ["trace", "--checkpoint", work, "--which", "latest", "--episodes", "2", "--steps", "6", "--seed", "3"]
-  assert diagnose.main(args + ["--npz", npz]) == 0
-  lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("world ")]
-  assert len(lines) == 2 and all("apple:" in ln and "orange:" in ln for ln in lines)
-  with np.load(npz) as z:
-    assert z["arm"].shape == (2, 6, 20) and z["expert_action"].shape == z["action"].shape == (2, 6, 14)
-    assert z["condition"].shape == z["latched"].shape == (2, 6, 2)
-    # the latch at step t is every detection after steps 0..t-1, i.e. the conditions seen at 1..t
-    seen = np.logical_or.accumulate(z["condition"][:, 1:], axis=1)
-    np.testing.assert_array_equal(z["latched"][:, 1:], seen)
-    assert not z["expert_close"][:, 0].any()  # the expert does not grasp from the initial pose
-  assert diagnose.main(args + ["--npz", npz]) == 0  # a previous trace is replaced
-  other = tmp_path / "mine.npz"
-  np.savez(other, x=np.zeros(2))
-  before = other.read_bytes()
-  assert diagnose.main(args + ["--npz", str(other)]) == 2 and other.read_bytes() == before
-  assert "did not write" in capsys.readouterr().err
+    """diagnose trace: per-step records of a tiny policy closed loop, one summary line per world,
+    the detectors' per-step condition consistent with the latch, and an .npz only over a trace."""
+    from dail_jax import train
+    from dail_jax.evaluation import diagnose
+    from _helpers import smoke
+
+    cfg = smoke(
+        **{
+            "dataset.path": demo_file,
+            "dataset.image_size": 16,
+            "model.crop_size": 8,
+            "dataset.val_fraction": 0.0,
+            "train.batch_size_per_device": 4,
+            "train.max_steps": 1,
+        }
+    )
+    work = str(tmp_path / "run")
+    train.run(cfg, work)
+    npz = str(tmp_path / "trace.npz")
+    args = [
+        "trace",
+        "--checkpoint",
+        work,
+        "--which",
+        "latest",
+        "--episodes",
+        "2",
+        "--steps",
+        "6",
+        "--seed",
+        "3",
+    ]
+    assert diagnose.main(args + ["--npz", npz]) == 0
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("world ")]
+    assert len(lines) == 2 and all("apple:" in ln and "orange:" in ln for ln in lines)
+    with np.load(npz) as z:
+        assert z["arm"].shape == (2, 6, 20) and z["expert_action"].shape == z["action"].shape == (
+            2,
+            6,
+            14,
+        )
+        assert z["condition"].shape == z["latched"].shape == (2, 6, 2)
+        # the latch at step t is every detection after steps 0..t-1, i.e. the conditions seen at 1..t
+        seen = np.logical_or.accumulate(z["condition"][:, 1:], axis=1)
+        np.testing.assert_array_equal(z["latched"][:, 1:], seen)
+        assert not z["expert_close"][:, 0].any()  # the expert does not grasp from the initial pose
+    assert diagnose.main(args + ["--npz", npz]) == 0  # a previous trace is replaced
+    other = tmp_path / "mine.npz"
+    np.savez(other, x=np.zeros(2))
+    before = other.read_bytes()
+    assert diagnose.main(args + ["--npz", str(other)]) == 2 and other.read_bytes() == before
+    assert "did not write" in capsys.readouterr().err

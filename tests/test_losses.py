@@ -68,11 +68,18 @@ def test_mdn_matches_explicit_covariance():
             sx, sy, r = sigma[i, k, 0], sigma[i, k, 1], rho[i, k]
             cov = np.array([[sx * sx, r * sx * sy], [r * sx * sy, sy * sy]])
             d = e[i] - mu[i, k]
-            dens = np.exp(-0.5 * d @ np.linalg.inv(cov) @ d) / (2 * np.pi * np.sqrt(np.linalg.det(cov)))
+            dens = np.exp(-0.5 * d @ np.linalg.inv(cov) @ d) / (
+                2 * np.pi * np.sqrt(np.linalg.det(cov))
+            )
             tot += p[i, k] * dens
         want[i] = -np.log(tot)
-    got = mdn_nll(jnp.asarray(mu), jnp.asarray(sigma), jnp.asarray(rho), jnp.log(jnp.asarray(p)),
-                  jnp.asarray(e))
+    got = mdn_nll(
+        jnp.asarray(mu),
+        jnp.asarray(sigma),
+        jnp.asarray(rho),
+        jnp.log(jnp.asarray(p)),
+        jnp.asarray(e),
+    )
     np.testing.assert_allclose(np.asarray(got), want, rtol=1e-4)
 
 
@@ -90,8 +97,12 @@ def test_mdn_stable_at_extremes():
 
 
 def _pl(pred, target, logit, y):
-    out = policy_loss(jnp.asarray([pred], jnp.float32), jnp.asarray([target], jnp.float32),
-                      jnp.asarray([logit], jnp.float32), jnp.asarray([y], jnp.float32))
+    out = policy_loss(
+        jnp.asarray([pred], jnp.float32),
+        jnp.asarray([target], jnp.float32),
+        jnp.asarray([logit], jnp.float32),
+        jnp.asarray([y], jnp.float32),
+    )
     return {k: float(v[0]) for k, v in out.items()}
 
 
@@ -131,8 +142,13 @@ def test_policy_loss_bce_two_grippers():
 
 def test_policy_loss_gradient_finite_at_zero():
     # A zero prediction has no direction; the epsilon keeps the angular gradient finite.
-    g = jax.jit(jax.grad(lambda p: losses.policy_loss(p, jnp.ones((1, 14)), jnp.zeros((1, 2)),
-                                                      jnp.ones((1, 2)), W)["total"].sum()))(jnp.zeros((1, 14)))
+    g = jax.jit(
+        jax.grad(
+            lambda p: losses.policy_loss(
+                p, jnp.ones((1, 14)), jnp.zeros((1, 2)), jnp.ones((1, 2)), W
+            )["total"].sum()
+        )
+    )(jnp.zeros((1, 14)))
     assert np.all(np.isfinite(np.asarray(g)))
     # and it is a usable gradient, not a zeroed one: descent moves every output towards the target (1)
     assert np.all(np.asarray(g) < 0), g

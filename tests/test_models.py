@@ -14,11 +14,20 @@ from dail_jax.models.foveation import foveate
 from dail_jax.models.gaze_mdn import select_gaze
 from dail_jax.models.pipeline import make_infer
 
-CFG = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "experiments", "configs", "")
+CFG = os.path.join(
+    os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "experiments", "configs", ""
+)
 # Tests check values, not speed: skip XLA's slow backend passes (4x faster CPU compiles).
 FAST = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
-TASK_SPECS = ["pick.py", "box_push.py", "change_hands.py", "knot_tying.py:pick_up",
-              "knot_tying.py:grasp", "knot_tying.py:pull_out", "knot_tying.py:release_and_pick"]
+TASK_SPECS = [
+    "pick.py",
+    "box_push.py",
+    "change_hands.py",
+    "knot_tying.py:pick_up",
+    "knot_tying.py:grasp",
+    "knot_tying.py:pull_out",
+    "knot_tying.py:release_and_pick",
+]
 
 
 @pytest.fixture(scope="module")
@@ -39,9 +48,13 @@ def _jitted(name, cfg):
     """One compiled apply per model for the whole module (compiles dominate CPU test time)."""
     if name not in _APPLY:
         model = get_model(name, cfg)
-        _APPLY[name] = (model, model.init(jax.random.PRNGKey(0)),
-                        jax.jit(model.apply, static_argnames=("train", "return_attention"),
-                                compiler_options=FAST))
+        _APPLY[name] = (
+            model,
+            model.init(jax.random.PRNGKey(0)),
+            jax.jit(
+                model.apply, static_argnames=("train", "return_attention"), compiler_options=FAST
+            ),
+        )
     return _APPLY[name]
 
 
@@ -116,7 +129,10 @@ def test_explicit_baseline_hidden_is_used():
     cfg.model.baseline_gap_hidden = 5
     c = cfg.model.conv_channels[-1]
     assert resolved_hidden("baseline_gap", cfg) == 5
-    assert count_model_params("baseline_gap", cfg) == conv + (c + 22) * 5 + 5 + 3 * (5 * 5 + 5) + 5 * 16 + 16
+    assert (
+        count_model_params("baseline_gap", cfg)
+        == conv + (c + 22) * 5 + 5 + 3 * (5 * 5 + 5) + 5 * 16 + 16
+    )
 
 
 def test_attention_weights(smoke):
@@ -137,7 +153,9 @@ def test_dropout_only_in_training(smoke):
     cfg.model.dropout = 0.5
     model = get_model("transformer", cfg)
     _, params, _ = _jitted("transformer", smoke)  # same shapes; dropout has no params
-    apply = jax.jit(model.apply, static_argnames=("train", "return_attention"), compiler_options=FAST)
+    apply = jax.jit(
+        model.apply, static_argnames=("train", "return_attention"), compiler_options=FAST
+    )
     crop, state = _inputs(cfg)
     t1 = apply(params, crop, state, train=True, rng=jax.random.PRNGKey(1))["action"]
     t2 = apply(params, crop, state, train=True, rng=jax.random.PRNGKey(2))["action"]
@@ -153,7 +171,9 @@ def test_dropout_only_in_training(smoke):
         model.apply(params, crop, state, train=True)
 
 
-@pytest.mark.parametrize("name,field", [("baseline", "baseline_dropout"), ("baseline_gap", "baseline_gap_dropout")])
+@pytest.mark.parametrize(
+    "name,field", [("baseline", "baseline_dropout"), ("baseline_gap", "baseline_gap_dropout")]
+)
 def test_baseline_dropout_train_vs_eval(smoke, name, field):
     """A baseline with dropout > 0: two train-mode calls with different rngs differ, eval mode is
     deterministic and equals the dropout-free model (dropout has no params)."""
@@ -162,7 +182,9 @@ def test_baseline_dropout_train_vs_eval(smoke, name, field):
     cfg.model[field] = 0.5
     model = get_model(name, cfg)
     _, params, ref_apply = _jitted(name, smoke)
-    apply = jax.jit(model.apply, static_argnames=("train", "return_attention"), compiler_options=FAST)
+    apply = jax.jit(
+        model.apply, static_argnames=("train", "return_attention"), compiler_options=FAST
+    )
     crop, state = _inputs(cfg)
     t1 = np.asarray(apply(params, crop, state, train=True, rng=jax.random.PRNGKey(1))["action"])
     t2 = np.asarray(apply(params, crop, state, train=True, rng=jax.random.PRNGKey(2))["action"])
@@ -170,7 +192,9 @@ def test_baseline_dropout_train_vs_eval(smoke, name, field):
     e1 = np.asarray(apply(params, crop, state, train=False)["action"])
     e2 = np.asarray(apply(params, crop, state, train=False)["action"])
     np.testing.assert_array_equal(e1, e2)
-    np.testing.assert_allclose(e1, np.asarray(ref_apply(params, crop, state)["action"]), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        e1, np.asarray(ref_apply(params, crop, state)["action"]), rtol=1e-5, atol=1e-6
+    )
     assert not np.allclose(t1, e1)
     with pytest.raises(ValueError, match="needs an rng"):
         model.apply(params, crop, state, train=True)
@@ -198,6 +222,7 @@ def test_select_gaze_takes_most_probable_mean():
 
 # ----------------------------------------------------------------------------- foveation
 
+
 def _img(h=32, w=40, c=3, seed=0):
     return np.random.default_rng(seed).integers(0, 256, size=(h, w, c), dtype=np.uint8)
 
@@ -208,8 +233,15 @@ def _reference_crop(img, gx, gy, size):
     rows = gy * h - size / 2 + np.arange(size)
     cols = gx * w - size / 2 + np.arange(size)
     rr, cc = np.meshgrid(rows, cols, indexing="ij")
-    return np.stack([ndimage.map_coordinates(img[..., k].astype(np.float64), [rr, cc], order=1,
-                                             mode="nearest") for k in range(img.shape[2])], -1)
+    return np.stack(
+        [
+            ndimage.map_coordinates(
+                img[..., k].astype(np.float64), [rr, cc], order=1, mode="nearest"
+            )
+            for k in range(img.shape[2])
+        ],
+        -1,
+    )
 
 
 def test_foveation_centre_is_exact_slice():
@@ -224,7 +256,9 @@ def test_foveation_borders_replicate_edge():
     out = np.asarray(foveate(jnp.asarray(img)[None], jnp.array([[0.0, 0.0]]), 8)[0])
     # top-left corner gaze: the upper-left quadrant repeats pixel (0, 0),
     # the lower-right quadrant is the image's first 4x4 pixels
-    np.testing.assert_array_equal(out[:4, :4], np.broadcast_to(img[0, 0].astype(np.float32), (4, 4, 3)))
+    np.testing.assert_array_equal(
+        out[:4, :4], np.broadcast_to(img[0, 0].astype(np.float32), (4, 4, 3))
+    )
     np.testing.assert_array_equal(out[4:, 4:], img[:4, :4].astype(np.float32))
     # a gaze well outside the image is still defined: every pixel is the corner pixel
     far = np.asarray(foveate(jnp.asarray(img)[None], jnp.array([[5.0, -3.0]]), 8)[0])
@@ -234,7 +268,9 @@ def test_foveation_borders_replicate_edge():
 def test_foveation_subpixel_matches_reference():
     img = _img(seed=1)
     gaze = np.array([[0.51234, 0.4871], [0.013, 0.991], [0.97, 0.03], [1.0, 1.0]], np.float32)
-    out = np.asarray(foveate(jnp.asarray(np.broadcast_to(img, (4,) + img.shape)), jnp.asarray(gaze), 10))
+    out = np.asarray(
+        foveate(jnp.asarray(np.broadcast_to(img, (4,) + img.shape)), jnp.asarray(gaze), 10)
+    )
     for i, (gx, gy) in enumerate(gaze):
         np.testing.assert_allclose(out[i], _reference_crop(img, gx, gy, 10), atol=1e-3)
 
@@ -250,12 +286,19 @@ def test_foveation_half_pixel_shift_averages_neighbours():
 
 # ----------------------------------------------------------------------------- pipeline
 
+
 def test_pipeline_infer(smoke):
     infer = jax.jit(make_infer(smoke), static_argnames=("return_attention",), compiler_options=FAST)
-    params = {"gaze": get_model("gaze_mdn", smoke).init(jax.random.PRNGKey(0)),
-              "policy": _jitted("transformer", smoke)[1]}
-    norm = {"state_mean": jnp.zeros(22), "state_std": jnp.ones(22),
-            "action_mean": jnp.full(14, 0.5), "action_std": jnp.full(14, 2.0)}
+    params = {
+        "gaze": get_model("gaze_mdn", smoke).init(jax.random.PRNGKey(0)),
+        "policy": _jitted("transformer", smoke)[1],
+    }
+    norm = {
+        "state_mean": jnp.zeros(22),
+        "state_std": jnp.ones(22),
+        "action_mean": jnp.full(14, 0.5),
+        "action_std": jnp.full(14, 2.0),
+    }
     s = smoke.dataset.image_size
     img = jnp.asarray(np.random.default_rng(0).integers(0, 256, (2, s, s, 3), dtype=np.uint8))
     left, right = jnp.zeros((2, 10)), jnp.ones((2, 10))
@@ -268,7 +311,12 @@ def test_pipeline_infer(smoke):
     # the denormalisation is applied: action = policy_out * 2 + 0.5
     _, _, apply = _jitted("transformer", smoke)
     crop = foveate(img.astype(jnp.float32) / 255.0, out["gaze"], smoke.model.crop_size)
-    raw = apply(params["policy"], crop, jnp.concatenate([out["gaze"], left, right], -1),
-                return_attention=True)
-    np.testing.assert_allclose(np.asarray(out["action"]), np.asarray(raw["action"]) * 2 + 0.5,
-                               rtol=1e-5, atol=1e-5)
+    raw = apply(
+        params["policy"],
+        crop,
+        jnp.concatenate([out["gaze"], left, right], -1),
+        return_attention=True,
+    )
+    np.testing.assert_allclose(
+        np.asarray(out["action"]), np.asarray(raw["action"]) * 2 + 0.5, rtol=1e-5, atol=1e-5
+    )

@@ -3,7 +3,6 @@ the current code and still picks the apple closed loop."""
 
 import os
 
-import numpy as np
 import pytest
 
 from dail_jax import tasks
@@ -17,16 +16,20 @@ SHIPPED = os.path.join(ROOT, "assets", "pretrained", "pick_cpu_transformer")
 @pytest.mark.slow
 @pytest.mark.skipif(not os.path.isdir(SHIPPED), reason="no shipped checkpoint")
 def test_shipped_checkpoint_loads_and_succeeds():
-  ck = inputs.load_checkpoint(SHIPPED, "pick")
-  assert ck["config"].model.name == "transformer" and int(ck["config"].dataset.image_size) == 64
-  size = sum(os.path.getsize(os.path.join(SHIPPED, f)) for f in os.listdir(SHIPPED))
-  assert size <= 2e6  # float16 params: git keeps files under 2 MB
-  task = tasks.get_task("pick")
-  starts, seeds = inputs.random_starts(task, 1000, 8)  # the CPU scale's evaluation positions
-  res, _, _ = run.evaluate(task, [run.Policy("model", "shipped", ck)], starts, seeds, progress=False)
-  rates = {k: v["success_rate"] for k, v in res["models"][0]["subtasks"].items()}
-  # the shipped float16 copy picked the apple in 5 of these 8 episodes (19/32, 185/256 on more of
-  # the same positions); an untrained policy picks none. The orange (12.5 % on 256) is too rare on
-  # 8 positions to assert (docs/TRAINING.md).
-  assert rates["apple"] >= 0.25, rates
-  assert all(f["reason"] == "timeout" for f in res["models"][0]["failed_worlds"])  # no broken worlds
+    ck = inputs.load_checkpoint(SHIPPED, "pick")
+    assert ck["config"].model.name == "transformer" and int(ck["config"].dataset.image_size) == 64
+    size = sum(os.path.getsize(os.path.join(SHIPPED, f)) for f in os.listdir(SHIPPED))
+    assert size <= 2e6  # float16 params: git keeps files under 2 MB
+    task = tasks.get_task("pick")
+    starts, seeds = inputs.random_starts(task, 1000, 8)  # the CPU scale's evaluation positions
+    res, _, _ = run.evaluate(
+        task, [run.Policy("model", "shipped", ck)], starts, seeds, progress=False
+    )
+    rates = {k: v["success_rate"] for k, v in res["models"][0]["subtasks"].items()}
+    # the shipped float16 copy picked the apple in 5 of these 8 episodes (19/32, 185/256 on more of
+    # the same positions); an untrained policy picks none. The orange (12.5 % on 256) is too rare on
+    # 8 positions to assert (docs/TRAINING.md).
+    assert rates["apple"] >= 0.25, rates
+    assert all(
+        f["reason"] == "timeout" for f in res["models"][0]["failed_worlds"]
+    )  # no broken worlds

@@ -63,9 +63,9 @@ def random_state(m, rng):
     for j in range(m.njnt):
         adr = m.jnt_qposadr[j]
         if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE:
-            d.qpos[adr:adr + 3] = rng.uniform([0.35, -0.35, 0.25], [0.85, 0.35, 0.45])
+            d.qpos[adr : adr + 3] = rng.uniform([0.35, -0.35, 0.25], [0.85, 0.35, 0.45])
             q = rng.normal(size=4)
-            d.qpos[adr + 3:adr + 7] = q / np.linalg.norm(q)
+            d.qpos[adr + 3 : adr + 7] = q / np.linalg.norm(q)
         elif m.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE:
             d.qpos[adr] = rng.uniform(*m.jnt_range[j])
     mujoco.mj_kinematics(m, d)
@@ -106,8 +106,9 @@ def agreement(m, d, seg, ref, ref_dist, rays):
     pos, vecs = rays
     for i, j in zip(*np.nonzero(~same & (seg >= 0) & (ref >= 0))):
         g = seg[i, j]
-        x = mujoco.mju_rayGeom(d.geom_xpos[g], d.geom_xmat[g], m.geom_size[g], pos, vecs[i, j],
-                               int(m.geom_type[g]))
+        x = mujoco.mju_rayGeom(
+            d.geom_xpos[g], d.geom_xmat[g], m.geom_size[g], pos, vecs[i, j], int(m.geom_type[g])
+        )
         tie[i, j] = x >= 0 and abs(x - ref_dist[i, j]) <= 1e-5 * max(1.0, ref_dist[i, j])
     return same.mean(), (same | tie).mean()
 
@@ -197,7 +198,9 @@ def test_rgb_lit_faces_brighter():
       </worldbody>
     </mujoco>"""
     m, d, cam = _posed(xml, 32, 32)
-    rgb, seg, depth = render_jit(cam, render.Scene.create(m), render.Poses.from_data(d), with_depth=True)
+    rgb, seg, depth = render_jit(
+        cam, render.Scene.create(m), render.Poses.from_data(d), with_depth=True
+    )
     rgb, seg, depth = np.asarray(rgb), np.asarray(seg), np.asarray(depth)
     assert rgb.dtype == np.uint8 and rgb.shape == (32, 32, 3) and seg.dtype == np.int32
     # classify box pixels by the world z of the hit point: top face z = 0.2
@@ -227,7 +230,9 @@ def test_shadows_darken_floor():
     </mujoco>"""
     m, d, cam = _posed(xml, 48, 48)
     poses = render.Poses.from_data(d)
-    rgb_s, seg, depth = render_jit(cam, render.Scene.create(m, shadows=True), poses, with_depth=True)
+    rgb_s, seg, depth = render_jit(
+        cam, render.Scene.create(m, shadows=True), poses, with_depth=True
+    )
     rgb_n, _ = render_jit(cam, render.Scene.create(m, shadows=False), poses)
     rgb_s, rgb_n, seg, depth = map(np.asarray, (rgb_s, rgb_n, seg, depth))
     hitp = _hit_points(m, d, depth)
@@ -261,7 +266,9 @@ def test_vmap_jit_matches_single(model):
         assert np.abs(np.asarray(rgb_b[k], int) - np.asarray(rgb_k, int)).max() <= 1
     # render_batch (lax.map over padded world chunks) gives the vmapped images exactly
     for w in (3, 4, 0):  # 4 worlds in chunks of 3 (padded), one chunk, plain vmap
-        rgb_c, seg_c = jax.jit(lambda d: render.render_batch(cam, scene, d, 128, worlds_per_call=w))(dx)
+        rgb_c, seg_c = jax.jit(
+            lambda d: render.render_batch(cam, scene, d, 128, worlds_per_call=w)
+        )(dx)
         np.testing.assert_array_equal(np.asarray(rgb_c), np.asarray(rgb_b))
         np.testing.assert_array_equal(np.asarray(seg_c), np.asarray(seg_b))
     # the worlds differ (the camera moves), and the seg matches mj_ray on the mjx state

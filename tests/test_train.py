@@ -37,16 +37,26 @@ def _leaves(tree):
 
 def _same(a, b):
     la, lb = _leaves(a), _leaves(b)
-    return len(la) == len(lb) and all(x.shape == y.shape and np.array_equal(x, y) for x, y in zip(la, lb))
+    return len(la) == len(lb) and all(
+        x.shape == y.shape and np.array_equal(x, y) for x, y in zip(la, lb)
+    )
 
 
 # ----------------------------------------------------------------------------- learning
 
+
 @pytest.mark.slow
 def test_small_model_overfits_two_episodes():
     # 3 synthetic episodes -> the 90/10 episode split keeps 2 for training (24 steps).
-    cfg = smoke(**{"dataset.synthetic.num_episodes": 3, "model.d_model": 32, "model.mlp_hidden": 128,
-                   "optim.lr": 3e-3, "optim.schedule": "cosine"})
+    cfg = smoke(
+        **{
+            "dataset.synthetic.num_episodes": 3,
+            "model.d_model": 32,
+            "model.mlp_hidden": 128,
+            "optim.lr": 3e-3,
+            "optim.schedule": "cosine",
+        }
+    )
     data = open_train_data(cfg)
     assert data.train.num_steps == 2 * cfg.dataset.synthetic.episode_len
     steps, bs = 250, cfg.train.batch_size_per_device
@@ -71,6 +81,7 @@ def test_small_model_overfits_two_episodes():
 
 # ----------------------------------------------------------------------------- checkpoints
 
+
 @pytest.fixture(scope="module")
 def first_run(tmp_path_factory):
     """6 steps of the smoke config: 4 steps per epoch -> epoch-end checkpoint at 4, final at 6."""
@@ -90,9 +101,13 @@ def test_checkpoint_holds_full_state_and_restores_bit_identical(first_run):
     assert _same(state, live)  # params, optimizer state, rng, norm: bit for bit
     assert meta["dataset"]["name"] == "synthetic/pick" and len(meta["dataset"]["hash"]) == 16
     assert meta["config"]["model"]["name"] == "transformer" and meta["step"] == 6
-    np.testing.assert_array_equal(np.asarray(meta["norm"]["state_std"], np.float32), state["norm"]["state_std"])
+    np.testing.assert_array_equal(
+        np.asarray(meta["norm"]["state_std"], np.float32), state["norm"]["state_std"]
+    )
     # Same outputs from the restored params through the shared inference function.
-    infer = jax.jit(make_infer(train.config_from_meta(meta)), compiler_options=train.FAST_COMPILE_OPTIONS)
+    infer = jax.jit(
+        make_infer(train.config_from_meta(meta)), compiler_options=train.FAST_COMPILE_OPTIONS
+    )
     s = cfg.dataset.image_size
     img = np.random.default_rng(0).integers(0, 256, (2, s, s, 3), dtype=np.uint8)
     left, right = np.zeros((2, 10), np.float32), np.ones((2, 10), np.float32)
@@ -117,7 +132,9 @@ def straight_8(tmp_path_factory):
 def test_same_seed_same_run_and_resume_continues(first_run, straight_8, tmp_path):
     cfg, wd, summary = first_run
     again = train.run(smoke(**{"train.max_steps": 6}), str(tmp_path / "b"))
-    assert _same(jax.device_get(again["state"]["params"]), jax.device_get(summary["state"]["params"]))
+    assert _same(
+        jax.device_get(again["state"]["params"]), jax.device_get(summary["state"]["params"])
+    )
     # Resume the first run for two more steps == an uninterrupted 8-step run.
     resumed = train.run(smoke(**{"train.max_steps": 8}), wd)
     assert resumed["step"] == straight_8["step"] == 8
@@ -139,7 +156,9 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path):
         return b
 
     bad = dataclasses.replace(data, train=Split(data.train.num_steps, poisoned))
-    with pytest.raises(train.TrainingDiverged, match=r"loss became nan at step 6; last good checkpoint: step 4"):
+    with pytest.raises(
+        train.TrainingDiverged, match=r"loss became nan at step 6; last good checkpoint: step 4"
+    ):
         train.run(cfg, str(tmp_path), data=bad)
     state, _ = train.restore_checkpoint(str(tmp_path), which="latest")
     assert int(state["step"]) == 4
@@ -166,14 +185,20 @@ def test_damaged_latest_checkpoint_is_one_line_and_deleting_it_resumes(tmp_path)
         train.run(smoke(**{"train.max_steps": 3}), wd)
     msg = str(e.value)
     assert "\n" not in msg
-    assert msg.startswith(f"checkpoint step 2 in {latest} is incomplete or corrupt: delete it to resume from step 1 (")
-    with pytest.raises(train.CheckpointError, match="step 2 .* incomplete or corrupt: delete it or pass --which best"):
+    assert msg.startswith(
+        f"checkpoint step 2 in {latest} is incomplete or corrupt: delete it to resume from step 1 ("
+    )
+    with pytest.raises(
+        train.CheckpointError,
+        match="step 2 .* incomplete or corrupt: delete it or pass --which best",
+    ):
         train.restore_checkpoint(wd, which="latest")
     shutil.rmtree(os.path.join(latest, "2"))
     assert train.run(smoke(**{"train.max_steps": 3}), wd)["step"] == 3
 
 
 # ----------------------------------------------------------------------------- SIGKILL, SIGINT
+
 
 def _steps(d):
     return sorted(int(n) for n in os.listdir(d) if n.isdigit()) if os.path.isdir(d) else []
@@ -188,10 +213,10 @@ def _scalars(tb_dir: str, tag: str) -> dict:
         data = open(os.path.join(tb_dir, name), "rb").read()
         pos = 0
         while pos + 12 <= len(data):  # TFRecord: u64 length, u32 crc, payload, u32 crc
-            (n,) = struct.unpack("<Q", data[pos:pos + 8])
+            (n,) = struct.unpack("<Q", data[pos : pos + 8])
             if pos + 16 + n > len(data):
                 break
-            ev = Event.FromString(data[pos + 12:pos + 12 + n])
+            ev = Event.FromString(data[pos + 12 : pos + 12 + n])
             pos += 16 + n
             if ev.HasField("session_log") and ev.session_log.status == SessionLog.START:
                 shown = {s: v for s, v in shown.items() if s < ev.step}
@@ -206,11 +231,21 @@ def _scalars(tb_dir: str, tag: str) -> dict:
 def test_sigkill_mid_epoch_resumes_from_last_checkpoint(tmp_path):
     wd = str(tmp_path / "killed")
     latest = os.path.join(wd, "checkpoints", "latest")
-    base = [sys.executable, "-m", "experiments.train", "--config", SMOKE, "--workdir", wd,
-            "--config.train.checkpoint_every=2", "--config.train.progress=false",
-            "--config.train.num_epochs=1000"]
-    p = subprocess.Popen(base, cwd=ROOT, env=_env(),
-                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    base = [
+        sys.executable,
+        "-m",
+        "experiments.train",
+        "--config",
+        SMOKE,
+        "--workdir",
+        wd,
+        "--config.train.checkpoint_every=2",
+        "--config.train.progress=false",
+        "--config.train.num_epochs=1000",
+    ]
+    p = subprocess.Popen(
+        base, cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+    )
     try:
         deadline = time.time() + 150
         # 4 steps per epoch: a checkpoint at step 4k+2 is a mid-epoch one.
@@ -228,8 +263,14 @@ def test_sigkill_mid_epoch_resumes_from_last_checkpoint(tmp_path):
     assert p.returncode == -signal.SIGKILL
     last = _steps(latest)[-1]
     target = last + 3
-    r = subprocess.run(base + [f"--config.train.max_steps={target}"], cwd=ROOT, env=_env(),
-                       capture_output=True, text=True, timeout=180)
+    r = subprocess.run(
+        base + [f"--config.train.max_steps={target}"],
+        cwd=ROOT,
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     assert f"resumed from checkpoint at step {last}" in r.stderr
     assert f"done: step {target}" in r.stdout
@@ -259,13 +300,26 @@ def test_sigint_checkpoints_the_step_and_the_same_command_resumes(tmp_path, stra
     """Ctrl-C: the current step finishes and is checkpointed, one line says where, exit 130;
     rerunning the same command ends where an uninterrupted run ends, with the same losses."""
     wd = str(tmp_path / "run")
-    cmd = [sys.executable, "-m", "experiments.train", "--config", SMOKE, "--workdir", wd,
-           "--config.train.progress=false", "--config.train.max_steps=8"]
-    p = subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    cmd = [
+        sys.executable,
+        "-m",
+        "experiments.train",
+        "--config",
+        SMOKE,
+        "--workdir",
+        wd,
+        "--config.train.progress=false",
+        "--config.train.max_steps=8",
+    ]
+    p = subprocess.Popen(
+        cmd, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
     try:
         deadline = time.time() + 120
         while not _catches(p.pid, signal.SIGTERM):  # train.StopSignals installed: the loop starts
-            assert p.poll() is None and time.time() < deadline, p.stderr.read()[-2000:] if p.poll() is not None else "slow"
+            assert p.poll() is None and time.time() < deadline, (
+                p.stderr.read()[-2000:] if p.poll() is not None else "slow"
+            )
             time.sleep(0.02)
         p.send_signal(signal.SIGINT)
         out, err = p.communicate(timeout=120)
@@ -277,7 +331,10 @@ def test_sigint_checkpoints_the_step_and_the_same_command_resumes(tmp_path, stra
     last = err.strip().splitlines()[-1]
     step = _steps(os.path.join(wd, "checkpoints", "latest"))[-1]
     assert 1 <= step < 8 and "done" not in out
-    assert last == f"interrupted at step {step}; latest checkpoint {step}; rerun the same command to resume"
+    assert (
+        last
+        == f"interrupted at step {step}; latest checkpoint {step}; rerun the same command to resume"
+    )
     r = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=180)
     assert r.returncode == 0, r.stderr[-2000:]
     assert f"resumed from checkpoint at step {step}" in r.stderr and "done: step 8" in r.stdout
@@ -314,34 +371,67 @@ def test_sigterm_in_process_raises_after_a_checkpoint_and_restores_handlers(tmp_
     old = signal.signal(signal.SIGTERM, mine)
     try:
         with pytest.raises(train.TrainingInterrupted) as e:
-            train.run(cfg, str(tmp_path), data=dataclasses.replace(data, train=Split(data.train.num_steps, signalling)))
+            train.run(
+                cfg,
+                str(tmp_path),
+                data=dataclasses.replace(data, train=Split(data.train.num_steps, signalling)),
+            )
         assert signal.getsignal(signal.SIGTERM) is mine
     finally:
         signal.signal(signal.SIGTERM, old)
-    assert e.value.signum == signal.SIGTERM and 1 <= e.value.step < 8 and e.value.checkpoint == e.value.step
+    assert (
+        e.value.signum == signal.SIGTERM
+        and 1 <= e.value.step < 8
+        and e.value.checkpoint == e.value.step
+    )
     assert _steps(os.path.join(str(tmp_path), "checkpoints", "latest"))[-1] == e.value.step
 
 
 # ----------------------------------------------------------------------------- config errors
+
 
 def test_config_typo_gives_one_line_error_listing_keys():
     with pytest.raises(ConfigError) as e:
         parse_command_line(["--config", SMOKE, "--config.optim.lrr=3e-4"])
     msg = str(e.value)
     assert "\n" not in msg and "optim.lrr" in msg and "lr" in msg and "warmup_steps" in msg
-    with pytest.raises(ConfigError, match="valid keys: dataset, gaze, loss, model, optim, seed, task, train"):
+    with pytest.raises(
+        ConfigError, match="valid keys: dataset, gaze, loss, model, optim, seed, task, train"
+    ):
         parse_command_line(["--config", SMOKE, "--config.optimm.lr=1"])
     with pytest.raises(ConfigError, match="bad value 'fast' for optim.lr"):
         parse_command_line(["--config", SMOKE, "--config.optim.lr=fast"])
-    cfg, extra = parse_command_line(["--config", SMOKE, "--config.optim.lr=3e-4",
-                                     "--config.model.conv_channels=(4,8)", "--workdir", "/x"])
+    cfg, extra = parse_command_line(
+        [
+            "--config",
+            SMOKE,
+            "--config.optim.lr=3e-4",
+            "--config.model.conv_channels=(4,8)",
+            "--workdir",
+            "/x",
+        ]
+    )
     assert cfg.optim.lr == 3e-4 and cfg.model.conv_channels == (4, 8) and extra == {"workdir": "/x"}
 
 
 def test_cli_typo_exit_code_and_single_line():
-    r = subprocess.run([sys.executable, "-m", "experiments.train", "--config", SMOKE,
-                        "--config.train.num_epoch=3", "--workdir", "/tmp/unused"],
-                       cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "experiments.train",
+            "--config",
+            SMOKE,
+            "--config.train.num_epoch=3",
+            "--workdir",
+            "/tmp/unused",
+        ],
+        cwd=ROOT,
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "unknown config key 'train.num_epoch'" in lines[0]
@@ -349,6 +439,7 @@ def test_cli_typo_exit_code_and_single_line():
 
 
 # ----------------------------------------------------------------------------- sharding
+
 
 def _three_steps(ndev: int, per_device: int) -> dict:
     """3 train steps + a validation pass of the smoke config on the first ``ndev`` devices."""
@@ -369,7 +460,11 @@ def _three_steps(ndev: int, per_device: int) -> dict:
         losses.append(float(m["loss"]))
     ev = train.evaluate(es, st["params"], st["norm"], data, par, per_device)
     leaves = [np.asarray(x, np.float64) for x in jax.tree_util.tree_leaves(st["params"])]
-    return {"losses": losses, "val": ev["loss"], "param_sum": float(sum(np.abs(x).sum() for x in leaves))}
+    return {
+        "losses": losses,
+        "val": ev["loss"],
+        "param_sum": float(sum(np.abs(x).sum() for x in leaves)),
+    }
 
 
 _MULTI = textwrap.dedent("""
@@ -384,8 +479,14 @@ _MULTI = textwrap.dedent("""
 @pytest.mark.slow
 def test_data_parallel_over_4_devices_matches_single_device():
     # 4 forced CPU devices x 2 per device (subprocess) vs 1 device x 8 (here): same global batch.
-    r = subprocess.run([sys.executable, "-c", _MULTI], cwd=ROOT, capture_output=True, text=True,
-                       timeout=240, env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=4"))
+    r = subprocess.run(
+        [sys.executable, "-c", _MULTI],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=240,
+        env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=4"),
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     four = json.loads([ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")][0][7:])
     one = _three_steps(1, 8)
@@ -397,6 +498,7 @@ def test_data_parallel_over_4_devices_matches_single_device():
 
 # ----------------------------------------------------------------------------- real dataset files
 
+
 @pytest.mark.slow
 def test_trains_from_dail_jax_data_hdf5(tmp_path, monkeypatch):
     from dail_jax.data import DatasetMeta, Episode, write_dataset
@@ -407,13 +509,25 @@ def test_trains_from_dail_jax_data_hdf5(tmp_path, monkeypatch):
     for i in range(4):
         e = synthetic_episode(rng, 12, 64)
         T = len(e["state"])
-        eps.append(Episode(images=e["image"], state=e["state"], gaze=e["gaze"], action=e["action"],
-                           gripper_close=e["gripper_close"].astype(np.uint8),
-                           subtask=np.zeros(T, np.int8), success=np.ones(1, bool), seed=i,
-                           initial_qpos=np.zeros(3), initial_qvel=np.zeros(3)))
+        eps.append(
+            Episode(
+                images=e["image"],
+                state=e["state"],
+                gaze=e["gaze"],
+                action=e["action"],
+                gripper_close=e["gripper_close"].astype(np.uint8),
+                subtask=np.zeros(T, np.int8),
+                success=np.ones(1, bool),
+                seed=i,
+                initial_qpos=np.zeros(3),
+                initial_qvel=np.zeros(3),
+            )
+        )
     path = str(tmp_path / "pick.h5")
     write_dataset(path, DatasetMeta(task="pick", subtask_names=("pick",), image_size=(64, 64)), eps)
-    monkeypatch.chdir(tmp_path)  # a relative dataset.path is stored absolute (config.json, checkpoints)
+    monkeypatch.chdir(
+        tmp_path
+    )  # a relative dataset.path is stored absolute (config.json, checkpoints)
     cfg = smoke(**{"dataset.path": "pick.h5", "train.max_steps": 4})
     data = open_train_data(cfg)
     assert (data.train.num_steps, data.val.num_steps) == (36, 12)  # 3 + 1 episodes of 12 steps
@@ -433,26 +547,41 @@ def test_trains_from_dail_jax_data_hdf5(tmp_path, monkeypatch):
 
 # ----------------------------------------------------------------------------- data on the device
 
+
 @pytest.mark.slow
 def test_device_resident_data_and_gradient_accumulation_match_the_host_loader(tmp_path):
     """train.data_on_device=yes gathers the same rows inside the step as the host loader does
     (same params); 2 accumulated batches of 4 take the step one batch of 8 takes."""
+
     def params_after(name, **kw):
         cfg = smoke(**{"train.max_steps": 4, "train.batch_size_per_device": 8, **kw})  # one epoch
         s = train.run(cfg, str(tmp_path / name))
-        return s, [np.asarray(x, np.float64) for x in jax.tree_util.tree_leaves(s["state"]["params"])]
+        return s, [
+            np.asarray(x, np.float64) for x in jax.tree_util.tree_leaves(s["state"]["params"])
+        ]
 
     host, p_host = params_after("host", **{"train.data_on_device": "no"})
     dev, p_dev = params_after("dev", **{"train.data_on_device": "yes"})
-    acc, p_acc = params_after("acc", **{"train.data_on_device": "yes", "train.batch_size_per_device": 4,
-                                        "train.grad_accum_steps": 2})
+    acc, p_acc = params_after(
+        "acc",
+        **{
+            "train.data_on_device": "yes",
+            "train.batch_size_per_device": 4,
+            "train.grad_accum_steps": 2,
+        },
+    )
     for a, b in zip(p_host, p_dev):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
     np.testing.assert_allclose(host["val"]["loss"], dev["val"]["loss"], rtol=1e-6)
     for a, b in zip(p_host, p_acc):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
-    init = train.init_state(smoke(), open_train_data(smoke()), train.make_optimizer(smoke(), 3))["params"]
-    moved = [float(np.abs(np.asarray(a) - b).max()) for a, b in zip(jax.tree_util.tree_leaves(init), p_host)]
+    init = train.init_state(smoke(), open_train_data(smoke()), train.make_optimizer(smoke(), 3))[
+        "params"
+    ]
+    moved = [
+        float(np.abs(np.asarray(a) - b).max())
+        for a, b in zip(jax.tree_util.tree_leaves(init), p_host)
+    ]
     assert max(moved) > 1e-4  # it trained
     _, meta = train.restore_checkpoint(str(tmp_path / "acc"), which="latest")
     assert meta["global_batch"] == 8 and meta["grad_accum_steps"] == 2
@@ -482,7 +611,9 @@ def test_resume_refuses_a_changed_config_before_restoring(tmp_path):
     assert "\n" not in str(e.value) and "allow_config_change" in str(e.value)
     with pytest.raises(ValueError, match=r"model\.d_model"):  # readable, not orbax's tree mismatch
         train.run(smoke(**{"train.max_steps": 4, "model.d_model": 32}), wd)
-    s = train.run(smoke(**{"train.max_steps": 4, "optim.lr": 0.5, "train.allow_config_change": True}), wd)
+    s = train.run(
+        smoke(**{"train.max_steps": 4, "optim.lr": 0.5, "train.allow_config_change": True}), wd
+    )
     assert s["step"] == 4
     assert open(os.path.join(wd, "config.json")).read() == before
     rec = [json.loads(x) for x in open(os.path.join(wd, "config_changes.jsonl"))]

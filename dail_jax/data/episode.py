@@ -30,13 +30,16 @@ NO_SUBTASK = -1  # per-step label when no subtask is active (before/after, or do
 CONTROL_HZ = 10.0
 DEFAULT_CAMERA = "head_left"
 
-STATE_NAMES = (
-    ["gaze_x", "gaze_y"]
-    + [f"{arm}_{k}" for arm in ("left", "right")
-       for k in ("x", "y", "z", "cos_a", "sin_a", "cos_b", "sin_b", "cos_g", "sin_g", "grip_deg")]
-)
-ACTION_NAMES = [f"{arm}_{k}" for arm in ("left", "right")
-                for k in ("dx", "dy", "dz", "da", "db", "dg", "dgrip_deg")]
+STATE_NAMES = ["gaze_x", "gaze_y"] + [
+    f"{arm}_{k}"
+    for arm in ("left", "right")
+    for k in ("x", "y", "z", "cos_a", "sin_a", "cos_b", "sin_b", "cos_g", "sin_g", "grip_deg")
+]
+ACTION_NAMES = [
+    f"{arm}_{k}"
+    for arm in ("left", "right")
+    for k in ("dx", "dy", "dz", "da", "db", "dg", "dgrip_deg")
+]
 CLOSE_NAMES = ["left_close", "right_close"]
 # What training imitates (``dataset.label``): "command", the expert's speed-limited target delta
 # (the stored ``action``); "realised", the paper's a_t = s_{t+1} - s_t from the recorded states
@@ -51,12 +54,12 @@ def realised_action(state: np.ndarray) -> np.ndarray:
     state = np.asarray(state, np.float64)
     out = np.zeros((len(state), ACTION_DIM), np.float32)
     for k in range(2):
-        s = state[:, GAZE_DIM + ARM_DIM * k:GAZE_DIM + ARM_DIM * (k + 1)]
+        s = state[:, GAZE_DIM + ARM_DIM * k : GAZE_DIM + ARM_DIM * (k + 1)]
         eul = np.arctan2(s[:, 4:9:2], s[:, 3:9:2])
         d_eul = np.diff(eul, axis=0)
         d_eul = d_eul - 2 * np.pi * np.floor((d_eul + np.pi) / (2 * np.pi))
-        out[:-1, 7 * k:7 * k + 3] = np.diff(s[:, :3], axis=0)
-        out[:-1, 7 * k + 3:7 * k + 6] = d_eul
+        out[:-1, 7 * k : 7 * k + 3] = np.diff(s[:, :3], axis=0)
+        out[:-1, 7 * k + 3 : 7 * k + 6] = d_eul
         out[:-1, 7 * k + 6] = np.diff(s[:, 9])
     return out
 
@@ -87,7 +90,8 @@ def _check_finite(name: str, a: np.ndarray) -> None:
     if bad.any():
         first = np.argwhere(bad)[0]
         raise DatasetError(
-            f"'{name}' has {int(bad.sum())} non-finite value(s) (NaN/Inf), first at index {tuple(int(i) for i in first)}")
+            f"'{name}' has {int(bad.sum())} non-finite value(s) (NaN/Inf), first at index {tuple(int(i) for i in first)}"
+        )
 
 
 @dataclasses.dataclass
@@ -134,8 +138,11 @@ class Episode:
         self.state = _as_float("state", self.state)
         self.gaze = _as_float("gaze", self.gaze)
         self.action = _as_float("action", self.action)
-        self.executed_action = (self.action.copy() if self.executed_action is None
-                                else _as_float("executed_action", self.executed_action))
+        self.executed_action = (
+            self.action.copy()
+            if self.executed_action is None
+            else _as_float("executed_action", self.executed_action)
+        )
         close = np.asarray(self.gripper_close)
         if close.size and not np.isin(close, (0, 1)).all():
             raise DatasetError("'gripper_close' must contain only 0/1")
@@ -144,7 +151,9 @@ class Episode:
         if not np.issubdtype(sub.dtype, np.integer):
             raise DatasetError(f"'subtask' has dtype {sub.dtype}, expected an integer type")
         if sub.size and (sub.min() < NO_SUBTASK or sub.max() > 127):
-            raise DatasetError(f"'subtask' labels must lie in [-1, 127], got [{sub.min()}, {sub.max()}]")
+            raise DatasetError(
+                f"'subtask' labels must lie in [-1, 127], got [{sub.min()}, {sub.max()}]"
+            )
         self.subtask = np.ascontiguousarray(sub, dtype=np.int8)
         succ = np.asarray(self.success)
         if succ.dtype != np.bool_ and not (succ.size == 0 or np.isin(succ, (0, 1)).all()):
@@ -153,7 +162,9 @@ class Episode:
         self.seed = int(self.seed)
         self.initial_qpos = _as_float("initial_qpos", self.initial_qpos, np.float64)
         self.initial_qvel = _as_float("initial_qvel", self.initial_qvel, np.float64)
-        self.success_all = bool(self.success.all()) if self.success_all is None else bool(self.success_all)
+        self.success_all = (
+            bool(self.success.all()) if self.success_all is None else bool(self.success_all)
+        )
         self.subtask_name = str(self.subtask_name)
         self.validate()
 
@@ -180,19 +191,32 @@ class Episode:
         if meta is not None:
             h, w = meta.image_size
             if self.images.shape[1:3] != (h, w):
-                raise DatasetError(f"'images' are {self.images.shape[1]}x{self.images.shape[2]}, "
-                                   f"dataset image_size is {h}x{w}")
+                raise DatasetError(
+                    f"'images' are {self.images.shape[1]}x{self.images.shape[2]}, "
+                    f"dataset image_size is {h}x{w}"
+                )
             S = len(meta.subtask_names)
             if self.success.shape != (S,):
-                raise DatasetError(f"'success' has {self.success.shape[0]} flags, expected one per subtask ({S})")
+                raise DatasetError(
+                    f"'success' has {self.success.shape[0]} flags, expected one per subtask ({S})"
+                )
             if self.subtask.size and self.subtask.max() >= S:
-                raise DatasetError(f"'subtask' label {int(self.subtask.max())} out of range for {S} subtask names")
+                raise DatasetError(
+                    f"'subtask' label {int(self.subtask.max())} out of range for {S} subtask names"
+                )
             if self.subtask_name and self.subtask_name not in meta.subtask_names:
-                raise DatasetError(f"subtask_name '{self.subtask_name}' is not one of {list(meta.subtask_names)}")
+                raise DatasetError(
+                    f"subtask_name '{self.subtask_name}' is not one of {list(meta.subtask_names)}"
+                )
 
     def lowdim(self) -> dict[str, np.ndarray]:
-        return {"state": self.state, "gaze": self.gaze, "action": self.action,
-                "gripper_close": self.gripper_close, "subtask": self.subtask}
+        return {
+            "state": self.state,
+            "gaze": self.gaze,
+            "action": self.action,
+            "gripper_close": self.gripper_close,
+            "subtask": self.subtask,
+        }
 
 
 @dataclasses.dataclass(frozen=True)
@@ -213,7 +237,9 @@ class DatasetMeta:
         object.__setattr__(self, "subtask_names", tuple(str(s) for s in self.subtask_names))
         size = tuple(int(s) for s in self.image_size)
         if len(size) != 2 or min(size) < 1:
-            raise DatasetError(f"image_size must be (H, W) with positive ints, got {self.image_size}")
+            raise DatasetError(
+                f"image_size must be (H, W) with positive ints, got {self.image_size}"
+            )
         object.__setattr__(self, "image_size", size)
         if len(set(self.subtask_names)) != len(self.subtask_names):
             raise DatasetError(f"subtask_names has duplicates: {list(self.subtask_names)}")
@@ -232,7 +258,9 @@ class DatasetMeta:
         try:
             return self.subtask_names.index(name)
         except ValueError:
-            raise DatasetError(f"unknown subtask '{name}', this dataset has {list(self.subtask_names)}") from None
+            raise DatasetError(
+                f"unknown subtask '{name}', this dataset has {list(self.subtask_names)}"
+            ) from None
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)

@@ -48,8 +48,17 @@ import numpy as np
 
 from dail_jax import io
 from dail_jax.data.episode import (
-    ACTION_DIM, CLOSE_DIM, FORMAT_NAME, FORMAT_VERSION, GAZE_DIM, LABELS, STATE_DIM,
-    DatasetError, DatasetMeta, Episode, realised_action,
+    ACTION_DIM,
+    CLOSE_DIM,
+    FORMAT_NAME,
+    FORMAT_VERSION,
+    GAZE_DIM,
+    LABELS,
+    STATE_DIM,
+    DatasetError,
+    DatasetMeta,
+    Episode,
+    realised_action,
 )
 
 EPISODES = "episodes"
@@ -66,10 +75,31 @@ LOWDIM_SPEC = {
 OPTIONAL_LOWDIM_SPEC = {
     "executed_action": (np.float32, (ACTION_DIM,)),
 }
-EPISODE_ATTRS = ("length", "seed", "success", "success_all", "initial_qpos", "initial_qvel", "subtask_name")
-FILE_ATTRS = ("format", "format_version", "task", "subtask_names", "image_height", "image_width",
-              "control_hz", "camera", "seed", "config_json", "dail_jax_version", "created_utc",
-              "num_episodes", "total_steps")
+EPISODE_ATTRS = (
+    "length",
+    "seed",
+    "success",
+    "success_all",
+    "initial_qpos",
+    "initial_qvel",
+    "subtask_name",
+)
+FILE_ATTRS = (
+    "format",
+    "format_version",
+    "task",
+    "subtask_names",
+    "image_height",
+    "image_width",
+    "control_hz",
+    "camera",
+    "seed",
+    "config_json",
+    "dail_jax_version",
+    "created_utc",
+    "num_episodes",
+    "total_steps",
+)
 
 
 def episode_key(i: int) -> str:
@@ -91,10 +121,16 @@ def is_dataset_file(path: str | os.PathLike) -> bool:
         return False
 
 
-def check_out(path: str | os.PathLike, force: bool = False, flag: str = "--out",
-              tool: str = "dail_jax's dataset writer") -> str:
+def check_out(
+    path: str | os.PathLike,
+    force: bool = False,
+    flag: str = "--out",
+    tool: str = "dail_jax's dataset writer",
+) -> str:
     """Refuse (``io.OutputError``, one line) to write a dataset over a file that is not one."""
-    return io.check_output(os.fspath(path), own=is_dataset_file, kind="file", force=force, flag=flag, tool=tool)
+    return io.check_output(
+        os.fspath(path), own=is_dataset_file, kind="file", force=force, flag=flag, tool=tool
+    )
 
 
 def _str_array(items: Iterable[str]) -> np.ndarray:
@@ -120,22 +156,35 @@ class DatasetWriter:
     ``timestamp=True`` only the ``created_utc`` attribute differs.
     """
 
-    def __init__(self, path: str | os.PathLike, meta: DatasetMeta, *, compression: str = "gzip",
-                 compression_level: int = 4, timestamp: bool = True, overwrite: bool = False,
-                 num_workers: int | None = None):
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        meta: DatasetMeta,
+        *,
+        compression: str = "gzip",
+        compression_level: int = 4,
+        timestamp: bool = True,
+        overwrite: bool = False,
+        num_workers: int | None = None,
+    ):
         self.path = os.fspath(path)
         self._closed = True  # until the temp file exists (abort() and __del__ look at it)
         check_out(self.path, overwrite, flag="output")
         if compression not in COMPRESSIONS:
-            raise DatasetError(f"compression must be one of {', '.join(COMPRESSIONS)}, got '{compression}'")
+            raise DatasetError(
+                f"compression must be one of {', '.join(COMPRESSIONS)}, got '{compression}'"
+            )
         if timestamp and not meta.created_utc:
             meta = DatasetMeta.from_dict({**meta.to_dict(), "created_utc": now_utc()})
         self.meta = meta
         self._comp = None if compression == "none" else compression
         self._comp_opts = compression_level if compression == "gzip" else None
         workers = min(8, os.cpu_count() or 1) if num_workers is None else int(num_workers)
-        self._pool = ThreadPoolExecutor(workers, thread_name_prefix="dail_jax-deflate") \
-            if (workers > 1 and compression == "gzip") else None
+        self._pool = (
+            ThreadPoolExecutor(workers, thread_name_prefix="dail_jax-deflate")
+            if (workers > 1 and compression == "gzip")
+            else None
+        )
         self._tmp = io.temp_file(self.path)
         self._n = 0
         self._steps = 0
@@ -164,8 +213,16 @@ class DatasetWriter:
         a["created_utc"] = m.created_utc
 
     def _dataset(self, g: h5py.Group, name: str, data: np.ndarray, chunks: tuple) -> None:
-        g.create_dataset(name, data=data, chunks=chunks, compression=self._comp,
-                         compression_opts=self._comp_opts, shuffle=False, fletcher32=True, track_times=False)
+        g.create_dataset(
+            name,
+            data=data,
+            chunks=chunks,
+            compression=self._comp,
+            compression_opts=self._comp_opts,
+            shuffle=False,
+            fletcher32=True,
+            track_times=False,
+        )
 
     def _images(self, g: h5py.Group, images: np.ndarray) -> None:
         """gzip: frames are deflated in a thread pool (zlib releases the GIL) and stored with
@@ -175,12 +232,22 @@ class DatasetWriter:
         if self._comp != "gzip":
             self._dataset(g, "images", images, (1, H, W, 3))
             return
-        d = g.create_dataset("images", shape=images.shape, dtype=np.uint8, chunks=(1, H, W, 3),
-                             compression="gzip", compression_opts=self._comp_opts, track_times=False)
+        d = g.create_dataset(
+            "images",
+            shape=images.shape,
+            dtype=np.uint8,
+            chunks=(1, H, W, 3),
+            compression="gzip",
+            compression_opts=self._comp_opts,
+            track_times=False,
+        )
         level = self._comp_opts
         frames = [images[t].tobytes() for t in range(T)]
-        packed = (self._pool.map(lambda b: zlib.compress(b, level), frames) if self._pool is not None
-                  else (zlib.compress(b, level) for b in frames))
+        packed = (
+            self._pool.map(lambda b: zlib.compress(b, level), frames)
+            if self._pool is not None
+            else (zlib.compress(b, level) for b in frames)
+        )
         for t, raw in enumerate(packed):
             d.id.write_direct_chunk((t, 0, 0, 0), raw, 0)
 
@@ -266,7 +333,9 @@ class DatasetWriter:
             self.abort()
 
 
-def write_dataset(path: str | os.PathLike, meta: DatasetMeta, episodes: Iterable[Episode], **kw) -> str:
+def write_dataset(
+    path: str | os.PathLike, meta: DatasetMeta, episodes: Iterable[Episode], **kw
+) -> str:
     """Convenience: write an iterable of episodes (streamed) and return the path."""
     with DatasetWriter(path, meta, **kw) as w:
         for ep in episodes:
@@ -287,7 +356,9 @@ class Dataset:
     a global lock; we add our own so prefetch threads cannot interleave).
     """
 
-    def __init__(self, path: str | os.PathLike, *, check_images: bool = False, label: str = "command"):
+    def __init__(
+        self, path: str | os.PathLike, *, check_images: bool = False, label: str = "command"
+    ):
         if label not in LABELS:
             raise DatasetError(f"unknown label {label!r}; valid: {', '.join(LABELS)}")
         self.label = label
@@ -299,7 +370,9 @@ class Dataset:
         try:
             self._f = h5py.File(self.path, "r")
         except OSError as e:
-            raise DatasetError(f"{self.path}: not a readable HDF5 file (truncated or corrupt): {e}") from None
+            raise DatasetError(
+                f"{self.path}: not a readable HDF5 file (truncated or corrupt): {e}"
+            ) from None
         try:
             self._load(check_images)
         except DatasetError:
@@ -320,28 +393,42 @@ class Dataset:
             raise self._err(f"not a {FORMAT_NAME} file (attribute 'format' is {a.get('format')!r})")
         version = int(a.get("format_version", -1))
         if version != FORMAT_VERSION:
-            raise self._err(f"format_version {version} is not supported (this reader reads {FORMAT_VERSION})")
+            raise self._err(
+                f"format_version {version} is not supported (this reader reads {FORMAT_VERSION})"
+            )
         missing = [k for k in FILE_ATTRS if k not in a]
         if missing:
-            hint = " (writer did not finish?)" if set(missing) & {"num_episodes", "total_steps"} else ""
+            hint = (
+                " (writer did not finish?)"
+                if set(missing) & {"num_episodes", "total_steps"}
+                else ""
+            )
             raise self._err(f"missing file attribute(s) {missing}{hint}")
         try:
             config = json.loads(_attr_str(a["config_json"]))
         except json.JSONDecodeError as e:
             raise self._err(f"attribute 'config_json' is not valid JSON: {e}") from None
         self.meta = DatasetMeta(
-            task=_attr_str(a["task"]), subtask_names=[_attr_str(s) for s in a["subtask_names"]],
-            image_size=(int(a["image_height"]), int(a["image_width"])), seed=int(a["seed"]),
-            config=config, control_hz=float(a["control_hz"]), camera=_attr_str(a["camera"]),
-            dail_jax_version=_attr_str(a["dail_jax_version"]), created_utc=_attr_str(a["created_utc"]))
+            task=_attr_str(a["task"]),
+            subtask_names=[_attr_str(s) for s in a["subtask_names"]],
+            image_size=(int(a["image_height"]), int(a["image_width"])),
+            seed=int(a["seed"]),
+            config=config,
+            control_hz=float(a["control_hz"]),
+            camera=_attr_str(a["camera"]),
+            dail_jax_version=_attr_str(a["dail_jax_version"]),
+            created_utc=_attr_str(a["created_utc"]),
+        )
         if EPISODES not in self._f:
             raise self._err(f"missing group '/{EPISODES}'")
         n = int(a["num_episodes"])
         g = self._f[EPISODES]
         names = sorted(g.keys())
         if names != [episode_key(i) for i in range(n)]:
-            raise self._err(f"file says {n} episodes but group '/{EPISODES}' holds {len(names)} "
-                            f"(expected keys 000000..{episode_key(n - 1) if n else '-'})")
+            raise self._err(
+                f"file says {n} episodes but group '/{EPISODES}' holds {len(names)} "
+                f"(expected keys 000000..{episode_key(n - 1) if n else '-'})"
+            )
         self._groups = [g[episode_key(i)] for i in range(n)]
         self._lowdim: list[dict[str, np.ndarray]] = []
         self._executed: list[np.ndarray] = []
@@ -350,7 +437,7 @@ class Dataset:
         H, W = self.meta.image_size
         S = len(self.meta.subtask_names)
         for i, eg in enumerate(self._groups):
-            for k in ("images",) + tuple(LOWDIM_SPEC) :
+            for k in ("images",) + tuple(LOWDIM_SPEC):
                 if k not in eg:
                     raise self._err(f"missing dataset '{k}'", i)
             for k in EPISODE_ATTRS:
@@ -359,30 +446,44 @@ class Dataset:
             T = int(eg.attrs["length"])
             img = eg["images"]
             if img.dtype != np.uint8 or img.shape != (T, H, W, 3):
-                raise self._err(f"'images' is {img.dtype}{img.shape}, expected uint8{(T, H, W, 3)}", i)
+                raise self._err(
+                    f"'images' is {img.dtype}{img.shape}, expected uint8{(T, H, W, 3)}", i
+                )
             arrays = {}
             for k, (dtype, tail) in {**LOWDIM_SPEC, **OPTIONAL_LOWDIM_SPEC}.items():
                 if k not in eg:  # only optional keys get here (required ones were checked above)
                     continue
                 d = eg[k]
                 if d.dtype != dtype or d.shape != (T,) + tail:
-                    raise self._err(f"'{k}' is {d.dtype}{d.shape}, expected {np.dtype(dtype)}{(T,) + tail}", i)
+                    raise self._err(
+                        f"'{k}' is {d.dtype}{d.shape}, expected {np.dtype(dtype)}{(T,) + tail}", i
+                    )
                 try:
                     arrays[k] = d[()]
                 except OSError as e:
                     raise self._err(f"corrupt data in '{k}': {e}", i) from None
             at = {k: eg.attrs[k] for k in EPISODE_ATTRS}
             try:
-                ep = Episode(images=np.zeros((T, 1, 1, 3), np.uint8), **arrays,
-                             success=np.asarray(at["success"]), seed=int(at["seed"]),
-                             initial_qpos=np.asarray(at["initial_qpos"]), initial_qvel=np.asarray(at["initial_qvel"]),
-                             success_all=bool(at["success_all"]), subtask_name=_attr_str(at["subtask_name"]))
+                ep = Episode(
+                    images=np.zeros((T, 1, 1, 3), np.uint8),
+                    **arrays,
+                    success=np.asarray(at["success"]),
+                    seed=int(at["seed"]),
+                    initial_qpos=np.asarray(at["initial_qpos"]),
+                    initial_qvel=np.asarray(at["initial_qvel"]),
+                    success_all=bool(at["success_all"]),
+                    subtask_name=_attr_str(at["subtask_name"]),
+                )
                 if ep.success.shape != (S,):
                     raise DatasetError(f"'success' has {ep.success.shape[0]} flags, expected {S}")
                 if ep.subtask.size and ep.subtask.max() >= S:
-                    raise DatasetError(f"'subtask' label {int(ep.subtask.max())} out of range for {S} subtasks")
+                    raise DatasetError(
+                        f"'subtask' label {int(ep.subtask.max())} out of range for {S} subtasks"
+                    )
                 if ep.subtask_name and ep.subtask_name not in self.meta.subtask_names:
-                    raise DatasetError(f"subtask_name '{ep.subtask_name}' is not a subtask of this task")
+                    raise DatasetError(
+                        f"subtask_name '{ep.subtask_name}' is not a subtask of this task"
+                    )
             except DatasetError as e:
                 raise self._err(str(e), i) from None
             if check_images:
@@ -392,18 +493,30 @@ class Dataset:
                     except OSError as e:
                         raise self._err(f"corrupt image at t={t}: {e}", i) from None
             low = ep.lowdim()
-            if self.label == "realised":  # what training reads as "action" (the stored label stays in the file)
+            if (
+                self.label == "realised"
+            ):  # what training reads as "action" (the stored label stays in the file)
                 low = dict(low, action=realised_action(low["state"]))
             self._lowdim.append(low)
             self._executed.append(ep.executed_action)
             self._executed_recorded.append("executed_action" in arrays)
-            self._attrs.append({"length": T, "seed": ep.seed, "success": ep.success, "success_all": ep.success_all,
-                                "initial_qpos": ep.initial_qpos, "initial_qvel": ep.initial_qvel,
-                                "subtask_name": ep.subtask_name})
+            self._attrs.append(
+                {
+                    "length": T,
+                    "seed": ep.seed,
+                    "success": ep.success,
+                    "success_all": ep.success_all,
+                    "initial_qpos": ep.initial_qpos,
+                    "initial_qvel": ep.initial_qvel,
+                    "subtask_name": ep.subtask_name,
+                }
+            )
         self.episode_lengths = np.array([d["length"] for d in self._attrs], dtype=np.int64)
         if int(self.episode_lengths.sum()) != int(a["total_steps"]):
-            raise self._err(f"attribute total_steps={int(a['total_steps'])} but episodes hold "
-                            f"{int(self.episode_lengths.sum())} steps")
+            raise self._err(
+                f"attribute total_steps={int(a['total_steps'])} but episodes hold "
+                f"{int(self.episode_lengths.sum())} steps"
+            )
 
     # -- access -----------------------------------------------------------
     @property
@@ -484,14 +597,18 @@ class Dataset:
     @staticmethod
     def _inflate_into(job) -> None:
         out, j, mask, raw, ep = job
-        payload = raw if mask & 2 else raw[:-4]  # strip the fletcher32 checksum (zlib's adler32 still checks)
+        payload = (
+            raw if mask & 2 else raw[:-4]
+        )  # strip the fletcher32 checksum (zlib's adler32 still checks)
         try:
             data = payload if mask & 1 else zlib.decompress(payload)
         except zlib.error as err:
             raise zlib.error(f"episode {ep}: corrupt image data (zlib: {err})") from None
         if len(data) != out[j].nbytes:
-            raise zlib.error(f"episode {ep}: corrupt image chunk inflates to {len(data)} bytes, "
-                             f"expected {out[j].nbytes}")
+            raise zlib.error(
+                f"episode {ep}: corrupt image chunk inflates to {len(data)} bytes, "
+                f"expected {out[j].nbytes}"
+            )
         out[j] = np.frombuffer(data, np.uint8).reshape(out.shape[1:])
 
     def _fast_gzip(self, d) -> int:
@@ -500,8 +617,11 @@ class Dataset:
         if key not in self._fast:
             dcpl = d.id.get_create_plist()
             filters = [dcpl.get_filter(k)[0] for k in range(dcpl.get_nfilters())]
-            ok = filters in ([h5py.h5z.FILTER_DEFLATE], [h5py.h5z.FILTER_DEFLATE, h5py.h5z.FILTER_FLETCHER32])
-            self._fast[key] = (len(filters) if ok and d.chunks == (1,) + d.shape[1:] else 0)
+            ok = filters in (
+                [h5py.h5z.FILTER_DEFLATE],
+                [h5py.h5z.FILTER_DEFLATE, h5py.h5z.FILTER_FLETCHER32],
+            )
+            self._fast[key] = len(filters) if ok and d.chunks == (1,) + d.shape[1:] else 0
         return self._fast[key]
 
     def episode(self, i: int, *, images: bool = True) -> Episode:
@@ -510,10 +630,17 @@ class Dataset:
             raise IndexError(f"episode {i} out of range [0, {self.num_episodes})")
         at = self._attrs[i]
         img = self.images(i) if images else np.zeros((at["length"], 0, 0, 3), np.uint8)
-        return Episode(images=img, **{k: v.copy() for k, v in self._lowdim[i].items()},
-                       success=at["success"].copy(), seed=at["seed"], initial_qpos=at["initial_qpos"].copy(),
-                       initial_qvel=at["initial_qvel"].copy(), success_all=at["success_all"],
-                       subtask_name=at["subtask_name"], executed_action=self._executed[i].copy())
+        return Episode(
+            images=img,
+            **{k: v.copy() for k, v in self._lowdim[i].items()},
+            success=at["success"].copy(),
+            seed=at["seed"],
+            initial_qpos=at["initial_qpos"].copy(),
+            initial_qvel=at["initial_qvel"].copy(),
+            success_all=at["success_all"],
+            subtask_name=at["subtask_name"],
+            executed_action=self._executed[i].copy(),
+        )
 
     def __iter__(self):
         for i in range(self.num_episodes):
@@ -537,7 +664,9 @@ class Dataset:
             pass
 
 
-def open_dataset(path: str | os.PathLike, *, check_images: bool = False, label: str = "command") -> Dataset:
+def open_dataset(
+    path: str | os.PathLike, *, check_images: bool = False, label: str = "command"
+) -> Dataset:
     """Open and validate a demonstration file; any problem raises a one-line DatasetError.
 
     check_images=True also decompresses and checksums every image chunk (slow on

@@ -31,7 +31,9 @@ from dail_jax.data.hdf5 import Dataset, open_dataset
 BATCH_KEYS = ("image", "state", "gaze", "action", "gripper_close", "subtask")
 
 
-def split_episodes(num_episodes: int, seed: int = 0, val_fraction: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+def split_episodes(
+    num_episodes: int, seed: int = 0, val_fraction: float = 0.1
+) -> tuple[np.ndarray, np.ndarray]:
     """Deterministic split of episode ids into (train, val), both sorted.
 
     val gets round(val_fraction * n) episodes (at least 1 when n >= 2 and val_fraction > 0).
@@ -76,18 +78,38 @@ class BatchLoader:
     num_workers: threads inflating image chunks (default min(8, cpu count); 0/1 = inline).
     """
 
-    def __init__(self, dataset: Dataset | str, batch_size: int, *, split: str = "train", seed: int = 0,
-                 val_fraction: float = 0.1, subtask: str | None = None, shuffle: bool = True,
-                 drop_last: bool = True, prefetch: int = 2, num_workers: int | None = None,
-                 with_index: bool = False):
+    def __init__(
+        self,
+        dataset: Dataset | str,
+        batch_size: int,
+        *,
+        split: str = "train",
+        seed: int = 0,
+        val_fraction: float = 0.1,
+        subtask: str | None = None,
+        shuffle: bool = True,
+        drop_last: bool = True,
+        prefetch: int = 2,
+        num_workers: int | None = None,
+        with_index: bool = False,
+    ):
         self.ds = open_dataset(dataset) if isinstance(dataset, str) else dataset
         if batch_size < 1:
             raise DatasetError(f"batch_size must be >= 1, got {batch_size}")
         self.batch_size = int(batch_size)
         self.seed = int(seed)
-        self.shuffle, self.drop_last, self.prefetch, self.with_index = shuffle, drop_last, int(prefetch), with_index
+        self.shuffle, self.drop_last, self.prefetch, self.with_index = (
+            shuffle,
+            drop_last,
+            int(prefetch),
+            with_index,
+        )
         workers = min(8, os.cpu_count() or 1) if num_workers is None else int(num_workers)
-        self._pool = ThreadPoolExecutor(workers, thread_name_prefix="dail_jax-inflate") if workers > 1 else None
+        self._pool = (
+            ThreadPoolExecutor(workers, thread_name_prefix="dail_jax-inflate")
+            if workers > 1
+            else None
+        )
         train, val = split_episodes(self.ds.num_episodes, seed, val_fraction)
         if split == "train":
             self.episodes = train
@@ -98,15 +120,25 @@ class BatchLoader:
         else:
             raise DatasetError(f"split must be 'train', 'val' or 'all', got '{split}'")
         steps = _subtask_steps(self.ds, self.episodes, subtask)
-        self.index = np.concatenate(
-            [np.stack([np.full(len(s), e), s], axis=1) for e, s in zip(self.episodes, steps)]
-            or [np.zeros((0, 2))]).astype(np.int64).reshape(-1, 2)
+        self.index = (
+            np.concatenate(
+                [np.stack([np.full(len(s), e), s], axis=1) for e, s in zip(self.episodes, steps)]
+                or [np.zeros((0, 2))]
+            )
+            .astype(np.int64)
+            .reshape(-1, 2)
+        )
         if len(self.index) == 0:
-            raise DatasetError(f"{self.ds.path}: split '{split}'"
-                               + (f" subtask '{subtask}'" if subtask else "") + " has no steps")
+            raise DatasetError(
+                f"{self.ds.path}: split '{split}'"
+                + (f" subtask '{subtask}'" if subtask else "")
+                + " has no steps"
+            )
         if drop_last and len(self.index) < self.batch_size:
-            raise DatasetError(f"{self.ds.path}: split '{split}' has {len(self.index)} steps, "
-                               f"fewer than batch_size {batch_size} (use drop_last=False or a smaller batch)")
+            raise DatasetError(
+                f"{self.ds.path}: split '{split}' has {len(self.index)} steps, "
+                f"fewer than batch_size {batch_size} (use drop_last=False or a smaller batch)"
+            )
 
     @property
     def num_steps(self) -> int:
@@ -121,7 +153,9 @@ class BatchLoader:
         """Row order of `self.index` for this epoch (pure function of seed, epoch)."""
         if not self.shuffle:
             return np.arange(self.num_steps)
-        return np.random.default_rng(np.random.SeedSequence([self.seed, int(epoch), 0xBA7C4])).permutation(self.num_steps)
+        return np.random.default_rng(
+            np.random.SeedSequence([self.seed, int(epoch), 0xBA7C4])
+        ).permutation(self.num_steps)
 
     def gather(self, pairs: np.ndarray) -> dict[str, np.ndarray]:
         """Batch for explicit (episode, t) rows; images are read per episode in one call."""
@@ -142,7 +176,14 @@ class BatchLoader:
             action[rows] = ld["action"][ts]
             close[rows] = ld["gripper_close"][ts]
             sub[rows] = ld["subtask"][ts]
-        out = {"image": image, "state": state, "gaze": gaze, "action": action, "gripper_close": close, "subtask": sub}
+        out = {
+            "image": image,
+            "state": state,
+            "gaze": gaze,
+            "action": action,
+            "gripper_close": close,
+            "subtask": sub,
+        }
         if self.with_index:
             out["episode_index"] = eps.astype(np.int32)
             out["frame_index"] = pairs[:, 1].astype(np.int32)
@@ -151,7 +192,7 @@ class BatchLoader:
     def _batches(self, epoch: int) -> Iterator[dict[str, np.ndarray]]:
         order = self.order(epoch)
         for b in range(len(self)):
-            yield self.gather(self.index[order[b * self.batch_size:(b + 1) * self.batch_size]])
+            yield self.gather(self.index[order[b * self.batch_size : (b + 1) * self.batch_size]])
 
     def epoch(self, epoch: int = 0) -> Iterator[dict[str, np.ndarray]]:
         """One pass over the split, read ahead by `prefetch` batches in a thread."""

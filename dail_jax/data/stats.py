@@ -47,7 +47,7 @@ class RunningMoments:
         n = self.n + nb
         delta = mb - self.mean
         self.mean = self.mean + delta * (nb / n)
-        self.m2 = self.m2 + m2b + delta ** 2 * (self.n * nb / n)
+        self.m2 = self.m2 + m2b + delta**2 * (self.n * nb / n)
         self.n = n
         self.min = np.minimum(self.min, x.min(0))
         self.max = np.maximum(self.max, x.max(0))
@@ -70,8 +70,12 @@ class NormStats:
     num_steps: int = 0
 
     def __post_init__(self):
-        for name, dim in (("state_mean", STATE_DIM), ("state_std", STATE_DIM),
-                          ("action_mean", ACTION_DIM), ("action_std", ACTION_DIM)):
+        for name, dim in (
+            ("state_mean", STATE_DIM),
+            ("state_std", STATE_DIM),
+            ("action_mean", ACTION_DIM),
+            ("action_std", ACTION_DIM),
+        ):
             a = np.asarray(getattr(self, name), np.float32).reshape(-1)
             if a.shape != (dim,):
                 raise DatasetError(f"NormStats.{name} has {a.shape[0]} values, expected {dim}")
@@ -92,22 +96,40 @@ class NormStats:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able dict (lists of floats)."""
-        return {"state_mean": [float(v) for v in self.state_mean], "state_std": [float(v) for v in self.state_std],
-                "action_mean": [float(v) for v in self.action_mean], "action_std": [float(v) for v in self.action_std],
-                "std_floor": float(self.std_floor), "num_steps": int(self.num_steps)}
+        return {
+            "state_mean": [float(v) for v in self.state_mean],
+            "state_std": [float(v) for v in self.state_std],
+            "action_mean": [float(v) for v in self.action_mean],
+            "action_std": [float(v) for v in self.action_std],
+            "std_floor": float(self.std_floor),
+            "num_steps": int(self.num_steps),
+        }
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "NormStats":
-        missing = [k for k in ("state_mean", "state_std", "action_mean", "action_std") if k not in d]
+        missing = [
+            k for k in ("state_mean", "state_std", "action_mean", "action_std") if k not in d
+        ]
         if missing:
             raise DatasetError(f"normalisation stats dict lacks {missing}")
-        return cls(state_mean=np.asarray(d["state_mean"]), state_std=np.asarray(d["state_std"]),
-                   action_mean=np.asarray(d["action_mean"]), action_std=np.asarray(d["action_std"]),
-                   std_floor=float(d.get("std_floor", DEFAULT_STD_FLOOR)), num_steps=int(d.get("num_steps", 0)))
+        return cls(
+            state_mean=np.asarray(d["state_mean"]),
+            state_std=np.asarray(d["state_std"]),
+            action_mean=np.asarray(d["action_mean"]),
+            action_std=np.asarray(d["action_std"]),
+            std_floor=float(d.get("std_floor", DEFAULT_STD_FLOOR)),
+            num_steps=int(d.get("num_steps", 0)),
+        )
 
 
-def compute_stats(dataset, episodes: Sequence[int] | None = None, *, seed: int = 0, val_fraction: float = 0.1,
-                  std_floor: float = DEFAULT_STD_FLOOR) -> NormStats:
+def compute_stats(
+    dataset,
+    episodes: Sequence[int] | None = None,
+    *,
+    seed: int = 0,
+    val_fraction: float = 0.1,
+    std_floor: float = DEFAULT_STD_FLOOR,
+) -> NormStats:
     """Stats over `episodes`; default: the train split of `split_episodes(n, seed, val_fraction)`."""
     from dail_jax.data.loader import split_episodes
 
@@ -120,6 +142,11 @@ def compute_stats(dataset, episodes: Sequence[int] | None = None, *, seed: int =
         ld = dataset.lowdim(int(e))
         s.update(ld["state"])
         a.update(ld["action"])
-    return NormStats(state_mean=s.mean, state_std=np.maximum(s.std, np.maximum(std_floor, STATE_STD_FLOOR)),
-                     action_mean=a.mean, action_std=np.maximum(a.std, std_floor),
-                     std_floor=std_floor, num_steps=s.n)
+    return NormStats(
+        state_mean=s.mean,
+        state_std=np.maximum(s.std, np.maximum(std_floor, STATE_STD_FLOOR)),
+        action_mean=a.mean,
+        action_std=np.maximum(a.std, std_floor),
+        std_floor=std_floor,
+        num_steps=s.n,
+    )

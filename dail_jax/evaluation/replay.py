@@ -31,50 +31,74 @@ WHICH = ("executed", "action", "realised")
 
 
 def recorded_actions(ds, ids, steps: int, which: str = "executed") -> dict:
-  """{"action": (N, steps, 14), "close": (N, steps, 2), "length": (N,)}; past an episode's end
-  the action is 0 (hold still) and the close signal keeps its last value."""
-  if which not in WHICH:
-    raise EvalError(f"unknown replay source {which!r}; valid: {', '.join(WHICH)}")
-  n = len(ids)
-  act = np.zeros((n, steps, 14), np.float32)
-  close = np.zeros((n, steps, 2), np.float32)
-  length = np.zeros((n,), np.int64)
-  for j, i in enumerate(ids):
-    low = ds.lowdim(int(i))
-    a = {"executed": lambda: ds.executed_action(int(i)), "action": lambda: low["action"],
-         "realised": lambda: realised_action(low["state"])}[which]()
-    c = np.asarray(low["gripper_close"], np.float32)
-    t = min(len(a), steps)
-    act[j, :t] = a[:t]
-    close[j, :t] = c[:t]
-    close[j, t:] = c[t - 1]
-    length[j] = t
-  return {"action": act, "close": close, "length": length}
+    """{"action": (N, steps, 14), "close": (N, steps, 2), "length": (N,)}; past an episode's end
+    the action is 0 (hold still) and the close signal keeps its last value."""
+    if which not in WHICH:
+        raise EvalError(f"unknown replay source {which!r}; valid: {', '.join(WHICH)}")
+    n = len(ids)
+    act = np.zeros((n, steps, 14), np.float32)
+    close = np.zeros((n, steps, 2), np.float32)
+    length = np.zeros((n,), np.int64)
+    for j, i in enumerate(ids):
+        low = ds.lowdim(int(i))
+        a = {
+            "executed": lambda: ds.executed_action(int(i)),
+            "action": lambda: low["action"],
+            "realised": lambda: realised_action(low["state"]),
+        }[which]()
+        c = np.asarray(low["gripper_close"], np.float32)
+        t = min(len(a), steps)
+        act[j, :t] = a[:t]
+        close[j, :t] = c[:t]
+        close[j, t:] = c[t - 1]
+        length[j] = t
+    return {"action": act, "close": close, "length": length}
 
 
-def replay(task, path: str, episodes=None, *, which: str = "executed", norm=None, steps: int | None = None,
-           progress: bool = False) -> dict:
-  """Replay episodes of the dataset at ``path`` (default: all) closed loop in the evaluator.
+def replay(
+    task,
+    path: str,
+    episodes=None,
+    *,
+    which: str = "executed",
+    norm=None,
+    steps: int | None = None,
+    progress: bool = False,
+) -> dict:
+    """Replay episodes of the dataset at ``path`` (default: all) closed loop in the evaluator.
 
-  Returns {"episodes", "recorded_success" (N, S), "replayed_success" (N, S), "agree" (N, S),
-  "rate_recorded", "rate_replayed" (S,), "subtasks"}."""
-  ds = open_dataset(path)
-  try:
-    if ds.meta.task != task.name:
-      raise EvalError(f"dataset {path} is for task {ds.meta.task!r}, not {task.name!r}")
-    ids = np.arange(ds.num_episodes) if episodes is None else np.asarray(episodes, np.int64)
-    steps = int(task.episode_steps if steps is None else steps)
-    if steps < 1:
-      raise EvalError(f"steps must be >= 1, got {steps} (None: the task's episode length)")
-    starts, _ = inputs.episode_starts(task, ds, ids)
-    rec = recorded_actions(ds, ids, steps, which)
-    recorded = np.stack([np.asarray(ds.episode_attrs(int(i))["success"], bool) for i in ids])
-  finally:
-    ds.close()
-  ev = Evaluator(task, "replay", steps=steps)
-  out, _, _ = ev.run({"action": rec["action"], "close": rec["close"]}, norm, starts, progress=progress,
-                     desc=f"replay {which}")
-  got = np.asarray(out["achieved"], bool)
-  return {"episodes": ids, "subtasks": task.subtask_names, "recorded_success": recorded, "replayed_success": got,
-          "agree": recorded == got, "rate_recorded": recorded.mean(0), "rate_replayed": got.mean(0),
-          "which": which, "steps": steps}
+    Returns {"episodes", "recorded_success" (N, S), "replayed_success" (N, S), "agree" (N, S),
+    "rate_recorded", "rate_replayed" (S,), "subtasks"}."""
+    ds = open_dataset(path)
+    try:
+        if ds.meta.task != task.name:
+            raise EvalError(f"dataset {path} is for task {ds.meta.task!r}, not {task.name!r}")
+        ids = np.arange(ds.num_episodes) if episodes is None else np.asarray(episodes, np.int64)
+        steps = int(task.episode_steps if steps is None else steps)
+        if steps < 1:
+            raise EvalError(f"steps must be >= 1, got {steps} (None: the task's episode length)")
+        starts, _ = inputs.episode_starts(task, ds, ids)
+        rec = recorded_actions(ds, ids, steps, which)
+        recorded = np.stack([np.asarray(ds.episode_attrs(int(i))["success"], bool) for i in ids])
+    finally:
+        ds.close()
+    ev = Evaluator(task, "replay", steps=steps)
+    out, _, _ = ev.run(
+        {"action": rec["action"], "close": rec["close"]},
+        norm,
+        starts,
+        progress=progress,
+        desc=f"replay {which}",
+    )
+    got = np.asarray(out["achieved"], bool)
+    return {
+        "episodes": ids,
+        "subtasks": task.subtask_names,
+        "recorded_success": recorded,
+        "replayed_success": got,
+        "agree": recorded == got,
+        "rate_recorded": recorded.mean(0),
+        "rate_replayed": got.mean(0),
+        "which": which,
+        "steps": steps,
+    }

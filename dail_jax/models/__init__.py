@@ -97,8 +97,17 @@ class _NS:
 
 
 def _model_items(mcfg) -> tuple:
-    keys = ("conv_channels", "norm", "d_model", "num_layers", "num_heads", "d_ff", "dropout",
-            "mlp_hidden", "dtype")
+    keys = (
+        "conv_channels",
+        "norm",
+        "d_model",
+        "num_layers",
+        "num_heads",
+        "d_ff",
+        "dropout",
+        "mlp_hidden",
+        "dtype",
+    )
     return tuple((k, tuple(mcfg[k]) if k == "conv_channels" else mcfg[k]) for k in keys)
 
 
@@ -112,8 +121,11 @@ def resolved_hidden(name: str, config) -> int:
 
 
 # The config field that holds each policy's dropout rate (applied in training only).
-DROPOUT_FIELDS = {"transformer": "dropout", "baseline": "baseline_dropout",
-                  "baseline_gap": "baseline_gap_dropout"}
+DROPOUT_FIELDS = {
+    "transformer": "dropout",
+    "baseline": "baseline_dropout",
+    "baseline_gap": "baseline_gap_dropout",
+}
 
 
 def policy_dropout(name: str, config) -> float:
@@ -131,8 +143,14 @@ def _policy(name: str, module, crop_size: int) -> Model:
         rngs = {"dropout": rng} if (train and rng is not None) else None
         if train and rng is None and getattr(module, "dropout", 0.0) > 0:
             raise ValueError("train=True with dropout > 0 needs an rng")
-        return module.apply({"params": params}, crop, state, train=train,
-                            return_attention=return_attention, rngs=rngs)
+        return module.apply(
+            {"params": params},
+            crop,
+            state,
+            train=train,
+            return_attention=return_attention,
+            rngs=rngs,
+        )
 
     return Model(name, module, init, apply)
 
@@ -163,11 +181,21 @@ def get_model(name: str, config) -> Model:
     if name == "transformer":
         return _policy(name, transformer.module_from_config(m), crop)
     if name == "baseline":
-        return _policy(name, baseline.module_from_config(m, resolved_hidden(name, config),
-                                                         policy_dropout(name, config)), crop)
+        return _policy(
+            name,
+            baseline.module_from_config(
+                m, resolved_hidden(name, config), policy_dropout(name, config)
+            ),
+            crop,
+        )
     if name == "baseline_gap":
-        return _policy(name, baseline_gap.module_from_config(m, resolved_hidden(name, config),
-                                                             policy_dropout(name, config)), crop)
+        return _policy(
+            name,
+            baseline_gap.module_from_config(
+                m, resolved_hidden(name, config), policy_dropout(name, config)
+            ),
+            crop,
+        )
     raise ValueError(f"unknown model {name!r}; valid: {', '.join(MODEL_NAMES)}")
 
 
@@ -176,14 +204,30 @@ def count_model_params(name: str, config) -> int:
     model = get_model(name, config)
     if name == "gaze_mdn":
         s = int(config.dataset.image_size)
-        args = (jax.ShapeDtypeStruct((1, s, s, 3), jnp.float32), jax.ShapeDtypeStruct((1, 2), jnp.float32))
+        args = (
+            jax.ShapeDtypeStruct((1, s, s, 3), jnp.float32),
+            jax.ShapeDtypeStruct((1, 2), jnp.float32),
+        )
     else:
         c = int(config.model.crop_size)
-        args = (jax.ShapeDtypeStruct((1, c, c, 3), jnp.float32),
-                jax.ShapeDtypeStruct((1, STATE_DIM), jnp.float32))
+        args = (
+            jax.ShapeDtypeStruct((1, c, c, 3), jnp.float32),
+            jax.ShapeDtypeStruct((1, STATE_DIM), jnp.float32),
+        )
     shapes = jax.eval_shape(lambda *a: model.module.init(jax.random.PRNGKey(0), *a), *args)
     return _count(shapes["params"])
 
 
-__all__ = ["get_model", "count_model_params", "param_count", "resolved_hidden", "policy_dropout", "Model",
-           "POLICY_NAMES", "MODEL_NAMES", "STATE_DIM", "ACTION_DIM", "GRIPPER_DIM"]
+__all__ = [
+    "get_model",
+    "count_model_params",
+    "param_count",
+    "resolved_hidden",
+    "policy_dropout",
+    "Model",
+    "POLICY_NAMES",
+    "MODEL_NAMES",
+    "STATE_DIM",
+    "ACTION_DIM",
+    "GRIPPER_DIM",
+]

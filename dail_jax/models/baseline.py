@@ -47,5 +47,6 @@ class BaselinePolicy(nn.Module):
 
 
 def module_from_config(cfg, hidden: int, dropout: float = 0.0) -> BaselinePolicy:
-    return BaselinePolicy(tuple(cfg.conv_channels), str(cfg.norm), int(hidden), jnp.dtype(cfg.dtype),
-                          float(dropout))
+    return BaselinePolicy(
+        tuple(cfg.conv_channels), str(cfg.norm), int(hidden), jnp.dtype(cfg.dtype), float(dropout)
+    )

@@ -28,5 +28,6 @@ class BaselineGAPPolicy(BaselinePolicy):
 
 
 def module_from_config(cfg, hidden: int, dropout: float = 0.0) -> BaselineGAPPolicy:
-    return BaselineGAPPolicy(tuple(cfg.conv_channels), str(cfg.norm), int(hidden), jnp.dtype(cfg.dtype),
-                             float(dropout))
+    return BaselineGAPPolicy(
+        tuple(cfg.conv_channels), str(cfg.norm), int(hidden), jnp.dtype(cfg.dtype), float(dropout)
+    )

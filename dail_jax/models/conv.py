@@ -33,8 +33,9 @@ class ConvBlock(nn.Module):
     @nn.compact
     def __call__(self, x):
         for stride in (1, 2):
-            x = nn.Conv(self.features, (3, 3), strides=(stride, stride), padding="SAME",
-                        dtype=self.dtype)(x)
+            x = nn.Conv(
+                self.features, (3, 3), strides=(stride, stride), padding="SAME", dtype=self.dtype
+            )(x)
             if self.norm == "layer":
                 x = nn.LayerNorm(dtype=self.dtype)(x)
             elif self.norm != "none":

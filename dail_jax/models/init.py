@@ -23,8 +23,11 @@ _TRUNC_STD = 0.87962566103423978
 
 
 def _seed(key, path: str) -> int:
-    data = np.asarray(jax.random.key_data(key) if jax.dtypes.issubdtype(
-        getattr(key, "dtype", np.uint32), jax.dtypes.prng_key) else key).astype(np.uint32)
+    data = np.asarray(
+        jax.random.key_data(key)
+        if jax.dtypes.issubdtype(getattr(key, "dtype", np.uint32), jax.dtypes.prng_key)
+        else key
+    ).astype(np.uint32)
     h = hashlib.sha256(data.tobytes() + path.encode()).digest()
     return int.from_bytes(h[:8], "little")
 
@@ -46,7 +49,9 @@ def _value(path: str, leaf, key):
 
 def host_init(module, key, *example_inputs):
     """Params of ``module`` for ``example_inputs`` (shapes only matter), as numpy arrays."""
-    shapes = jax.eval_shape(lambda *a: module.init(jax.random.PRNGKey(0), *a), *example_inputs)["params"]
+    shapes = jax.eval_shape(lambda *a: module.init(jax.random.PRNGKey(0), *a), *example_inputs)[
+        "params"
+    ]
     flat = jax.tree_util.tree_flatten_with_path(shapes)[0]
     treedef = jax.tree_util.tree_structure(shapes)
     vals = []

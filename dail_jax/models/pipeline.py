@@ -73,13 +73,20 @@ def make_infer(config, policy_name: str | None = None):
         state0 = jnp.concatenate([zeros, left_state, right_state], axis=-1).astype(jnp.float32)
         mdn = gaze_model.apply(params["gaze"], img, gaze_inputs(normalize_state(state0, norm)))
         # The MDN mean may fall outside the image; the crop and the state use it clipped.
-        gaze = jnp.clip(select_gaze(mdn) if gaze is None else jnp.asarray(gaze, jnp.float32), 0.0, 1.0)
+        gaze = jnp.clip(
+            select_gaze(mdn) if gaze is None else jnp.asarray(gaze, jnp.float32), 0.0, 1.0
+        )
         crop = foveate(img, gaze, crop_size)
         state = jnp.concatenate([gaze, left_state, right_state], axis=-1).astype(jnp.float32)
-        out = policy.apply(params["policy"], crop, normalize_state(state, norm),
-                           return_attention=return_attention)
-        res = {"gaze": gaze, "action": denormalize_action(out["action"], norm),
-               "gripper_logit": out["gripper_logit"], "mdn": mdn}
+        out = policy.apply(
+            params["policy"], crop, normalize_state(state, norm), return_attention=return_attention
+        )
+        res = {
+            "gaze": gaze,
+            "action": denormalize_action(out["action"], norm),
+            "gripper_logit": out["gripper_logit"],
+            "mdn": mdn,
+        }
         if return_attention:
             res["attention"] = out["attention"]
         return res

@@ -53,7 +53,9 @@ class SelfAttention(nn.Module):
         q, k, v = proj("query"), proj("key"), proj("value")
         logits = jnp.einsum("bqhd,bkhd->bhqk", q, k).astype(jnp.float32) / jnp.sqrt(float(dh))
         weights = jax.nn.softmax(logits, axis=-1)
-        out = jnp.einsum("bhqk,bkhd->bqhd", weights.astype(self.dtype), v).reshape(b, t, self.d_model)
+        out = jnp.einsum("bhqk,bkhd->bqhd", weights.astype(self.dtype), v).reshape(
+            b, t, self.d_model
+        )
         return nn.Dense(self.d_model, dtype=self.dtype, name="out")(out), weights
 
 
@@ -99,8 +101,14 @@ class TransformerPolicy(nn.Module):
         x = jnp.concatenate([img[:, None, :].astype(self.dtype), tokens], axis=1)
         attn = []
         for i in range(self.num_layers):
-            x, w = EncoderLayer(self.d_model, self.num_heads, self.d_ff, self.dropout, self.dtype,
-                                name=f"encoder_{i}")(x, train)
+            x, w = EncoderLayer(
+                self.d_model,
+                self.num_heads,
+                self.d_ff,
+                self.dropout,
+                self.dtype,
+                name=f"encoder_{i}",
+            )(x, train)
             attn.append(w)
         x = x.reshape(b, -1)
         x = nn.relu(nn.Dense(self.mlp_hidden, dtype=self.dtype)(x))

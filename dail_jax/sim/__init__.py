@@ -8,20 +8,47 @@ need constants (the viewer, error paths) should not show.
 """
 
 from dail_jax.sim import constants, controller, kinematics, mujoco_cpu
-from dail_jax.sim.constants import (ARMS, BASE_SCENE_XML, CONTROL_DT, FAIL_NONE, FAIL_NONFINITE,
-                                    GRIPPER_CLOSE_CMD_DEG, GRIPPER_OPEN_DEG, PICK_XML, SUBSTEPS, TABLE_Z)
+from dail_jax.sim.constants import (
+    ARMS,
+    BASE_SCENE_XML,
+    CONTROL_DT,
+    FAIL_NONE,
+    FAIL_NONFINITE,
+    GRIPPER_CLOSE_CMD_DEG,
+    GRIPPER_OPEN_DEG,
+    PICK_XML,
+    SUBSTEPS,
+    TABLE_Z,
+)
 from dail_jax.sim.kinematics import arm_state_to_pose, pose_to_arm_state, wrap_angle
 
 __all__ = [
-    "ARMS", "BASE_SCENE_XML", "CONTROL_DT", "FAIL_NONE", "FAIL_NONFINITE", "GRIPPER_CLOSE_CMD_DEG",
-    "GRIPPER_OPEN_DEG", "PICK_XML", "SUBSTEPS", "TABLE_Z", "Env", "EnvConfig", "EnvState", "arm_state_to_pose",
-    "constants", "controller", "kinematics", "mujoco_cpu", "pose_to_arm_state", "wrap_angle",
+    "ARMS",
+    "BASE_SCENE_XML",
+    "CONTROL_DT",
+    "FAIL_NONE",
+    "FAIL_NONFINITE",
+    "GRIPPER_CLOSE_CMD_DEG",
+    "GRIPPER_OPEN_DEG",
+    "PICK_XML",
+    "SUBSTEPS",
+    "TABLE_Z",
+    "Env",
+    "EnvConfig",
+    "EnvState",
+    "arm_state_to_pose",
+    "constants",
+    "controller",
+    "kinematics",
+    "mujoco_cpu",
+    "pose_to_arm_state",
+    "wrap_angle",
 ]
 
 
 def __getattr__(name):
-  if name in ("Env", "EnvConfig", "EnvState"):
-    from dail_jax.sim import env
+    if name in ("Env", "EnvConfig", "EnvState"):
+        from dail_jax.sim import env
 
-    return getattr(env, name)
-  raise AttributeError(f"module 'dail_jax.sim' has no attribute {name!r}")
+        return getattr(env, name)
+    raise AttributeError(f"module 'dail_jax.sim' has no attribute {name!r}")

@@ -22,12 +22,26 @@ _UPPER_Z, _FORE_Z = 0.136, 0.016
 
 # Inertia from primitive approximations: (radius, length, axis) per link, a
 # solid cylinder about its centre (UR publishes masses and COMs, not tensors).
-_INERTIA_SHAPE = [(0.06, 0.15, "z"), (0.054, 0.425, "x"), (0.04, 0.392, "x"),
-                  (0.04, 0.12, "z"), (0.04, 0.12, "z"), (0.0375, 0.0345, "z")]
+_INERTIA_SHAPE = [
+    (0.06, 0.15, "z"),
+    (0.054, 0.425, "x"),
+    (0.04, 0.392, "x"),
+    (0.04, 0.12, "z"),
+    (0.04, 0.12, "z"),
+    (0.0375, 0.0345, "z"),
+]
 # UR5 centres of mass in DH frame i (Universal Robots DH page), converted below
 # into the MJCF body frame (= DH frame i-1 rotated by theta_i).
-_COM_DH = np.array([[0, -0.02561, 0.00193], [0.2125, 0, 0.11336], [0.15, 0, 0.0265],
-                    [0, -0.0018, 0.01634], [0, 0.0018, 0.01634], [0, 0, -0.001159]])
+_COM_DH = np.array(
+    [
+        [0, -0.02561, 0.00193],
+        [0.2125, 0, 0.11336],
+        [0.15, 0, 0.0265],
+        [0, -0.0018, 0.01634],
+        [0, 0.0018, 0.01634],
+        [0, 0, -0.001159],
+    ]
+)
 
 # Position servos: stiffness, joint damping, armature, torque limit (UR5 joint
 # torque limits 150 N m for sizes 3, 28 N m for the wrists).
@@ -37,118 +51,152 @@ ARM_ARMATURE = (0.5, 0.5, 0.3, 0.1, 0.1, 0.1)
 ARM_FORCE = (150.0, 150.0, 150.0, 28.0, 28.0, 28.0)
 FINGER_KP, FINGER_DAMPING, FINGER_ARMATURE, FINGER_FORCE = 300.0, 10.0, 0.01, 40.0
 
-_LINKS = ("shoulder_link", "upper_arm_link", "forearm_link", "wrist_1_link", "wrist_2_link", "wrist_3_link")
+_LINKS = (
+    "shoulder_link",
+    "upper_arm_link",
+    "forearm_link",
+    "wrist_1_link",
+    "wrist_2_link",
+    "wrist_3_link",
+)
 
 
 def _f(x) -> str:
-  return " ".join(f"{v:.6g}" for v in np.atleast_1d(x))
+    return " ".join(f"{v:.6g}" for v in np.atleast_1d(x))
 
 
 def _quat_rx(a: float) -> np.ndarray:
-  return np.array([np.cos(a / 2), np.sin(a / 2), 0.0, 0.0])
+    return np.array([np.cos(a / 2), np.sin(a / 2), 0.0, 0.0])
 
 
 def _rx(a):
-  c, s = np.cos(a), np.sin(a)
-  return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
 
 
 def _inertia(m, r, length, axis):
-  i_ax = 0.5 * m * r * r
-  i_tr = m * (3 * r * r + length * length) / 12
-  return {"x": (i_ax, i_tr, i_tr), "z": (i_tr, i_tr, i_ax)}[axis]
+    i_ax = 0.5 * m * r * r
+    i_tr = m * (3 * r * r + length * length) / 12
+    return {"x": (i_ax, i_tr, i_tr), "z": (i_tr, i_tr, i_ax)}[axis]
 
 
 def _link_geoms(i: int, arm: str) -> list[str]:
-  """Geoms of link i in its body frame (DH frame i-1 rotated by theta_i)."""
-  a2, a3, d4, d5 = C.UR5_A[1], C.UR5_A[2], C.UR5_D[3], C.UR5_D[4]
-  g = {
-      0: [f'<geom class="arm_link" type="capsule" fromto="0 0 0.03 0 0 {C.UR5_D[0]:.6g}" size="0.06"/>'],
-      1: [f'<geom class="arm_joint" type="capsule" fromto="0 0 0 0 0 {_UPPER_Z}" size="0.06"/>',
-          f'<geom class="arm_link" type="capsule" fromto="0 0 {_UPPER_Z} {a2:.6g} 0 {_UPPER_Z}" size="0.054"/>'],
-      2: [f'<geom class="arm_joint" type="capsule" fromto="0 0 {_FORE_Z} 0 0 {_UPPER_Z}" size="0.05"/>',
-          f'<geom class="arm_link" type="capsule" fromto="0 0 {_FORE_Z} {a3:.6g} 0 {_FORE_Z}" size="0.04"/>'],
-      3: [f'<geom class="arm_joint" type="capsule" fromto="0 0 {_FORE_Z} 0 0 {d4:.6g}" size="0.04"/>'],
-      4: [f'<geom class="arm_joint" type="capsule" fromto="0 0 0 0 0 {d5 - 0.02:.6g}" size="0.04"/>'],
-      5: [f'<geom class="arm_link" type="capsule" fromto="0 0 0 0 0 {C.UR5_D[5] - 0.03:.6g}" size="0.038"/>',
-          f'<geom class="arm_joint" type="box" pos="0 0 {C.UR5_D[5] - 0.005:.6g}" size="0.032 0.032 0.005"/>'],
-  }
-  return g[i]
+    """Geoms of link i in its body frame (DH frame i-1 rotated by theta_i)."""
+    a2, a3, d4, d5 = C.UR5_A[1], C.UR5_A[2], C.UR5_D[3], C.UR5_D[4]
+    g = {
+        0: [
+            f'<geom class="arm_link" type="capsule" fromto="0 0 0.03 0 0 {C.UR5_D[0]:.6g}" size="0.06"/>'
+        ],
+        1: [
+            f'<geom class="arm_joint" type="capsule" fromto="0 0 0 0 0 {_UPPER_Z}" size="0.06"/>',
+            f'<geom class="arm_link" type="capsule" fromto="0 0 {_UPPER_Z} {a2:.6g} 0 {_UPPER_Z}" size="0.054"/>',
+        ],
+        2: [
+            f'<geom class="arm_joint" type="capsule" fromto="0 0 {_FORE_Z} 0 0 {_UPPER_Z}" size="0.05"/>',
+            f'<geom class="arm_link" type="capsule" fromto="0 0 {_FORE_Z} {a3:.6g} 0 {_FORE_Z}" size="0.04"/>',
+        ],
+        3: [
+            f'<geom class="arm_joint" type="capsule" fromto="0 0 {_FORE_Z} 0 0 {d4:.6g}" size="0.04"/>'
+        ],
+        4: [
+            f'<geom class="arm_joint" type="capsule" fromto="0 0 0 0 0 {d5 - 0.02:.6g}" size="0.04"/>'
+        ],
+        5: [
+            f'<geom class="arm_link" type="capsule" fromto="0 0 0 0 0 {C.UR5_D[5] - 0.03:.6g}" size="0.038"/>',
+            f'<geom class="arm_joint" type="box" pos="0 0 {C.UR5_D[5] - 0.005:.6g}" size="0.032 0.032 0.005"/>',
+        ],
+    }
+    return g[i]
 
 
 def arm_xml(arm: str) -> str:
-  base_q = np.array([np.cos(C.BASE_YAW[arm] / 2), 0, 0, np.sin(C.BASE_YAW[arm] / 2)])
-  lines = [f"<!-- generated by dail_jax/sim/build_assets.py; do not edit. UR5 ({arm}) from UR's DH parameters. -->",
-           "<mujocoinclude>",
-           f'  <body name="{arm}_base" pos="{_f(C.BASE_POS[arm])}" quat="{_f(base_q)}" childclass="ur5">',
-           '    <inertial pos="0 0 0.03" mass="4" diaginertia="0.0072 0.0072 0.0079"/>',
-           '    <geom class="arm_joint" type="capsule" fromto="0 0 0.005 0 0 0.05" size="0.06"/>']
-  indent = "    "
-  for i in range(6):
-    if i == 0:
-      pos, quat = np.zeros(3), np.array([1.0, 0, 0, 0])
-    else:
-      pos = np.array([C.UR5_A[i - 1], 0.0, C.UR5_D[i - 1]])
-      quat = _quat_rx(C.UR5_ALPHA[i - 1])
-    com = np.array([C.UR5_A[i], 0.0, C.UR5_D[i]]) + _rx(C.UR5_ALPHA[i]) @ _COM_DH[i]
-    r, length, ax = _INERTIA_SHAPE[i]
-    inert = _inertia(C.UR5_MASS[i], r, length, ax)
-    j = f"{arm}_{C.JOINT_SUFFIXES[i]}"
-    lines += [f'{indent}<body name="{arm}_{_LINKS[i]}" pos="{_f(pos)}" quat="{_f(quat)}" gravcomp="1">',
-              f'{indent}  <inertial pos="{_f(com)}" mass="{C.UR5_MASS[i]:.6g}" diaginertia="{_f(inert)}"/>',
-              f'{indent}  <joint name="{j}" axis="0 0 1" damping="{ARM_DAMPING[i]:g}" armature="{ARM_ARMATURE[i]:g}"/>']
-    lines += [f"{indent}  {g}" for g in _link_geoms(i, arm)]
-    indent += "  "
-  # flange and gripper, in the wrist_3 (DH frame 5 rotated by theta_6) body.
-  d6 = C.UR5_D[5]
-  lines += [f'{indent}<site name="{arm}_flange" pos="0 0 {d6:.6g}" size="0.01" group="4"/>',
-            f'{indent}<body name="{arm}_gripper" pos="0 0 {d6:.6g}" gravcomp="1">',
-            f'{indent}  <inertial pos="0 0 0.025" mass="0.4" diaginertia="0.0004 0.0004 0.0006"/>',
-            f'{indent}  <geom class="gripper" type="box" pos="0 0 0.025" size="0.068 0.022 0.025"/>',
-            f'{indent}  <site name="{arm}_tcp" pos="0 0 {C.TCP_OFFSET:.6g}" size="0.008" group="4"/>']
-  for s, sign in (("a", 1), ("b", -1)):
-    lines += [f'{indent}  <body name="{arm}_finger_{s}" pos="0 0 0.05" gravcomp="1">',
-              f'{indent}    <inertial pos="{0.008 * sign:g} 0 0.04" mass="0.05" diaginertia="3e-5 3e-5 5e-6"/>',
-              f'{indent}    <joint name="{arm}_finger_{s}" type="slide" axis="{sign} 0 0" range="0 {C.FINGER_TRAVEL:g}"'
-              f' damping="{FINGER_DAMPING:g}" armature="{FINGER_ARMATURE:g}"/>',
-              f'{indent}    <geom name="{arm}_pad_{s}" class="pad" type="box" pos="{0.008 * sign:g} 0 0.04" size="0.008 0.012 0.04"/>',
-              f"{indent}  </body>"]
-  lines += [f"{indent}</body>"]
-  for i in range(6):
-    indent = indent[:-2]
-    lines.append(f"{indent}</body>")
-  lines += ["  </body>", "</mujocoinclude>", ""]
-  return "\n".join(lines)
+    base_q = np.array([np.cos(C.BASE_YAW[arm] / 2), 0, 0, np.sin(C.BASE_YAW[arm] / 2)])
+    lines = [
+        f"<!-- generated by dail_jax/sim/build_assets.py; do not edit. UR5 ({arm}) from UR's DH parameters. -->",
+        "<mujocoinclude>",
+        f'  <body name="{arm}_base" pos="{_f(C.BASE_POS[arm])}" quat="{_f(base_q)}" childclass="ur5">',
+        '    <inertial pos="0 0 0.03" mass="4" diaginertia="0.0072 0.0072 0.0079"/>',
+        '    <geom class="arm_joint" type="capsule" fromto="0 0 0.005 0 0 0.05" size="0.06"/>',
+    ]
+    indent = "    "
+    for i in range(6):
+        if i == 0:
+            pos, quat = np.zeros(3), np.array([1.0, 0, 0, 0])
+        else:
+            pos = np.array([C.UR5_A[i - 1], 0.0, C.UR5_D[i - 1]])
+            quat = _quat_rx(C.UR5_ALPHA[i - 1])
+        com = np.array([C.UR5_A[i], 0.0, C.UR5_D[i]]) + _rx(C.UR5_ALPHA[i]) @ _COM_DH[i]
+        r, length, ax = _INERTIA_SHAPE[i]
+        inert = _inertia(C.UR5_MASS[i], r, length, ax)
+        j = f"{arm}_{C.JOINT_SUFFIXES[i]}"
+        lines += [
+            f'{indent}<body name="{arm}_{_LINKS[i]}" pos="{_f(pos)}" quat="{_f(quat)}" gravcomp="1">',
+            f'{indent}  <inertial pos="{_f(com)}" mass="{C.UR5_MASS[i]:.6g}" diaginertia="{_f(inert)}"/>',
+            f'{indent}  <joint name="{j}" axis="0 0 1" damping="{ARM_DAMPING[i]:g}" armature="{ARM_ARMATURE[i]:g}"/>',
+        ]
+        lines += [f"{indent}  {g}" for g in _link_geoms(i, arm)]
+        indent += "  "
+    # flange and gripper, in the wrist_3 (DH frame 5 rotated by theta_6) body.
+    d6 = C.UR5_D[5]
+    lines += [
+        f'{indent}<site name="{arm}_flange" pos="0 0 {d6:.6g}" size="0.01" group="4"/>',
+        f'{indent}<body name="{arm}_gripper" pos="0 0 {d6:.6g}" gravcomp="1">',
+        f'{indent}  <inertial pos="0 0 0.025" mass="0.4" diaginertia="0.0004 0.0004 0.0006"/>',
+        f'{indent}  <geom class="gripper" type="box" pos="0 0 0.025" size="0.068 0.022 0.025"/>',
+        f'{indent}  <site name="{arm}_tcp" pos="0 0 {C.TCP_OFFSET:.6g}" size="0.008" group="4"/>',
+    ]
+    for s, sign in (("a", 1), ("b", -1)):
+        lines += [
+            f'{indent}  <body name="{arm}_finger_{s}" pos="0 0 0.05" gravcomp="1">',
+            f'{indent}    <inertial pos="{0.008 * sign:g} 0 0.04" mass="0.05" diaginertia="3e-5 3e-5 5e-6"/>',
+            f'{indent}    <joint name="{arm}_finger_{s}" type="slide" axis="{sign} 0 0" range="0 {C.FINGER_TRAVEL:g}"'
+            f' damping="{FINGER_DAMPING:g}" armature="{FINGER_ARMATURE:g}"/>',
+            f'{indent}    <geom name="{arm}_pad_{s}" class="pad" type="box" pos="{0.008 * sign:g} 0 0.04" size="0.008 0.012 0.04"/>',
+            f"{indent}  </body>",
+        ]
+    lines += [f"{indent}</body>"]
+    for i in range(6):
+        indent = indent[:-2]
+        lines.append(f"{indent}</body>")
+    lines += ["  </body>", "</mujocoinclude>", ""]
+    return "\n".join(lines)
 
 
 def actuators_xml(arm: str) -> str:
-  lines = [f"<!-- generated by dail_jax/sim/build_assets.py; do not edit. Position servos ({arm}). -->",
-           "<mujocoinclude>"]
-  for i, s in enumerate(C.JOINT_SUFFIXES):
-    rng = np.pi if s == "elbow" else 2 * np.pi
-    lines.append(f'  <position name="{arm}_{s}" joint="{arm}_{s}" kp="{ARM_KP[i]:g}" ctrlrange="{-rng:.5f} {rng:.5f}"'
-                 f' forcerange="{-ARM_FORCE[i]:g} {ARM_FORCE[i]:g}"/>')
-  for s in C.FINGER_SUFFIXES:
-    lines.append(f'  <position name="{arm}_{s}" joint="{arm}_{s}" kp="{FINGER_KP:g}" ctrlrange="0 {C.FINGER_TRAVEL:g}"'
-                 f' forcerange="{-FINGER_FORCE:g} {FINGER_FORCE:g}"/>')
-  lines += ["</mujocoinclude>", ""]
-  return "\n".join(lines)
+    lines = [
+        f"<!-- generated by dail_jax/sim/build_assets.py; do not edit. Position servos ({arm}). -->",
+        "<mujocoinclude>",
+    ]
+    for i, s in enumerate(C.JOINT_SUFFIXES):
+        rng = np.pi if s == "elbow" else 2 * np.pi
+        lines.append(
+            f'  <position name="{arm}_{s}" joint="{arm}_{s}" kp="{ARM_KP[i]:g}" ctrlrange="{-rng:.5f} {rng:.5f}"'
+            f' forcerange="{-ARM_FORCE[i]:g} {ARM_FORCE[i]:g}"/>'
+        )
+    for s in C.FINGER_SUFFIXES:
+        lines.append(
+            f'  <position name="{arm}_{s}" joint="{arm}_{s}" kp="{FINGER_KP:g}" ctrlrange="0 {C.FINGER_TRAVEL:g}"'
+            f' forcerange="{-FINGER_FORCE:g} {FINGER_FORCE:g}"/>'
+        )
+    lines += ["</mujocoinclude>", ""]
+    return "\n".join(lines)
 
 
 def generated_files() -> dict[str, str]:
-  out = {}
-  for arm in C.ARMS:
-    out[os.path.join(C.ASSETS_DIR, f"ur5_{arm}.xml")] = arm_xml(arm)
-    out[os.path.join(C.ASSETS_DIR, f"ur5_{arm}_actuators.xml")] = actuators_xml(arm)
-  return out
+    out = {}
+    for arm in C.ARMS:
+        out[os.path.join(C.ASSETS_DIR, f"ur5_{arm}.xml")] = arm_xml(arm)
+        out[os.path.join(C.ASSETS_DIR, f"ur5_{arm}_actuators.xml")] = actuators_xml(arm)
+    return out
 
 
 def main() -> None:
-  from dail_jax import io
-  for path, text in generated_files().items():
-    io.write_text(path, text)
-    print("wrote", path)
+    from dail_jax import io
+
+    for path, text in generated_files().items():
+        io.write_text(path, text)
+        print("wrote", path)
 
 
 if __name__ == "__main__":
-  main()
+    main()

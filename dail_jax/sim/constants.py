@@ -10,7 +10,9 @@ import os
 
 import numpy as np
 
-ASSETS_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))), "assets")
+ASSETS_DIR = os.path.join(
+    os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))), "assets"
+)
 BASE_SCENE_XML = os.path.join(ASSETS_DIR, "base_scene.xml")
 PICK_XML = os.path.join(ASSETS_DIR, "pick.xml")
 
@@ -20,12 +22,12 @@ FINGER_SUFFIXES = ("finger_a", "finger_b")
 
 
 def arm_joints(arm: str) -> tuple[str, ...]:
-  """UR-ordered joint names of one arm."""
-  return tuple(f"{arm}_{s}" for s in JOINT_SUFFIXES)
+    """UR-ordered joint names of one arm."""
+    return tuple(f"{arm}_{s}" for s in JOINT_SUFFIXES)
 
 
 def finger_joints(arm: str) -> tuple[str, ...]:
-  return tuple(f"{arm}_{s}" for s in FINGER_SUFFIXES)
+    return tuple(f"{arm}_{s}" for s in FINGER_SUFFIXES)
 
 
 LEFT_JOINTS = arm_joints("left")
@@ -78,7 +80,10 @@ SUBSTEPS = int(round(CONTROL_DT / TIMESTEP))
 
 # Home joint configuration (UR order) per arm: TCP pointing straight down,
 # HOME_TCP_POS[arm] in world (checked in tests/test_kinematics.py).
-HOME_TCP_POS = {"left": np.array([0.40, 0.20, TABLE_Z + 0.25]), "right": np.array([0.40, -0.20, TABLE_Z + 0.25])}
+HOME_TCP_POS = {
+    "left": np.array([0.40, 0.20, TABLE_Z + 0.25]),
+    "right": np.array([0.40, -0.20, TABLE_Z + 0.25]),
+}
 # Solved once with DLS on the DH FK (elbow up, wrist down); pasted so that
 # importing constants never runs an optimiser.
 HOME_EULER = np.array([np.pi, 0.0, 0.0])

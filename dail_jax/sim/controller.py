@@ -34,28 +34,28 @@ IK_MAX_DQ = 0.5  # rad per iteration: keeps a far target from flipping the arm
 
 
 def solve_ik(arm, q0, pos, rot, iters: int = IK_ITERS, damping: float = IK_DAMPING, xp=jnp):
-  """Joint vector (6,) whose TCP pose approaches (pos (3,), rot (3,3)) in world.
+    """Joint vector (6,) whose TCP pose approaches (pos (3,), rot (3,3)) in world.
 
-  ``arm``: a name or its base pose (``kinematics.base_frame``). In JAX the iterations are a
-  fori_loop: one traced copy of the DH chain instead of ``iters`` (the evaluator's program is
-  compiled from every op it traces)."""
-  eye = xp.eye(6, dtype=q0.dtype) if xp is jnp else np.eye(6)
+    ``arm``: a name or its base pose (``kinematics.base_frame``). In JAX the iterations are a
+    fori_loop: one traced copy of the DH chain instead of ``iters`` (the evaluator's program is
+    compiled from every op it traces)."""
+    eye = xp.eye(6, dtype=q0.dtype) if xp is jnp else np.eye(6)
 
-  def iterate(_, q):
-    p, r, jac = K.tcp_pose_and_jacobian(arm, q, xp)
-    err = xp.concatenate([pos - p, K.rotation_error(r, rot, xp)])
-    dq = jac.T @ xp.linalg.solve(jac @ jac.T + (damping ** 2) * eye, err)
-    return q + xp.clip(dq, -IK_MAX_DQ, IK_MAX_DQ)
+    def iterate(_, q):
+        p, r, jac = K.tcp_pose_and_jacobian(arm, q, xp)
+        err = xp.concatenate([pos - p, K.rotation_error(r, rot, xp)])
+        dq = jac.T @ xp.linalg.solve(jac @ jac.T + (damping**2) * eye, err)
+        return q + xp.clip(dq, -IK_MAX_DQ, IK_MAX_DQ)
 
-  if xp is jnp:
-    return jax.lax.fori_loop(0, iters, iterate, q0)
-  q = q0
-  for i in range(iters):
-    q = iterate(i, q)
-  return q
+    if xp is jnp:
+        return jax.lax.fori_loop(0, iters, iterate, q0)
+    q = q0
+    for i in range(iters):
+        q = iterate(i, q)
+    return q
 
 
 def pose_error(arm: str, q, pos, rot, xp=np):
-  """(position error m, rotation error rad) of joint vector q against a target pose."""
-  p, r, _ = K.tcp_pose_and_jacobian(arm, q, xp)
-  return xp.linalg.norm(pos - p), xp.linalg.norm(K.rotation_error(r, rot, xp))
+    """(position error m, rotation error rad) of joint vector q against a target pose."""
+    p, r, _ = K.tcp_pose_and_jacobian(arm, q, xp)
+    return xp.linalg.norm(pos - p), xp.linalg.norm(K.rotation_error(r, rot, xp))

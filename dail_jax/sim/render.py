@@ -41,8 +41,16 @@ from flax import struct
 # MuJoCo geom type codes (mjtGeom).
 PLANE, HFIELD, SPHERE, CAPSULE, ELLIPSOID, CYLINDER, BOX, MESH = range(8)
 _SUPPORTED = (PLANE, SPHERE, CAPSULE, ELLIPSOID, CYLINDER, BOX)
-_TYPE_NAMES = {PLANE: "plane", HFIELD: "hfield", SPHERE: "sphere", CAPSULE: "capsule",
-               ELLIPSOID: "ellipsoid", CYLINDER: "cylinder", BOX: "box", MESH: "mesh"}
+_TYPE_NAMES = {
+    PLANE: "plane",
+    HFIELD: "hfield",
+    SPHERE: "sphere",
+    CAPSULE: "capsule",
+    ELLIPSOID: "ellipsoid",
+    CYLINDER: "cylinder",
+    BOX: "box",
+    MESH: "mesh",
+}
 _MINVAL = 1e-15  # mjMINVAL
 _DEFAULT_RGBA = np.array([0.5, 0.5, 0.5, 1.0], np.float32)
 _INF = jnp.inf
@@ -81,16 +89,26 @@ class Camera:
     width: int = struct.field(pytree_node=False)
 
     @classmethod
-    def create(cls, mj_model: mujoco.MjModel, camera: int | str, height: int, width: int) -> "Camera":
+    def create(
+        cls, mj_model: mujoco.MjModel, camera: int | str, height: int, width: int
+    ) -> "Camera":
         cam_id = _name_or_id(mj_model, mujoco.mjtObj.mjOBJ_CAMERA, camera, "camera")
         if height < 1 or width < 1:
             raise ValueError(f"image size must be positive, got height={height} width={width}")
         if mj_model.cam_projection[cam_id] != 0:
-            raise ValueError(f"camera {camera!r} is orthographic; only perspective cameras are supported")
+            raise ValueError(
+                f"camera {camera!r} is orthographic; only perspective cameras are supported"
+            )
         if np.any(mj_model.cam_sensorsize[cam_id] > 0):
-            raise ValueError(f"camera {camera!r} uses sensorsize/focal intrinsics; use fovy instead")
-        return cls(dirs=jnp.asarray(pixel_dirs(float(mj_model.cam_fovy[cam_id]), height, width)),
-                   cam_id=cam_id, height=int(height), width=int(width))
+            raise ValueError(
+                f"camera {camera!r} uses sensorsize/focal intrinsics; use fovy instead"
+            )
+        return cls(
+            dirs=jnp.asarray(pixel_dirs(float(mj_model.cam_fovy[cam_id]), height, width)),
+            cam_id=cam_id,
+            height=int(height),
+            width=int(width),
+        )
 
 
 def pixel_dirs(fovy_deg: float, height: int, width: int) -> np.ndarray:
@@ -113,28 +131,30 @@ class Scene:
     leaves (so colours could be randomised per world); the grouping is static.
     """
 
-    geom_ids: jax.Array    # (K,) int32 model geom ids, ordered by group
-    size: jax.Array        # (K, 3)
-    rgb: jax.Array         # (K, 3) base colour
-    emission: jax.Array    # (K,)
-    specular: jax.Array    # (K,)
-    shininess: jax.Array   # (K,) OpenGL exponent (128 * MuJoCo shininess)
+    geom_ids: jax.Array  # (K,) int32 model geom ids, ordered by group
+    size: jax.Array  # (K, 3)
+    rgb: jax.Array  # (K, 3) base colour
+    emission: jax.Array  # (K,)
+    specular: jax.Array  # (K,)
+    shininess: jax.Array  # (K,) OpenGL exponent (128 * MuJoCo shininess)
     light_body: jax.Array  # (L,) int32
-    light_pos: jax.Array   # (L, 3) in body frame
-    light_dir: jax.Array   # (L, 3) in body frame
+    light_pos: jax.Array  # (L, 3) in body frame
+    light_dir: jax.Array  # (L, 3) in body frame
     light_ambient: jax.Array
     light_diffuse: jax.Array
     light_specular: jax.Array
     light_attenuation: jax.Array  # (L, 3)
-    light_cos_cutoff: jax.Array   # (L,)
-    light_exponent: jax.Array     # (L,)
+    light_cos_cutoff: jax.Array  # (L,)
+    light_exponent: jax.Array  # (L,)
     head_ambient: jax.Array  # (3,)
     head_diffuse: jax.Array
     head_specular: jax.Array
-    background: jax.Array    # (3,) float in [0, 1]
+    background: jax.Array  # (3,) float in [0, 1]
     groups: tuple = struct.field(pytree_node=False)  # ((geom type, start, count), ...)
-    light_kind: tuple = struct.field(pytree_node=False)   # per light: "dir" | "spot" | "point"
-    light_shadow: tuple = struct.field(pytree_node=False)  # per light: bool (shadows on & castshadow)
+    light_kind: tuple = struct.field(pytree_node=False)  # per light: "dir" | "spot" | "point"
+    light_shadow: tuple = struct.field(
+        pytree_node=False
+    )  # per light: bool (shadows on & castshadow)
     headlight: bool = struct.field(pytree_node=False)
     index_bits: int = struct.field(pytree_node=False)
     shadow_bias: float = struct.field(pytree_node=False)
@@ -145,9 +165,15 @@ class Scene:
     split_groups: bool = struct.field(pytree_node=False, default=SPLIT_GROUPS)
 
     @classmethod
-    def create(cls, mj_model: mujoco.MjModel, geomgroup: Sequence[int] | None = VISUAL_GEOMGROUP,
-               flg_static: bool = True, shadows: bool = False,
-               background: Sequence[float] = (0.0, 0.0, 0.0), split_groups: bool = SPLIT_GROUPS) -> "Scene":
+    def create(
+        cls,
+        mj_model: mujoco.MjModel,
+        geomgroup: Sequence[int] | None = VISUAL_GEOMGROUP,
+        flg_static: bool = True,
+        shadows: bool = False,
+        background: Sequence[float] = (0.0, 0.0, 0.0),
+        split_groups: bool = SPLIT_GROUPS,
+    ) -> "Scene":
         """``geomgroup``: 6 flags as in ``mj_ray``/``mjvOption`` (None = all groups);
         ``split_groups``: see the field."""
         m = mj_model
@@ -169,7 +195,8 @@ class Scene:
                 name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or f"#{g}"
                 raise ValueError(
                     f"geom {name!r} is a {_TYPE_NAMES.get(gtype, gtype)}; the JAX camera draws "
-                    "primitives only: use a primitive or put it in a group hidden by geomgroup")
+                    "primitives only: use a primitive or put it in a group hidden by geomgroup"
+                )
             keep.append(g)
         groups, ids, start = [], [], 0
         for t in _SUPPORTED:
@@ -186,43 +213,62 @@ class Scene:
             rgba = m.geom_rgba[g]
             if mat >= 0:
                 col = rgba if np.any(rgba != _DEFAULT_RGBA) else m.mat_rgba[mat]
-                emission.append(m.mat_emission[mat]); specular.append(m.mat_specular[mat])
+                emission.append(m.mat_emission[mat])
+                specular.append(m.mat_specular[mat])
                 shininess.append(m.mat_shininess[mat])
             else:  # mjv's defaults for a geom without material
                 col = rgba
-                emission.append(0.0); specular.append(0.5); shininess.append(0.5)
+                emission.append(0.0)
+                specular.append(0.5)
+                shininess.append(0.5)
             rgb.append(col[:3])
 
         lights = [i for i in range(m.nlight) if m.light_active[i]]
         kinds, shadow = [], []
         for i in lights:
             if m.light_mode[i] != 0 and m.light_bodyid[i] != 0:
-                raise ValueError(f"light {i} uses a tracking mode; the JAX camera supports fixed lights")
+                raise ValueError(
+                    f"light {i} uses a tracking mode; the JAX camera supports fixed lights"
+                )
             ltype = int(m.light_type[i])
             kinds.append({0: "spot", 1: "dir", 2: "point"}.get(ltype))
             if kinds[-1] is None:
-                raise ValueError(f"light {i} has type {ltype} (image light); use spot, point or directional")
+                raise ValueError(
+                    f"light {i} has type {ltype} (image light); use spot, point or directional"
+                )
             shadow.append(bool(shadows and m.light_castshadow[i]))
         li = np.asarray(lights, np.int32)
-        f32 = lambda x, shape=None: jnp.asarray(np.asarray(x, np.float32).reshape(shape) if shape else np.asarray(x, np.float32))
+        f32 = lambda x, shape=None: jnp.asarray(
+            np.asarray(x, np.float32).reshape(shape) if shape else np.asarray(x, np.float32)
+        )
         hl = m.vis.headlight
         return cls(
-            geom_ids=jnp.asarray(ids), size=f32(m.geom_size[ids]).reshape(-1, 3),
-            rgb=f32(rgb, (-1, 3)), emission=f32(emission), specular=f32(specular),
+            geom_ids=jnp.asarray(ids),
+            size=f32(m.geom_size[ids]).reshape(-1, 3),
+            rgb=f32(rgb, (-1, 3)),
+            emission=f32(emission),
+            specular=f32(specular),
             shininess=f32(np.asarray(shininess) * 128.0),
             light_body=jnp.asarray(m.light_bodyid[li].astype(np.int32)),
-            light_pos=f32(m.light_pos[li], (-1, 3)), light_dir=f32(m.light_dir[li], (-1, 3)),
+            light_pos=f32(m.light_pos[li], (-1, 3)),
+            light_dir=f32(m.light_dir[li], (-1, 3)),
             light_ambient=f32(m.light_ambient[li], (-1, 3)),
             light_diffuse=f32(m.light_diffuse[li], (-1, 3)),
             light_specular=f32(m.light_specular[li], (-1, 3)),
             light_attenuation=f32(m.light_attenuation[li], (-1, 3)),
             light_cos_cutoff=f32(np.cos(np.radians(m.light_cutoff[li]))),
             light_exponent=f32(m.light_exponent[li]),
-            head_ambient=f32(hl.ambient), head_diffuse=f32(hl.diffuse), head_specular=f32(hl.specular),
+            head_ambient=f32(hl.ambient),
+            head_diffuse=f32(hl.diffuse),
+            head_specular=f32(hl.specular),
             background=f32(background),
-            groups=tuple(groups), light_kind=tuple(kinds), light_shadow=tuple(shadow),
-            headlight=bool(hl.active), index_bits=max(1, int(len(ids)).bit_length()),
-            shadow_bias=float(5e-4 * max(m.stat.extent, 1e-3)), split_groups=bool(split_groups),
+            groups=tuple(groups),
+            light_kind=tuple(kinds),
+            light_shadow=tuple(shadow),
+            headlight=bool(hl.active),
+            index_bits=max(1, int(len(ids)).bit_length()),
+            shadow_bias=float(5e-4 * max(m.stat.extent, 1e-3)),
+            split_groups=bool(split_groups),
         )
 
     @property
@@ -245,14 +291,20 @@ class Poses:
     def from_data(cls, data) -> "Poses":
         """From ``mujoco.MjData`` after ``mj_kinematics`` + ``mj_camlight`` (or an ``mjx.Data``)."""
         f = lambda x, shape: jnp.asarray(np.asarray(x, np.float32).reshape(shape))
-        return cls(geom_xpos=f(data.geom_xpos, (-1, 3)), geom_xmat=f(data.geom_xmat, (-1, 3, 3)),
-                   cam_xpos=f(data.cam_xpos, (-1, 3)), cam_xmat=f(data.cam_xmat, (-1, 3, 3)),
-                   xpos=f(data.xpos, (-1, 3)), xmat=f(data.xmat, (-1, 3, 3)))
+        return cls(
+            geom_xpos=f(data.geom_xpos, (-1, 3)),
+            geom_xmat=f(data.geom_xmat, (-1, 3, 3)),
+            cam_xpos=f(data.cam_xpos, (-1, 3)),
+            cam_xmat=f(data.cam_xmat, (-1, 3, 3)),
+            xpos=f(data.xpos, (-1, 3)),
+            xmat=f(data.xmat, (-1, 3, 3)),
+        )
 
 
 # ----------------------------------------------------------------------------------------------
 # Intersection of rays with geoms in the geom's local frame. Inputs are tuples of broadcastable
 # arrays (x, y, z); outputs are distances with +inf for a miss (mj_ray semantics otherwise).
+
 
 def _quad_near(b, c):
     """Smallest non-negative root of x^2 + 2bx + c = 0 (unit direction), inf if none."""
@@ -340,8 +392,14 @@ def _hit_box(o, d, size):
     return jnp.where(hit, jnp.where(tnear >= 0, tnear, tfar), _INF)
 
 
-_HIT = {PLANE: _hit_plane, SPHERE: _hit_sphere, CAPSULE: _hit_capsule,
-        ELLIPSOID: _hit_ellipsoid, CYLINDER: _hit_cylinder, BOX: _hit_box}
+_HIT = {
+    PLANE: _hit_plane,
+    SPHERE: _hit_sphere,
+    CAPSULE: _hit_capsule,
+    ELLIPSOID: _hit_ellipsoid,
+    CYLINDER: _hit_cylinder,
+    BOX: _hit_box,
+}
 
 
 def _local_rays(origin, dirs, pos, mat):
@@ -351,8 +409,10 @@ def _local_rays(origin, dirs, pos, mat):
     reduction instead of materialising a (B, n, 3) GEMM output.
     """
     rel = origin[..., None, :] - pos  # (n,3) or (B,n,3)
-    o = tuple(rel[..., 0] * mat[:, 0, k] + rel[..., 1] * mat[:, 1, k] + rel[..., 2] * mat[:, 2, k]
-              for k in range(3))
+    o = tuple(
+        rel[..., 0] * mat[:, 0, k] + rel[..., 1] * mat[:, 1, k] + rel[..., 2] * mat[:, 2, k]
+        for k in range(3)
+    )
     dx, dy, dz = dirs[:, None, 0], dirs[:, None, 1], dirs[:, None, 2]
     d = tuple(dx * mat[:, 0, k] + dy * mat[:, 1, k] + dz * mat[:, 2, k] for k in range(3))
     return o, d
@@ -361,8 +421,8 @@ def _local_rays(origin, dirs, pos, mat):
 def _group_dists(scene: Scene, gpos, gmat, origin, dirs):
     """Yields (start, count, dist (B, n)) per geom-type group."""
     for t, start, n in scene.groups:
-        pos, mat = gpos[start:start + n], gmat[start:start + n]
-        size = tuple(scene.size[start:start + n, k] for k in range(3))
+        pos, mat = gpos[start : start + n], gmat[start : start + n]
+        size = tuple(scene.size[start : start + n, k] for k in range(3))
         if t == SPHERE:  # rotation invariant: skip the frame change
             rel = origin[..., None, :] - pos
             o = tuple(rel[..., k] for k in range(3))
@@ -411,21 +471,33 @@ def _nearest(scene: Scene, gpos, gmat, origin, dirs):
 
 def _occluded(scene: Scene, gpos, gmat, origin, dirs, max_t):
     """Any geom hit strictly before max_t along each ray (shadow rays)."""
-    tmin = _min_over_groups(scene, (jnp.min(dist, axis=-1)
-                                    for _, _, dist in _group_dists(scene, gpos, gmat, origin, dirs)))
+    tmin = _min_over_groups(
+        scene,
+        (jnp.min(dist, axis=-1) for _, _, dist in _group_dists(scene, gpos, gmat, origin, dirs)),
+    )
     return jnp.zeros(dirs.shape[:1], bool) if tmin is None else tmin < max_t
 
 
 def _rot(mat, v):
     """mat @ v for (..., 3, 3) x (..., 3) as multiply-adds (fusible; no tiny batched GEMM on GPU)."""
-    return jnp.stack([mat[..., j, 0] * v[..., 0] + mat[..., j, 1] * v[..., 1] + mat[..., j, 2] * v[..., 2]
-                      for j in range(3)], -1)
+    return jnp.stack(
+        [
+            mat[..., j, 0] * v[..., 0] + mat[..., j, 1] * v[..., 1] + mat[..., j, 2] * v[..., 2]
+            for j in range(3)
+        ],
+        -1,
+    )
 
 
 def _rotT(mat, v):
     """mat^T @ v, as ``_rot``."""
-    return jnp.stack([mat[..., 0, k] * v[..., 0] + mat[..., 1, k] * v[..., 1] + mat[..., 2, k] * v[..., 2]
-                      for k in range(3)], -1)
+    return jnp.stack(
+        [
+            mat[..., 0, k] * v[..., 0] + mat[..., 1, k] * v[..., 1] + mat[..., 2, k] * v[..., 2]
+            for k in range(3)
+        ],
+        -1,
+    )
 
 
 def _normals(scene: Scene, idx, p, gpos, gmat):
@@ -446,13 +518,20 @@ def _normals(scene: Scene, idx, p, gpos, gmat):
     n_caps = jnp.stack([qx, qy, qz - jnp.clip(qz, -s1, s1)], -1)
     rho = jnp.sqrt(qx * qx + qy * qy)
     on_cap = (jnp.abs(qz) - s1) > (rho - s0)
-    n_cyl = jnp.where(on_cap[:, None], jnp.stack([zero, zero, jnp.sign(qz)], -1),
-                      jnp.stack([qx, qy, zero], -1))
+    n_cyl = jnp.where(
+        on_cap[:, None], jnp.stack([zero, zero, jnp.sign(qz)], -1), jnp.stack([qx, qy, zero], -1)
+    )
     ratio = jnp.abs(q) / jnp.maximum(size, _MINVAL)
     ax = jnp.argmax(ratio, axis=-1)
     n_box = jax.nn.one_hot(ax, 3, dtype=q.dtype) * jnp.sign(q)
     nl = n_plane
-    for t, v in ((SPHERE, n_sphere), (ELLIPSOID, n_ell), (CAPSULE, n_caps), (CYLINDER, n_cyl), (BOX, n_box)):
+    for t, v in (
+        (SPHERE, n_sphere),
+        (ELLIPSOID, n_ell),
+        (CAPSULE, n_caps),
+        (CYLINDER, n_cyl),
+        (BOX, n_box),
+    ):
         nl = jnp.where((gtype == t)[:, None], v, nl)
     n = _rot(mat, nl)
     return n / jnp.maximum(jnp.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
@@ -500,8 +579,15 @@ def _shade(scene: Scene, idx, hit, p, n, view, gpos, gmat, lpos, ldir, cam_z):
         return col + factor * (amb * base + direct)
 
     if scene.headlight:  # directional, along the camera's viewing direction
-        col = add(col, jnp.broadcast_to(cam_z, p.shape), scene.head_ambient, scene.head_diffuse,
-                  scene.head_specular, 1.0, None)
+        col = add(
+            col,
+            jnp.broadcast_to(cam_z, p.shape),
+            scene.head_ambient,
+            scene.head_diffuse,
+            scene.head_specular,
+            1.0,
+            None,
+        )
     for i, kind in enumerate(scene.light_kind):
         if kind == "dir":
             lvec = jnp.broadcast_to(-ldir[i], p.shape)
@@ -515,16 +601,26 @@ def _shade(scene: Scene, idx, hit, p, n, view, gpos, gmat, lpos, ldir, cam_z):
             factor = 1.0 / jnp.maximum(att[0] + att[1] * dist + att[2] * dist * dist, 1e-12)
             if kind == "spot":
                 cosang = -jnp.sum(lvec * ldir[i], -1)
-                spot = jnp.where(cosang >= scene.light_cos_cutoff[i],
-                                 jnp.power(jnp.maximum(cosang, 0.0), scene.light_exponent[i]), 0.0)
+                spot = jnp.where(
+                    cosang >= scene.light_cos_cutoff[i],
+                    jnp.power(jnp.maximum(cosang, 0.0), scene.light_exponent[i]),
+                    0.0,
+                )
                 factor = factor * spot
             factor = factor[:, None]
         lit = None
         if scene.light_shadow[i]:
             origin = p + scene.shadow_bias * n
             lit = ~_occluded(scene, gpos, gmat, origin, lvec, dist)
-        col = add(col, lvec, scene.light_ambient[i], scene.light_diffuse[i],
-                  scene.light_specular[i], factor, lit)
+        col = add(
+            col,
+            lvec,
+            scene.light_ambient[i],
+            scene.light_diffuse[i],
+            scene.light_specular[i],
+            factor,
+            lit,
+        )
     return jnp.where(hit[:, None], jnp.clip(col, 0.0, 1.0), scene.background)
 
 
@@ -560,13 +656,14 @@ def _run(cam: Camera, scene: Scene, data, block_size, with_rgb):
     blocks, npix = _blocks(cam, block_size)
     fn = lambda d: _render_block(cam_pos, cam_mat, scene, gpos, gmat, lpos, ldir, d, with_rgb)
     out = fn(blocks[0]) if blocks.shape[0] == 1 else jax.lax.map(fn, blocks)
-    out = [x.reshape((-1,) + x.shape[(1 if blocks.shape[0] == 1 else 2):])[:npix] for x in out]
+    out = [x.reshape((-1,) + x.shape[(1 if blocks.shape[0] == 1 else 2) :])[:npix] for x in out]
     hw = (cam.height, cam.width)
     return [x.reshape(hw + x.shape[1:]) for x in out]
 
 
-def render(cam: Camera, scene: Scene, data, block_size: int | None = 4096,
-           with_depth: bool = False):
+def render(
+    cam: Camera, scene: Scene, data, block_size: int | None = 4096, with_depth: bool = False
+):
     """RGB uint8 (H, W, 3) and geom-id segmentation int32 (H, W), -1 = background.
 
     ``data`` is an ``mjx.Data`` (or anything with geom_xpos, geom_xmat, cam_xpos, cam_xmat, xpos,
@@ -586,8 +683,9 @@ def render_seg(cam: Camera, scene: Scene, data, block_size: int | None = 4096):
     return seg, depth
 
 
-def render_batch(cam: Camera, scene: Scene, data, block_size: int | None = 4096,
-                 worlds_per_call: int | None = 32):
+def render_batch(
+    cam: Camera, scene: Scene, data, block_size: int | None = 4096, worlds_per_call: int | None = 32
+):
     """``jax.vmap(render)`` over a leading world axis, in ``lax.map`` steps of ``worlds_per_call``
     worlds (the batch is padded with copies of world 0 and the padding dropped).
 
@@ -600,8 +698,14 @@ def render_batch(cam: Camera, scene: Scene, data, block_size: int | None = 4096,
     Returns (rgb (N, H, W, 3) uint8, seg (N, H, W) int32).
     """
     one = jax.vmap(lambda d: render(cam, scene, d, block_size))
-    poses = Poses(geom_xpos=data.geom_xpos, geom_xmat=data.geom_xmat, cam_xpos=data.cam_xpos,
-                  cam_xmat=data.cam_xmat, xpos=data.xpos, xmat=data.xmat)  # only what the camera reads
+    poses = Poses(
+        geom_xpos=data.geom_xpos,
+        geom_xmat=data.geom_xmat,
+        cam_xpos=data.cam_xpos,
+        cam_xmat=data.cam_xmat,
+        xpos=data.xpos,
+        xmat=data.xmat,
+    )  # only what the camera reads
     return map_worlds(one, poses, worlds_per_call)
 
 

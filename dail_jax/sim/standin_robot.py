@@ -37,31 +37,43 @@ def scene_for_task(task: str) -> str:
     """Scene XML for a task name: ``constants.<TASK>_XML`` (e.g. PICK_XML)."""
     path = getattr(C, f"{task.upper()}_XML", None)
     if path is None:
-        known = sorted(n[:-4].lower() for n in dir(C) if n.endswith("_XML") and n != "BASE_SCENE_XML")
-        raise ValueError(f"no scene XML for task {task!r} in dail_jax.sim.constants (have: {', '.join(known)}); "
-                         f"pass --scene path/to/scene.xml")
+        known = sorted(
+            n[:-4].lower() for n in dir(C) if n.endswith("_XML") and n != "BASE_SCENE_XML"
+        )
+        raise ValueError(
+            f"no scene XML for task {task!r} in dail_jax.sim.constants (have: {', '.join(known)}); "
+            f"pass --scene path/to/scene.xml"
+        )
     return path
 
 
 class StandInRobot:
     """Dual UR5 in CPU MuJoCo behind the ``Robot`` protocol."""
 
-    def __init__(self, xml_path: str = C.PICK_XML, image_size: tuple[int, int] = (256, 256),
-                 camera: str = C.POLICY_CAMERA, object_xy_noise: float = 0.0, seed: int = 0,
-                 ik_iters: int = controller.IK_ITERS):
+    def __init__(
+        self,
+        xml_path: str = C.PICK_XML,
+        image_size: tuple[int, int] = (256, 256),
+        camera: str = C.POLICY_CAMERA,
+        object_xy_noise: float = 0.0,
+        seed: int = 0,
+        ik_iters: int = controller.IK_ITERS,
+    ):
         import jax
 
         from dail_jax.sim import render
 
         self.model = m = mujoco_cpu.load_model(xml_path)
         if abs(m.opt.timestep * C.SUBSTEPS - C.CONTROL_DT) > 1e-9:
-            raise ValueError(f"{xml_path}: timestep {m.opt.timestep} x {C.SUBSTEPS} substeps != {C.CONTROL_DT} s")
+            raise ValueError(
+                f"{xml_path}: timestep {m.opt.timestep} x {C.SUBSTEPS} substeps != {C.CONTROL_DT} s"
+            )
         self.data = d = mujoco_cpu.home_data(m)
         rng = np.random.default_rng(seed)
         for j in range(m.njnt):
             if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE and object_xy_noise > 0:
                 a = m.jnt_qposadr[j]
-                d.qpos[a:a + 2] += rng.uniform(-object_xy_noise, object_xy_noise, 2)
+                d.qpos[a : a + 2] += rng.uniform(-object_xy_noise, object_xy_noise, 2)
         mujoco.mj_forward(m, d)
         self.ik_iters = ik_iters
         self._arm_qadr = np.stack([mujoco_cpu.arm_qpos_adr(m, a) for a in C.ARMS])
@@ -127,7 +139,9 @@ class StandInRobot:
         euler = np.asarray(euler, np.float64).reshape(2, 3)
         q = self.arm_q()
         for i, arm in enumerate(C.ARMS):
-            q_cmd = controller.solve_ik(arm, q[i], pos[i], K.euler_to_mat(euler[i], np), iters=self.ik_iters, xp=np)
+            q_cmd = controller.solve_ik(
+                arm, q[i], pos[i], K.euler_to_mat(euler[i], np), iters=self.ik_iters, xp=np
+            )
             self.data.ctrl[self._arm_act[i]] = q_cmd
         self._clip_ctrl()
         self._pending = True
@@ -147,8 +161,11 @@ class StandInRobot:
         self.data.ctrl[lim] = np.clip(self.data.ctrl[lim], lo[lim], hi[lim])
 
     def timing_summary(self) -> dict:
-        return {k: {"mean": float(np.mean(v)), "p99": float(np.percentile(v, 99)), "n": len(v)}
-                for k, v in self.timing_ms.items() if v}
+        return {
+            k: {"mean": float(np.mean(v)), "p99": float(np.percentile(v, 99)), "n": len(v)}
+            for k, v in self.timing_ms.items()
+            if v
+        }
 
 
 __all__ = ["StandInRobot", "RobotError", "scene_for_task"]

@@ -23,37 +23,37 @@ KNOT_TYING_DEMO_COUNTS = {"pick_up": 1858, "grasp": 2251, "pull_out": 607, "rele
 
 
 def paper_demo_count(task: str, overrides=None) -> int:
-  """The paper's count for a task (KnotTying: for the subtask chosen by init_subtask == last_subtask;
-  for another range, the largest subtask count, 2,251: a full episode holds every subtask once, so
-  that many episodes give each subtask at least as many demonstrations as the paper had)."""
-  o = overrides or {}
-  if task == "knot_tying":
-    sub = o.get("init_subtask")
-    if sub is not None and sub == o.get("last_subtask") and sub in KNOT_TYING_DEMO_COUNTS:
-      return KNOT_TYING_DEMO_COUNTS[sub]
-    return max(KNOT_TYING_DEMO_COUNTS.values())
-  return PAPER_DEMO_COUNTS.get(task, 100)
+    """The paper's count for a task (KnotTying: for the subtask chosen by init_subtask == last_subtask;
+    for another range, the largest subtask count, 2,251: a full episode holds every subtask once, so
+    that many episodes give each subtask at least as many demonstrations as the paper had)."""
+    o = overrides or {}
+    if task == "knot_tying":
+        sub = o.get("init_subtask")
+        if sub is not None and sub == o.get("last_subtask") and sub in KNOT_TYING_DEMO_COUNTS:
+            return KNOT_TYING_DEMO_COUNTS[sub]
+        return max(KNOT_TYING_DEMO_COUNTS.values())
+    return PAPER_DEMO_COUNTS.get(task, 100)
 
 
 def task_names() -> tuple[str, ...]:
-  return tuple(_REGISTRY)
+    return tuple(_REGISTRY)
 
 
 def _cls(name: str):
-  if name not in _REGISTRY:
-    raise ValueError(f"unknown task {name!r}; available: {', '.join(_REGISTRY)}")
-  mod, cls = _REGISTRY[name]
-  return getattr(importlib.import_module(mod), cls)
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown task {name!r}; available: {', '.join(_REGISTRY)}")
+    mod, cls = _REGISTRY[name]
+    return getattr(importlib.import_module(mod), cls)
 
 
 def has_idle_arm(name: str) -> bool:
-  """Whether one arm of the task waits or holds while the other works (``Task.HAS_IDLE_ARM``)."""
-  return bool(_cls(name).HAS_IDLE_ARM)
+    """Whether one arm of the task waits or holds while the other works (``Task.HAS_IDLE_ARM``)."""
+    return bool(_cls(name).HAS_IDLE_ARM)
 
 
 def default_config(name: str):
-  return _cls(name).default_config()
+    return _cls(name).default_config()
 
 
 def get_task(name: str, config=None):
-  return _cls(name)(config)
+    return _cls(name)(config)
