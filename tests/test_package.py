@@ -1,3 +1,10 @@
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+
 import dail_jax
 
 
@@ -9,8 +16,11 @@ def test_version_is_semver():
 def _xla_passes():
     import importlib.util
     import os
+
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    spec = importlib.util.spec_from_file_location("xla_passes", os.path.join(root, "benchmarks", "xla_passes.py"))
+    spec = importlib.util.spec_from_file_location(
+        "xla_passes", os.path.join(root, "benchmarks", "xla_passes.py")
+    )
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
@@ -31,7 +41,9 @@ def test_xla_pass_times_leave_pipelines_out_of_the_sum():
     times, pipelines = mod.pass_times(log)
     assert pipelines == {"simplification", "fusion"}
     assert set(times["jit_a"]) == {"algsimp", "dce"}
-    assert abs(times["jit_a"]["algsimp"] - 1.75) < 1e-9 and abs(times["jit_a"]["dce"] - 4e-5) < 1e-12
+    assert (
+        abs(times["jit_a"]["algsimp"] - 1.75) < 1e-9 and abs(times["jit_a"]["dce"] - 4e-5) < 1e-12
+    )
     assert times["jit_b"]["priority-fusion"] == 120.0
 
 
@@ -43,26 +55,38 @@ def test_xla_pass_times_follow_threads_and_pipelines_are_timed_by_the_clock():
     mod = _xla_passes()
     pre = "I1217 01:58:"
     log = [
-        pre + "10.000000    100 hlo_pass_pipeline.cc:302] Running HLO pass pipeline on module jit_main: fusion",
+        pre
+        + "10.000000    100 hlo_pass_pipeline.cc:302] Running HLO pass pipeline on module jit_main: fusion",
         pre + "10.000001    100 hlo_pass_pipeline.cc:211]   HLO pass priority-fusion",
-        pre + "11.400000    100 hlo_pass_pipeline.cc:206] HLO pass: priority-fusion time: 1.4 s (1400000 us)",
+        pre
+        + "11.400000    100 hlo_pass_pipeline.cc:206] HLO pass: priority-fusion time: 1.4 s (1400000 us)",
         pre + "11.400001    100 hlo_pass_pipeline.cc:211]   HLO pass simplification",
-        pre + "11.400002    100 hlo_pass_pipeline.cc:302] Running HLO pass pipeline on module jit_main: simplification",
+        pre
+        + "11.400002    100 hlo_pass_pipeline.cc:302] Running HLO pass pipeline on module jit_main: simplification",
         pre + "11.400003    100 hlo_pass_pipeline.cc:211]   HLO pass algsimp",
-        pre + "11.500000    100 hlo_pass_pipeline.cc:206] HLO pass: algsimp time: 100 ms (100000 us)",
-        pre + "11.500001    100 hlo_pass_pipeline.cc:206] HLO pass: simplification time: 100 ms (100000 us)",
-        pre + "11.500002    100 hlo_pass_pipeline.cc:302] Running HLO pass pipeline on module jit_main: config-assigner",
+        pre
+        + "11.500000    100 hlo_pass_pipeline.cc:206] HLO pass: algsimp time: 100 ms (100000 us)",
+        pre
+        + "11.500001    100 hlo_pass_pipeline.cc:206] HLO pass: simplification time: 100 ms (100000 us)",
+        pre
+        + "11.500002    100 hlo_pass_pipeline.cc:302] Running HLO pass pipeline on module jit_main: config-assigner",
         pre + "11.500003    100 hlo_pass_pipeline.cc:211]   HLO pass config-assigner",
-        pre + "12.000000    201 hlo_pass_pipeline.cc:302] Running HLO pass pipeline on module gemm_fusion_dot.3_computation: p",
+        pre
+        + "12.000000    201 hlo_pass_pipeline.cc:302] Running HLO pass pipeline on module gemm_fusion_dot.3_computation: p",
         pre + "12.000001    201 hlo_pass_pipeline.cc:211]   HLO pass algsimp",
         pre + "12.020000    201 hlo_pass_pipeline.cc:206] HLO pass: algsimp time: 20 ms (20000 us)",
-        pre + "12.100000    100 hlo_pass_pipeline.cc:302] Running HLO pass pipeline on module gemm_fusion_dot.4_computation: p",
+        pre
+        + "12.100000    100 hlo_pass_pipeline.cc:302] Running HLO pass pipeline on module gemm_fusion_dot.4_computation: p",
         pre + "12.100001    100 hlo_pass_pipeline.cc:211]   HLO pass dce",
         pre + "12.110000    100 hlo_pass_pipeline.cc:206] HLO pass: dce time: 10 ms (10000 us)",
-        pre + "12.400000    202 hlo_pass_pipeline.cc:302] Running HLO pass pipeline on module cudnn-conv.7: p",
-        pre + "12.500000    202 hlo_pass_pipeline.cc:302] Running HLO pass pipeline on module gemm_fusion_dot.3_computation: q",
-        pre + "15.000000    100 hlo_pass_pipeline.cc:206] HLO pass: config-assigner time: 3.5 s (3500000 us)",
-        pre + "15.500000    100 hlo_pass_pipeline.cc:302] Running HLO pass pipeline on module jit_main: scheduling",
+        pre
+        + "12.400000    202 hlo_pass_pipeline.cc:302] Running HLO pass pipeline on module cudnn-conv.7: p",
+        pre
+        + "12.500000    202 hlo_pass_pipeline.cc:302] Running HLO pass pipeline on module gemm_fusion_dot.3_computation: q",
+        pre
+        + "15.000000    100 hlo_pass_pipeline.cc:206] HLO pass: config-assigner time: 3.5 s (3500000 us)",
+        pre
+        + "15.500000    100 hlo_pass_pipeline.cc:302] Running HLO pass pipeline on module jit_main: scheduling",
     ]
     times, pipelines = mod.pass_times(log)
     assert {"fusion", "simplification", "config-assigner", "p", "q"} <= pipelines
@@ -72,10 +96,19 @@ def test_xla_pass_times_follow_threads_and_pipelines_are_timed_by_the_clock():
     assert times["gemm_fusion_dot.4_computation"] == {"dce": 0.01}
     walls = mod.pipeline_walls(log, "jit_main")
     assert [(round(w, 3), name) for w, name, _ in walls] == [
-        (4.0, "config-assigner"), (1.4, "fusion"), (0.1, "simplification")]
-    assert walls[0][2] == {"gemm_fusion_dot": (2, 3), "cudnn-conv": (1, 1)}  # (modules, pipelines run)
+        (4.0, "config-assigner"),
+        (1.4, "fusion"),
+        (0.1, "simplification"),
+    ]
+    assert walls[0][2] == {
+        "gemm_fusion_dot": (2, 3),
+        "cudnn-conv": (1, 1),
+    }  # (modules, pipelines run)
     assert walls[1][2] == {}
-    assert mod.family("gemm_fusion_dot.12_computation") == "gemm_fusion_dot" and mod.family("jit__program") == "jit__program"
+    assert (
+        mod.family("gemm_fusion_dot.12_computation") == "gemm_fusion_dot"
+        and mod.family("jit__program") == "jit__program"
+    )
 
 
 # A fresh interpreter: first every third-party module dail_jax imports at module level (some set
@@ -116,13 +149,22 @@ def test_importing_dail_jax_changes_no_environment_variable():
     import os
     import subprocess
     import sys
+
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}  # tests/conftest.py set it here
-    r = subprocess.run([sys.executable, "-c", _IMPORT_ALL, root], cwd=root, env=env, capture_output=True,
-                       text=True, timeout=300)
+    r = subprocess.run(
+        [sys.executable, "-c", _IMPORT_ALL, root],
+        cwd=root,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     out = json.loads([line for line in r.stdout.splitlines() if line.startswith("RESULT ")][-1][7:])
-    assert {"dail_jax.runtime", "dail_jax.evaluation.core", "dail_jax.tasks.overrides"} <= set(out["modules"])
+    assert {"dail_jax.runtime", "dail_jax.evaluation.core", "dail_jax.tasks.overrides"} <= set(
+        out["modules"]
+    )
     assert out["changed"] == []
 
 
@@ -138,8 +180,16 @@ LAYERS = (
     ("models", ("dail_jax.models",)),
     ("training", ("dail_jax.train", "dail_jax.train_data", "dail_jax.losses", "dail_jax.config")),
     ("evaluation", ("dail_jax.evaluation", "dail_jax.stats")),
-    ("analysis/deploy", ("dail_jax.attention", "dail_jax.attention_analysis", "dail_jax.export",
-                         "dail_jax.deploy", "dail_jax.robot")),
+    (
+        "analysis/deploy",
+        (
+            "dail_jax.attention",
+            "dail_jax.attention_analysis",
+            "dail_jax.export",
+            "dail_jax.deploy",
+            "dail_jax.robot",
+        ),
+    ),
     ("reproduce", ("dail_jax.reproduce",)),
 )
 # Upward imports tolerated for now, as (importer, imported); empty: there are none. A new one fails.
@@ -148,6 +198,7 @@ KNOWN_UPWARD: set[tuple[str, str]] = set()
 
 def _package_modules(root: str) -> dict[str, str]:
     import os
+
     out = {}
     for d, _, files in os.walk(os.path.join(root, "dail_jax")):
         for f in files:
@@ -162,6 +213,7 @@ def _import_graph(root: str):
     of the package (``from dail_jax.x import y``: ``dail_jax.x.y`` if that is a module, else
     ``dail_jax.x``). Module level = anywhere outside a function body (also under try/if)."""
     import ast
+
     mods = _package_modules(root)
 
     def resolve(name, sub=None):
@@ -177,11 +229,19 @@ def _import_graph(root: str):
 
         def visit(node, in_function):
             for ch in ast.iter_child_nodes(node):
-                f = in_function or isinstance(ch, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda))
+                f = in_function or isinstance(
+                    ch, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)
+                )
                 found = []
                 if isinstance(ch, ast.Import):
-                    found = [resolve(a.name) for a in ch.names if a.name.split(".")[0] == "dail_jax"]
-                elif isinstance(ch, ast.ImportFrom) and ch.level == 0 and (ch.module or "").split(".")[0] == "dail_jax":
+                    found = [
+                        resolve(a.name) for a in ch.names if a.name.split(".")[0] == "dail_jax"
+                    ]
+                elif (
+                    isinstance(ch, ast.ImportFrom)
+                    and ch.level == 0
+                    and (ch.module or "").split(".")[0] == "dail_jax"
+                ):
                     found = [resolve(ch.module, a.name) for a in ch.names]
                 (inner if f else top).update(m for m in found if m != mod)
                 visit(ch, f)
@@ -201,6 +261,7 @@ def _layer(mod: str) -> int:
 
 def _root() -> str:
     import os
+
     return os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -212,7 +273,7 @@ def test_module_level_imports_form_no_circle():
         state[m] = "open"
         for n in sorted(graph[m]):
             if state.get(n) == "open":
-                circles.append(path[path.index(n):] + [n])
+                circles.append(path[path.index(n) :] + [n])
             elif n not in state:
                 walk(n, path + [n])
         state[m] = "done"
@@ -232,10 +293,13 @@ def test_imports_follow_the_layers():
         for n in top | inner:
             if _layer(n) > _layer(mod):
                 upward.add((mod, n))
-    names = lambda pairs: ", ".join(f"{a} -> {b} ({LAYERS[_layer(a)][0]} -> {LAYERS[_layer(b)][0]})"
-                                    for a, b in sorted(pairs))
+    names = lambda pairs: ", ".join(
+        f"{a} -> {b} ({LAYERS[_layer(a)][0]} -> {LAYERS[_layer(b)][0]})" for a, b in sorted(pairs)
+    )
     assert not upward - KNOWN_UPWARD, "upward imports: " + names(upward - KNOWN_UPWARD)
-    assert not KNOWN_UPWARD - upward, "fixed, drop from KNOWN_UPWARD: " + names(KNOWN_UPWARD - upward)
+    assert not KNOWN_UPWARD - upward, "fixed, drop from KNOWN_UPWARD: " + names(
+        KNOWN_UPWARD - upward
+    )
 
 
 def test_the_graph_sees_the_imports():
@@ -245,4 +309,18 @@ def test_the_graph_sees_the_imports():
     assert "dail_jax.tasks.knot_tying" in graph["dail_jax.evaluation.core"][0]
     assert "dail_jax.models.pipeline" in graph["dail_jax.evaluation.core"][0]
     assert "dail_jax.models" in graph["dail_jax.evaluation.inputs"][1]  # in a function
-    assert "dail_jax.evaluation.core" not in graph["dail_jax.tasks.knot_tying"][0] | graph["dail_jax.tasks.knot_tying"][1]
+    assert (
+        "dail_jax.evaluation.core"
+        not in graph["dail_jax.tasks.knot_tying"][0] | graph["dail_jax.tasks.knot_tying"][1]
+    )
+
+
+@pytest.mark.parametrize("cmd", [["check", "."], ["format", "--check", "."]])
+def test_the_tree_is_ruff_clean(cmd):
+    """One formatter and linter ([tool.ruff] in pyproject.toml); `make lint` runs the same two."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    ruff = shutil.which("ruff", path=os.path.dirname(sys.executable)) or shutil.which("ruff")
+    if ruff is None:
+        pytest.skip("ruff is not installed (pip install -e '.[dev]')")
+    r = subprocess.run([ruff, *cmd], cwd=root, capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-1000:]
