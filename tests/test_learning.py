@@ -8,13 +8,14 @@ in seconds instead of after a training run.
 
 import json
 import os
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from dail_jax import demos, tasks
 from dail_jax.data import compute_stats, open_dataset
-from dail_jax.evaluation import core, inputs, replay
+from dail_jax.evaluation import core, inputs, replay, trace
 
 pytestmark = (
     pytest.mark.slow
@@ -182,6 +183,7 @@ def test_trace_records_every_step_and_asks_the_expert(demo_file, tmp_path, capsy
     assert diagnose.main(args + ["--npz", npz]) == 0
     lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("world ")]
     assert len(lines) == 2 and all("apple:" in ln and "orange:" in ln for ln in lines)
+    assert all("gaze off by" in ln.split("orange:")[0] for ln in lines)  # the apple is attempted
     with np.load(npz) as z:
         assert z["arm"].shape == (2, 6, 20) and z["expert_action"].shape == z["action"].shape == (
             2,
@@ -193,6 +195,25 @@ def test_trace_records_every_step_and_asks_the_expert(demo_file, tmp_path, capsy
         seen = np.logical_or.accumulate(z["condition"][:, 1:], axis=1)
         np.testing.assert_array_equal(z["latched"][:, 1:], seen)
         assert not z["expert_close"][:, 0].any()  # the expert does not grasp from the initial pose
+        rec = {k: z[k] for k in ("arm", "condition", "counted", "close", "expert_close")}
+    # the apple's gaze error is the median over its attempt, in pixels of the image
+    rec["gaze"] = np.zeros((2, 6, 2))
+    rec["operator_gaze"] = np.zeros((2, 6, 2))
+    rec["operator_gaze"][..., 0] = [[0.25] * 5 + [0.0], [0.25] * 5 + [0.0]]  # 4 px off at 16 px
+    rec["close"] = np.zeros((2, 6, 2))
+    rec["close"][0, 5:, 1] = 1.0  # world 0 grasps with the right hand at step 5
+    rec["condition"] = np.zeros((2, 6, 2), bool)
+    rec["counted"] = np.zeros((2, 6, 2), bool)
+    rec["counted"][0, 4:, 0] = rec["condition"][0, 4:, 0] = True  # world 0: the apple from step 4
+    summary = trace.summarize(
+        SimpleNamespace(subtask_names=("apple", "orange")), rec, image_size=16
+    )
+    assert summary[0]["subtasks"]["apple"]["gaze_err"] == 4.0  # steps 0..3
+    assert summary[1]["subtasks"]["apple"]["gaze_err"] == 4.0  # steps 0..5: five 4s and a 0
+    assert summary[0]["subtasks"]["orange"]["gaze_err"] == 4.0  # from the apple's hold to the grasp
+    assert summary[1]["subtasks"]["orange"]["gaze_err"] is None  # never reached
+    agg = trace.aggregate(summary)
+    assert agg[1].startswith("orange: attempted in 1 of 2 worlds, held in 0, counted in 0")
     assert diagnose.main(args + ["--npz", npz]) == 0  # a previous trace is replaced
     other = tmp_path / "mine.npz"
     np.savez(other, x=np.zeros(2))

@@ -212,8 +212,8 @@ def _trace(args) -> dict:
     ck = inputs.load_checkpoint(args.checkpoint, name, which=args.which)
     starts, _ = inputs.random_starts(task, args.seed, args.episodes)
     rec = trace.trace(task, ck, starts, steps=args.steps, gaze_source=args.gaze_source)
-    summary = trace.summarize(task, rec)
-    for line in trace.format_summary(summary):
+    summary = trace.summarize(task, rec, image_size=int(ck["config"].dataset.image_size))
+    for line in trace.format_summary(summary) + trace.aggregate(summary):
         print(line)
     if args.npz:
         with io.atomic_file(args.npz) as tmp:
