@@ -92,7 +92,7 @@ def main(argv=None) -> int:
     import jax
     import numpy as np
     from dail_jax import tasks
-    from dail_jax.config import load_config
+    from dail_jax.training.config import load_config
     from dail_jax.evaluation import core, inputs
     from dail_jax.models import get_model
 

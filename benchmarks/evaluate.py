@@ -370,7 +370,7 @@ def main(argv=None) -> int:
     if (
         args.cache
     ):  # before JAX is imported: the CLIs' cache directory unless JAX_COMPILATION_CACHE_DIR is set
-        from dail_jax.cli import use_compile_cache
+        from dail_jax.runtime import use_compile_cache
 
         use_compile_cache()
     import jax
@@ -379,7 +379,7 @@ def main(argv=None) -> int:
     if not args.cache:
         jax.config.update("jax_enable_compilation_cache", False)
     from dail_jax import tasks
-    from dail_jax.config import load_config
+    from dail_jax.training.config import load_config
     from dail_jax.evaluation import core, inputs
     from dail_jax.models import get_model
     from dail_jax.models.pipeline import make_infer

@@ -29,7 +29,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from dail_jax import tasks  # noqa: E402
-from dail_jax.stats import wilson_interval  # noqa: E402
+from dail_jax.evaluation.stats import wilson_interval  # noqa: E402
 from dail_jax.tasks import rollout  # noqa: E402
 
 

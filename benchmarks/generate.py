@@ -21,7 +21,7 @@ import _common  # noqa: F401  first: the checkout on sys.path, XLA's flags befor
 
 import jax  # noqa: E402
 
-from dail_jax import demos  # noqa: E402
+from dail_jax.data import generate as demos  # noqa: E402
 
 
 def main(argv=None) -> int:

@@ -53,8 +53,8 @@ def _device(policy) -> str:
 def export_random(task: str, fmt: str, out: str, smoke: bool) -> str:
     import jax
 
-    from dail_jax.config import task_config
-    from dail_jax.export import export_policy
+    from dail_jax.training.config import task_config
+    from dail_jax.deploy.export import export_policy
     from dail_jax.models import get_model
 
     cfg = task_config(
@@ -111,7 +111,7 @@ def main(argv=None) -> int:
 
     from tqdm import tqdm
 
-    from dail_jax.deploy import Policy
+    from dail_jax.deploy.runtime import Policy
 
     tmp = tempfile.mkdtemp(prefix="dail_latency_")
     if args.artifacts:

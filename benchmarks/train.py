@@ -6,7 +6,7 @@
     python benchmarks/train.py --models transformer --no-torch --no-policy --data host,device --data-batches 64,512
 
 Rows:
-  jax   <model>  full    the real dail_jax.train step: gaze MDN on the 256x256 image + foveation +
+  jax   <model>  full    the real dail_jax.training.loop step: gaze MDN on the 256x256 image + foveation +
                          policy on the 64x64 crop + both losses + RAdam, one jit, donated state
   jax   <model>  policy  policy only (crop given): conv blocks -> model -> Zhang loss -> RAdam
   torch transformer policy  the same policy, written layer for layer in PyTorch (same shapes and
@@ -40,11 +40,11 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import optax  # noqa: E402
 
-from dail_jax import losses  # noqa: E402
-from dail_jax.config import load_config, set_override  # noqa: E402
+from dail_jax.training import losses  # noqa: E402
+from dail_jax.training.config import load_config, set_override  # noqa: E402
 from dail_jax.models import get_model  # noqa: E402
-from dail_jax import train  # noqa: E402
-from dail_jax.train_data import synthetic_episode  # noqa: E402
+from dail_jax.training import loop as train  # noqa: E402
+from dail_jax.training.data import synthetic_episode  # noqa: E402
 
 
 def make_config(args, model_name):
@@ -155,7 +155,7 @@ def bench_jax_data(cfg, args, path, batch, mode):
     """The full step at per-device ``batch`` fed from the HDF5 file by the host loader (``hdf5``)
     or from device memory (``device``), as train.run does. -> (global batch, s/step, load s)."""
     from dail_jax.data.loader import prefetch
-    from dail_jax.train_data import open_train_data
+    from dail_jax.training.data import open_train_data
 
     cfg = cfg.copy_and_resolve_references()
     cfg.dataset.path = path

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import sys
 
-from dail_jax.attention_analysis import main
+from dail_jax.analysis.collect import main
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -16,7 +16,7 @@ from dail_jax.data.info import format_summary, summarize
 
 
 def main(argv=None) -> int:
-    from dail_jax.cli import guard
+    from dail_jax.runtime import guard
 
     return guard(_main, argv)
 

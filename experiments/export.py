@@ -18,7 +18,7 @@ import sys
 
 
 def main(argv=None) -> int:
-    from dail_jax.cli import guard
+    from dail_jax.runtime import guard
 
     return guard(_main, argv)
 
@@ -70,10 +70,10 @@ def _main(argv) -> int:
 
     from tqdm import tqdm
 
-    from dail_jax import deploy
-    from dail_jax.export import check_out, export_policy, load_checkpoint
+    from dail_jax.deploy import runtime as deploy
+    from dail_jax.deploy.export import check_out, export_policy, load_checkpoint
 
-    # a refused --out or a bad checkpoint: one line from the guard (dail_jax.cli), exit 2, before
+    # a refused --out or a bad checkpoint: one line from the guard (dail_jax.runtime), exit 2, before
     # the progress bar is drawn
     check_out(args.out, args.force)
     cfg, params, norm, source = load_checkpoint(args.checkpoint, args.which)

@@ -95,14 +95,14 @@ def parse_args(argv=None):
 
 
 def main(argv=None) -> int:
-    from dail_jax.cli import guard
+    from dail_jax.runtime import guard
 
     return guard(_main, argv)  # a bad value or path: one line, exit 2 (--debug: the traceback)
 
 
 def _main(argv) -> int:
     args = parse_args(argv)
-    from dail_jax import demos  # heavy imports after --help
+    from dail_jax.data import generate as demos  # heavy imports after --help
 
     overrides = {}
     for kv in args.set:

@@ -18,7 +18,7 @@ from dail_jax.data import DatasetError
 
 
 def main(argv=None) -> int:
-    from dail_jax.cli import guard
+    from dail_jax.runtime import guard
 
     return guard(_main, argv)  # a refused dst or another expected failure: one line, exit 2
 

@@ -18,7 +18,7 @@ import sys
 
 
 def main(argv=None) -> int:
-    from dail_jax.cli import guard
+    from dail_jax.runtime import guard
 
     argv = sys.argv[1:] if argv is None else list(argv)
     return guard(lambda a: _main(a, argv), argv)  # one line, exit 2, for a bad path or checkpoint
@@ -50,7 +50,8 @@ def _main(argv, command) -> int:
         help="refuse an artifact larger than this (default 2 MB)",
     )
     args = p.parse_args(argv)
-    from dail_jax import io, train
+    from dail_jax import io
+    from dail_jax.training import loop as train
 
     if not os.path.isdir(os.path.join(args.run, "checkpoints")):
         print(f"error: {args.run} has no checkpoints/; pass a training --workdir", file=sys.stderr)

@@ -26,7 +26,7 @@ def main(argv):
     if any(a in ("-h", "--help") for a in argv):
         print(__doc__)
         return 0
-    from dail_jax.config import ConfigError, load_config, set_override
+    from dail_jax.training.config import ConfigError, load_config, set_override
     from dail_jax.models import POLICY_NAMES, count_model_params, resolved_hidden
 
     overrides = []
@@ -64,6 +64,6 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    from dail_jax.config import main_guard
+    from dail_jax.training.config import main_guard
 
     sys.exit(main_guard(main))

@@ -1,4 +1,4 @@
-"""The paper's experiments end to end, resumable stage by stage (logic: dail_jax/reproduce.py).
+"""The paper's experiments end to end, resumable stage by stage (logic: dail_jax/reproduce/pipeline.py).
 
 python -m experiments.reproduce --scale smoke --tasks pick --video 1   # `make run`: CPU, minutes
 python -m experiments.reproduce --scale smoke --tasks knot_tying       # CPU, long: 16 models
@@ -8,10 +8,10 @@ timeout 590 python -m experiments.reproduce --scale full --out runs/reproduce --
 
 import sys
 
-from dail_jax.reproduce import main
+from dail_jax.reproduce.pipeline import main
 
 if __name__ == "__main__":
-    from dail_jax.cli import guard
+    from dail_jax.runtime import guard
 
     sys.exit(
         guard(main)

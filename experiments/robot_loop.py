@@ -5,7 +5,7 @@
 
 Prints timing statistics (mean, p50, p99, max of Policy.act, robot I/O and the whole
 cycle; missed deadlines). The stand-in (dail_jax.sim.standin_robot) implements the
-dail_jax.robot.Robot protocol; a real driver implements the same four methods.
+dail_jax.deploy.robot.Robot protocol; a real driver implements the same four methods.
 A bad argument or artifact (an edited byte, another format version) prints one line and exits
 2, and so does a --task other than the artifact's, unless --force.
 """
@@ -18,7 +18,7 @@ import sys
 
 
 def main(argv=None) -> int:
-    from dail_jax.cli import guard
+    from dail_jax.runtime import guard
 
     return guard(_main, argv)  # a bad argument, artifact or path: one line, exit 2
 
@@ -63,8 +63,8 @@ def _main(argv) -> int:
         print("error: --steps must be >= 1", file=sys.stderr)
         return 2
 
-    from dail_jax.deploy import ArtifactError, Policy, check_task, describe, read_metadata
-    from dail_jax.robot import run_loop
+    from dail_jax.deploy.runtime import ArtifactError, Policy, check_task, describe, read_metadata
+    from dail_jax.deploy.robot import run_loop
 
     try:
         meta = read_metadata(args.artifact)  # format, version, every byte of the metadata

@@ -203,7 +203,7 @@ def main(argv=None) -> int:
     rc = pretrained(args)
     if rc != 0:
         return rc
-    from dail_jax import reproduce
+    from dail_jax.reproduce import pipeline as reproduce
 
     cmd = ["--scale", "smoke", "--tasks", "pick", "--out", args.out, "--video", str(args.video)]
     cmd += ["--no-progress"] if args.no_progress else []

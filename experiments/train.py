@@ -1,4 +1,4 @@
-"""Train the gaze predictor and a policy. All logic lives in dail_jax.train.
+"""Train the gaze predictor and a policy. All logic lives in dail_jax.training.loop.
 
     python -m experiments.train --config experiments/configs/pick.py --workdir runs/pick/transformer
     python -m experiments.train --config experiments/configs/pick.py:smoke \\
@@ -39,7 +39,7 @@ RUN_MARKERS = (
     "config.json",
     "checkpoints",
     "learning_curve.json",
-)  # what dail_jax.train writes first
+)  # what dail_jax.training.loop writes first
 
 
 def is_run_dir(path: str) -> bool:
@@ -55,7 +55,7 @@ def check_run(cfg, workdir: str) -> None:
     import os
 
     from dail_jax import io
-    from dail_jax.config import check_config
+    from dail_jax.training.config import check_config
 
     check_config(cfg)
     io.check_output(
@@ -73,13 +73,13 @@ def main(argv):
     if any(a in ("-h", "--help") for a in argv):
         print(USAGE)
         return 0
-    from dail_jax.config import ConfigError, parse_command_line
+    from dail_jax.training.config import ConfigError, parse_command_line
 
     cfg, extra = parse_command_line(argv, extra=("workdir",))
     if "workdir" not in extra:
         raise ConfigError("missing --workdir DIR (where checkpoints and logs go)")
     check_run(cfg, extra["workdir"])
-    from dail_jax.train import TrainingDiverged, TrainingInterrupted, run
+    from dail_jax.training.loop import TrainingDiverged, TrainingInterrupted, run
 
     try:
         from dail_jax.evaluation.curve import learning_curve_hook  # closed-loop learning curve
@@ -93,7 +93,7 @@ def main(argv):
         print(e, file=sys.stderr)
         return 130
     except (ValueError, OSError) as e:  # a run that cannot go on (data, resume): one line, exit 1
-        from dail_jax.cli import debugging, error_line
+        from dail_jax.runtime import debugging, error_line
 
         if debugging():
             raise
@@ -113,6 +113,6 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    from dail_jax.config import main_guard
+    from dail_jax.training.config import main_guard
 
     sys.exit(main_guard(main))

@@ -11,7 +11,7 @@ import os
 import jax
 import numpy as np
 
-from dail_jax.config import task_config
+from dail_jax.training.config import task_config
 
 
 def smoke_config(task: str = "pick"):
@@ -50,7 +50,7 @@ def smoke_norm():
 
 def artifact(tmp_path_factory, fmt: str) -> str:
     """Path of the session's smoke artifact (transformer, with attention rollout) in ``fmt``."""
-    from dail_jax.export import export_policy
+    from dail_jax.deploy.export import export_policy
 
     out = os.path.join(str(tmp_path_factory.getbasetemp()), "artifacts", fmt)
     if not os.path.isfile(os.path.join(out, "metadata.json")):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 
-from dail_jax.config import load_config, set_override
+from dail_jax.training.config import load_config, set_override
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SMOKE = os.path.join(ROOT, "experiments", "configs", "pick.py:smoke")

@@ -8,8 +8,8 @@ import os
 import numpy as np
 import pytest
 
-from dail_jax import attention_analysis as aa
-from dail_jax import train
+from dail_jax.analysis import collect as aa
+from dail_jax.training import loop as train
 from dail_jax.evaluation import inputs
 from dail_jax.data import DatasetMeta, Episode, write_dataset
 

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from dail_jax import attention, stats
+from dail_jax.analysis import rollout as attention
+from dail_jax.evaluation import stats
 
 
 def test_rollout_two_layers_by_hand():

@@ -551,7 +551,7 @@ def test_dataset_opened_with_realised_labels(h5file):
 
 
 def test_config_refuses_an_unknown_label():
-    from dail_jax import config as config_lib
+    from dail_jax.training import config as config_lib
 
     c = config_lib.base_config("pick", "pick")
     config_lib.check_config(c)  # the default, "command"

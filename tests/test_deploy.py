@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from _export_artifacts import artifact
-from dail_jax import deploy
-from dail_jax.robot import LoopStats, Robot, run_loop
+from dail_jax.deploy import runtime as deploy
+from dail_jax.deploy.robot import LoopStats, Robot, run_loop
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -150,8 +150,8 @@ def test_runtime_imports_no_flax_optax(tmp_path_factory, fmt):
     path = artifact(tmp_path_factory, fmt)
     code = f"""
 import sys, numpy as np
-from dail_jax.deploy import Policy
-from dail_jax.robot import run_loop
+from dail_jax.deploy.runtime import Policy
+from dail_jax.deploy.robot import run_loop
 p = Policy.load({path!r})
 s = np.zeros(10, np.float32); s[9] = 30.0
 c = p.act(np.zeros((64, 64, 3), np.uint8), s, s)

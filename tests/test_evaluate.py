@@ -16,7 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dail_jax import tasks, train
+from dail_jax import tasks
+from dail_jax.training import loop as train
 from dail_jax.data import DatasetMeta, Episode, write_dataset
 from dail_jax.evaluation import core, inputs, report, run
 from dail_jax.sim import constants as C
@@ -275,7 +276,7 @@ def test_cli_exit_code_subprocess(tmp_path):
     )
     assert (
         r.returncode == 2 and r.stdout == ""
-    )  # MJX's warp import lines are filtered (dail_jax.cli)
+    )  # MJX's warp import lines are filtered (dail_jax.runtime)
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "not found" in lines[0]
 

@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from _export_artifacts import artifact, smoke_config, smoke_norm, smoke_params
-from dail_jax import attention as attn
-from dail_jax import deploy, export
+from dail_jax.analysis import rollout as attn
+from dail_jax.deploy import runtime as deploy
+from dail_jax.deploy import export
 from dail_jax.models.pipeline import make_infer
 
 TOL = 1e-5
@@ -58,7 +59,7 @@ def test_artifact_equals_infer(tmp_path_factory, setup, fmt, batch):
         np.testing.assert_allclose(
             got[name], np.asarray(ref[name]), rtol=0, atol=end_to_end, err_msg=f"{fmt} {name}"
         )
-    # In-graph (jnp) rollout == the numpy reference rollout (dail_jax.attention) of the attention maps.
+    # In-graph (jnp) rollout == the numpy reference rollout (dail_jax.analysis.rollout) of the attention maps.
     assert got["attention_rollout"].shape == (batch, 23, 23)
     np.testing.assert_allclose(
         got["attention_rollout"], attn.rollout(np.asarray(at["attention"])), rtol=0, atol=TOL
@@ -131,8 +132,8 @@ def test_failed_check_leaves_nothing(tmp_path, monkeypatch):
 
 
 def _write_checkpoint(workdir, cfg, params, norm):
-    """A checkpoint in dail_jax.train's on-disk layout (orbax 'best' manager, state + meta)."""
-    from dail_jax.train import Checkpoints, _config_json
+    """A checkpoint in dail_jax.training.loop's on-disk layout (orbax 'best' manager, state + meta)."""
+    from dail_jax.training.loop import Checkpoints, _config_json
 
     ck = Checkpoints(str(workdir))
     state = {"params": params, "norm": norm, "step": np.asarray(3, np.int32)}

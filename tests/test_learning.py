@@ -13,7 +13,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from dail_jax import demos, tasks
+from dail_jax import tasks
+from dail_jax.data import generate as demos
 from dail_jax.data import compute_stats, open_dataset
 from dail_jax.evaluation import core, inputs, replay, trace
 
@@ -84,7 +85,7 @@ def test_recorded_actions_hold_still_after_the_episode(demo_file):
 
 
 def test_learning_curve_inside_training_picks_best_by_success(demo_file, tmp_path):
-    from dail_jax import train
+    from dail_jax.training import loop as train
     from dail_jax.evaluation.curve import CURVE_JSON, CURVE_PNG, LearningCurve
     from _helpers import smoke
 
@@ -150,7 +151,7 @@ def test_every_task_replays_its_recorded_actions(task_name, tmp_path):
 def test_trace_records_every_step_and_asks_the_expert(demo_file, tmp_path, capsys):
     """diagnose trace: per-step records of a tiny policy closed loop, one summary line per world,
     the detectors' per-step condition consistent with the latch, and an .npz only over a trace."""
-    from dail_jax import train
+    from dail_jax.training import loop as train
     from dail_jax.evaluation import diagnose
     from _helpers import smoke
 

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dail_jax import losses
+from dail_jax.training import losses
 
 W = {"l2": 0.01, "l1": 1.0, "angular": 0.005, "gripper": 1.0}
 # jit: eager op-by-op dispatch compiles every primitive separately (slow on CPU).

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from dail_jax.config import load_config
+from dail_jax.training.config import load_config
 from dail_jax.models import count_model_params, get_model, resolved_hidden
 from dail_jax.models.foveation import foveate
 from dail_jax.models.gaze_mdn import select_gaze

@@ -173,23 +173,14 @@ def test_importing_dail_jax_changes_no_environment_variable():
 # or a lower one, never a higher one. "base" is what every layer may use (process set-up, atomic
 # file writes, the CLI error guard). A new module must be given a layer here.
 LAYERS = (
-    ("base", ("dail_jax", "dail_jax.runtime", "dail_jax.io", "dail_jax.cli")),
+    ("base", ("dail_jax", "dail_jax.runtime", "dail_jax.io")),
     ("sim", ("dail_jax.sim",)),
     ("tasks", ("dail_jax.tasks",)),
-    ("data", ("dail_jax.data", "dail_jax.demos", "dail_jax.video")),
+    ("data", ("dail_jax.data",)),
     ("models", ("dail_jax.models",)),
-    ("training", ("dail_jax.train", "dail_jax.train_data", "dail_jax.losses", "dail_jax.config")),
-    ("evaluation", ("dail_jax.evaluation", "dail_jax.stats")),
-    (
-        "analysis/deploy",
-        (
-            "dail_jax.attention",
-            "dail_jax.attention_analysis",
-            "dail_jax.export",
-            "dail_jax.deploy",
-            "dail_jax.robot",
-        ),
-    ),
+    ("training", ("dail_jax.training",)),
+    ("evaluation", ("dail_jax.evaluation",)),
+    ("analysis/deploy", ("dail_jax.analysis", "dail_jax.deploy")),
     ("reproduce", ("dail_jax.reproduce",)),
 )
 # Upward imports tolerated for now, as (importer, imported); empty: there are none. A new one fails.
@@ -324,3 +315,22 @@ def test_the_tree_is_ruff_clean(cmd):
         pytest.skip("ruff is not installed (pip install -e '.[dev]')")
     r = subprocess.run([ruff, *cmd], cwd=root, capture_output=True, text=True)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-1000:]
+
+
+def test_the_top_of_the_package_holds_only_the_base_and_the_subpackages():
+    top = os.path.join(_root(), "dail_jax")
+    modules = sorted(f for f in os.listdir(top) if f.endswith(".py"))
+    assert modules == ["__init__.py", "io.py", "runtime.py"], modules
+    packages = {f for f in os.listdir(top) if os.path.isfile(os.path.join(top, f, "__init__.py"))}
+    assert packages == {layer.split(".")[1] for _, ps in LAYERS[1:] for layer in ps}
+
+
+def test_the_old_top_level_names_still_import_with_a_warning():
+    import importlib
+
+    for old, new in dail_jax.MOVED.items():
+        with pytest.warns(DeprecationWarning, match=f"dail_jax.{old} moved to {new}"):
+            mod = getattr(dail_jax, old)
+        assert mod is importlib.import_module(new)
+    with pytest.raises(AttributeError):
+        dail_jax.no_such_module

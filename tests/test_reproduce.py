@@ -9,8 +9,8 @@ import shutil
 import numpy as np
 import pytest
 
-from dail_jax import reproduce as rp
-from dail_jax import stats
+from dail_jax.reproduce import pipeline as rp
+from dail_jax.evaluation import stats
 
 pytestmark = pytest.mark.slow  # every test here runs the pipeline (pyproject.toml's slow marker)
 

@@ -20,7 +20,8 @@ import sys
 import numpy as np
 import pytest
 
-from dail_jax import cli, io, train
+from dail_jax import io, runtime
+from dail_jax.training import loop as train
 from dail_jax.data import DatasetMeta, Episode
 from dail_jax.data.hdf5 import DatasetWriter, is_dataset_file, open_dataset, write_dataset
 
@@ -198,7 +199,7 @@ def test_dataset_writer_replaces_only_datasets(tmp_path, user_files):
 
 
 def test_evaluate_and_attention_refuse_user_paths(capsys, user_files):
-    from dail_jax import attention_analysis as aa
+    from dail_jax.analysis import collect as aa
     from dail_jax.evaluation import run
 
     d, f = user_files
@@ -231,7 +232,7 @@ def test_evaluate_and_attention_refuse_user_paths(capsys, user_files):
 
 
 def test_steps_and_sizes_checked_before_the_work(capsys, tmp_path):
-    from dail_jax import attention_analysis as aa
+    from dail_jax.analysis import collect as aa
     from dail_jax.evaluation import diagnose, run
 
     out = str(tmp_path / "o")
@@ -332,7 +333,7 @@ def test_generate_refuses_a_videos_dir_with_other_files(capsys, tmp_path):
 
 
 def test_train_and_make_pretrained_refuse_user_paths(capsys, tmp_path, user_files):
-    from dail_jax.config import main_guard
+    from dail_jax.training.config import main_guard
     from experiments import make_pretrained
     from experiments import train as train_cli
 
@@ -369,7 +370,7 @@ def test_train_and_make_pretrained_refuse_user_paths(capsys, tmp_path, user_file
     ],
 )
 def test_train_config_checked_before_the_work(capsys, tmp_path, override, must):
-    from dail_jax.config import main_guard
+    from dail_jax.training.config import main_guard
     from experiments import train as train_cli
 
     smoke = os.path.join(ROOT, "experiments", "configs", "pick.py:smoke")
@@ -383,7 +384,7 @@ def test_train_config_checked_before_the_work(capsys, tmp_path, override, must):
 
 
 def test_train_stores_an_absolute_dataset_path(tmp_path, monkeypatch):
-    from dail_jax.config import load_config
+    from dail_jax.training.config import load_config
     from experiments import train as train_cli
 
     monkeypatch.chdir(tmp_path)
@@ -489,8 +490,9 @@ def test_evaluate_overwrites_its_own_output_and_forces(
 
 
 def test_markers_of_the_other_tools(tmp_path, user_files):
-    from dail_jax import attention_analysis as aa
-    from dail_jax import demos, export
+    from dail_jax.analysis import collect as aa
+    from dail_jax.data import generate as demos
+    from dail_jax.deploy import export
     from dail_jax.data import lerobot
 
     d, f = user_files
@@ -525,7 +527,7 @@ def test_markers_of_the_other_tools(tmp_path, user_files):
 
 
 def test_guard_one_line_for_expected_errors_traceback_for_bugs(capsys, monkeypatch):
-    monkeypatch.delenv(cli.DEBUG_ENV, raising=False)
+    monkeypatch.delenv(runtime.DEBUG_ENV, raising=False)
 
     def bad_value(argv):
         raise ValueError("--x must be >= 1\nsecond line")
@@ -536,21 +538,21 @@ def test_guard_one_line_for_expected_errors_traceback_for_bugs(capsys, monkeypat
     def bug(argv):
         return None + 1
 
-    assert cli.guard(bad_value, []) == 2
+    assert runtime.guard(bad_value, []) == 2
     one_error_line(capsys, "ValueError: --x must be >= 1", "--debug")
-    assert cli.guard(missing, []) == 2
+    assert runtime.guard(missing, []) == 2
     one_error_line(capsys, "/nonexistent/dir/file: No such file or directory")
     with pytest.raises(TypeError):
-        cli.guard(bug, [])
+        runtime.guard(bug, [])
     seen = []
-    assert cli.guard(lambda a: seen.append(a) or 0, ["--a", "--debug", "b"]) == 0
+    assert runtime.guard(lambda a: seen.append(a) or 0, ["--a", "--debug", "b"]) == 0
     assert seen == [["--a", "b"]]  # --debug is the guard's, not the CLI's
-    assert cli.DEBUG_ENV not in os.environ  # and it does not outlive the call
+    assert runtime.DEBUG_ENV not in os.environ  # and it does not outlive the call
     with pytest.raises(ValueError):
-        cli.guard(bad_value, ["--debug"])
-    monkeypatch.setenv(cli.DEBUG_ENV, "1")
+        runtime.guard(bad_value, ["--debug"])
+    monkeypatch.setenv(runtime.DEBUG_ENV, "1")
     with pytest.raises(ValueError):
-        cli.guard(bad_value, [])
+        runtime.guard(bad_value, [])
 
 
 @pytest.mark.slow

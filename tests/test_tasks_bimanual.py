@@ -61,7 +61,7 @@ def test_change_hands_detectors_false_at_reset(change_hands):
 
 def test_programmed_release_rule():
     """Fires once, only with both hands closed AND the right hand right of the left by the margin."""
-    from dail_jax.deploy import ReleaseRule
+    from dail_jax.deploy.runtime import ReleaseRule
 
     def arm(y, g):
         return jnp.zeros(10).at[1].set(y).at[9].set(g)

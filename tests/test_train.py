@@ -22,10 +22,10 @@ import numpy as np
 import pytest
 from tensorboardX.proto.event_pb2 import Event, SessionLog
 
-from dail_jax.config import ConfigError, parse_command_line
+from dail_jax.training.config import ConfigError, parse_command_line
 from dail_jax.models.pipeline import make_infer
-from dail_jax import train
-from dail_jax.train_data import Split, open_train_data
+from dail_jax.training import loop as train
+from dail_jax.training.data import Split, open_train_data
 
 from _helpers import ROOT, SMOKE, smoke
 from _helpers import cpu_env as _env
@@ -502,7 +502,7 @@ def test_data_parallel_over_4_devices_matches_single_device():
 @pytest.mark.slow
 def test_trains_from_dail_jax_data_hdf5(tmp_path, monkeypatch):
     from dail_jax.data import DatasetMeta, Episode, write_dataset
-    from dail_jax.train_data import synthetic_episode
+    from dail_jax.training.data import synthetic_episode
 
     rng = np.random.default_rng(0)
     eps = []

@@ -18,7 +18,7 @@ import numpy as np
 
 import dail_jax
 
-FORMAT_NAME = "dail_jax.demos"
+FORMAT_NAME = "dail_jax.demos"  # the on-disk format's name (written by dail_jax.data.generate)
 FORMAT_VERSION = 1
 
 STATE_DIM = 22  # [gaze x, gaze y, left arm 10, right arm 10]

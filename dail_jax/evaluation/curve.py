@@ -1,6 +1,6 @@
 """Closed-loop learning curves: success per subtask vs. training step, measured inside a run.
 
-``LearningCurve(cfg, workdir)`` is the ``closed_loop`` hook of ``dail_jax.train.run``: it builds
+``LearningCurve(cfg, workdir)`` is the ``closed_loop`` hook of ``dail_jax.training.loop.run``: it builds
 one ``Evaluator`` for the run's task and model config, draws ``train.eval_episodes`` fixed
 initial positions from the task's sampler with ``train.eval_seed`` (seeds the demonstrations do
 not use), compiles the closed loop once, and at every call evaluates the current params on those
@@ -16,7 +16,8 @@ import time
 
 import numpy as np
 
-from dail_jax import io, stats
+from dail_jax import io
+from dail_jax.evaluation import stats
 from dail_jax import tasks
 from dail_jax.evaluation import inputs
 from dail_jax.evaluation.core import Evaluator

@@ -9,11 +9,11 @@ import json
 import numpy as np
 
 from dail_jax import io, tasks
-from dail_jax.cli import guard
+from dail_jax.runtime import guard
 from dail_jax.data import open_dataset
 from dail_jax.evaluation import inputs, offline, replay, trace
 from dail_jax.evaluation.core import EvalError
-from dail_jax.train_data import open_train_data
+from dail_jax.training.data import open_train_data
 
 
 USAGE = """The learning ladder's diagnostics (docs/TRAINING.md, "Why a policy fails").

@@ -31,7 +31,8 @@ import time
 
 import numpy as np
 
-from dail_jax import io, stats
+from dail_jax import io
+from dail_jax.evaluation import stats
 from dail_jax import tasks
 from dail_jax.evaluation import inputs
 from dail_jax.evaluation import plots, report

@@ -175,8 +175,8 @@ def load_checkpoint(
     Raises EvalError (one line) for a missing checkpoint, another task, another model, or params
     that do not match the checkpoint's own config.
     """
-    from dail_jax import train
-    from dail_jax.config import TASKS
+    from dail_jax.training import loop as train
+    from dail_jax.training.config import TASKS
 
     if task_name not in TASKS:
         raise EvalError(f"unknown task {task_name!r}; valid: {', '.join(TASKS)}")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from dail_jax import video
+from dail_jax.data import video
 
 # One colour per model, in the order given (colour-blind-safe palette, Wong 2011).
 PALETTE = ("#0072B2", "#E69F00", "#009E73", "#CC79A7", "#56B4E9", "#D55E00", "#F0E442", "#000000")

@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-from dail_jax import stats
+from dail_jax.evaluation import stats
 from dail_jax.sim import constants as C
 
 # Continuous per-episode metrics summarised as median + IQR (and compared with paired bootstrap).

@@ -14,7 +14,7 @@ import time
 import numpy as np
 
 from dail_jax import io, tasks
-from dail_jax.cli import guard
+from dail_jax.runtime import guard
 from dail_jax.evaluation import inputs, plots, report
 from dail_jax.evaluation.core import (
     GAZE_SOURCES,
@@ -419,7 +419,7 @@ def run_cli(argv) -> dict:
 
 def guarded_main(run_cli, summary, argv=None) -> int:
     """CLI shell shared with the attention CLI: ``run_cli(argv)``, then print ``summary(result)``'s
-    lines, through the CLIs' error guard (dail_jax.cli.guard): an EvalError, a refused --out or
+    lines, through the CLIs' error guard (dail_jax.runtime.guard): an EvalError, a refused --out or
     another expected failure becomes one ``error: ...`` line on stderr and exit status 2."""
 
     def body(args):

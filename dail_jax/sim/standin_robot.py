@@ -1,4 +1,4 @@
-"""A CPU MuJoCo stand-in for the real dual-UR5 robot (implements ``dail_jax.robot.Robot``).
+"""A CPU MuJoCo stand-in for the real dual-UR5 robot (implements ``dail_jax.deploy.robot.Robot``).
 
 Plain ``mujoco`` stepping of the same scene XML the MJX env uses, the same
 DH-Jacobian DLS controller (``controller.solve_ik``, numpy path) and the same

@@ -9,7 +9,7 @@ Real data: --config.dataset.path=data/box_push. Paper hyper-parameters, MLP hidd
 Expect the same loss behaviour as pick.py (policy loss falls, gaze NLL goes negative).
 """
 
-from dail_jax.config import task_config
+from dail_jax.training.config import task_config
 
 
 def get_config(arg=None):

@@ -9,7 +9,7 @@ Real data: --config.dataset.path=data/change_hands. Paper hyper-parameters, MLP 
 With only 256 demos expect validation loss to flatten earlier than on pick.
 """
 
-from dail_jax.config import task_config
+from dail_jax.training.config import task_config
 
 
 def get_config(arg=None):

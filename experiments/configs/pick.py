@@ -10,7 +10,7 @@ Run:
 
 Arg (comma list): ``smoke`` (64x64 images, 16x16 crop, tiny widths, synthetic data,
 2 epochs: a few seconds of training on CPU after ~20 s of compiling), ``cpu`` (the CPU
-learning scale, dail_jax.config.apply_cpu: 64 px images of real demos from
+learning scale, dail_jax.training.config.apply_cpu: 64 px images of real demos from
 ``generate_demos --image-size 64``, 16 px crop, the paper's widths, lr 1e-3 cosine, 3,000
 steps, 1 px gaze augmentation, a closed-loop learning curve every 600 steps on 32 positions;
 ~15 min on two CPU cores (~4.4 steps/s and five curve points); expect the closed-loop success
@@ -22,7 +22,7 @@ and the gaze NLL to go negative as the MDN sharpens; paper hyper-parameters
 (RAdam, lr 1e-5, batch 64 per device, MLP hidden 200).
 """
 
-from dail_jax.config import task_config
+from dail_jax.training.config import task_config
 
 
 def get_config(arg=None):

@@ -19,7 +19,7 @@ payload file, one sha256 over weights AND graph, and a runtime that needs no
 knowledge of the parameter pytree. ``metadata.json`` carries its own sha256 too
 (``deploy.seal_metadata``), so the statistics, ``control_dt_s``, task and layout are checked.
 
-The format itself (names, version, hash check) is defined in ``dail_jax.deploy``.
+The format itself (names, version, hash check) is defined in ``dail_jax.deploy.runtime``.
 """
 
 from __future__ import annotations
@@ -33,13 +33,14 @@ import jax.numpy as jnp
 import numpy as np
 
 import dail_jax
-from dail_jax import deploy, io
+from dail_jax import io
+from dail_jax.deploy import runtime as deploy
 from dail_jax.runtime import quiet_loggers
 from dail_jax.models import get_model
 from dail_jax.models.foveation import foveate
 from dail_jax.models.pipeline import denormalize_action, make_infer, normalize_state, to_float_image
 from dail_jax.sim import constants as C
-from dail_jax.train import CheckpointError, config_from_meta, restore_checkpoint
+from dail_jax.training.loop import CheckpointError, config_from_meta, restore_checkpoint
 from dail_jax.models.transformer import ACTION_DIM, GRIPPER_DIM
 
 NUM_TOKENS = 23
@@ -56,7 +57,7 @@ class ExportError(ValueError):
 
 
 def rollout_jnp(attention):
-    """In-graph attention rollout; same maths as ``dail_jax.attention.rollout`` (numpy, float64).
+    """In-graph attention rollout; same maths as ``dail_jax.analysis.rollout.rollout`` (numpy, float64).
 
     attention (L, B, heads, T, T) -> (B, T, T): heads averaged, identity added for the
     residual, rows renormalised, layers multiplied first to last.
@@ -431,7 +432,7 @@ def export_policy(
 
 
 def load_checkpoint(checkpoint: str, which: str = "best"):
-    """(config, params, norm, source) from a training run directory (dail_jax.train's orbax layout)."""
+    """(config, params, norm, source) from a training run directory (dail_jax.training.loop's orbax layout)."""
     if not os.path.isdir(checkpoint):
         raise ExportError(
             f"checkpoint run directory {checkpoint!r} not found; pass the --workdir of a "

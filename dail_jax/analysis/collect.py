@@ -49,7 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from dail_jax import attention as att
+from dail_jax.analysis import rollout as att
 from dail_jax import io, tasks
 from dail_jax.evaluation import inputs
 from dail_jax.evaluation.report import json_clean

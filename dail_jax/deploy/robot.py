@@ -5,7 +5,7 @@ is a robot, so a real UR5 driver (e.g. two RTDE connections + a head camera) can
 be plugged in without dail_jax depending on it, and without subclassing anything.
 The CPU MuJoCo stand-in is ``dail_jax.sim.standin_robot.StandInRobot``.
 
-Like ``dail_jax.deploy`` this module imports only the standard library and
+Like ``dail_jax.deploy.runtime`` this module imports only the standard library and
 numpy, so the loop runs on a robot PC that has no training stack.
 """
 

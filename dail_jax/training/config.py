@@ -378,9 +378,9 @@ def check_config(cfg: ml_collections.ConfigDict) -> None:
 
 
 def main_guard(fn, argv=None):
-    """Run ``fn(argv)`` through the CLIs' one error guard (``dail_jax.cli.guard``): a ConfigError,
+    """Run ``fn(argv)`` through the CLIs' one error guard (``dail_jax.runtime.guard``): a ConfigError,
     another expected failure (bad value, path) becomes one line on stderr and exit status 2."""
-    from dail_jax.cli import guard
+    from dail_jax.runtime import guard
 
     return guard(fn, argv)
 

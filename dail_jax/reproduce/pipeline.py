@@ -28,7 +28,8 @@ import numpy as np
 
 # The rest of dail_jax is imported inside the stage functions on purpose: the CLI sets the XLA flags of the
 # scale (runtime.setup, FAST_COMPILE_XLA_FLAGS) before anything imports JAX.
-from dail_jax import io, runtime, stats
+from dail_jax import io, runtime
+from dail_jax.evaluation import stats
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SEEDS = (0, 1)
@@ -483,7 +484,7 @@ def demo_count(scale: Scale, unit: Unit) -> int:
 
 
 def stage_demos(scale: Scale, p: Paths, progress: bool) -> dict:
-    from dail_jax import demos
+    from dail_jax.data import generate as demos
 
     s = demos.generate(
         p.unit.task,
@@ -500,7 +501,7 @@ def stage_demos(scale: Scale, p: Paths, progress: bool) -> dict:
 
 
 def train_config(scale: Scale, unit: Unit, model: str, seed: int, data_path: str):
-    from dail_jax.config import load_config, set_override
+    from dail_jax.training.config import load_config, set_override
 
     arg = ",".join(x for x in (unit.subtask, scale.config_arg, model) if x)
     cfg = load_config(os.path.join(ROOT, "experiments", "configs", f"{unit.task}.py:{arg}"))
@@ -522,7 +523,7 @@ def train_config(scale: Scale, unit: Unit, model: str, seed: int, data_path: str
 
 
 def stage_train(scale: Scale, p: Paths, model: str, seed: int, progress: bool) -> dict:
-    from dail_jax import train
+    from dail_jax.training import loop as train
 
     cfg = train_config(scale, p.unit, model, seed, p.data)
     if not progress:
@@ -583,7 +584,7 @@ def stage_evaluate(
 
 
 def stage_attention(scale: Scale, p: Paths, seed: int, progress: bool) -> dict:
-    from dail_jax import attention_analysis as aa
+    from dail_jax.analysis import collect as aa
     from dail_jax.evaluation import inputs
 
     ck = inputs.load_checkpoint(p.run("transformer", seed), p.unit.task, "transformer")

@@ -10,7 +10,7 @@ tests/test_deploy.py in a fresh interpreter).
 
 It is also the authority on the artifact format (docs/EXPORT.md): the format
 version, file names, input/output names and the integrity check live here and
-``dail_jax.export`` writes what this module reads. Every byte is checked: ``metadata.json``
+``dail_jax.deploy.export`` writes what this module reads. Every byte is checked: ``metadata.json``
 carries the sha256 of its own bytes (``metadata_sha256``, computed with that value read as 64
 zeros; ``seal_metadata``) and the payload's sha256, so an edited ``control_dt_s``, task,
 statistic or payload is refused with one line before anything runs.

@@ -46,13 +46,14 @@ from tensorboardX.event_file_writer import EventsWriter
 from tensorboardX.proto.event_pb2 import Event, SessionLog
 from tensorboardX.summary import scalar as scalar_summary
 
-from dail_jax import io, losses
+from dail_jax import io
+from dail_jax.training import losses
 from dail_jax.data.loader import prefetch
 from dail_jax.runtime import quiet_loggers
 from dail_jax.models import get_model
 from dail_jax.models.foveation import foveate
 from dail_jax.models.pipeline import gaze_inputs, normalize_action, normalize_state, to_float_image
-from dail_jax.train_data import TRAIN_KEYS, TrainData, epoch_order, open_train_data
+from dail_jax.training.data import TRAIN_KEYS, TrainData, epoch_order, open_train_data
 
 METRIC_KEYS = ("loss", "gaze_nll", "policy", "l2", "l1", "angular", "bce")
 
@@ -95,7 +96,7 @@ class TrainingInterrupted(KeyboardInterrupt):
 
 def log(msg: str) -> None:
     if jax.process_index() == 0:
-        print(f"[dail_jax.train] {msg}", file=sys.stderr, flush=True)
+        print(f"[dail_jax.training.loop] {msg}", file=sys.stderr, flush=True)
 
 
 # ----------------------------------------------------------------------------- optimiser

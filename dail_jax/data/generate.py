@@ -21,7 +21,7 @@ import numpy as np
 
 from dail_jax import io
 from dail_jax import tasks as tasks_lib
-from dail_jax import video
+from dail_jax.data import video
 from dail_jax.data import DatasetMeta, DatasetWriter, Episode
 from dail_jax.data import hdf5
 from dail_jax.data.hdf5 import COMPRESSIONS
@@ -169,7 +169,7 @@ def generate(
             "keep_failures": keep_failures,
             "batch_size": batch_size,
             "episode_steps": roll.steps,
-            "generator": "dail_jax.demos",
+            "generator": "dail_jax.data.generate",
         },
     )
     t0 = time.time()

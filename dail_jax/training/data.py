@@ -1,4 +1,4 @@
-"""Training data for dail_jax.train: one seam between the trainer and where steps come from.
+"""Training data for dail_jax.training.loop: one seam between the trainer and where steps come from.
 
 The trainer needs, per split, a number of steps and a way to gather any rows;
 it does its own shuffling (a pure function of ``(config.seed, epoch)``) so a
@@ -32,7 +32,7 @@ from typing import Callable
 
 import numpy as np
 
-from dail_jax.config import ConfigError
+from dail_jax.training.config import ConfigError
 from dail_jax.data.stats import STATE_STD_FLOOR
 
 TRAIN_KEYS = ("image", "state", "gaze", "action", "gripper_close")
