@@ -228,8 +228,8 @@ case "${1:-core}" in
     ;;
   cpuscale)  # the CPU learning scale's levers (experiments/configs/pick.py:cpu), each trained and
              # evaluated as on the CPU but on the GPU, where a model takes a minute instead of 15:
-             # steps (3k, 6k, 12k), three crop conv blocks (a 2x2 map) vs five (1x1), with a 24 px crop
-             # and 2 px gaze augmentation (room for the MDN's error on the orange), demonstrations (256
+             # steps (3k, 6k, 12k), three crop conv blocks (a 2x2 map) vs five (1x1), with 2 px gaze
+             # augmentation instead of 1 (docs/TRAINING.md rung 9), demonstrations (256
              # vs 512), image size (64 vs 96 px, crop 16 vs 24), the baseline at 3k; closed loop on 256
              # fresh positions (seed 1000, the reproduce report's), the latest checkpoint, MDN gaze (and
              # the true gaze for four). Up to eight processes share the
@@ -276,8 +276,8 @@ PY
     { model t12k "$d" cpu,transformer --config.train.max_steps=12000 --config.train.eval_every=2400
       evaluate t12k true; } & pids+=($!)
     model b3k "$d" cpu,baseline & pids+=($!)
-    { model t3k_c3k24 "$d" cpu,transformer "--config.model.conv_channels=(8,16,32)" --config.model.crop_size=24 \
-        --config.train.gaze_aug_px=2; evaluate t3k_c3k24 true; } & pids+=($!)
+    { model t3k_c3a2 "$d" cpu,transformer "--config.model.conv_channels=(8,16,32)" --config.train.gaze_aug_px=2
+      evaluate t3k_c3a2 true; } & pids+=($!)
     model t6k_d512 "$w/pick_512_64.h5" cpu,transformer --config.train.max_steps=6000 --config.train.eval_every=1200 \
         & pids+=($!)
     { model t3k_c3 "$d" cpu,transformer "--config.model.conv_channels=(8,16,32)"; evaluate t3k_c3 true; } & pids+=($!)
