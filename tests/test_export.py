@@ -115,7 +115,7 @@ def test_metadata_and_no_pickle(tmp_path_factory, fmt):
     np.testing.assert_allclose(meta["norm"]["action_std"], smoke_norm()["action_std"])
     assert meta["constants"]["gripper_close_cmd_deg"] == 5.0
     assert max(meta["check"]["max_abs_err_at_artifact_gaze"].values()) <= 1e-4
-    for src in ("export.py", "deploy.py", "robot.py"):
+    for src in ("export.py", "runtime.py", "robot.py"):
         text = open(os.path.join(os.path.dirname(deploy.__file__), src)).read()
         assert "import pickle" not in text and "allow_pickle=True" not in text
 

@@ -31,7 +31,9 @@ import numpy as np
 from dail_jax import io, runtime
 from dail_jax.evaluation import stats
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(
+    os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+)  # the repository
 SEEDS = (0, 1)
 EVAL_SEED = 1000  # sampler seed of the evaluation initial positions (disjoint from demo seeds 0..)
 KNOT_SUBTASKS = ("pick_up", "grasp", "pull_out", "release_and_pick")
