@@ -221,3 +221,65 @@ def test_trace_records_every_step_and_asks_the_expert(demo_file, tmp_path, capsy
     before = other.read_bytes()
     assert diagnose.main(args + ["--npz", str(other)]) == 2 and other.read_bytes() == before
     assert "did not write" in capsys.readouterr().err
+
+
+def test_dagger_collects_expert_labels_and_fine_tunes(demo_file, tmp_path, capsys):
+    """DAgger: the policy's closed loop recorded with the expert's labels (beta = 1 executes the
+    expert's action, beta = 0 the policy's), appended to the demonstrations, and a fine-tuning run
+    that starts from the previous run's params and statistics; a rerun skips what is done."""
+    import jax
+    from dail_jax.training import loop as train
+    from dail_jax.evaluation import dagger
+    from _helpers import smoke
+
+    cfg = smoke(
+        **{
+            "dataset.path": demo_file,
+            "dataset.image_size": 16,
+            "model.crop_size": 8,
+            "dataset.val_fraction": 0.0,
+            "train.batch_size_per_device": 4,
+            "train.max_steps": 1,
+        }
+    )
+    work = str(tmp_path / "run")
+    train.run(cfg, work)
+    task = tasks.get_task("pick")
+    ck = inputs.load_checkpoint(work, "pick", which="latest")
+    starts, seeds = inputs.random_starts(task, 3, 2)
+    ev = dagger.DaggerEvaluator(task, "model", model_config=ck["config"], steps=6)
+    by_expert = core.run_recorded(ev, ck, starts, which=100)
+    by_policy = core.run_recorded(ev, ck, starts, which=0)
+    np.testing.assert_array_equal(by_expert["executed"], by_expert["action"])
+    assert np.abs(by_policy["executed"] - by_policy["action"]).max() > 1e-4
+    assert by_expert["images"].shape == (2, 6, 16, 16, 3) and by_expert["images"].dtype == np.uint8
+    eps = dagger.to_episodes(task, by_policy, seeds)
+    assert len(eps) == 2 and eps[0].length == 6  # nothing held: the whole episode is kept
+    np.testing.assert_array_equal(eps[0].state[:, :2], eps[0].gaze)
+    assert not eps[0].gripper_close[0].any()  # the expert does not grasp from the initial pose
+
+    out = str(tmp_path / "dagger")
+    args = ["--checkpoint", work, "--demos", demo_file, "--out", out, "--episodes", "2"]
+    args += ["--steps", "6", "--iterations", "1", "--train-set", "train.max_steps=1"]
+    args += ["--train-set", "seed=1", "--train-set", "optim.lr=1e-6"]  # seed 1 would init afresh
+    assert dagger.main(args) == 0
+    with open_dataset(os.path.join(out, "iter_1", "data.h5")) as ds:
+        assert ds.num_episodes == N + 2
+        assert ds.meta.config["dagger"][0]["episodes"] == 2
+    tuned = inputs.load_checkpoint(os.path.join(out, "iter_1", "run"), "pick", which="latest")
+    for k in ck["norm"]:  # the fine-tuned run keeps the statistics it was initialised with
+        np.testing.assert_array_equal(tuned["norm"][k], ck["norm"][k])
+    diffs = [
+        float(np.abs(np.asarray(a) - np.asarray(b)).max())
+        for a, b in zip(jax.tree.leaves(ck["params"]), jax.tree.leaves(tuned["params"]))
+    ]
+    assert 0 < max(diffs) < 1e-2  # one small step away from the source, not seed 1's init
+    assert dagger.main(args) == 0
+    assert "collection skipped" in capsys.readouterr().out
+    with pytest.raises(train.TrainConfigError, match="params differ from this config's"):
+        other = cfg.copy_and_resolve_references()
+        other.model.d_ff, other.train.init_from = 48, work
+        train.run(other, str(tmp_path / "wider"))
+    (tmp_path / "file").write_text("x")
+    assert dagger.main(args[:4] + ["--out", str(tmp_path / "file")]) == 2
+    assert (tmp_path / "file").read_text() == "x"

@@ -367,6 +367,8 @@ def test_train_and_make_pretrained_refuse_user_paths(capsys, tmp_path, user_file
         ("train.grad_accum_steps=0", "train.grad_accum_steps must be >= 1"),
         ("model.crop_size=80", "model.crop_size must be between 1 and dataset.image_size (64)"),
         ("dataset.image_size=4", "dataset.image_size must be >= 8"),
+        ("train.init_from=/nope", "train.init_from must be a training --workdir"),
+        ("train.init_which=first", "train.init_which must be 'best' or 'latest'"),
     ],
 )
 def test_train_config_checked_before_the_work(capsys, tmp_path, override, must):
@@ -959,6 +961,19 @@ BAD_INPUT = {
         2,
         "nope.h5: file not found",
         ["experiments.diagnose", "replay", "--dataset", "{ws}/nope.h5"],
+    ),
+    "dagger a missing checkpoint": (
+        2,
+        "not a directory",
+        [
+            "experiments.dagger",
+            "--checkpoint",
+            "{ws}/nope",
+            "--demos",
+            "{ws}/nope.h5",
+            "--out",
+            "{ws}/dg",
+        ],
     ),
     "robot_loop a missing artifact": (
         2,

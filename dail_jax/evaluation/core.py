@@ -656,6 +656,26 @@ class Evaluator:
 map_worlds = render_lib.map_worlds
 
 
+def run_recorded(ev: Evaluator, ckpt: dict, starts: Starts, which: int = 0) -> dict:
+    """All ``starts`` through the program of ``ev``, an Evaluator subclass whose scan returns
+    per-step records (trace, DAgger), in one call (padded to a multiple of the
+    device count with copies of the first world); -> {name: (worlds, steps, ...) numpy array}."""
+    n = num_worlds(starts)
+    chunk = int(np.ceil(n / ev.num_devices) * ev.num_devices)
+    program = ev.compile(ckpt["params"], ckpt["norm"], starts, chunk)
+    if chunk != n:
+        starts = take(starts, np.concatenate([np.arange(n), np.zeros(chunk - n, int)]))
+    put = lambda x: jax.device_put(x, ev.replicated)
+    _, rec = program(
+        put(ckpt["params"]),
+        put(ckpt["norm"]),
+        starts,
+        put(switch_values(ev.switch_defaults, None)),
+        put(np.int32(which)),
+    )
+    return {k: np.swapaxes(np.asarray(x), 0, 1)[:n] for k, x in jax.device_get(rec).items()}
+
+
 def _bytes_limit(devices):
     try:
         lims = [d.memory_stats().get("bytes_limit") for d in devices]

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dail_jax.evaluation.core import Evaluator, Starts, num_worlds, switch_values, take
+from dail_jax.evaluation.core import Evaluator, Starts, run_recorded
 
 
 class TraceEvaluator(Evaluator):
@@ -60,20 +60,7 @@ def trace(
     ev = TraceEvaluator(
         task, "model", model_config=ckpt["config"], steps=steps, gaze_source=gaze_source
     )
-    n = num_worlds(starts)
-    chunk = int(np.ceil(n / ev.num_devices) * ev.num_devices)
-    program = ev.compile(ckpt["params"], ckpt["norm"], starts, chunk)
-    if chunk != n:  # pad with copies of the first world (a multiple of the device count)
-        starts = take(starts, np.concatenate([np.arange(n), np.zeros(chunk - n, int)]))
-    put = lambda x: jax.device_put(x, ev.replicated)
-    _, rec = program(
-        put(ckpt["params"]),
-        put(ckpt["norm"]),
-        starts,
-        put(switch_values(ev.switch_defaults, None)),
-        put(np.int32(0)),
-    )
-    return {k: np.swapaxes(np.asarray(x), 0, 1)[:n] for k, x in jax.device_get(rec).items()}
+    return run_recorded(ev, ckpt, starts)
 
 
 def _first(mask: np.ndarray) -> int | None:

@@ -124,6 +124,11 @@ def base_config(task: str, dataset_name: str, mlp_hidden: int = 200) -> ml_colle
     # and how it runs (train.RESUME_MAY_CHANGE); true accepts it and records it in
     # config_changes.jsonl (config.json keeps what the run started with).
     c.train.allow_config_change = False
+    # Fine-tuning: a fresh run (no checkpoint in its workdir) starts from the params and the
+    # normalisation statistics of this run directory or pretrained checkpoint ("" = from scratch);
+    # the optimiser starts anew. init_which: its best | latest checkpoint.
+    c.train.init_from = ""
+    c.train.init_which = "latest"
     c.train.distributed = False  # call jax.distributed.initialize() (multi-host)
     c.train.progress = True  # tqdm bar
     # Compile with XLA's backend optimisation off (xla_backend_optimization_level=0): on CPU
@@ -362,6 +367,18 @@ def check_config(cfg: ml_collections.ConfigDict) -> None:
         f"between 1 and dataset.image_size ({d.image_size}): the crop is a window of the image",
     )
     need(0.0 <= float(d.val_fraction) < 1.0, "dataset.val_fraction", d.val_fraction, "in [0, 1)")
+    need(
+        t.get("init_which", "latest") in ("best", "latest"),
+        "train.init_which",
+        t.get("init_which"),
+        "'best' or 'latest'",
+    )
+    need(
+        not t.get("init_from", "") or os.path.isdir(os.path.expanduser(str(t.init_from))),
+        "train.init_from",
+        t.get("init_from"),
+        "a training --workdir or a pretrained checkpoint directory",
+    )
     need(
         d.get("label", "command") in ("command", "realised"),
         "dataset.label",

@@ -149,6 +149,38 @@ def init_state(cfg, data: TrainData, tx) -> dict:
     }
 
 
+def warm_start(state: dict, data: TrainData, path: str, which: str = "latest"):
+    """``state`` with the params and normalisation statistics of the run directory or pretrained
+    checkpoint at ``path`` (``train.init_from``), and ``data`` with those statistics (a fine-tuned
+    network keeps the input scaling it learned with); the optimiser state stays fresh. The
+    params must have the shapes of this config's models (TrainConfigError, one line)."""
+    from flax import traverse_util
+
+    try:
+        src, _ = (
+            load_pretrained(path) if is_pretrained(path) else restore_checkpoint(path, which=which)
+        )
+    except FileNotFoundError as e:
+        raise TrainConfigError(
+            f"train.init_from={path}: {e}; give a training --workdir or a pretrained directory"
+        ) from None
+    want = traverse_util.flatten_dict(state["params"])
+    got = traverse_util.flatten_dict(src["params"])
+    for k in sorted(set(want) | set(got)):
+        a, b = want.get(k), got.get(k)
+        if a is None or b is None or np.shape(a) != np.shape(b):
+            raise TrainConfigError(
+                f"train.init_from={path}: its params differ from this config's at "
+                f"{'/'.join(k)} ({None if b is None else np.shape(b)} there, "
+                f"{None if a is None else np.shape(a)} here); fine-tune with the model config "
+                f"it was trained with"
+            )
+    norm = {k: np.asarray(v, np.float32) for k, v in src["norm"].items()}
+    params = jax.tree.map(lambda x: np.asarray(x, np.float32), src["params"])
+    log(f"initialised from {path} (step {int(np.asarray(src['step']))}): params and norm")
+    return dict(state, params=params, norm=norm), dataclasses.replace(data, norm=norm)
+
+
 # ----------------------------------------------------------------------------- steps
 
 
@@ -668,6 +700,8 @@ RESUME_MAY_CHANGE = (
     "train.xla_fast_compile",
     "train.distributed",
     "train.allow_config_change",
+    "train.init_from",
+    "train.init_which",
     "dataset.path",
 )
 
@@ -852,13 +886,16 @@ def run(
             "train.best_by=success needs closed-loop evaluation: set --config.train.eval_every=N (> 0)"
         )
     tx = make_optimizer(cfg, total)
-    on_device = data_on_device(cfg, data, par)
-    train_step, eval_step = compile_steps(cfg, tx, par, total, on_device)
-    state = par.put_replicated(init_state(cfg, data, tx))
     os.makedirs(workdir, exist_ok=True)
     ckpt = Checkpoints(workdir, int(t.keep_latest), best_by)
     ckpt_dir = os.path.join(os.path.abspath(workdir), "checkpoints", "latest")
     last_saved = ckpt.latest.latest_step()
+    state = init_state(cfg, data, tx)
+    if last_saved is None and t.get("init_from", ""):
+        state, data = warm_start(state, data, str(t.init_from), str(t.get("init_which", "latest")))
+    on_device = data_on_device(cfg, data, par)
+    train_step, eval_step = compile_steps(cfg, tx, par, total, on_device)
+    state = par.put_replicated(state)
     cfg_json = _config_json(cfg)
     if cfg_json["dataset"].get("path"):  # absolute: the run can be evaluated from any directory
         cfg_json["dataset"]["path"] = os.path.abspath(
