@@ -287,5 +287,48 @@ PY
     kill "$watchdog" 2>/dev/null; pack
     out=$final
     ;;
-  *) echo "unknown section $1 (core|tasks|all|mini|formats|short|camera_sweep|closed_loop|camera_demos|compile_options|compile|pick1|mem42|cpuscale)"; exit 2;;
+  dagger)  # DAgger at the CPU learning scale (docs/TRAINING.md), one process at a time: 256 demos at
+            # 64 px, the three-block Transformer (3,000 steps), two DAgger rounds of 256 closed-loop
+            # episodes + 1,000 fine-tuning steps at lr 3e-4, and the control (1,000 steps from the same
+            # start on the demos alone); each evaluated closed loop on 256 fresh positions (seed 1000).
+            # Back under $out: summary.txt (a line per evaluation, as each ends) and dagger_logs.tgz.
+    final=$out; w=${DAGGER_WORK:-/tmp/dagger}; out=$w/logs; mkdir -p "$out"
+    export JAX_COMPILATION_CACHE_DIR=$w/jax_cache
+    tune="--train-set train.max_steps=1000 --train-set optim.lr=3e-4 --train-set optim.warmup_steps=50"
+    score() {  # score NAME RUN: the latest checkpoint of RUN on the 256 positions, a line to summary.txt
+      run "eval_$1" 90 python3 -m experiments.evaluate --checkpoint "$2" --task pick --which latest \
+          --initial-positions random --seed 1000 --num-episodes 256 --out "$w/eval/$1" --no-progress
+      python3 - "$w/eval/$1/results.json" "$1" >> "$final/summary.txt" <<'PY'
+import json, os, sys
+path, name = sys.argv[1:]
+if not os.path.exists(path):
+  print(f"{name}: no results"); sys.exit()
+r = json.load(open(path))
+print(name, " ".join(f"{k} {v['success_rate'] * 100:.1f}% [{v['ci95'][0] * 100:.1f},{v['ci95'][1] * 100:.1f}]"
+                     for k, v in r["subtasks"].items()))
+PY
+    }
+    pack() { tar czf "$w/logs.tgz" -C "$w" logs $(cd "$w" && ls eval/*/episodes.jsonl dagger/*.json \
+        dagger/iter_*/iteration.json 2>/dev/null) && mv "$w/logs.tgz" "$final/dagger_logs.tgz"; }
+    { while [ "$SECONDS" -lt "${DAGGER_DEADLINE:-540}" ]; do sleep 5; done; pack; } >/dev/null 2>&1 &
+    watchdog=$!
+    run demos 120 python3 -m experiments.generate_demos --task pick --num 256 --image-size 64 --seed 0 \
+        --batch-size 256 --out "$w/pick.h5" --no-progress
+    run train_base 150 python3 -m experiments.train --config experiments/configs/pick.py:cpu,transformer \
+        --config.dataset.path="$w/pick.h5" "--config.model.conv_channels=(8,16,32)" --config.train.eval_every=0 \
+        --config.train.progress=False --workdir "$w/base"
+    score base "$w/base"
+    run dagger 300 python3 -m experiments.dagger --task pick --checkpoint "$w/base" --demos "$w/pick.h5" \
+        --out "$w/dagger" --iterations 2 --episodes 256 $tune
+    score dagger1 "$w/dagger/iter_1/run"
+    score dagger2 "$w/dagger/iter_2/run"
+    run control 90 python3 -m experiments.train --config experiments/configs/pick.py:cpu,transformer \
+        --config.dataset.path="$w/pick.h5" "--config.model.conv_channels=(8,16,32)" --config.train.eval_every=0 \
+        --config.train.progress=False --config.train.init_from="$w/base" --config.train.max_steps=1000 \
+        --config.optim.lr=3e-4 --config.optim.warmup_steps=50 --workdir "$w/control"
+    score control "$w/control"
+    kill "$watchdog" 2>/dev/null; pack
+    out=$final
+    ;;
+  *) echo "unknown section $1 (core|tasks|all|mini|formats|short|camera_sweep|closed_loop|camera_demos|compile_options|compile|pick1|mem42|cpuscale|dagger)"; exit 2;;
 esac
