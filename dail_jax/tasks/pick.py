@@ -174,6 +174,12 @@ class Pick(base.Task):
             (sub == DESCEND) & (reached | (ts.phase_steps >= cfg.descend_timeout)), CLOSE, nxt
         )
         nxt = jnp.where((sub == DESCEND) & (xy_err > cfg.abort_xy), APPROACH, nxt)
+        # Asked at a state it did not drive to (DAgger, the trace), the phase follows what the world
+        # shows: a hand already at the grasp point closes, and one whose closing fingers already
+        # hold the object lifts (its own approach and descent keep the gripper open: never here).
+        nxt = jnp.where((sub == APPROACH) & reached, CLOSE, nxt)
+        grasped = held[arm] & (a_g < cfg.open_deg - 10.0)
+        nxt = jnp.where((sub <= DESCEND) & grasped, LIFT, nxt)
         nxt = jnp.where((sub == CLOSE) & (ts.phase_steps >= cfg.close_steps - 1), LIFT, nxt)
         nxt = jnp.where(
             (sub == CLOSE) & missed & (ts.phase_steps >= cfg.close_steps - 1), APPROACH, nxt
@@ -182,7 +188,9 @@ class Pick(base.Task):
         lift_fail = (missed | (ts.phase_steps >= cfg.lift_timeout)) & ~lift_done
         nxt = jnp.where((sub == LIFT) & lift_fail, APPROACH, nxt)
         phase = arm * 4 + nxt
-        phase = jnp.where((sub == LIFT) & lift_done, (arm + 1) * 4, phase)
+        # the object held at the lift height ends the arm's phases whichever phase it is in (its own
+        # lift gets there only from LIFT; a policy's grasp from any)
+        phase = jnp.where(lift_done, (arm + 1) * 4, phase)
         phase = jnp.where(ts.phase >= DONE, DONE, phase)
         # a dropped object (was lifted before, now neither held nor lifted) is picked up again
         dropped = ts.achieved & ~held & ~lifted
@@ -190,9 +198,15 @@ class Pick(base.Task):
         phase = jnp.where((ts.phase >= DONE) & dropped[1] & ~dropped[0], 4, phase).astype(jnp.int32)
         # memory[2a:2a+2] = xy where arm a closed (the hold target after lifting); [4+a] = retries.
         mem = ts.memory
-        entering_lift = (phase % 4 == LIFT) & (ts.phase % 4 == CLOSE) & (phase < DONE)
+        # LIFT entered (from CLOSE; asked at a policy's grasp, from any phase)
+        entering_lift = (phase % 4 == LIFT) & (ts.phase % 4 != LIFT) & (phase < DONE)
+        lifted_elsewhere = (
+            lift_done & (sub != LIFT) & (ts.phase < DONE)
+        )  # no LIFT entered: hold here
         mem = jnp.where(
-            entering_lift, jax.lax.dynamic_update_slice(mem, a_pos[:2], (2 * arm,)), mem
+            entering_lift | lifted_elsewhere,
+            jax.lax.dynamic_update_slice(mem, a_pos[:2], (2 * arm,)),
+            mem,
         )
         retry = (phase % 4 == APPROACH) & (sub != APPROACH) & (phase // 4 == arm) & (phase < DONE)
         mem = jnp.where(retry, mem.at[4 + arm].add(1.0), mem)
