@@ -299,7 +299,8 @@ def test_the_graph_sees_the_imports():
     assert "dail_jax.tasks.overrides" in graph["dail_jax.tasks.knot_tying"][0]
     assert "dail_jax.tasks.knot_tying" in graph["dail_jax.evaluation.core"][0]
     assert "dail_jax.models.pipeline" in graph["dail_jax.evaluation.core"][0]
-    assert "dail_jax.models" in graph["dail_jax.evaluation.inputs"][1]  # in a function
+    assert "dail_jax.models" in graph["dail_jax.evaluation.inputs"][0]
+    assert "dail_jax.training.loop" in graph["dail_jax.reproduce.pipeline"][1]  # in a function
     assert (
         "dail_jax.evaluation.core"
         not in graph["dail_jax.tasks.knot_tying"][0] | graph["dail_jax.tasks.knot_tying"][1]
@@ -334,3 +335,15 @@ def test_the_old_top_level_names_still_import_with_a_warning():
         assert mod is importlib.import_module(new)
     with pytest.raises(AttributeError):
         dail_jax.no_such_module
+
+
+# Modules that import dail_jax inside functions on purpose, each saying why where it does: the
+# reproduce pipeline (the CLI sets the scale's XLA flags before JAX is imported) and the sim
+# face's lazy attribute (``import dail_jax.sim`` stays light).
+DEFERRED_IMPORTS = {"dail_jax.reproduce.pipeline", "dail_jax.sim"}
+
+
+def test_imports_at_the_top_except_where_deferred_on_purpose():
+    graph = _import_graph(_root())
+    inside = {m for m, (_, fn) in graph.items() if fn}
+    assert inside <= DEFERRED_IMPORTS, sorted(inside - DEFERRED_IMPORTS)

@@ -57,6 +57,7 @@ from dail_jax.evaluation.run import check_args, cli_starts, guarded_main
 from dail_jax.evaluation.core import EvalError, Evaluator, Starts, num_worlds, switch_values, take
 from dail_jax.models import get_model
 from dail_jax.models.pipeline import make_infer
+import argparse
 
 DOMAINS = tuple(att.DOMAINS)
 # The paper's statements (claim d, module docstring): one counted contrast per task, made of one
@@ -547,7 +548,6 @@ def write_outputs(result: dict, out_dir: str, *, force: bool = False) -> list[st
 
 
 def build_parser():
-    import argparse
 
     p = argparse.ArgumentParser(
         prog="python -m experiments.attention",

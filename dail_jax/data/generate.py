@@ -26,6 +26,7 @@ from dail_jax.data import DatasetMeta, DatasetWriter, Episode
 from dail_jax.data import hdf5
 from dail_jax.data.hdf5 import COMPRESSIONS
 from dail_jax.tasks import rollout as rollout_lib
+from tqdm import tqdm
 
 
 class GenerateError(ValueError):
@@ -179,8 +180,6 @@ def generate(
     t_compile = time.time() - t0
     bar = None
     if progress:
-        from tqdm import tqdm
-
         bar = tqdm(total=num, desc=f"{task} demos", unit="ep")
     kept, attempted, succ_sum = 0, 0, np.zeros(t_obj.num_subtasks)
     videos = []

@@ -35,6 +35,7 @@ from dail_jax.data.episode import (
 from dail_jax.data import hdf5
 from dail_jax.data.hdf5 import DatasetWriter, open_dataset
 from dail_jax.data.stats import RunningMoments
+from tqdm import tqdm
 
 CODEBASE_VERSION = "v3.0"
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
@@ -238,8 +239,6 @@ def export_lerobot(
         offset = 0
         it = range(ds.num_episodes)
         if progress:
-            from tqdm import tqdm
-
             it = tqdm(it, desc="export", unit="ep")
         for i in it:
             ld, at, executed = ds.lowdim(i), ds.episode_attrs(i), ds.executed_action(i)
@@ -474,8 +473,6 @@ def _import(pa, pq, in_dir, h5_path, progress, writer_kw) -> str:
         with DatasetWriter(h5_path, meta, **writer_kw) as w:
             rows = episodes
             if progress:
-                from tqdm import tqdm
-
                 rows = tqdm(rows, desc="import", unit="ep")
             for r in rows:
                 a, b = int(r["dataset_from_index"]), int(r["dataset_to_index"])

@@ -14,6 +14,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from dail_jax.data.episode import ACTION_DIM, STATE_DIM, DatasetError
+from dail_jax.data.loader import split_episodes
 
 DEFAULT_STD_FLOOR = 1e-4  # below this a dimension is treated as constant (avoid dividing by ~0)
 
@@ -131,7 +132,6 @@ def compute_stats(
     std_floor: float = DEFAULT_STD_FLOOR,
 ) -> NormStats:
     """Stats over `episodes`; default: the train split of `split_episodes(n, seed, val_fraction)`."""
-    from dail_jax.data.loader import split_episodes
 
     if episodes is None:
         episodes, _ = split_episodes(dataset.num_episodes, seed, val_fraction)

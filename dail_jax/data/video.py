@@ -8,6 +8,7 @@ not a multiple of 16 (H.264 macroblocks) is fixed, which the callers pass in.
 from __future__ import annotations
 
 import numpy as np
+from dail_jax import io
 
 
 def draw_gaze(
@@ -45,8 +46,6 @@ def write_mp4(
 ) -> str:
     """H.264 MP4 (libx264 via imageio-ffmpeg) of uint8 frames (T, H, W, 3), written atomically."""
     import imageio.v2 as imageio
-
-    from dail_jax import io
 
     frames = align16(frames, align)
     with io.atomic_file(

@@ -42,6 +42,7 @@ from dail_jax.models.pipeline import denormalize_action, make_infer, normalize_s
 from dail_jax.sim import constants as C
 from dail_jax.training.loop import CheckpointError, config_from_meta, restore_checkpoint
 from dail_jax.models.transformer import ACTION_DIM, GRIPPER_DIM
+import importlib.metadata as md
 
 NUM_TOKENS = 23
 BATCH_DIM = "b"
@@ -179,7 +180,7 @@ def serialize_stablehlo(step, config, platforms=("cpu", "cuda")) -> tuple[bytes,
 
 def serialize_onnx(step, config, attention: bool, opset: int = ONNX_OPSET) -> tuple[bytes, dict]:
     try:
-        import jax2onnx
+        import jax2onnx  # optional (the export extra): deferred so stablehlo needs no ONNX stack
     except ImportError:
         raise ExportError(
             "--format onnx needs jax2onnx and onnxruntime: pip install -e '.[export]'"
@@ -193,7 +194,6 @@ def serialize_onnx(step, config, attention: bool, opset: int = ONNX_OPSET) -> tu
             input_names=list(deploy.INPUT_NAMES),
             output_names=list(output_names(attention)),
         )
-    import importlib.metadata as md
 
     info = {
         "opset": opset,

@@ -16,6 +16,7 @@ import time
 from typing import Callable, Protocol, runtime_checkable
 
 import numpy as np
+from tqdm import tqdm
 
 
 @runtime_checkable
@@ -145,8 +146,6 @@ def run_loop(
     policy.reset()
     bar = None
     if progress:
-        from tqdm import tqdm
-
         bar = tqdm(total=steps, desc="robot loop", unit="step", dynamic_ncols=True)
     t_begin = clock()
     scheduled = t_begin

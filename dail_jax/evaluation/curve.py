@@ -21,6 +21,7 @@ from dail_jax.evaluation import stats
 from dail_jax import tasks
 from dail_jax.evaluation import inputs
 from dail_jax.evaluation.core import Evaluator
+from dail_jax.evaluation.plots import PALETTE
 
 CURVE_JSON = "learning_curve.json"
 CURVE_PNG = "learning_curve.png"
@@ -125,7 +126,6 @@ def plot_curve(path: str, doc: dict, label: str | None = None) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from dail_jax.evaluation.plots import PALETTE
 
     pts = doc["points"]
     steps = np.array([p["step"] for p in pts])

@@ -25,6 +25,10 @@ from dail_jax.evaluation.core import EvalError, Starts
 from dail_jax.sim import kinematics as K
 from dail_jax.tasks import base
 from dail_jax.tasks import rollout as rollout_lib
+from dail_jax.data import DatasetError, open_dataset, split_episodes
+from dail_jax.models import STATE_DIM, get_model
+from dail_jax.training import loop as train
+from dail_jax.training.config import TASKS
 
 
 # ---------------------------------------------------------------------------------- starts
@@ -74,7 +78,6 @@ def init_from_qpos(task, qpos: np.ndarray, params: np.ndarray) -> base.Init:
 
 def validation_episodes(path: str, task_name: str, split_seed: int, val_fraction: float):
     """(dataset, sorted validation episode ids) with the training run's split."""
-    from dail_jax.data import DatasetError, open_dataset, split_episodes
 
     try:
         ds = open_dataset(path)
@@ -128,7 +131,6 @@ def episode_starts(task, ds, ids) -> tuple[Starts, np.ndarray]:
 
 def _param_shapes(cfg):
     """Expected param shapes of the config's gaze MDN and policy (eval_shape: no FLOPs)."""
-    from dail_jax.models import STATE_DIM, get_model
 
     s, c = int(cfg.dataset.image_size), int(cfg.model.crop_size)
     f = jax.ShapeDtypeStruct
@@ -175,8 +177,6 @@ def load_checkpoint(
     Raises EvalError (one line) for a missing checkpoint, another task, another model, or params
     that do not match the checkpoint's own config.
     """
-    from dail_jax.training import loop as train
-    from dail_jax.training.config import TASKS
 
     if task_name not in TASKS:
         raise EvalError(f"unknown task {task_name!r}; valid: {', '.join(TASKS)}")

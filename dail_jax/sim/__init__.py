@@ -48,6 +48,7 @@ __all__ = [
 
 def __getattr__(name):
     if name in ("Env", "EnvConfig", "EnvState"):
+        # deferred on purpose: the env pulls in MJX, which the numpy-only users of sim never need
         from dail_jax.sim import env
 
         return getattr(env, name)

@@ -14,6 +14,7 @@ import os
 import numpy as np
 
 from dail_jax.sim import constants as C
+from dail_jax import io
 
 # Link geometry (visual only; arm links collide with nothing). Offsets along the
 # joint axes follow the UR5 drawing: the upper arm sits 0.136 m out from the
@@ -191,7 +192,6 @@ def generated_files() -> dict[str, str]:
 
 
 def main() -> None:
-    from dail_jax import io
 
     for path, text in generated_files().items():
         io.write_text(path, text)

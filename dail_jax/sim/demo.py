@@ -11,6 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from dail_jax.sim import constants as C
+import jax
+from dail_jax.sim import render
 
 LIFT = 0.10
 
@@ -46,7 +48,6 @@ def object_xy_z(env, qpos: np.ndarray):
 
 def make_pick_rollout(env, worlds: int, steps: int):
     """jit(vmap) rollout of the scripted pick returning (final state, qpos trajectory (B, T, nq))."""
-    import jax
 
     def one(state, pos, eul, grip):
         def body(s, tg):
@@ -60,9 +61,6 @@ def make_pick_rollout(env, worlds: int, steps: int):
 
 def render_qpos_frames(env, qpos_traj, height: int, width: int, camera: str = C.POLICY_CAMERA):
     """RGB frames (T, H, W, 3) uint8 of one world's qpos trajectory (T, nq) with dail_jax.sim.render."""
-    import jax
-
-    from dail_jax.sim import render
 
     cam = render.Camera.create(env.mj_model, camera, height, width)
     scene = render.Scene.create(env.mj_model)

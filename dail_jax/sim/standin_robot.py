@@ -27,6 +27,8 @@ from dail_jax.sim import constants as C
 from dail_jax.sim import controller
 from dail_jax.sim import kinematics as K
 from dail_jax.sim import mujoco_cpu
+import jax
+from dail_jax.sim import render
 
 
 class RobotError(RuntimeError):
@@ -59,9 +61,6 @@ class StandInRobot:
         seed: int = 0,
         ik_iters: int = controller.IK_ITERS,
     ):
-        import jax
-
-        from dail_jax.sim import render
 
         self.model = m = mujoco_cpu.load_model(xml_path)
         if abs(m.opt.timestep * C.SUBSTEPS - C.CONTROL_DT) > 1e-9:

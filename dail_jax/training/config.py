@@ -21,6 +21,7 @@ from typing import Sequence
 
 import ml_collections
 from ml_collections import config_dict
+from dail_jax.runtime import guard
 
 TASKS = ("pick", "box_push", "change_hands", "knot_tying")
 KNOT_TYING_SUBTASKS = ("pick_up", "grasp", "pull_out", "release_and_pick")
@@ -397,7 +398,6 @@ def check_config(cfg: ml_collections.ConfigDict) -> None:
 def main_guard(fn, argv=None):
     """Run ``fn(argv)`` through the CLIs' one error guard (``dail_jax.runtime.guard``): a ConfigError,
     another expected failure (bad value, path) becomes one line on stderr and exit status 2."""
-    from dail_jax.runtime import guard
 
     return guard(fn, argv)
 

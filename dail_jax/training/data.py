@@ -34,6 +34,8 @@ import numpy as np
 
 from dail_jax.training.config import ConfigError
 from dail_jax.data.stats import STATE_STD_FLOOR
+from dail_jax.data.loader import split_episodes
+from dail_jax.data import BatchLoader, DatasetError, compute_stats, open_dataset
 
 TRAIN_KEYS = ("image", "state", "gaze", "action", "gripper_close")
 STD_FLOOR = 1e-4  # same floors as dail_jax.data.stats
@@ -163,8 +165,6 @@ def synthetic_episode(rng: np.random.Generator, T: int, size: int) -> dict:
 def _split_episodes(n: int, seed: int, val_fraction: float):
     """Episode split, identical to dail_jax.data.loader.split_episodes when that is importable."""
     try:
-        from dail_jax.data.loader import split_episodes
-
         return split_episodes(n, seed, val_fraction)
     except ImportError:  # pragma: no cover - the data package is part of the repo
         n_val = max(int(round(val_fraction * n)), 1 if (val_fraction > 0 and n >= 2) else 0)
@@ -230,7 +230,6 @@ def _hdf5_hash(ds) -> str:
 
 
 def hdf5_data(cfg) -> TrainData:
-    from dail_jax.data import BatchLoader, DatasetError, compute_stats, open_dataset
 
     d = cfg.dataset
     try:

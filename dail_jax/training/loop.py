@@ -54,6 +54,8 @@ from dail_jax.models import get_model
 from dail_jax.models.foveation import foveate
 from dail_jax.models.pipeline import gaze_inputs, normalize_action, normalize_state, to_float_image
 from dail_jax.training.data import TRAIN_KEYS, TrainData, epoch_order, open_train_data
+from flax import traverse_util
+from tqdm import tqdm
 
 METRIC_KEYS = ("loss", "gaze_nll", "policy", "l2", "l1", "angular", "bce")
 
@@ -154,7 +156,6 @@ def warm_start(state: dict, data: TrainData, path: str, which: str = "latest"):
     checkpoint at ``path`` (``train.init_from``), and ``data`` with those statistics (a fine-tuned
     network keeps the input scaling it learned with); the optimiser state stays fresh. The
     params must have the shapes of this config's models (TrainConfigError, one line)."""
-    from flax import traverse_util
 
     try:
         src, _ = (
@@ -505,7 +506,6 @@ def save_pretrained(
     checkpoint's meta (config, dataset name and hash, step) plus ``extra`` in ``pretrained.json``.
     No optimiser state, so it is a third of the checkpoint; it cannot be resumed, only evaluated,
     exported or fine-tuned from. Written to a temporary directory and renamed."""
-    from flax import traverse_util
 
     if os.path.isdir(out_dir) and not is_pretrained(out_dir):
         raise FileExistsError(
@@ -536,7 +536,6 @@ def save_pretrained(
 def load_pretrained(path: str):
     """(state, meta) of a ``save_pretrained`` directory, as ``restore_checkpoint`` returns them
     (``state`` holds params, norm and step only)."""
-    from flax import traverse_util
 
     with np.load(os.path.join(path, PRETRAINED_PARAMS)) as z:
         flat = {k: np.asarray(z[k]) for k in z.files}
@@ -950,7 +949,6 @@ def run(
         if jax.process_index() == 0
         else None
     )
-    from tqdm import tqdm
 
     bar = tqdm(
         total=total,
