@@ -330,5 +330,25 @@ PY
     kill "$watchdog" 2>/dev/null; pack
     out=$final
     ;;
-  *) echo "unknown section $1 (core|tasks|all|mini|formats|short|camera_sweep|closed_loop|camera_demos|compile_options|compile|pick1|mem42|cpuscale|dagger)"; exit 2;;
+  steps)  # the CPU learning scale's step count: the three-block Transformer of `dagger` trained for
+           # STEPS_N steps (default 6,000, cosine over them) with a learning curve every STEPS_N/4 on 64
+           # positions (sampler seed 2000), then scored on the 256 positions (seed 1000); one process.
+           # Back under $out: summary.txt and steps_logs.tgz.
+    final=$out; w=${DAGGER_WORK:-/tmp/steps}; out=$w/logs; mkdir -p "$out"
+    export JAX_COMPILATION_CACHE_DIR=$w/jax_cache
+    n=${STEPS_N:-6000}
+    run demos 120 python3 -m experiments.generate_demos --task pick --num 256 --image-size 64 --seed 0 \
+        --batch-size 256 --out "$w/pick.h5" --no-progress
+    run train 260 python3 -m experiments.train --config experiments/configs/pick.py:cpu,transformer \
+        --config.dataset.path="$w/pick.h5" "--config.model.conv_channels=(8,16,32)" --config.train.max_steps="$n" \
+        --config.train.eval_every=$((n / 4)) --config.train.eval_episodes=64 --config.train.max_seconds=230 \
+        --config.train.progress=False --workdir "$w/run"
+    run eval 90 python3 -m experiments.evaluate --checkpoint "$w/run" --task pick --which latest \
+        --initial-positions random --seed 1000 --num-episodes 256 --out "$w/eval" --no-progress
+    grep -h "(model)\|max_seconds\|done:" "$out/train.txt" "$out/eval.txt" > "$final/summary.txt"
+    cp "$w/run/learning_curve.json" "$final/" 2>/dev/null
+    tar czf "$final/steps_logs.tgz" -C "$w" logs eval/episodes.jsonl 2>/dev/null
+    out=$final
+    ;;
+  *) echo "unknown section $1 (core|tasks|all|mini|formats|short|camera_sweep|closed_loop|camera_demos|compile_options|compile|pick1|mem42|cpuscale|dagger|steps)"; exit 2;;
 esac

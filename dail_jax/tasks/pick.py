@@ -161,10 +161,13 @@ class Pick(base.Task):
         missed = a_g < miss_deg  # fingers closed past where the object should be
 
         nxt = sub
+        # over the object, open, at or below the approach height: descend. The expert's own
+        # approach gets there at the approach height; a hand brought lower by a policy (DAgger,
+        # the trace) is told to descend from where it is, not to climb back first.
         nxt = jnp.where(
             (sub == APPROACH)
             & (xy_err < 0.01)
-            & (jnp.abs(a_pos[2] - above[arm, 2]) < 0.02)
+            & (a_pos[2] - above[arm, 2] < 0.02)
             & (a_g > cfg.open_deg - 10.0),
             DESCEND,
             nxt,
