@@ -32,6 +32,27 @@ def demo_file(tmp_path_factory):
     return path
 
 
+@pytest.fixture(scope="module")
+def tiny_run(demo_file, tmp_path_factory):
+    """(config, workdir) of a one-step tiny policy on ``demo_file``: trace and DAgger drive it."""
+    from dail_jax.training import loop as train
+    from _helpers import smoke
+
+    cfg = smoke(
+        **{
+            "dataset.path": demo_file,
+            "dataset.image_size": 16,
+            "model.crop_size": 8,
+            "dataset.val_fraction": 0.0,
+            "train.batch_size_per_device": 4,
+            "train.max_steps": 1,
+        }
+    )
+    work = str(tmp_path_factory.mktemp("tiny") / "run")
+    train.run(cfg, work)
+    return cfg, work
+
+
 def test_replayed_executed_actions_redo_the_recording(demo_file):
     task = tasks.get_task("pick")
     with open_dataset(demo_file) as ds:
@@ -148,25 +169,12 @@ def test_every_task_replays_its_recorded_actions(task_name, tmp_path):
     np.testing.assert_array_equal(res["replayed_success"], res["recorded_success"])
 
 
-def test_trace_records_every_step_and_asks_the_expert(demo_file, tmp_path, capsys):
+def test_trace_records_every_step_and_asks_the_expert(tiny_run, tmp_path, capsys):
     """diagnose trace: per-step records of a tiny policy closed loop, one summary line per world,
     the detectors' per-step condition consistent with the latch, and an .npz only over a trace."""
-    from dail_jax.training import loop as train
     from dail_jax.evaluation import diagnose
-    from _helpers import smoke
 
-    cfg = smoke(
-        **{
-            "dataset.path": demo_file,
-            "dataset.image_size": 16,
-            "model.crop_size": 8,
-            "dataset.val_fraction": 0.0,
-            "train.batch_size_per_device": 4,
-            "train.max_steps": 1,
-        }
-    )
-    work = str(tmp_path / "run")
-    train.run(cfg, work)
+    _, work = tiny_run
     npz = str(tmp_path / "trace.npz")
     args = [
         "trace",
@@ -223,27 +231,15 @@ def test_trace_records_every_step_and_asks_the_expert(demo_file, tmp_path, capsy
     assert "did not write" in capsys.readouterr().err
 
 
-def test_dagger_collects_expert_labels_and_fine_tunes(demo_file, tmp_path, capsys):
+def test_dagger_collects_expert_labels_and_fine_tunes(demo_file, tiny_run, tmp_path, capsys):
     """DAgger: the policy's closed loop recorded with the expert's labels (beta = 1 executes the
     expert's action, beta = 0 the policy's), appended to the demonstrations, and a fine-tuning run
     that starts from the previous run's params and statistics; a rerun skips what is done."""
     import jax
     from dail_jax.training import loop as train
     from dail_jax.evaluation import dagger
-    from _helpers import smoke
 
-    cfg = smoke(
-        **{
-            "dataset.path": demo_file,
-            "dataset.image_size": 16,
-            "model.crop_size": 8,
-            "dataset.val_fraction": 0.0,
-            "train.batch_size_per_device": 4,
-            "train.max_steps": 1,
-        }
-    )
-    work = str(tmp_path / "run")
-    train.run(cfg, work)
+    cfg, work = tiny_run
     task = tasks.get_task("pick")
     ck = inputs.load_checkpoint(work, "pick", which="latest")
     starts, seeds = inputs.random_starts(task, 3, 2)
