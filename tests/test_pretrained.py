@@ -1,5 +1,5 @@
 """The shipped CPU-scale Pick Transformer (assets/pretrained/, `make run` evaluates it) loads with
-the current code and still picks the apple closed loop."""
+the current code and still picks the apple and the orange closed loop."""
 
 import os
 
@@ -26,10 +26,9 @@ def test_shipped_checkpoint_loads_and_succeeds():
         task, [run.Policy("model", "shipped", ck)], starts, seeds, progress=False
     )
     rates = {k: v["success_rate"] for k, v in res["models"][0]["subtasks"].items()}
-    # the shipped float16 copy picked the apple in 5 of these 8 episodes (19/32, 185/256 on more of
-    # the same positions); an untrained policy picks none. The orange (12.5 % on 256) is too rare on
-    # 8 positions to assert (docs/TRAINING.md).
-    assert rates["apple"] >= 0.25, rates
+    # the shipped float16 copy picked the apple in 6 and the orange in 5 of these 8 episodes (29 and
+    # 22 of 32 on more of the same positions; docs/TRAINING.md); an untrained policy picks none.
+    assert rates["apple"] >= 0.5 and rates["orange"] >= 0.25, rates
     assert all(
         f["reason"] == "timeout" for f in res["models"][0]["failed_worlds"]
     )  # no broken worlds

@@ -221,7 +221,8 @@ SCALES = {
         models=("transformer", "baseline"),
         note="**CPU scale: evidence that the pipeline learns, not about the paper's claims.** "
         "{scale.num_demos[pick]} Pick demonstrations at {scale.image_size} px (paper 1,030 at 256), "
-        "the paper's widths trained for the `cpu` config's steps at lr 1e-3 (cosine), one seed, "
+        "the paper's widths (three conv blocks on the crop) trained for the `cpu` config's steps "
+        "at lr 1e-3 (cosine), one seed, "
         "the Transformer and the baseline; closed loop on {scale.eval_episodes} fresh initial positions.",
     ),
     # GPU, ONE 10-minute call, Pick only: the paper's 1,030 demos at 256 px (uncompressed: the

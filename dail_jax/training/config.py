@@ -188,7 +188,12 @@ def apply_cpu(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
       they cost 16x less.
     * RAdam at lr 1e-3 with a 100-step warm-up and a cosine decay to 0 (paper: lr 1e-5, constant,
       100 epochs): the paper's rate needs ~100x the steps; the decay lets the last steps settle.
-    * ``max_steps`` bounds the run (paper: epochs); the widths are the paper's.
+    * Three conv blocks on the crop, ``model.conv_channels = (8, 16, 32)`` (paper: five, [8, 16,
+      16, 32, 64]): the 16 px crop then ends as a 2x2 map, as the paper's 64 px crop does after
+      five; five stride-2 blocks left it 1x1 and the grasp short of alignment (docs/TRAINING.md,
+      rung 8). The gaze MDN keeps the paper's five blocks (8x8 at 64 px).
+    * 6,000 steps at batch 64 (~33 epochs of 256 demonstrations; paper: epochs): at 3,000 the
+      orange, the second subtask, was under-trained (rung 11: 11 % vs 60 % at 6,000 on one H100).
     * Gaze augmentation of 1 px (``train.gaze_aug_px``; not in the paper): at 64 px the gaze
       MDN's error is 1-2 px (2-4 cm on the table), and a policy trained only on crops centred on
       the object missed its grasps (docs/TRAINING.md, "Why a policy fails").
@@ -196,12 +201,13 @@ def apply_cpu(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     """
     c.dataset.image_size = 64
     c.model.crop_size = 16
+    c.model.conv_channels = (8, 16, 32)
     c.optim.lr = 1e-3
     c.optim.schedule = "cosine"
     c.optim.warmup_steps = 100
-    c.train.max_steps = 3000
+    c.train.max_steps = 6000
     c.train.checkpoint_every = 600
-    c.train.eval_every = 600
+    c.train.eval_every = 1200
     c.train.eval_episodes = 32
     c.train.gaze_aug_px = 1.0
     return c

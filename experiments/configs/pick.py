@@ -11,10 +11,11 @@ Run:
 Arg (comma list): ``smoke`` (64x64 images, 16x16 crop, tiny widths, synthetic data,
 2 epochs: a few seconds of training on CPU after ~20 s of compiling), ``cpu`` (the CPU
 learning scale, dail_jax.training.config.apply_cpu: 64 px images of real demos from
-``generate_demos --image-size 64``, 16 px crop, the paper's widths, lr 1e-3 cosine, 3,000
-steps, 1 px gaze augmentation, a closed-loop learning curve every 600 steps on 32 positions;
-~15 min on two CPU cores (~4.4 steps/s and five curve points); expect the closed-loop success
-to rise from 0 after ~1,200 steps, numbers in docs/TRAINING.md) and/or a model name (transformer | baseline | baseline_gap; same as
+``generate_demos --image-size 64``, 16 px crop with three conv blocks, the paper's widths
+otherwise, lr 1e-3 cosine, 6,000 steps, 1 px gaze augmentation, a closed-loop learning curve
+every 1,200 steps on 32 positions; ~35 min on two CPU cores (~3 steps/s and six curve points);
+expect the apple to rise from 0 after ~1,500 steps and the orange after ~3,000, and ~85 % /
+~56 % on 256 fresh positions at the end; numbers in docs/TRAINING.md) and/or a model name (transformer | baseline | baseline_gap; same as
 --config.model.name=...).
 Real data: --config.dataset.path=data/pick (HDF5 episodes from dail_jax.data);
 without it the synthetic provider is used. Expect the policy loss to fall steadily
