@@ -32,22 +32,25 @@ def demo_file(tmp_path_factory):
     return path
 
 
+def tiny(demo_file: str) -> dict:
+    """Overrides of the smoke config for a tiny policy on ``demo_file`` (16 px, one step)."""
+    return {
+        "dataset.path": demo_file,
+        "dataset.image_size": 16,
+        "model.crop_size": 8,
+        "dataset.val_fraction": 0.0,
+        "train.batch_size_per_device": 4,
+        "train.max_steps": 1,
+    }
+
+
 @pytest.fixture(scope="module")
 def tiny_run(demo_file, tmp_path_factory):
     """(config, workdir) of a one-step tiny policy on ``demo_file``: trace and DAgger drive it."""
     from dail_jax.training import loop as train
     from _helpers import smoke
 
-    cfg = smoke(
-        **{
-            "dataset.path": demo_file,
-            "dataset.image_size": 16,
-            "model.crop_size": 8,
-            "dataset.val_fraction": 0.0,
-            "train.batch_size_per_device": 4,
-            "train.max_steps": 1,
-        }
-    )
+    cfg = smoke(**tiny(demo_file))
     work = str(tmp_path_factory.mktemp("tiny") / "run")
     train.run(cfg, work)
     return cfg, work
@@ -112,11 +115,7 @@ def test_learning_curve_inside_training_picks_best_by_success(demo_file, tmp_pat
 
     cfg = smoke(
         **{
-            "dataset.path": demo_file,
-            "dataset.image_size": 16,
-            "model.crop_size": 8,
-            "dataset.val_fraction": 0.0,
-            "train.batch_size_per_device": 4,
+            **tiny(demo_file),
             "train.max_steps": 2,
             "train.eval_every": 1,
             "train.eval_episodes": 2,
