@@ -226,67 +226,6 @@ case "${1:-core}" in
     [ "$left" -gt 20 ] && run evaluate_parts "$left" python3 benchmarks/evaluate.py --sizes 1024 --steps "$st" \
         --cpu-worlds '' --reps 1 --no-full
     ;;
-  cpuscale)  # the CPU learning scale's levers (experiments/configs/pick.py:cpu), each trained and
-             # evaluated as on the CPU but on the GPU, where a model takes a minute instead of 15:
-             # steps (3k, 6k, 12k), three crop conv blocks (a 2x2 map) vs five (1x1), with 2 px gaze
-             # augmentation instead of 1 (docs/TRAINING.md rung 9), demonstrations (256
-             # vs 512), image size (64 vs 96 px, crop 16 vs 24), the baseline at 3k; closed loop on 256
-             # fresh positions (seed 1000, the reproduce report's), the latest checkpoint, MDN gaze (and
-             # the true gaze for four). Up to eight processes share the
-             # card. Back under $out: summary.txt (one line per evaluation, written as each ends) and
-             # cpuscale_logs.tgz. CPUSCALE_S: each training's max_seconds (default 200);
-             # the logs are packed at CPUSCALE_DEADLINE s (default 540) if the rows are still running.
-    final=$out; w=${CPUSCALE_WORK:-/tmp/cpuscale}; out=$w/logs; mkdir -p "$out"
-    export JAX_COMPILATION_CACHE_DIR=$w/jax_cache XLA_PYTHON_CLIENT_PREALLOCATE=false XLA_PYTHON_CLIENT_MEM_FRACTION=0.11
-    gen() {  # gen NUM IMAGE
-      run "demos_$1_$2" 150 python3 -m experiments.generate_demos --task pick --num "$1" --image-size "$2" --seed 0 \
-          --batch-size 256 --out "$w/pick_$1_$2.h5" --no-progress
-    }
-    evaluate() {  # evaluate NAME GAZE
-      run "eval_$1_$2" 100 python3 -m experiments.evaluate --checkpoint "$w/runs/$1" --task pick --which latest \
-          --initial-positions random --seed 1000 --num-episodes 256 --gaze-source "$2" --out "$w/eval/$1_$2" --no-progress
-      python3 - "$w/eval/$1_$2/results.json" "$1" "$2" "$w/runs/$1/learning_curve.json" >> "$final/summary.txt" <<'PY'
-import json, os, sys
-path, name, gaze, curve = sys.argv[1:]
-if not os.path.exists(path):
-  print(f"{name} gaze={gaze}: no results"); sys.exit()
-r = json.load(open(path))
-s = " ".join(f"{k} {v['success_rate'] * 100:.1f}% [{v['ci95'][0] * 100:.1f},{v['ci95'][1] * 100:.1f}]"
-             for k, v in r["subtasks"].items())
-pts = json.load(open(curve)).get("points", []) if os.path.exists(curve) else []
-c = "; ".join(f"{p.get('step')}:" + "/".join(f"{v * 100:.0f}" for v in p.get("success", {}).values()) for p in pts)
-print(f"{name} gaze={gaze} n={r['num_episodes']} ckpt={r['checkpoint']}: {s} | curve {c}")
-PY
-    }
-    model() {  # model NAME DATA CONFIG_ARG [--config.x=v ...]; then evaluate it with the MDN's gaze
-      local name=$1 data=$2 arg=$3; shift 3
-      run "train_$name" $(( ${CPUSCALE_S:-200} + 90 )) python3 -m experiments.train \
-          --config "experiments/configs/pick.py:$arg" --config.dataset.path="$data" --workdir "$w/runs/$name" \
-          --config.train.max_seconds="${CPUSCALE_S:-200}" --config.train.progress=False "$@"
-      evaluate "$name" model
-    }
-    pack() { tar czf "$w/logs.tgz" -C "$w" logs $(cd "$w" && ls -d runs/*/learning_curve.json runs/*/config.json \
-        2>/dev/null) && mv "$w/logs.tgz" "$final/cpuscale_logs.tgz"; }
-    { while [ "$SECONDS" -lt "${CPUSCALE_DEADLINE:-540}" ]; do sleep 5; done; pack; } >/dev/null 2>&1 &
-    watchdog=$!
-    pids=(); gen 256 64 & pids+=($!); gen 512 64 & pids+=($!); gen 256 96 & pids+=($!); wait "${pids[@]}"
-    d=$w/pick_256_64.h5; pids=()
-    { model t3k "$d" cpu,transformer; evaluate t3k true; } & pids+=($!)
-    model t6k "$d" cpu,transformer --config.train.max_steps=6000 --config.train.eval_every=1200 & pids+=($!)
-    { model t12k "$d" cpu,transformer --config.train.max_steps=12000 --config.train.eval_every=2400
-      evaluate t12k true; } & pids+=($!)
-    model b3k "$d" cpu,baseline & pids+=($!)
-    { model t3k_c3a2 "$d" cpu,transformer "--config.model.conv_channels=(8,16,32)" --config.train.gaze_aug_px=2
-      evaluate t3k_c3a2 true; } & pids+=($!)
-    model t6k_d512 "$w/pick_512_64.h5" cpu,transformer --config.train.max_steps=6000 --config.train.eval_every=1200 \
-        & pids+=($!)
-    { model t3k_c3 "$d" cpu,transformer "--config.model.conv_channels=(8,16,32)"; evaluate t3k_c3 true; } & pids+=($!)
-    model t3k_96 "$w/pick_256_96.h5" cpu,transformer --config.dataset.image_size=96 --config.model.crop_size=24 \
-        --config.train.gaze_aug_px=1.5 & pids+=($!)
-    wait "${pids[@]}"
-    kill "$watchdog" 2>/dev/null; pack
-    out=$final
-    ;;
   dagger)  # DAgger at the CPU learning scale (docs/TRAINING.md), one process at a time: 256 demos at
             # 64 px, the three-block Transformer (3,000 steps), two DAgger rounds of 256 closed-loop
             # episodes + 1,000 fine-tuning steps at lr 3e-4, and the control (1,000 steps from the same
@@ -350,5 +289,5 @@ PY
     tar czf "$final/steps_logs.tgz" -C "$w" logs eval/episodes.jsonl 2>/dev/null
     out=$final
     ;;
-  *) echo "unknown section $1 (core|tasks|all|mini|formats|short|camera_sweep|closed_loop|camera_demos|compile_options|compile|pick1|mem42|cpuscale|dagger|steps)"; exit 2;;
+  *) echo "unknown section $1 (core|tasks|all|mini|formats|short|camera_sweep|closed_loop|camera_demos|compile_options|compile|pick1|mem42|dagger|steps)"; exit 2;;
 esac
