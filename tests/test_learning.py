@@ -271,6 +271,8 @@ def test_dagger_collects_expert_labels_and_fine_tunes(demo_file, tiny_run, tmp_p
     assert 0 < max(diffs) < 1e-2  # one small step away from the source, not seed 1's init
     assert dagger.main(args) == 0
     assert "collection skipped" in capsys.readouterr().out
+    with open(os.path.join(out, "iter_1", "iteration.json")) as f:
+        assert json.load(f)["episodes"] == 2  # the rerun keeps what the collecting round measured
     with pytest.raises(train.TrainConfigError, match="params differ from this config's"):
         other = cfg.copy_and_resolve_references()
         other.model.d_ff, other.train.init_from = 48, work

@@ -215,6 +215,12 @@ def dagger(
         times, rate, n_new = {}, {}, 0
         if is_dataset_file(data):
             log(f"[dagger] iteration {k}: {data} exists, collection skipped")
+            record = os.path.join(d, "iteration.json")
+            if os.path.isfile(record):  # keep what the round that collected measured
+                with open(record) as f:
+                    old = json.load(f)
+                n_new, rate = old.get("episodes", 0), old.get("collect_success", {})
+                times = {k_: v for k_, v in old.get("seconds", {}).items() if k_ == "collect"}
         else:
             t0 = time.perf_counter()
             ckpt = inputs.load_checkpoint(prev_run, task_name, which="latest")
