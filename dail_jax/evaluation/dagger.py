@@ -89,7 +89,6 @@ def to_episodes(task, rec: dict, seeds) -> list[Episode]:
     """One Episode per world of a ``DaggerEvaluator`` record, cut as the demonstrations are
     (``rollout.episode_length``: the last subtask's first hold + the task's tail, or all steps);
     a world whose physics failed is left out."""
-    T = rec["action"].shape[1]
     held = rec["latched"].astype(bool)  # (W, T, S) after each step
     first = np.where(held.any(1), held.argmax(1) + 1, -1)  # the step count at the first hold
     out = []
@@ -97,7 +96,6 @@ def to_episodes(task, rec: dict, seeds) -> list[Episode]:
         if rec["failed"][i].any():
             continue
         n = rollout_lib.episode_length(task, {"action": rec["action"], "first_step": first}, i)
-        n = min(n, T)
         out.append(
             Episode(
                 images=rec["images"][i, :n],
@@ -168,8 +166,8 @@ class Iteration:
     seconds: dict
 
 
-def fine_tune_config(run: str, data: str, init_from: str, overrides: dict):
-    """The config of ``run``'s checkpoint, on ``data``, initialised from ``init_from``, with
+def fine_tune_config(run: str, data: str, overrides: dict):
+    """The config of ``run``'s checkpoint, on ``data``, initialised from ``run``, with
     ``overrides`` ({dotted key: value}) applied; checked (ConfigError, one line)."""
     _, meta = (
         train_loop.load_pretrained(run)
@@ -178,7 +176,7 @@ def fine_tune_config(run: str, data: str, init_from: str, overrides: dict):
     )
     cfg = train_loop.config_from_meta(meta)
     cfg.dataset.path = os.path.abspath(data)
-    cfg.train.init_from = os.path.abspath(init_from)
+    cfg.train.init_from = os.path.abspath(run)
     cfg.train.init_which = "latest"
     cfg.train.eval_every = 0
     cfg.train.best_by = "val_loss"
@@ -243,7 +241,7 @@ def dagger(
                 + f"), {total} episodes in {data} ({times['collect']:.0f} s)"
             )
         t0 = time.perf_counter()
-        cfg = fine_tune_config(prev_run, data, prev_run, overrides)
+        cfg = fine_tune_config(prev_run, data, overrides)
         train_loop.run(cfg, run)
         times["train"] = time.perf_counter() - t0
         log(f"[dagger] iteration {k}: fine-tuned {run} ({times['train']:.0f} s)")
