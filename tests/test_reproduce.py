@@ -6,10 +6,12 @@ import os
 import re
 import shutil
 
+import jax
 import numpy as np
 import pytest
 
 from dail_jax.reproduce import pipeline as rp
+from dail_jax.training import loop as train
 from dail_jax.evaluation import stats
 
 pytestmark = pytest.mark.slow  # every test here runs the pipeline (pyproject.toml's slow marker)
@@ -70,7 +72,9 @@ def test_smoke_pipeline_artifacts_and_verdicts(smoke):
     assert r["finished"] and all(s["status"] == "ran" for s in r["stages"])
     names = [s["stage"] for s in r["stages"]]
     assert names[0] == "pick/demos" and names[-1] == "report"
-    assert len([n for n in names if "/train/" in n]) == 6  # 3 models x seeds 0, 1
+    # one gaze network per seed, then 3 models x seeds 0, 1 on it
+    assert [n for n in names if "/train/gaze" in n] == ["pick/train/gaze_s0", "pick/train/gaze_s1"]
+    assert len([n for n in names if "/train/" in n]) == 8
     assert [n for n in names if "/evaluate/" in n] == ["pick/evaluate/all"]  # one shared program
     assert os.path.isfile(os.path.join(out, "data", "pick.h5"))
     for m in ("transformer", "baseline", "baseline_gap"):
@@ -79,6 +83,13 @@ def test_smoke_pipeline_artifacts_and_verdicts(smoke):
                 open(os.path.join(out, "runs", "pick", f"{m}_s{s}", "train_done.json"))
             )
             assert info["step"] == 4 and info["model"] == m and info["seed"] == s
+            assert info["parts"] == "policy" and info["gaze_from"].endswith(f"gaze_s{s}")
+    st, _ = train.restore_checkpoint(
+        os.path.join(out, "runs", "pick", "baseline_s1"), which="latest"
+    )
+    gz, _ = train.restore_checkpoint(os.path.join(out, "runs", "pick", "gaze_s1"), which="latest")
+    for a, b in zip(jax.tree.leaves(st["params"]["gaze"]), jax.tree.leaves(gz["params"]["gaze"])):
+        np.testing.assert_array_equal(a, b)
     ev = os.path.join(out, "eval", "pick", "all")
     assert {"results.json", "episodes.jsonl", "summary.md", "success.png", "videos"} <= set(
         os.listdir(ev)
@@ -320,6 +331,7 @@ def test_short_scale_runs_one_seed_and_compares_it(tmp_path):
     names = [n for n, _, _ in rp.stages(sc, str(tmp_path), ["pick"], False)]
     assert names == [
         "pick/demos",
+        "pick/train/gaze_s0",
         "pick/train/transformer_s0",
         "pick/train/baseline_s0",
         "pick/train/baseline_gap_s0",
@@ -382,13 +394,12 @@ def test_one_call_full_pick_stages_and_resume_from(tmp_path):
     names = [n for n, _, _ in rp.stages(sc, str(tmp_path / "a"), ["pick"], False)]
     assert names == [
         "pick/demos",
+        "pick/train/gaze_s0",
         "pick/train/transformer_s0",
         "pick/evaluate/transformer",
         "pick/attention/transformer_s0",
     ]
     cfg = rp.train_config(sc, rp.Unit("pick"), "transformer", 0, str(tmp_path / "d.h5"))
-    import jax
-
     assert (
         cfg.train.batch_size_per_device * jax.device_count() == 512 and cfg.train.max_steps == 5000
     )

@@ -121,6 +121,45 @@ def test_checkpoint_holds_full_state_and_restores_bit_identical(first_run):
     assert any(f.startswith("events") for f in os.listdir(os.path.join(wd, "tb")))
 
 
+@pytest.mark.slow
+def test_gaze_and_policy_trained_apart_equal_the_joint_run(first_run, tmp_path):
+    """train.parts: the gaze network and the policy trained in two runs of the same seed are, bit
+    for bit, the joint run's (disjoint params, own losses, per-parameter RAdam, the same batches),
+    which is what lets experiments.reproduce train one gaze network for all its models."""
+    cfg, wd, summary = first_run
+    g_dir, p_dir = str(tmp_path / "gaze"), str(tmp_path / "policy")
+    gaze = train.run(smoke(**{"train.max_steps": 6, "train.parts": "gaze"}), g_dir)
+    pol = train.run(
+        smoke(**{"train.max_steps": 6, "train.parts": "policy", "train.gaze_from": g_dir}), p_dir
+    )
+    joint = jax.device_get(summary["state"]["params"])
+    g, p = jax.device_get(gaze["state"]["params"]), jax.device_get(pol["state"]["params"])
+    assert _same(g["gaze"], joint["gaze"]) and _same(p["policy"], joint["policy"])
+    assert _same(p["gaze"], g["gaze"])  # frozen
+    data = open_train_data(cfg)
+    fresh = train.init_state(cfg, data, train.make_optimizer(cfg, 6))["params"]
+    assert _same(g["policy"], fresh["policy"]) and not _same(g["gaze"], fresh["gaze"])
+    assert "gaze_nll" in gaze["train"] and "policy" not in gaze["train"]
+    assert "policy" in pol["train"] and "gaze_nll" not in pol["train"]
+    # the gaze network must have been trained, on the same demonstrations
+    for src, other, msg in (
+        (p_dir, {}, "did not train its gaze"),
+        (g_dir, {"dataset.synthetic.num_episodes": 7}, "other demonstrations"),
+    ):
+        with pytest.raises(train.TrainConfigError, match=msg):
+            train.run(
+                smoke(
+                    **{
+                        "train.max_steps": 2,
+                        "train.parts": "policy",
+                        "train.gaze_from": src,
+                        **other,
+                    }
+                ),
+                str(tmp_path / "refused"),
+            )
+
+
 @pytest.fixture(scope="module")
 def straight_8(tmp_path_factory):
     """An uninterrupted 8-step run (two epochs) of the smoke config: the reference for resumes."""

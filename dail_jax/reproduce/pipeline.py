@@ -525,21 +525,46 @@ def train_config(scale: Scale, unit: Unit, model: str, seed: int, data_path: str
     return cfg
 
 
-def stage_train(scale: Scale, p: Paths, model: str, seed: int, progress: bool) -> dict:
-    from dail_jax.training import loop as train
+GAZE_RUN = "gaze"  # Paths.run(GAZE_RUN, seed): the gaze network every model of that seed uses
+
+
+def gaze_config(scale: Scale, unit: Unit, seed: int, data_path: str):
+    """The gaze network's run of one seed (``train.parts=gaze``): the same config, data, seed and
+    batches as each model's, so its MDN is the one each model's joint run would have trained (the
+    two networks have disjoint parameters, their own losses and RAdam's per-parameter steps; the
+    MDN's init and the batch order depend on the seed only: tests/test_train.py checks the
+    identity). Trained once instead of once per model."""
+    from dail_jax.training.config import set_override
+
+    cfg = train_config(scale, unit, models_for(unit.task, scale)[0], seed, data_path)
+    for k, v in (("train.parts", "gaze"), ("train.eval_every", "0"), ("train.best_by", "val_loss")):
+        set_override(cfg, k, v)
+    return cfg
+
+
+def policy_config(scale: Scale, p: Paths, model: str, seed: int):
+    """A model's run: its policy alone (``train.parts=policy``) on the seed's gaze network."""
+    from dail_jax.training.config import set_override
 
     cfg = train_config(scale, p.unit, model, seed, p.data)
+    set_override(cfg, "train.parts", "policy")
+    set_override(cfg, "train.gaze_from", os.path.abspath(p.run(GAZE_RUN, seed)))
+    return cfg
+
+
+def _train(cfg, run_dir: str, p: Paths, progress: bool, done: str, extra: dict) -> dict:
+    from dail_jax.evaluation.curve import learning_curve_hook
+    from dail_jax.training import loop as train
+
     if not progress:
         with cfg.unlocked():
             cfg.train.progress = False
     t0 = time.perf_counter()
-    from dail_jax.evaluation.curve import learning_curve_hook
-
-    hook = learning_curve_hook(cfg, p.run(model, seed), task=unit_task(p.unit), progress=progress)
-    summary = train.run(cfg, p.run(model, seed), closed_loop=hook)
+    hook = learning_curve_hook(cfg, run_dir, task=unit_task(p.unit), progress=progress)
+    summary = train.run(cfg, run_dir, closed_loop=hook)
     info = {
-        "model": model,
-        "seed": seed,
+        **extra,
+        "parts": str(cfg.train.parts),
         "step": int(summary["step"]),
         "total_steps": int(summary["total_steps"]),
         "dataset_hash": summary["dataset_hash"],
@@ -553,8 +578,21 @@ def stage_train(scale: Scale, p: Paths, model: str, seed: int, progress: bool) -
         "val_loss": (summary.get("val") or {}).get("loss"),
         "best_step": summary.get("best_step"),
     }
-    _json(p.train_done(model, seed), info)
+    _json(done, info)
     return info
+
+
+def stage_train_gaze(scale: Scale, p: Paths, seed: int, progress: bool) -> dict:
+    cfg = gaze_config(scale, p.unit, seed, p.data)
+    return _train(
+        cfg, p.run(GAZE_RUN, seed), p, progress, p.train_done(GAZE_RUN, seed), {"seed": seed}
+    )
+
+
+def stage_train(scale: Scale, p: Paths, model: str, seed: int, progress: bool) -> dict:
+    cfg = policy_config(scale, p, model, seed)
+    info = {"model": model, "seed": seed, "gaze_from": str(cfg.train.gaze_from)}
+    return _train(cfg, p.run(model, seed), p, progress, p.train_done(model, seed), info)
 
 
 def stage_evaluate(
@@ -1166,6 +1204,15 @@ def stages(scale: Scale, out: str, task_names, progress: bool, video: int = 0):
             # run copied back with --resume-from), they are not generated again
             done = p.data if not all(os.path.exists(r) for r in readers) else readers[0]
             yield f"{u.key}/demos", done, (lambda p=p: stage_demos(scale, p, progress))
+            for s in scale.seeds:
+                models_done = [p.train_done(m, s) for m in models_for(t, scale)]
+                # read only by the models' trainings: once they are done it is not trained again
+                gaze_done = p.train_done(GAZE_RUN, s)
+                yield (
+                    f"{u.key}/train/{GAZE_RUN}_s{s}",
+                    gaze_done if not all(map(os.path.exists, models_done)) else models_done[0],
+                    (lambda p=p, s=s: stage_train_gaze(scale, p, s, progress)),
+                )
             for m, s, label in labels_for(t, scale.seeds, scale):
                 yield (
                     f"{u.key}/train/{label}",

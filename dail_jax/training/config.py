@@ -130,6 +130,16 @@ def base_config(task: str, dataset_name: str, mlp_hidden: int = 200) -> ml_colle
     # the optimiser starts anew. init_which: its best | latest checkpoint.
     c.train.init_from = ""
     c.train.init_which = "latest"
+    # Which networks the run trains (training.loop.PARTS): all = the gaze MDN and the policy in
+    # one step (each on its own loss, as the paper's two networks); gaze = the MDN alone; policy =
+    # the policy alone, with the MDN taken frozen from gaze_from (a run or pretrained directory
+    # trained on the same demonstrations; its gaze_which checkpoint). The policy never sees the
+    # MDN's output in training (it is cropped at the recorded gaze), so one gaze run can serve
+    # every policy of an experiment, and a policy-only step skips the MDN's convolutions over
+    # the whole image (most of a step).
+    c.train.parts = "all"
+    c.train.gaze_from = ""
+    c.train.gaze_which = "latest"
     c.train.distributed = False  # call jax.distributed.initialize() (multi-host)
     c.train.progress = True  # tqdm bar
     # Compile with XLA's backend optimisation off (xla_backend_optimization_level=0): on CPU
@@ -386,6 +396,31 @@ def check_config(cfg: ml_collections.ConfigDict) -> None:
         t.get("init_from"),
         "a training --workdir or a pretrained checkpoint directory",
     )
+    parts = t.get("parts", "all")
+    need(parts in ("all", "gaze", "policy"), "train.parts", parts, "'all', 'gaze' or 'policy'")
+    need(
+        t.get("gaze_which", "latest") in ("best", "latest"),
+        "train.gaze_which",
+        t.get("gaze_which"),
+        "'best' or 'latest'",
+    )
+    gaze_from = str(t.get("gaze_from", ""))
+    if parts == "policy":
+        need(
+            bool(gaze_from) and os.path.isdir(os.path.expanduser(gaze_from)),
+            "train.gaze_from",
+            t.get("gaze_from"),
+            "the run or pretrained directory of a trained gaze network with train.parts=policy",
+        )
+    else:
+        need(not gaze_from, "train.gaze_from", gaze_from, "'' unless train.parts=policy")
+    if parts == "gaze":
+        need(
+            int(t.get("eval_every", 0)) == 0,
+            "train.eval_every",
+            t.get("eval_every"),
+            "0 with train.parts=gaze (a gaze-only run has no trained policy to roll out)",
+        )
     need(
         d.get("label", "command") in ("command", "realised"),
         "dataset.label",

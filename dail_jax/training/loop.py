@@ -58,6 +58,17 @@ from flax import traverse_util
 from tqdm import tqdm
 
 METRIC_KEYS = ("loss", "gaze_nll", "policy", "l2", "l1", "angular", "bce")
+# train.parts: the networks a run trains (the others keep the params they start with)
+PARTS = {"all": ("gaze", "policy"), "gaze": ("gaze",), "policy": ("policy",)}
+PARTS_NETWORKS = PARTS["all"]
+
+
+def trained_parts(cfg) -> tuple:
+    """The networks (``params`` keys) ``train.parts`` trains."""
+    parts = str(cfg.train.get("parts", "all"))
+    if parts not in PARTS:
+        raise TrainConfigError(f"train.parts must be one of {', '.join(PARTS)}, got {parts!r}")
+    return PARTS[parts]
 
 
 class TrainConfigError(ValueError):
@@ -127,7 +138,15 @@ def make_optimizer(cfg, total_steps: int) -> optax.GradientTransformation:
     tx = optax.radam(lr_schedule(o, total_steps), b1=o.b1, b2=o.b2, eps=o.eps)
     if o.grad_clip > 0:
         tx = optax.chain(optax.clip_by_global_norm(o.grad_clip), tx)
-    return tx
+    trained = trained_parts(cfg)
+    if len(trained) == len(PARTS_NETWORKS):
+        return tx
+    # the frozen network's updates are zero and it keeps no optimiser moments
+    labels = lambda params: {  # noqa: E731
+        k: jax.tree.map(lambda _: "train" if k in trained else "frozen", v)
+        for k, v in params.items()
+    }
+    return optax.multi_transform({"train": tx, "frozen": optax.set_to_zero()}, labels)
 
 
 # ----------------------------------------------------------------------------- state
@@ -151,35 +170,69 @@ def init_state(cfg, data: TrainData, tx) -> dict:
     }
 
 
+def _load_source(key: str, path: str, which: str):
+    """(state, meta) of the run directory or pretrained checkpoint a ``train.<key>`` names."""
+    try:
+        return (
+            load_pretrained(path) if is_pretrained(path) else restore_checkpoint(path, which=which)
+        )
+    except FileNotFoundError as e:
+        raise TrainConfigError(
+            f"train.{key}={path}: {e}; give a training --workdir or a pretrained directory"
+        ) from None
+
+
+def _check_shapes(key: str, path: str, want: dict, got: dict) -> None:
+    want, got = traverse_util.flatten_dict(want), traverse_util.flatten_dict(got)
+    for k in sorted(set(want) | set(got)):
+        a, b = want.get(k), got.get(k)
+        if a is None or b is None or np.shape(a) != np.shape(b):
+            raise TrainConfigError(
+                f"train.{key}={path}: its params differ from this config's at "
+                f"{'/'.join(k)} ({None if b is None else np.shape(b)} there, "
+                f"{None if a is None else np.shape(a)} here); use the model config "
+                f"it was trained with"
+            )
+
+
 def warm_start(state: dict, data: TrainData, path: str, which: str = "latest"):
     """``state`` with the params and normalisation statistics of the run directory or pretrained
     checkpoint at ``path`` (``train.init_from``), and ``data`` with those statistics (a fine-tuned
     network keeps the input scaling it learned with); the optimiser state stays fresh. The
     params must have the shapes of this config's models (TrainConfigError, one line)."""
 
-    try:
-        src, _ = (
-            load_pretrained(path) if is_pretrained(path) else restore_checkpoint(path, which=which)
-        )
-    except FileNotFoundError as e:
-        raise TrainConfigError(
-            f"train.init_from={path}: {e}; give a training --workdir or a pretrained directory"
-        ) from None
-    want = traverse_util.flatten_dict(state["params"])
-    got = traverse_util.flatten_dict(src["params"])
-    for k in sorted(set(want) | set(got)):
-        a, b = want.get(k), got.get(k)
-        if a is None or b is None or np.shape(a) != np.shape(b):
-            raise TrainConfigError(
-                f"train.init_from={path}: its params differ from this config's at "
-                f"{'/'.join(k)} ({None if b is None else np.shape(b)} there, "
-                f"{None if a is None else np.shape(a)} here); fine-tune with the model config "
-                f"it was trained with"
-            )
+    src, _ = _load_source("init_from", path, which)
+    _check_shapes("init_from", path, state["params"], src["params"])
     norm = {k: np.asarray(v, np.float32) for k, v in src["norm"].items()}
     params = jax.tree.map(lambda x: np.asarray(x, np.float32), src["params"])
     log(f"initialised from {path} (step {int(np.asarray(src['step']))}): params and norm")
     return dict(state, params=params, norm=norm), dataclasses.replace(data, norm=norm)
+
+
+def frozen_gaze(state: dict, data: TrainData, path: str, which: str = "latest") -> dict:
+    """``state`` with the gaze network of the run or pretrained checkpoint at ``path``
+    (``train.gaze_from``, for ``train.parts=policy``). It must have trained its gaze network
+    (parts all or gaze) on the same demonstrations (dataset hash), since the network reads the
+    gripper angles scaled by those demonstrations' statistics; TrainConfigError otherwise."""
+
+    src, meta = _load_source("gaze_from", path, which)
+    src_parts = str(meta.get("config", {}).get("train", {}).get("parts", "all"))
+    if "gaze" not in PARTS.get(src_parts, ()):
+        raise TrainConfigError(
+            f"train.gaze_from={path}: that run did not train its gaze network "
+            f"(train.parts={src_parts}); give a run with train.parts=gaze or all"
+        )
+    src_hash = (meta.get("dataset") or {}).get("hash")
+    if src_hash != data.hash:
+        raise TrainConfigError(
+            f"train.gaze_from={path}: its gaze network was trained on other demonstrations "
+            f"(dataset hash {str(src_hash)[:12]}, this run's {data.hash[:12]}); train it with "
+            f"this run's --config.dataset.path"
+        )
+    _check_shapes("gaze_from", path, state["params"]["gaze"], src["params"]["gaze"])
+    gaze = jax.tree.map(lambda x: np.asarray(x, np.float32), src["params"]["gaze"])
+    log(f"gaze network from {path} (step {int(np.asarray(src['step']))}), frozen")
+    return dict(state, params=dict(state["params"], gaze=gaze))
 
 
 # ----------------------------------------------------------------------------- steps
@@ -200,37 +253,37 @@ def make_loss_fn(cfg):
     w_gaze, w_policy = float(lc.gaze), float(lc.policy)
     aug = float(cfg.train.get("gaze_aug_px", 0.0)) / float(cfg.dataset.image_size)
 
+    trained = trained_parts(cfg)
+
     def loss_fn(params, batch, norm, train: bool, rng=None):
-        img = to_float_image(batch["image"])
         state_n = normalize_state(batch["state"], norm)
-        mdn = gaze_model.apply(params["gaze"], img, gaze_inputs(state_n))
-        nll = losses.mdn_nll(mdn["mu"], mdn["sigma"], mdn["rho"], mdn["log_p"], batch["gaze"])
-        # Policy input: the crop around the *recorded* gaze (paper), sampled from the uint8 image;
-        # with train.gaze_aug_px the policy sees it displaced (crop and state alike), as by an
-        # imprecise gaze predictor, and learns to find the object in the crop.
-        gaze = batch["gaze"]
-        if train and aug > 0:
-            rng, k_aug = jax.random.split(rng)
-            gaze = jnp.clip(gaze + aug * jax.random.normal(k_aug, gaze.shape), 0.0, 1.0)
-            state_n = normalize_state(batch["state"].at[:, :2].set(gaze), norm)
-        crop = foveate(batch["image"], gaze, crop_size) / 255.0
-        out = policy.apply(params["policy"], crop, state_n, train=train, rng=rng)
-        pl = losses.policy_loss(
-            out["action"],
-            normalize_action(batch["action"], norm),
-            out["gripper_logit"],
-            batch["gripper_close"],
-            weights,
-        )
-        return {
-            "loss": w_gaze * nll + w_policy * pl["total"],
-            "gaze_nll": nll,
-            "policy": pl["total"],
-            "l2": pl["l2"],
-            "l1": pl["l1"],
-            "angular": pl["angular"],
-            "bce": pl["bce"],
-        }
+        out, total = {}, 0.0
+        if "gaze" in trained:
+            img = to_float_image(batch["image"])
+            mdn = gaze_model.apply(params["gaze"], img, gaze_inputs(state_n))
+            nll = losses.mdn_nll(mdn["mu"], mdn["sigma"], mdn["rho"], mdn["log_p"], batch["gaze"])
+            out["gaze_nll"], total = nll, w_gaze * nll
+        if "policy" in trained:
+            # Policy input: the crop around the *recorded* gaze (paper), sampled from the uint8
+            # image; with train.gaze_aug_px the policy sees it displaced (crop and state alike),
+            # as by an imprecise gaze predictor, and learns to find the object in the crop.
+            gaze = batch["gaze"]
+            if train and aug > 0:
+                rng, k_aug = jax.random.split(rng)
+                gaze = jnp.clip(gaze + aug * jax.random.normal(k_aug, gaze.shape), 0.0, 1.0)
+                state_n = normalize_state(batch["state"].at[:, :2].set(gaze), norm)
+            crop = foveate(batch["image"], gaze, crop_size) / 255.0
+            res = policy.apply(params["policy"], crop, state_n, train=train, rng=rng)
+            pl = losses.policy_loss(
+                res["action"],
+                normalize_action(batch["action"], norm),
+                res["gripper_logit"],
+                batch["gripper_close"],
+                weights,
+            )
+            out.update({k: pl[k] for k in ("l2", "l1", "angular", "bce")}, policy=pl["total"])
+            total = total + w_policy * pl["total"]
+        return {"loss": total, **out}
 
     return loss_fn
 
@@ -354,9 +407,9 @@ FAST_COMPILE_OPTIONS = {
 
 
 def compile_steps(cfg, tx, par: Parallel, total_steps: int, on_device: bool = False):
-    """The jitted train and eval steps. Memoised per (model/gaze/loss/optim config, total steps,
-    gradient accumulation, data placement, devices) so repeated runs in one process (sweeps,
-    resume, tests) don't retrace."""
+    """The jitted train and eval steps. Memoised per (model/gaze/loss/optim config, the networks
+    trained, gaze augmentation, image size, total steps, gradient accumulation, data placement,
+    devices) so repeated runs in one process (sweeps, resume, tests) don't retrace."""
     c = _config_json(cfg)
     fast = bool(cfg.train.xla_fast_compile)
     key = (
@@ -366,6 +419,9 @@ def compile_steps(cfg, tx, par: Parallel, total_steps: int, on_device: bool = Fa
         fast,
         int(cfg.train.get("grad_accum_steps", 1)),
         bool(on_device),
+        trained_parts(cfg),
+        float(cfg.train.get("gaze_aug_px", 0.0)),
+        int(cfg.dataset.image_size),
     )
     if key in _STEP_CACHE:
         return _STEP_CACHE[key]
@@ -701,6 +757,8 @@ RESUME_MAY_CHANGE = (
     "train.allow_config_change",
     "train.init_from",
     "train.init_which",
+    "train.gaze_from",
+    "train.gaze_which",
     "dataset.path",
 )
 
@@ -892,6 +950,8 @@ def run(
     state = init_state(cfg, data, tx)
     if last_saved is None and t.get("init_from", ""):
         state, data = warm_start(state, data, str(t.init_from), str(t.get("init_which", "latest")))
+    if last_saved is None and t.get("gaze_from", ""):
+        state = frozen_gaze(state, data, str(t.gaze_from), str(t.get("gaze_which", "latest")))
     on_device = data_on_device(cfg, data, par)
     train_step, eval_step = compile_steps(cfg, tx, par, total, on_device)
     state = par.put_replicated(state)
@@ -1000,7 +1060,7 @@ def run(
             for k, v in mean.items():
                 writer.add_scalar(f"train/{k}", v, step)
             writer.add_scalar("train/samples_per_sec", sps, step)
-        bar.set_postfix(loss=f"{mean['loss']:.4g}", pol=f"{mean['policy']:.4g}")
+        bar.set_postfix(loss=f"{mean['loss']:.4g}")
 
     curve = closed_loop is not None and eval_every > 0
 
@@ -1078,8 +1138,9 @@ def run(
                 if t.progress and val is not None:
                     bar.write(
                         f"epoch {epoch}: step {step} train loss {last['train']['loss']:.5g} "
-                        f"val loss {val['loss']:.5g} (policy {val['policy']:.5g}, "
-                        f"gaze nll {val['gaze_nll']:.5g})"
+                        f"val loss {val['loss']:.5g} ("
+                        + ", ".join(f"{k} {val[k]:.5g}" for k in ("policy", "gaze_nll") if k in val)
+                        + ")"
                     )
             elif step % t.checkpoint_every == 0 or final:
                 flush_logs()  # never checkpoint a state whose steps were not checked finite
