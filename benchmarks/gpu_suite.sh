@@ -46,6 +46,20 @@ PY
   read -r w b g <<< "$best"
   camera_args="--render-worlds $w --render-block $b $([ "$g" = split ] && echo --render-split || echo --no-render-split)"
 }
+score() {  # score NAME RUN: RUN's latest checkpoint closed loop on the 256 Pick positions (sampler seed
+          # 1000) into $w/eval/NAME, and a line to $final/summary.txt
+  run "eval_$1" 90 python3 -m experiments.evaluate --checkpoint "$2" --task pick --which latest \
+      --initial-positions random --seed 1000 --num-episodes 256 --out "$w/eval/$1" --no-progress
+  python3 - "$w/eval/$1/results.json" "$1" >> "$final/summary.txt" <<'PY'
+import json, os, sys
+path, name = sys.argv[1:]
+if not os.path.exists(path):
+  print(f"{name}: no results"); sys.exit()
+r = json.load(open(path))
+print(name, " ".join(f"{k} {v['success_rate'] * 100:.1f}% [{v['ci95'][0] * 100:.1f},{v['ci95'][1] * 100:.1f}]"
+                     for k, v in r["subtasks"].items()))
+PY
+}
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/device.txt"
 python3 -c "import jax, mujoco; print('jax', jax.__version__, 'mujoco', mujoco.__version__, jax.devices())" | tee -a "$out/device.txt"
 case "${1:-core}" in
@@ -234,19 +248,6 @@ case "${1:-core}" in
     final=$out; w=${DAGGER_WORK:-/tmp/dagger}; out=$w/logs; mkdir -p "$out"
     export JAX_COMPILATION_CACHE_DIR=$w/jax_cache
     tune="--train-set train.max_steps=1000 --train-set optim.lr=3e-4 --train-set optim.warmup_steps=50"
-    score() {  # score NAME RUN: the latest checkpoint of RUN on the 256 positions, a line to summary.txt
-      run "eval_$1" 90 python3 -m experiments.evaluate --checkpoint "$2" --task pick --which latest \
-          --initial-positions random --seed 1000 --num-episodes 256 --out "$w/eval/$1" --no-progress
-      python3 - "$w/eval/$1/results.json" "$1" >> "$final/summary.txt" <<'PY'
-import json, os, sys
-path, name = sys.argv[1:]
-if not os.path.exists(path):
-  print(f"{name}: no results"); sys.exit()
-r = json.load(open(path))
-print(name, " ".join(f"{k} {v['success_rate'] * 100:.1f}% [{v['ci95'][0] * 100:.1f},{v['ci95'][1] * 100:.1f}]"
-                     for k, v in r["subtasks"].items()))
-PY
-    }
     pack() { tar czf "$w/logs.tgz" -C "$w" logs $(cd "$w" && ls eval/*/episodes.jsonl dagger/*.json \
         dagger/iter_*/iteration.json 2>/dev/null) && mv "$w/logs.tgz" "$final/dagger_logs.tgz"; }
     { while [ "$SECONDS" -lt "${DAGGER_DEADLINE:-540}" ]; do sleep 5; done; pack; } >/dev/null 2>&1 &
@@ -289,5 +290,39 @@ PY
     tar czf "$final/steps_logs.tgz" -C "$w" logs eval/episodes.jsonl 2>/dev/null
     out=$final
     ;;
-  *) echo "unknown section $1 (core|tasks|all|mini|formats|short|camera_sweep|closed_loop|camera_demos|compile_options|compile|pick1|mem42|dagger|steps)"; exit 2;;
+  budget)  # the CPU learning scale's two budgets apart (train.parts, docs/TRAINING.md): 256 demos at
+          # 64 px, gaze networks and Transformer policies trained in separate runs, one GAZE:POLICY
+          # step pair per BUDGET_PAIRS entry (each gaze network once), each policy scored on the 256
+          # positions; the baseline's policy on the first gaze network; then the train step's samples/s
+          # at batch 64 and 512 from the HDF5 loader and from device memory. One process at a time.
+          # Back under $out: summary.txt, train_data.txt and budget_logs.tgz.
+    final=$out; w=${BUDGET_WORK:-/tmp/budget}; out=$w/logs; mkdir -p "$out"
+    export JAX_COMPILATION_CACHE_DIR=$w/jax_cache
+    pack() { tar czf "$w/logs.tgz" -C "$w" logs $(cd "$w" && ls eval/*/episodes.jsonl */learning_curve.json \
+        2>/dev/null) && mv "$w/logs.tgz" "$final/budget_logs.tgz"; }
+    { while [ "$SECONDS" -lt "${BUDGET_DEADLINE:-560}" ]; do sleep 5; done; pack; } >/dev/null 2>&1 &
+    watchdog=$!
+    run demos 120 python3 -m experiments.generate_demos --task pick --num 256 --image-size 64 --seed 0 \
+        --batch-size 256 --out "$w/pick.h5" --no-progress
+    cfg=(--config experiments/configs/pick.py:cpu,transformer --config.dataset.path="$w/pick.h5"
+         --config.train.progress=False --config.train.eval_every=0)
+    first=
+    for pair in ${BUDGET_PAIRS:-6000:6000 6000:12000 12000:12000}; do
+      g=${pair%%:*}; p=${pair#*:}; first=${first:-$g}
+      [ -f "$w/gaze_$g/config.json" ] || run "gaze_$g" 200 python3 -m experiments.train "${cfg[@]}" \
+          --config.train.parts=gaze --config.train.max_steps="$g" --workdir "$w/gaze_$g"
+      run "policy_${g}_$p" 150 python3 -m experiments.train "${cfg[@]}" --config.train.parts=policy \
+          --config.train.gaze_from="$w/gaze_$g" --config.train.max_steps="$p" --workdir "$w/t_${g}_$p"
+      score "transformer_gaze${g}_policy$p" "$w/t_${g}_$p"
+    done
+    run baseline 90 python3 -m experiments.train "${cfg[@]}" --config.model.name=baseline --config.train.parts=policy \
+        --config.train.gaze_from="$w/gaze_$first" --config.train.max_steps=6000 --workdir "$w/b_${first}_6000"
+    score "baseline_gaze${first}_policy6000" "$w/b_${first}_6000"
+    run train_data 100 python3 benchmarks/train.py --no-torch --models transformer --no-full --no-policy \
+        --data hdf5,device --data-batches 64,512 --steps 30
+    cp "$out/train_data.txt" "$final/" 2>/dev/null
+    kill "$watchdog" 2>/dev/null; pack
+    out=$final
+    ;;
+  *) echo "unknown section $1 (core|tasks|all|mini|formats|short|camera_sweep|closed_loop|camera_demos|compile_options|compile|pick1|mem42|dagger|steps|budget)"; exit 2;;
 esac
