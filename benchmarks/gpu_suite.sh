@@ -291,37 +291,52 @@ case "${1:-core}" in
     out=$final
     ;;
   budget)  # the CPU learning scale's two budgets apart (train.parts, docs/TRAINING.md): 256 demos at
-          # 64 px, gaze networks and Transformer policies trained in separate runs, one GAZE:POLICY
-          # step pair per BUDGET_PAIRS entry (each gaze network once), each policy scored on the 256
-          # positions; the baseline's policy on the first gaze network; then the train step's samples/s
-          # at batch 64 and 512 from the HDF5 loader and from device memory. One process at a time.
-          # Back under $out: summary.txt, train_data.txt and budget_logs.tgz.
+          # 64 px; gaze networks and Transformer policies trained in separate runs, one GAZE:POLICY
+          # step pair per BUDGET_PAIRS entry (each gaze network once; no training starts after
+          # BUDGET_TRAIN_UNTIL s, nor the data rows after BUDGET_DATA_UNTIL s); the baseline's policy
+          # on the first gaze network; then all of them closed loop on the 256 positions (seed 1000) in one process, and the train step's
+          # samples/s at batch 512 (256 px) from the HDF5 loader and from device memory. One process
+          # at a time. Back under $out: summary.txt, train_data.txt, budget_logs.tgz.
     final=$out; w=${BUDGET_WORK:-/tmp/budget}; out=$w/logs; mkdir -p "$out"
     export JAX_COMPILATION_CACHE_DIR=$w/jax_cache
-    pack() { tar czf "$w/logs.tgz" -C "$w" logs $(cd "$w" && ls eval/*/episodes.jsonl */learning_curve.json \
-        2>/dev/null) && mv "$w/logs.tgz" "$final/budget_logs.tgz"; }
-    { while [ "$SECONDS" -lt "${BUDGET_DEADLINE:-560}" ]; do sleep 5; done; pack; } >/dev/null 2>&1 &
-    watchdog=$!
     run demos 120 python3 -m experiments.generate_demos --task pick --num 256 --image-size 64 --seed 0 \
         --batch-size 256 --out "$w/pick.h5" --no-progress
     cfg=(--config experiments/configs/pick.py:cpu,transformer --config.dataset.path="$w/pick.h5"
          --config.train.progress=False --config.train.eval_every=0)
-    first=
+    until=${BUDGET_TRAIN_UNTIL:-300}; first=; runs=()
     for pair in ${BUDGET_PAIRS:-6000:6000 6000:12000 12000:12000}; do
       g=${pair%%:*}; p=${pair#*:}; first=${first:-$g}
-      [ -f "$w/gaze_$g/config.json" ] || run "gaze_$g" 200 python3 -m experiments.train "${cfg[@]}" \
-          --config.train.parts=gaze --config.train.max_steps="$g" --workdir "$w/gaze_$g"
-      run "policy_${g}_$p" 150 python3 -m experiments.train "${cfg[@]}" --config.train.parts=policy \
-          --config.train.gaze_from="$w/gaze_$g" --config.train.max_steps="$p" --workdir "$w/t_${g}_$p"
-      score "transformer_gaze${g}_policy$p" "$w/t_${g}_$p"
+      [ "$SECONDS" -lt "$until" ] || break
+      [ -f "$w/gaze$g/config.json" ] || run "gaze$g" 200 python3 -m experiments.train "${cfg[@]}" \
+          --config.train.parts=gaze --config.train.max_steps="$g" --config.train.max_seconds=170 --workdir "$w/gaze$g"
+      [ "$SECONDS" -lt "$until" ] || break
+      run "transformer_g${g}_p$p" 150 python3 -m experiments.train "${cfg[@]}" --config.train.parts=policy \
+          --config.train.gaze_from="$w/gaze$g" --config.train.max_steps="$p" --config.train.max_seconds=120 \
+          --workdir "$w/transformer_g${g}_p$p"
+      runs+=(--checkpoint "$w/transformer_g${g}_p$p")
+      if [ ${#runs[@]} -eq 2 ]; then  # the baseline after the first pair
+        run "baseline_g${g}_p$p" 90 python3 -m experiments.train "${cfg[@]}" --config.model.name=baseline \
+            --config.train.parts=policy --config.train.gaze_from="$w/gaze$g" --config.train.max_steps="$p" \
+            --config.train.max_seconds=60 --workdir "$w/baseline_g${g}_p$p"
+        runs+=(--checkpoint "$w/baseline_g${g}_p$p")
+      fi
     done
-    run baseline 90 python3 -m experiments.train "${cfg[@]}" --config.model.name=baseline --config.train.parts=policy \
-        --config.train.gaze_from="$w/gaze_$first" --config.train.max_steps=6000 --workdir "$w/b_${first}_6000"
-    score "baseline_gaze${first}_policy6000" "$w/b_${first}_6000"
-    run train_data 100 python3 benchmarks/train.py --no-torch --models transformer --no-full --no-policy \
-        --data hdf5,device --data-batches 64,512 --steps 30
+    run eval 150 python3 -m experiments.evaluate "${runs[@]}" --task pick --which latest \
+        --initial-positions random --seed 1000 --num-episodes 256 --out "$w/eval" --no-progress
+    python3 - "$w/eval/results.json" > "$final/summary.txt" <<'PY'
+import json, os, sys
+if not os.path.exists(sys.argv[1]):
+  print("no results"); sys.exit()
+for m in json.load(open(sys.argv[1]))["models"]:
+  print(m["label"], m["checkpoint_step"], " ".join(
+      f"{k} {v['success_rate'] * 100:.1f}% [{v['ci95'][0] * 100:.1f},{v['ci95'][1] * 100:.1f}]"
+      for k, v in m["subtasks"].items()))
+PY
+    tar czf "$final/budget_logs.tgz" -C "$w" logs eval/episodes.jsonl eval/results.json 2>/dev/null
+    [ "$SECONDS" -lt "${BUDGET_DATA_UNTIL:-430}" ] && run train_data 150 python3 benchmarks/train.py --no-torch \
+        --models transformer --no-full --no-policy --data hdf5,device --data-batches 512 --steps 20 --warmup 2
     cp "$out/train_data.txt" "$final/" 2>/dev/null
-    kill "$watchdog" 2>/dev/null; pack
+    tar czf "$final/budget_logs.tgz" -C "$w" logs eval/episodes.jsonl eval/results.json 2>/dev/null
     out=$final
     ;;
   *) echo "unknown section $1 (core|tasks|all|mini|formats|short|camera_sweep|closed_loop|camera_demos|compile_options|compile|pick1|mem42|dagger|steps|budget)"; exit 2;;
