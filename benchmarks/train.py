@@ -45,6 +45,7 @@ from dail_jax.training.config import load_config, set_override  # noqa: E402
 from dail_jax.models import get_model  # noqa: E402
 from dail_jax.training import loop as train  # noqa: E402
 from dail_jax.training.data import synthetic_episode  # noqa: E402
+from dail_jax.tasks import task_names  # noqa: E402
 
 
 def make_config(args, model_name):
@@ -381,9 +382,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument(
-        "--task", default="pick", choices=["pick", "box_push", "change_hands", "knot_tying"]
-    )
+    p.add_argument("--task", default="pick", choices=task_names())
     p.add_argument("--models", default="transformer,baseline,baseline_gap")
     p.add_argument("--batch", type=int, default=64, help="per-device batch (paper: 64)")
     p.add_argument("--steps", type=int, default=20, help="timed steps per row")

@@ -30,13 +30,14 @@ import numpy as np
 # scale (runtime.setup, FAST_COMPILE_XLA_FLAGS) before anything imports JAX.
 from dail_jax import io, runtime
 from dail_jax.evaluation import stats
+from dail_jax.tasks import KNOT_TYING_SUBTASKS, task_names  # names only: no JAX
 
 ROOT = os.path.dirname(
     os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 )  # the repository
 SEEDS = (0, 1)
 EVAL_SEED = 1000  # sampler seed of the evaluation initial positions (disjoint from demo seeds 0..)
-KNOT_SUBTASKS = ("pick_up", "grasp", "pull_out", "release_and_pick")
+KNOT_SUBTASKS = KNOT_TYING_SUBTASKS
 # KnotTying as one task: one policy trained on full-episode demonstrations (each holds all four
 # subtasks, so the file is the union of the four subtask datasets) and evaluated in full episodes
 # from the initial layout; reported as its own section, KNOT_ONE (claim c3)
@@ -119,7 +120,7 @@ CLAIMS = {
         "boundaries",
     ),
 }
-ALL_TASKS = ("pick", "box_push", "change_hands", "knot_tying")
+ALL_TASKS = task_names()
 # the nulls of attention.json's contrasts (attention_analysis.NULLS), in the report's column order
 ATTENTION_NULLS = ("random_init", "shuffled_boundaries")
 
@@ -183,7 +184,7 @@ SCALES = {
     # the paper gives no epoch count), 1024 worlds.
     "full": Scale(
         "full",
-        ("pick", "box_push", "change_hands", "knot_tying"),
+        ALL_TASKS,
         None,
         256,
         256,

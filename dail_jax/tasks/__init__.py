@@ -18,8 +18,10 @@ _REGISTRY = {
 
 # The paper's demonstration counts (Table I), the default for generate_demos.
 PAPER_DEMO_COUNTS = {"pick": 1030, "box_push": 460, "change_hands": 256}
-# KnotTying was recorded per subtask in the paper.
-KNOT_TYING_DEMO_COUNTS = {"pick_up": 1858, "grasp": 2251, "pull_out": 607, "release_and_pick": 1950}
+# KnotTying's subtasks in their order (the paper recorded and trained one dataset each), and
+# their demonstration counts.
+KNOT_TYING_SUBTASKS = ("pick_up", "grasp", "pull_out", "release_and_pick")
+KNOT_TYING_DEMO_COUNTS = dict(zip(KNOT_TYING_SUBTASKS, (1858, 2251, 607, 1950)))
 
 
 def paper_demo_count(task: str, overrides=None) -> int:

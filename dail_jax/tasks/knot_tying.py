@@ -43,13 +43,14 @@ import ml_collections
 import numpy as np
 
 from dail_jax.sim import constants as C
+from dail_jax.tasks import KNOT_TYING_SUBTASKS
 from dail_jax.sim import kinematics as K
 from dail_jax.tasks import base
 from dail_jax.tasks import gaze as gaze_lib
 from dail_jax.tasks import overrides
 
 KNOT_TYING_XML = os.path.join(C.ASSETS_DIR, "knot_tying.xml")
-ALL_SUBTASKS = ("pick_up", "grasp", "pull_out", "release_and_pick")
+ALL_SUBTASKS = KNOT_TYING_SUBTASKS
 
 (
     R_APPROACH,

@@ -22,9 +22,9 @@ from typing import Sequence
 import ml_collections
 from ml_collections import config_dict
 from dail_jax.runtime import guard
+from dail_jax.tasks import task_names
 
-TASKS = ("pick", "box_push", "change_hands", "knot_tying")
-KNOT_TYING_SUBTASKS = ("pick_up", "grasp", "pull_out", "release_and_pick")
+TASKS = task_names()
 FULL_EPISODES = (
     "full"  # KnotTying config arg: one policy on full-episode demonstrations (every step)
 )

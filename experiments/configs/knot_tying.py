@@ -17,7 +17,8 @@ four subtasks, the union of the four subtask datasets); evaluate the ``full`` po
 ``evaluate --task knot_tying`` (full episodes from the initial layout, 235 steps).
 """
 
-from dail_jax.training.config import KNOT_TYING_SUBTASKS, task_config
+from dail_jax.tasks import KNOT_TYING_SUBTASKS
+from dail_jax.training.config import task_config
 
 
 def get_config(arg=None):
