@@ -256,11 +256,9 @@ SCALES = {
 
 def models_for(task: str, scale: "Scale | None" = None) -> tuple:
     """The models a scale trains for a task (the paper's by default; the Transformer first)."""
-    paper = (
-        ("transformer", "baseline", "baseline_gap")
-        if task == "pick"
-        else ("transformer", "baseline")
-    )
+    from dail_jax.models import POLICY_NAMES  # transformer, baseline, baseline_gap
+
+    paper = POLICY_NAMES if task == "pick" else POLICY_NAMES[:2]
     if scale is not None and scale.models:
         return tuple(m for m in paper if m in scale.models)
     return paper

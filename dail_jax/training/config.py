@@ -21,6 +21,7 @@ from typing import Sequence
 
 import ml_collections
 from ml_collections import config_dict
+from dail_jax.models import POLICY_NAMES
 from dail_jax.runtime import guard
 from dail_jax.tasks import task_names
 
@@ -445,7 +446,7 @@ def main_guard(fn, argv=None):
 
 # ----------------------------------------------------------------------------- task configs
 
-MODEL_ARGS = ("transformer", "baseline", "baseline_gap")
+MODEL_ARGS = POLICY_NAMES
 
 
 def task_config(
