@@ -369,6 +369,13 @@ def test_train_and_make_pretrained_refuse_user_paths(capsys, tmp_path, user_file
         ("dataset.image_size=4", "dataset.image_size must be >= 8"),
         ("train.init_from=/nope", "train.init_from must be a training --workdir"),
         ("train.init_which=first", "train.init_which must be 'best' or 'latest'"),
+        ("train.parts=mdn", "train.parts must be 'all', 'gaze' or 'policy'"),
+        ("train.parts=policy", "train.gaze_from must be the run or pretrained directory"),
+        ("train.gaze_from=/tmp", "train.gaze_from must be '' unless train.parts=policy"),
+        (
+            "train.parts=gaze,train.eval_every=10",
+            "train.eval_every must be 0 with train.parts=gaze",
+        ),
     ],
 )
 def test_train_config_checked_before_the_work(capsys, tmp_path, override, must):
@@ -377,10 +384,8 @@ def test_train_config_checked_before_the_work(capsys, tmp_path, override, must):
 
     smoke = os.path.join(ROOT, "experiments", "configs", "pick.py:smoke")
     wd = str(tmp_path / "w")
-    assert (
-        main_guard(train_cli.main, ["--config", smoke, f"--config.{override}", "--workdir", wd])
-        == 2
-    )
+    sets = [f"--config.{o}" for o in override.split(",")]
+    assert main_guard(train_cli.main, ["--config", smoke, *sets, "--workdir", wd]) == 2
     one_error_line(capsys, must)
     assert not os.path.exists(wd)
 
