@@ -290,8 +290,8 @@ case "${1:-core}" in
     tar czf "$final/steps_logs.tgz" -C "$w" logs eval/episodes.jsonl 2>/dev/null
     out=$final
     ;;
-  budget)  # the CPU learning scale's two budgets apart (train.parts, docs/TRAINING.md): 256 demos at
-          # 64 px; gaze networks and Transformer policies trained in separate runs, one GAZE:POLICY
+  budget)  # the CPU learning scale's two budgets apart (train.parts, docs/TRAINING.md): BUDGET_DEMOS
+          # (256) demos at 64 px; gaze networks and Transformer policies trained in separate runs, one GAZE:POLICY
           # step pair per BUDGET_PAIRS entry (each gaze network once; no training starts after
           # BUDGET_TRAIN_UNTIL s, nor the data rows after BUDGET_DATA_UNTIL s); the baseline's policy
           # on the first gaze network; then all of them closed loop on the 256 positions (seed 1000) in one process, and the train step's
@@ -299,8 +299,8 @@ case "${1:-core}" in
           # at a time. Back under $out: summary.txt, train_data.txt, budget_logs.tgz.
     final=$out; w=${BUDGET_WORK:-/tmp/budget}; out=$w/logs; mkdir -p "$out"
     export JAX_COMPILATION_CACHE_DIR=$w/jax_cache
-    run demos 120 python3 -m experiments.generate_demos --task pick --num 256 --image-size 64 --seed 0 \
-        --batch-size 256 --out "$w/pick.h5" --no-progress
+    run demos 120 python3 -m experiments.generate_demos --task pick --num "${BUDGET_DEMOS:-256}" --image-size 64 \
+        --seed 0 --batch-size 256 --out "$w/pick.h5" --no-progress
     cfg=(--config experiments/configs/pick.py:cpu,transformer --config.dataset.path="$w/pick.h5"
          --config.train.progress=False --config.train.eval_every=0)
     until=${BUDGET_TRAIN_UNTIL:-300}; first=; runs=()
@@ -315,9 +315,9 @@ case "${1:-core}" in
           --workdir "$w/transformer_g${g}_p$p"
       runs+=(--checkpoint "$w/transformer_g${g}_p$p")
       if [ ${#runs[@]} -eq 2 ]; then  # the baseline after the first pair
-        run "baseline_g${g}_p$p" 90 python3 -m experiments.train "${cfg[@]}" --config.model.name=baseline \
+        run "baseline_g${g}_p$p" 120 python3 -m experiments.train "${cfg[@]}" --config.model.name=baseline \
             --config.train.parts=policy --config.train.gaze_from="$w/gaze$g" --config.train.max_steps="$p" \
-            --config.train.max_seconds=60 --workdir "$w/baseline_g${g}_p$p"
+            --config.train.max_seconds=100 --workdir "$w/baseline_g${g}_p$p"
         runs+=(--checkpoint "$w/baseline_g${g}_p$p")
       fi
     done
