@@ -403,6 +403,13 @@ def test_one_call_full_pick_stages_and_resume_from(tmp_path):
     assert (
         cfg.train.batch_size_per_device * jax.device_count() == 512 and cfg.train.max_steps == 5000
     )
+    # the CPU scale: one gaze network of 6,000 steps, policies of the cpu config's 12,000 on it
+    cpu, unit = rp.SCALES["cpu"], rp.Unit("pick")
+    g = rp.gaze_config(cpu, unit, 0, str(tmp_path / "d.h5"))
+    pol = rp.policy_config(cpu, rp.Paths(str(tmp_path / "c"), unit), "baseline", 0)
+    assert (g.train.parts, g.train.max_steps, g.train.eval_every) == ("gaze", 6000, 0)
+    assert (pol.train.parts, pol.train.max_steps, pol.model.name) == ("policy", 12000, "baseline")
+    assert pol.train.gaze_from == str(tmp_path / "c" / "runs" / "pick" / "gaze_s0")
     with pytest.raises(rp.ReproduceError, match="--models"):
         rp.customise(sc, ["mlp"])
     with pytest.raises(rp.ReproduceError, match="KEY=VALUE"):

@@ -150,6 +150,8 @@ class Scale:
     demo_compression: str = "gzip"  # image chunks of the demo files (see demos.generate)
     seeds: tuple = SEEDS  # training seeds of every model (the paper: 0 and 1)
     models: tuple = ()  # the models trained (a subset of the paper's; () = all of them)
+    # overrides of the gaze network's run only (after train_overrides), e.g. a shorter schedule
+    gaze_overrides: dict = dataclasses.field(default_factory=dict)
     # the global batch of every training (0 = the config's per-device batch x devices): the
     # per-device batch becomes global_batch / devices (the paper: 64 per V100 x 8 = 512)
     global_batch: int = 0
@@ -220,6 +222,8 @@ SCALES = {
         eval_groups="shared",
         seeds=(0,),
         models=("transformer", "baseline"),
+        # the policies' 12,000 steps need a gaze network of 6,000 (docs/TRAINING.md, rung 12)
+        gaze_overrides={"train.max_steps": 6000},
         note="**CPU scale: evidence that the pipeline learns, not about the paper's claims.** "
         "{scale.num_demos[pick]} Pick demonstrations at {scale.image_size} px (paper 1,030 at 256), "
         "the paper's widths (three conv blocks on the crop) trained for the `cpu` config's steps "
@@ -532,12 +536,14 @@ def gaze_config(scale: Scale, unit: Unit, seed: int, data_path: str):
     batches as each model's, so its MDN is the one each model's joint run would have trained (the
     two networks have disjoint parameters, their own losses and RAdam's per-parameter steps; the
     MDN's init and the batch order depend on the seed only: tests/test_train.py checks the
-    identity). Trained once instead of once per model."""
+    identity). Trained once instead of once per model; ``scale.gaze_overrides`` may give it a
+    budget of its own."""
     from dail_jax.training.config import set_override
 
     cfg = train_config(scale, unit, models_for(unit.task, scale)[0], seed, data_path)
-    for k, v in (("train.parts", "gaze"), ("train.eval_every", "0"), ("train.best_by", "val_loss")):
-        set_override(cfg, k, v)
+    fixed = {"train.parts": "gaze", "train.eval_every": "0", "train.best_by": "val_loss"}
+    for k, v in {**scale.gaze_overrides, **fixed}.items():
+        set_override(cfg, k, str(v))
     return cfg
 
 

@@ -203,8 +203,11 @@ def apply_cpu(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
       16, 32, 64]): the 16 px crop then ends as a 2x2 map, as the paper's 64 px crop does after
       five; five stride-2 blocks left it 1x1 and the grasp short of alignment (docs/TRAINING.md,
       rung 8). The gaze MDN keeps the paper's five blocks (8x8 at 64 px).
-    * 6,000 steps at batch 64 (~33 epochs of 256 demonstrations; paper: epochs): at 3,000 the
-      orange, the second subtask, was under-trained (rung 11: 11 % vs 60 % at 6,000 on one H100).
+    * 12,000 steps at batch 64 (~66 epochs of 256 demonstrations; paper: epochs): the policy's
+      orange, the second subtask, is the last thing learnt (docs/TRAINING.md, rungs 11 and 12: on
+      the same 6,000-step gaze network, orange 57 % after 6,000 policy steps, 86 % after 12,000).
+      ``experiments.reproduce --scale cpu`` trains its one gaze network for 6,000 of them (its
+      closed-loop success fell with 3,000; rung 12), which halves that run's most expensive part.
     * Gaze augmentation of 1 px (``train.gaze_aug_px``; not in the paper): at 64 px the gaze
       MDN's error is 1-2 px (2-4 cm on the table), and a policy trained only on crops centred on
       the object missed its grasps (docs/TRAINING.md, "Why a policy fails").
@@ -216,9 +219,9 @@ def apply_cpu(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     c.optim.lr = 1e-3
     c.optim.schedule = "cosine"
     c.optim.warmup_steps = 100
-    c.train.max_steps = 6000
-    c.train.checkpoint_every = 600
-    c.train.eval_every = 1200
+    c.train.max_steps = 12000
+    c.train.checkpoint_every = 1200
+    c.train.eval_every = 2400
     c.train.eval_episodes = 32
     c.train.gaze_aug_px = 1.0
     return c

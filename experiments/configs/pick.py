@@ -12,11 +12,12 @@ Arg (comma list): ``smoke`` (64x64 images, 16x16 crop, tiny widths, synthetic da
 2 epochs: a few seconds of training on CPU after ~20 s of compiling), ``cpu`` (the CPU
 learning scale, dail_jax.training.config.apply_cpu: 64 px images of real demos from
 ``generate_demos --image-size 64``, 16 px crop with three conv blocks, the paper's widths
-otherwise, lr 1e-3 cosine, 6,000 steps, 1 px gaze augmentation, a closed-loop learning curve
-every 1,200 steps on 32 positions; ~35 min on two CPU cores (~3 steps/s and six curve points);
-expect the apple to rise from 0 after ~1,500 steps and the orange after ~3,000, and ~85 % /
-~56 % on 256 fresh positions at the end; numbers in docs/TRAINING.md) and/or a model name (transformer | baseline | baseline_gap; same as
---config.model.name=...).
+otherwise, lr 1e-3 cosine, 12,000 steps, 1 px gaze augmentation, a closed-loop learning curve
+every 2,400 steps on 32 positions; ``experiments.reproduce --scale cpu`` trains it as one
+6,000-step gaze network and 12,000-step policies (--config.train.parts); expect apple and orange to
+reach ~96 % / ~86 % on 256 fresh positions at the end (one run; the learning curve and the
+numbers in docs/TRAINING.md) and/or a model name (transformer |
+baseline | baseline_gap; same as --config.model.name=...).
 Real data: --config.dataset.path=data/pick (HDF5 episodes from dail_jax.data);
 without it the synthetic provider is used. Expect the policy loss to fall steadily
 and the gaze NLL to go negative as the MDN sharpens; paper hyper-parameters
