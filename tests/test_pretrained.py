@@ -26,9 +26,9 @@ def test_shipped_checkpoint_loads_and_succeeds():
         task, [run.Policy("model", "shipped", ck)], starts, seeds, progress=False
     )
     rates = {k: v["success_rate"] for k, v in res["models"][0]["subtasks"].items()}
-    # the shipped float16 copy picked the apple in 6 and the orange in 5 of these 8 episodes (29 and
-    # 22 of 32 on more of the same positions; docs/TRAINING.md); an untrained policy picks none.
-    assert rates["apple"] >= 0.5 and rates["orange"] >= 0.25, rates
+    # the shipped float16 copy picked the apple in 7 and the orange in 7 of these 8 episodes (31 and
+    # 26 of 32 on more of the same positions; docs/TRAINING.md); an untrained policy picks none.
+    assert rates["apple"] >= 0.75 and rates["orange"] >= 0.625, rates
     assert all(
         f["reason"] == "timeout" for f in res["models"][0]["failed_worlds"]
     )  # no broken worlds
