@@ -291,21 +291,22 @@ case "${1:-core}" in
     out=$final
     ;;
   budget)  # the CPU learning scale's two budgets apart (train.parts, docs/TRAINING.md): BUDGET_DEMOS
-          # (256) demos at 64 px; gaze networks and Transformer policies trained in separate runs, one GAZE:POLICY
-          # step pair per BUDGET_PAIRS entry (each gaze network once; no training starts after
-          # BUDGET_TRAIN_UNTIL s, nor the data rows after BUDGET_DATA_UNTIL s); the baseline's policy
-          # on the first gaze network; then all of them closed loop on the 256 positions (seed 1000) in one process, and the train step's
-          # samples/s at batch 512 (256 px) from the HDF5 loader and from device memory. One process
-          # at a time. Back under $out: summary.txt, train_data.txt, budget_logs.tgz.
+          # (256) demos at 64 px; gaze networks and Transformer policies trained in separate runs,
+          # one GAZE:POLICY step pair per BUDGET_PAIRS entry (each gaze network once; no training
+          # starts after BUDGET_TRAIN_UNTIL s, nor the data rows after BUDGET_DATA_UNTIL s); the
+          # baseline's policy after the first pair, on its gaze network; then all of them closed
+          # loop on the 256 positions (seed 1000) in one process, and the train step's samples/s at
+          # batch 512 (256 px) from the HDF5 loader and from device memory. One process at a time.
+          # Back under $out: summary.txt, train_data.txt, budget_logs.tgz.
     final=$out; w=${BUDGET_WORK:-/tmp/budget}; out=$w/logs; mkdir -p "$out"
     export JAX_COMPILATION_CACHE_DIR=$w/jax_cache
     run demos 120 python3 -m experiments.generate_demos --task pick --num "${BUDGET_DEMOS:-256}" --image-size 64 \
         --seed 0 --batch-size 256 --out "$w/pick.h5" --no-progress
     cfg=(--config experiments/configs/pick.py:cpu,transformer --config.dataset.path="$w/pick.h5"
          --config.train.progress=False --config.train.eval_every=0)
-    until=${BUDGET_TRAIN_UNTIL:-300}; first=; runs=()
+    until=${BUDGET_TRAIN_UNTIL:-300}; runs=()
     for pair in ${BUDGET_PAIRS:-6000:6000 6000:12000 12000:12000}; do
-      g=${pair%%:*}; p=${pair#*:}; first=${first:-$g}
+      g=${pair%%:*}; p=${pair#*:}
       [ "$SECONDS" -lt "$until" ] || break
       [ -f "$w/gaze$g/config.json" ] || run "gaze$g" 200 python3 -m experiments.train "${cfg[@]}" \
           --config.train.parts=gaze --config.train.max_steps="$g" --config.train.max_seconds=170 --workdir "$w/gaze$g"

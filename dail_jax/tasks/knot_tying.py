@@ -43,8 +43,8 @@ import ml_collections
 import numpy as np
 
 from dail_jax.sim import constants as C
-from dail_jax.tasks import KNOT_TYING_SUBTASKS
 from dail_jax.sim import kinematics as K
+from dail_jax.tasks import KNOT_TYING_SUBTASKS
 from dail_jax.tasks import base
 from dail_jax.tasks import gaze as gaze_lib
 from dail_jax.tasks import overrides

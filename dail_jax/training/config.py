@@ -26,6 +26,8 @@ from dail_jax.runtime import guard
 from dail_jax.tasks import task_names
 
 TASKS = task_names()
+# train.parts: the networks (params keys) a run trains; the others keep the params they start with
+PARTS = {"all": ("gaze", "policy"), "gaze": ("gaze",), "policy": ("policy",)}
 FULL_EPISODES = (
     "full"  # KnotTying config arg: one policy on full-episode demonstrations (every step)
 )
@@ -131,7 +133,7 @@ def base_config(task: str, dataset_name: str, mlp_hidden: int = 200) -> ml_colle
     # the optimiser starts anew. init_which: its best | latest checkpoint.
     c.train.init_from = ""
     c.train.init_which = "latest"
-    # Which networks the run trains (training.loop.PARTS): all = the gaze MDN and the policy in
+    # Which networks the run trains (PARTS): all = the gaze MDN and the policy in
     # one step (each on its own loss, as the paper's two networks); gaze = the MDN alone; policy =
     # the policy alone, with the MDN taken frozen from gaze_from (a run or pretrained directory
     # trained on the same demonstrations; its gaze_which checkpoint). The policy never sees the
@@ -401,7 +403,7 @@ def check_config(cfg: ml_collections.ConfigDict) -> None:
         "a training --workdir or a pretrained checkpoint directory",
     )
     parts = t.get("parts", "all")
-    need(parts in ("all", "gaze", "policy"), "train.parts", parts, "'all', 'gaze' or 'policy'")
+    need(parts in PARTS, "train.parts", parts, "'all', 'gaze' or 'policy'")
     need(
         t.get("gaze_which", "latest") in ("best", "latest"),
         "train.gaze_which",

@@ -48,6 +48,7 @@ from tensorboardX.summary import scalar as scalar_summary
 
 from dail_jax import io
 from dail_jax.training import losses
+from dail_jax.training.config import PARTS
 from dail_jax.data.loader import prefetch
 from dail_jax.runtime import quiet_loggers
 from dail_jax.models import get_model
@@ -58,9 +59,6 @@ from flax import traverse_util
 from tqdm import tqdm
 
 METRIC_KEYS = ("loss", "gaze_nll", "policy", "l2", "l1", "angular", "bce")
-# train.parts: the networks a run trains (the others keep the params they start with)
-PARTS = {"all": ("gaze", "policy"), "gaze": ("gaze",), "policy": ("policy",)}
-PARTS_NETWORKS = PARTS["all"]
 
 
 def trained_parts(cfg) -> tuple:
@@ -139,13 +137,15 @@ def make_optimizer(cfg, total_steps: int) -> optax.GradientTransformation:
     if o.grad_clip > 0:
         tx = optax.chain(optax.clip_by_global_norm(o.grad_clip), tx)
     trained = trained_parts(cfg)
-    if len(trained) == len(PARTS_NETWORKS):
+    if trained == PARTS["all"]:
         return tx
-    # the frozen network's updates are zero and it keeps no optimiser moments
-    labels = lambda params: {  # noqa: E731
-        k: jax.tree.map(lambda _: "train" if k in trained else "frozen", v)
-        for k, v in params.items()
-    }
+
+    def labels(params):  # the frozen network's updates are zero and it keeps no moments
+        return {
+            k: jax.tree.map(lambda _: "train" if k in trained else "frozen", v)
+            for k, v in params.items()
+        }
+
     return optax.multi_transform({"train": tx, "frozen": optax.set_to_zero()}, labels)
 
 
