@@ -638,6 +638,31 @@ def test_max_seconds_stops_with_a_checkpoint_and_resumes(tmp_path):
     assert train.run(smoke(**{"train.max_steps": 3}), wd)["step"] == 3  # continues from step 1
 
 
+def test_device_data_is_copied_once_per_train_data_and_freed_with_it():
+    par = train.Parallel.over(None)
+    data = open_train_data(smoke())
+    first = train.device_data(data, par)
+    assert train.device_data(data, par)[0] is first[0]  # the next run on the same data: no copy
+    other = open_train_data(smoke())
+    assert train.device_data(other, par)[0] is not first[0]
+    del other  # the TrainData's end frees the copy
+    assert train._ON_DEVICE == {}
+
+
+@pytest.mark.slow
+def test_val_every_validates_and_checkpoints_at_its_steps_not_at_epoch_ends(tmp_path):
+    wd = str(tmp_path / "run")
+    # smoke: 4 steps per epoch; validation (and its checkpoints) every 3 steps and at the last
+    over = {"train.max_steps": 7, "train.val_every": 3, "train.checkpoint_every": 100}
+    train.run(smoke(**over, **{"train.keep_latest": 10}), wd)
+    assert sorted(_scalars(os.path.join(wd, "tb"), "val/loss")) == [3, 6, 7]
+    assert _steps(os.path.join(wd, "checkpoints", "latest")) == [3, 6, 7]
+    _, meta = train.restore_checkpoint(wd, which="latest")
+    assert meta["epoch"] == 1 and np.isfinite(meta["val"]["loss"])  # step 7 is in epoch 1
+    with pytest.raises(ValueError, match="val_every"):
+        train.run(smoke(**{"train.val_every": -1}), str(tmp_path / "bad"))
+
+
 @pytest.mark.slow
 def test_resume_refuses_a_changed_config_before_restoring(tmp_path):
     """A different optim.lr on resume: one line naming it, checked before the restore; with

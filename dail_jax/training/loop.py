@@ -33,6 +33,7 @@ import signal
 import sys
 import threading
 import time
+import weakref
 from typing import Iterator
 
 import jax
@@ -456,9 +457,10 @@ def _config_json(cfg) -> dict:
 class Checkpoints:
     """Two orbax managers under ``workdir/checkpoints``.
 
-    ``latest``: every ``train.checkpoint_every`` steps and at each epoch end
-    (keeps ``train.keep_latest``) -> automatic resume. ``best``: at each epoch
-    end with its validation loss, keeps the single best. Each checkpoint holds
+    ``latest``: every ``train.checkpoint_every`` steps and at each validation
+    (``train.val_every``; keeps ``train.keep_latest``) -> automatic resume. ``best``: at each
+    validation with its loss (or at each learning-curve point with ``best_by=success``), keeps
+    the single best. Each checkpoint holds
     ``state`` (params, opt_state, step, rng, norm) and ``meta`` (JSON: config,
     dataset name and hash, norm stats, epoch, val metrics). Saving is
     synchronous and orbax commits by atomic rename, so a killed run leaves
@@ -675,6 +677,37 @@ def data_on_device(cfg, data: TrainData, par: "Parallel") -> bool:
     return limit is not None and need <= 0.5 * float(limit)
 
 
+# The training data last put in device memory, kept for the next run on the same TrainData
+# object in this process: the reproduce pipeline trains a gaze network and then each model's
+# policy on one dataset, which then is read from disk and copied to the device once, not per run
+# (at the paper's scale 9.6 GiB, ~25 s a copy on an H100). One entry; it goes with its TrainData.
+_ON_DEVICE: dict = {}
+
+
+def device_data(data: TrainData, par: "Parallel") -> tuple:
+    """(train arrays, val arrays or None) of ``data`` in device memory, reused while ``data`` is
+    the object last placed on these devices."""
+    key = (id(data), tuple(d.id for d in par.mesh.devices.flat))
+    ref = _ON_DEVICE.get("ref")
+    if _ON_DEVICE.get("key") == key and ref is not None and ref() is data:
+        return _ON_DEVICE["arrays"]
+    _ON_DEVICE.clear()  # the previous copy is freed before the next is made
+    t0 = time.perf_counter()
+    train_arrays = par.put_replicated(data.train.arrays())
+    val_arrays = par.put_replicated(data.val.arrays()) if data.val.num_steps > 0 else None
+    jax.block_until_ready(train_arrays)
+    gib = (data.train.nbytes(data.image_size) + data.val.nbytes(data.image_size)) / 2**30
+    log(f"training data in device memory: {gib:.2f} GiB in {time.perf_counter() - t0:.1f} s")
+    _ON_DEVICE.update(key=key, ref=weakref.ref(data), arrays=(train_arrays, val_arrays))
+    weakref.finalize(data, _forget_device_data, key)
+    return train_arrays, val_arrays
+
+
+def _forget_device_data(key) -> None:
+    if _ON_DEVICE.get("key") == key:
+        _ON_DEVICE.clear()
+
+
 def evaluate(
     eval_step, params, norm, data: TrainData, par: Parallel, per_device: int, arrays=None
 ) -> dict:
@@ -744,6 +777,7 @@ RESUME_MAY_CHANGE = (
     "train.progress",
     "train.log_every",
     "train.checkpoint_every",
+    "train.val_every",
     "train.keep_latest",
     "train.eval_every",
     "train.eval_episodes",
@@ -937,6 +971,11 @@ def run(
     if best_by not in ("val_loss", "success"):
         raise TrainConfigError(f"train.best_by must be val_loss or success, got {best_by!r}")
     eval_every = int(t.get("eval_every", 0))
+    val_every = int(t.get("val_every", 0))
+    if val_every < 0:
+        raise TrainConfigError(
+            f"train.val_every must be >= 0 (0 = every epoch end), got {val_every}"
+        )
     max_seconds = float(t.get("max_seconds", 0.0))
     if best_by == "success" and (eval_every <= 0 or closed_loop is None):
         raise TrainConfigError(
@@ -1031,12 +1070,7 @@ def run(
     order = (int(cfg.seed), step, spe, gbs, lbs, jax.process_index())
     dev_train = dev_val = None
     if on_device:
-        t0 = time.perf_counter()
-        dev_train = par.put_replicated(data.train.arrays())
-        dev_val = par.put_replicated(data.val.arrays()) if data.val.num_steps > 0 else None
-        jax.block_until_ready(dev_train)
-        gib = (data.train.nbytes(data.image_size) + data.val.nbytes(data.image_size)) / 2**30
-        log(f"training data in device memory: {gib:.2f} GiB in {time.perf_counter() - t0:.1f} s")
+        dev_train, dev_val = device_data(data, par)
         batches = (par.put_batch(rows) for rows in _train_rows(data, *order))
     else:
         batches = (
@@ -1108,10 +1142,11 @@ def run(
             out_of_time = max_seconds > 0 and time.perf_counter() - t_start > max_seconds
             final = step == total or out_of_time
             end_of_epoch = step % spe == 0
-            if step % t.log_every == 0 or end_of_epoch or final:
+            validate_now = (step % val_every == 0 or final) if val_every > 0 else end_of_epoch
+            if step % t.log_every == 0 or validate_now or final:
                 flush_logs()
-            if end_of_epoch:
-                epoch = step // spe - 1
+            if validate_now:
+                epoch = (step - 1) // spe  # this step's epoch (at an epoch end: the one ending)
                 val = None
                 if data.val.num_steps > 0:
                     val = evaluate(
