@@ -111,7 +111,11 @@ def base_config(task: str, dataset_name: str, mlp_hidden: int = 200) -> ml_colle
     c.train.num_epochs = 100  # our assumption: the paper gives no epoch count
     c.train.max_steps = 0  # stop after this many steps (0 = num_epochs decides)
     c.train.log_every = 50  # steps between host syncs (metrics, NaN check, TensorBoard)
-    c.train.checkpoint_every = 1000  # steps between "latest" checkpoints (also every epoch end)
+    c.train.checkpoint_every = 1000  # steps between "latest" checkpoints (also at each validation)
+    # Steps between validation passes, each with a "latest" checkpoint and (best_by=val_loss)
+    # a "best" one, and one at the last step; 0 = at every epoch end. On small datasets an
+    # epoch is a few hundred steps, and the pass and two checkpoint writes a second or two.
+    c.train.val_every = 0
     c.train.keep_latest = 2
     c.train.eval_batch_size_per_device = 64
     # Gradient accumulation: each optimiser step averages the gradients of this many batches of
@@ -214,6 +218,11 @@ def apply_cpu(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
       MDN's error is 1-2 px (2-4 cm on the table), and a policy trained only on crops centred on
       the object missed its grasps (docs/TRAINING.md, "Why a policy fails").
     * A closed-loop learning curve every ``eval_every`` steps on ``eval_episodes`` fixed positions.
+    * Validation (and its checkpoints) every 1,200 steps, not at each of the 182-step epochs'
+      ends: ten passes instead of 66 in a policy's run.
+    * The demonstrations in memory (``train.data_on_device=yes``: 0.15 GiB for 256 at 64 px),
+      batches gathered inside the jitted step: no loader thread competing with XLA for the two
+      cores.
     """
     c.dataset.image_size = 64
     c.model.crop_size = 16
@@ -223,6 +232,8 @@ def apply_cpu(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     c.optim.warmup_steps = 100
     c.train.max_steps = 12000
     c.train.checkpoint_every = 1200
+    c.train.val_every = 1200
+    c.train.data_on_device = "yes"
     c.train.eval_every = 2400
     c.train.eval_episodes = 32
     c.train.gaze_aug_px = 1.0
