@@ -557,6 +557,24 @@ def policy_config(scale: Scale, p: Paths, model: str, seed: int):
     return cfg
 
 
+# The training data of the unit being trained: its gaze network and each model's policy read
+# the same demonstrations, opened once (and, on an accelerator, put in its memory once: the
+# trainer keeps the copy of the TrainData object it last placed). One entry.
+_UNIT_DATA: dict = {}
+
+
+def unit_data(cfg):
+    """The TrainData of ``cfg.dataset``, shared by the runs of one unit while its file is unchanged."""
+    from dail_jax.training.data import open_train_data
+
+    st = os.stat(cfg.dataset.path) if cfg.dataset.path else None
+    key = (cfg.dataset.to_json(), st and (st.st_size, st.st_mtime_ns))
+    if _UNIT_DATA.get("key") != key:
+        _UNIT_DATA.clear()
+        _UNIT_DATA.update(key=key, data=open_train_data(cfg))
+    return _UNIT_DATA["data"]
+
+
 def _train(cfg, run_dir: str, p: Paths, progress: bool, done: str, extra: dict) -> dict:
     from dail_jax.evaluation.curve import learning_curve_hook
     from dail_jax.training import loop as train
@@ -566,7 +584,7 @@ def _train(cfg, run_dir: str, p: Paths, progress: bool, done: str, extra: dict) 
             cfg.train.progress = False
     t0 = time.perf_counter()
     hook = learning_curve_hook(cfg, run_dir, task=unit_task(p.unit), progress=progress)
-    summary = train.run(cfg, run_dir, closed_loop=hook)
+    summary = train.run(cfg, run_dir, data=unit_data(cfg), closed_loop=hook)
     info = {
         **extra,
         "parts": str(cfg.train.parts),
@@ -605,6 +623,7 @@ def stage_evaluate(
 ) -> dict:
     from dail_jax.evaluation import inputs, run
 
+    _UNIT_DATA.clear()  # the trainings' demonstrations (and their device copy) are not needed here
     task = unit_task(p.unit)
     ckpts = [inputs.load_checkpoint(p.run(m, s), p.unit.task, m) for m, s, _ in labels]
     n = int(scale.eval_episodes)
@@ -924,6 +943,10 @@ def build_report(
     train_info = {}
     for t in task_names:
         for u in units_for(t):
+            for s in scale.seeds:  # the gaze network each model of seed s trained its policy on
+                gaze_done = Paths(out, u).train_done(GAZE_RUN, s)
+                if os.path.exists(gaze_done):
+                    train_info[f"{u.key}/{GAZE_RUN}_s{s}"] = json.load(open(gaze_done))
             for m, s, label in labels_for(t, scale.seeds, scale):
                 info = json.load(open(Paths(out, u).train_done(m, s)))
                 info.setdefault("dataset_hash", _run_dataset_hash(Paths(out, u).run(m, s)))
@@ -959,6 +982,14 @@ def build_report(
         L += [
             "Training overrides of this run (after each model's config): "
             + ", ".join(f"`{k}={v}`" for k, v in scale.train_overrides.items())
+            + ".",
+            "",
+        ]
+    if scale.gaze_overrides:
+        L += [
+            "The gaze networks' runs (`train.parts=gaze`, one per seed, shared by its models), "
+            "after those: "
+            + ", ".join(f"`{k}={v}`" for k, v in scale.gaze_overrides.items())
             + ".",
             "",
         ]
@@ -1246,20 +1277,33 @@ def stages(scale: Scale, out: str, task_names, progress: bool, video: int = 0):
                 )
 
 
-def customise(
-    scale: Scale, models=None, seeds=None, train_sets=(), attention: bool = True
-) -> Scale:
-    """The scale with other models, seeds, or extra training overrides (``KEY=VALUE`` strings,
-    applied after the scale's own; they are part of the report's header); ``attention=False``
-    drops the attention stages (claim (d) then has no comparisons)."""
-    extra = {}
-    for kv in train_sets:
+def _key_values(flag: str, pairs) -> dict:
+    out = {}
+    for kv in pairs:
         k, sep, v = kv.partition("=")
         if not sep or not k:
-            raise ReproduceError(
-                f"--train-set expects KEY=VALUE (a training config field), got {kv!r}"
-            )
-        extra[k] = v
+            raise ReproduceError(f"{flag} expects KEY=VALUE (a training config field), got {kv!r}")
+        out[k] = v
+    return out
+
+
+def customise(
+    scale: Scale,
+    models=None,
+    seeds=None,
+    train_sets=(),
+    attention: bool = True,
+    gaze_sets=(),
+    eval_groups: str | None = None,
+) -> Scale:
+    """The scale with other models, seeds, or extra training overrides (``KEY=VALUE`` strings,
+    applied after the scale's own; they are part of the report's header); ``gaze_sets``: the
+    same for the gaze network's run only, after those; ``attention=False`` drops the attention
+    stages (claim (d) then has no comparisons); ``eval_groups``: shared | per_model."""
+    extra = _key_values("--train-set", train_sets)
+    gaze = _key_values("--gaze-set", gaze_sets)
+    if eval_groups not in (None, "shared", "per_model"):
+        raise ReproduceError(f"--eval-groups must be shared or per_model, got {eval_groups!r}")
     paper = models_for("pick")  # every model of the paper (Pick has all three)
     for m in models or ():
         if m not in paper:
@@ -1269,7 +1313,9 @@ def customise(
         models=tuple(models) if models else scale.models,
         seeds=tuple(int(x) for x in seeds) if seeds else scale.seeds,
         train_overrides={**scale.train_overrides, **extra},
+        gaze_overrides={**scale.gaze_overrides, **gaze},
         attention_episodes=scale.attention_episodes if attention else 0,
+        eval_groups=eval_groups or scale.eval_groups,
     )
 
 
@@ -1448,6 +1494,21 @@ def main(argv=None) -> int:
         "e.g. --train-set train.max_steps=5000",
     )
     p.add_argument(
+        "--gaze-set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="training config override for the gaze networks' runs only, after --train-set "
+        "(repeatable), e.g. --gaze-set train.max_steps=3000",
+    )
+    p.add_argument(
+        "--eval-groups",
+        default=None,
+        choices=("shared", "per_model"),
+        help="shared: one evaluation stage (one compiled program) per task for all its models; "
+        "per_model: one stage per model (default: the scale's; full: per_model)",
+    )
+    p.add_argument(
         "--no-attention", action="store_true", help="skip the attention stages (claim (d))"
     )
     p.add_argument(
@@ -1474,6 +1535,8 @@ def main(argv=None) -> int:
             split(a.seeds),
             a.train_set,
             attention=not a.no_attention,
+            gaze_sets=a.gaze_set,
+            eval_groups=a.eval_groups,
         )
         if a.resume_from:
             print(
