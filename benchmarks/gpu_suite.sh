@@ -340,5 +340,30 @@ PY
     tar czf "$final/budget_logs.tgz" -C "$w" logs eval/episodes.jsonl eval/results.json 2>/dev/null
     out=$final
     ;;
-  *) echo "unknown section $1 (core|tasks|all|mini|formats|short|camera_sweep|closed_loop|camera_demos|compile_options|compile|pick1|mem42|dagger|steps|budget)"; exit 2;;
+  pick_models)  # the paper-scale Pick experiment in one call: 1,030 demos at 256 px, ONE gaze network
+                # (PICK_GAZE_STEPS, 2,000; stopped by PICK_GAZE_S of wall), the three models' policies on it
+                # (PICK_POLICY_STEPS, 4,000, each stopped by PICK_POLICY_S; global batch 512, lr 1e-3 cosine,
+                # validation every 1,000 steps choosing "best"), the three on the same 1,024 positions (seed
+                # 1000) in one evaluation program, RESULTS.md. PICK_CURVE_EVERY=N adds a learning curve every N
+                # steps on 32 positions (seed 2000) that chooses "best" instead (~25 s a model: its compile).
+                # Back under $out: pick_models.txt (the log), pick_models_results.tgz (RESULTS.md/.json,
+                # figures, stage outputs, no checkpoints) and pick_models_pretrained.tgz (each model's
+                # evaluated checkpoint in float16, for experiments.evaluate / experiments.distraction).
+    w=${PICK_WORK:-/tmp/pick_models}
+    curve=(--train-set train.eval_every="${PICK_CURVE_EVERY:-0}")
+    [ "${PICK_CURVE_EVERY:-0}" -gt 0 ] && curve+=(--train-set train.eval_episodes=32 --train-set train.best_by=success)
+    run pick_models "${PICK_S:-560}" python3 -m experiments.reproduce --scale full --tasks pick --seeds 0 \
+        --no-attention --eval-groups shared --out "$w" --results "$w/RESULTS.md" --no-progress \
+        --train-set train.max_steps="${PICK_POLICY_STEPS:-4000}" --train-set train.max_seconds="${PICK_POLICY_S:-95}" \
+        --train-set optim.lr=1e-3 --train-set optim.schedule=cosine --train-set optim.warmup_steps=100 \
+        --train-set train.gaze_aug_px=4 --train-set train.val_every=1000 --train-set train.keep_latest=1 "${curve[@]}" \
+        --gaze-set train.max_steps="${PICK_GAZE_STEPS:-2000}" --gaze-set train.max_seconds="${PICK_GAZE_S:-135}"
+    (cd "$w" && tar czf "$out/pick_models_results.tgz" --exclude='*/checkpoints' --exclude=./data \
+        RESULTS.md RESULTS.json RESULTS_figures runs eval 2>/dev/null)
+    run pick_models_pretrained "${PICK_PRETRAINED_S:-30}" python3 -c "from experiments.make_pretrained import main
+for m in ('transformer', 'baseline', 'baseline_gap'):
+    main(['--run', f'$w/runs/pick/{m}_s0', '--out', f'$w/pretrained/{m}_s0', '--max-mb', '8'])"
+    [ -d "$w/pretrained" ] && tar czf "$out/pick_models_pretrained.tgz" -C "$w" pretrained
+    ;;
+  *) echo "unknown section $1 (core|tasks|all|mini|formats|short|camera_sweep|closed_loop|camera_demos|compile_options|compile|pick1|mem42|dagger|steps|budget|pick_models)"; exit 2;;
 esac
