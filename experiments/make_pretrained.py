@@ -1,6 +1,6 @@
 """Regenerate the shipped CPU-scale Pick checkpoint (assets/pretrained/, evaluated by `make run`).
 
-    python -m experiments.reproduce --scale cpu --out out/reproduce_cpu          # ~50 min on 2 CPU cores
+    python -m experiments.reproduce --scale cpu --out out/reproduce_cpu          # ~42 min on 2 CPU cores
     python -m experiments.make_pretrained --run out/reproduce_cpu/runs/pick/transformer_s0 \\
         --out assets/pretrained/pick_cpu_transformer
 
