@@ -352,15 +352,15 @@ PY
     w=${PICK_WORK:-/tmp/pick_models}
     curve=(--train-set train.eval_every="${PICK_CURVE_EVERY:-0}")
     [ "${PICK_CURVE_EVERY:-0}" -gt 0 ] && curve+=(--train-set train.eval_episodes=32 --train-set train.best_by=success)
-    run pick_models "${PICK_S:-560}" python3 -m experiments.reproduce --scale full --tasks pick --seeds 0 \
+    run pick_models "${PICK_S:-572}" python3 -m experiments.reproduce --scale full --tasks pick --seeds 0 \
         --no-attention --eval-groups shared --out "$w" --results "$w/RESULTS.md" --no-progress \
-        --train-set train.max_steps="${PICK_POLICY_STEPS:-4000}" --train-set train.max_seconds="${PICK_POLICY_S:-95}" \
+        --train-set train.max_steps="${PICK_POLICY_STEPS:-4000}" --train-set train.max_seconds="${PICK_POLICY_S:-100}" \
         --train-set optim.lr=1e-3 --train-set optim.schedule=cosine --train-set optim.warmup_steps=100 \
         --train-set train.gaze_aug_px=4 --train-set train.val_every=1000 --train-set train.keep_latest=1 "${curve[@]}" \
-        --gaze-set train.max_steps="${PICK_GAZE_STEPS:-2000}" --gaze-set train.max_seconds="${PICK_GAZE_S:-135}"
+        --gaze-set train.max_steps="${PICK_GAZE_STEPS:-2000}" --gaze-set train.max_seconds="${PICK_GAZE_S:-130}"
     (cd "$w" && tar czf "$out/pick_models_results.tgz" --exclude='*/checkpoints' --exclude=./data \
         RESULTS.md RESULTS.json RESULTS_figures runs eval 2>/dev/null)
-    run pick_models_pretrained "${PICK_PRETRAINED_S:-30}" python3 -c "from experiments.make_pretrained import main
+    run pick_models_pretrained "${PICK_PRETRAINED_S:-20}" python3 -c "from experiments.make_pretrained import main
 for m in ('transformer', 'baseline', 'baseline_gap'):
     main(['--run', f'$w/runs/pick/{m}_s0', '--out', f'$w/pretrained/{m}_s0', '--max-mb', '8'])"
     [ -d "$w/pretrained" ] && tar czf "$out/pick_models_pretrained.tgz" -C "$w" pretrained
