@@ -59,8 +59,6 @@ from dail_jax.training.data import TRAIN_KEYS, TrainData, epoch_order, open_trai
 from flax import traverse_util
 from tqdm import tqdm
 
-METRIC_KEYS = ("loss", "gaze_nll", "policy", "l2", "l1", "angular", "bce")
-
 
 def trained_parts(cfg) -> tuple:
     """The networks (``params`` keys) ``train.parts`` trains."""
