@@ -22,7 +22,15 @@ import numpy as np
 import pytest
 from tensorboardX.proto.event_pb2 import Event, SessionLog
 
-from dail_jax.training.config import ConfigError, parse_command_line
+from dail_jax import tasks
+from dail_jax.training.config import (
+    ConfigError,
+    load_config,
+    parse_command_line,
+    run_task,
+    run_task_config,
+    upgrade_config,
+)
 from dail_jax.models.pipeline import make_infer
 from dail_jax.training import loop as train
 from dail_jax.training.data import Split, open_train_data
@@ -451,6 +459,74 @@ def test_config_typo_gives_one_line_error_listing_keys():
         ]
     )
     assert cfg.optim.lr == 3e-4 and cfg.model.conv_channels == (4, 8) and extra == {"workdir": "/x"}
+
+
+def test_task_config_nests_in_the_run_config_and_takes_overrides():
+    """``--config.task.KEY=VALUE`` reaches the task the run's closed loop is built with; a typo
+    under task is the usual one-line error; KnotTying's subtask dataset sets the task's range."""
+    cfg, _ = parse_command_line(["--config", SMOKE, "--config.task.episode_steps=100"])
+    assert cfg.task.name == "pick" and cfg.task.episode_steps == 100
+    tcfg = run_task_config(cfg)
+    assert "name" not in tcfg and "name" in cfg.task  # a copy, without the name
+    default = tasks.default_config("pick")
+    default.episode_steps = 100
+    assert tcfg == default
+    task = run_task(cfg)
+    assert task.name == "pick" and task.config.episode_steps == 100
+    with pytest.raises(ConfigError) as e:
+        parse_command_line(["--config", SMOKE, "--config.task.episode_step=100"])
+    msg = str(e.value)
+    assert "\n" not in msg and "unknown config key 'task.episode_step'" in msg
+    assert "valid keys in task:" in msg and "episode_steps" in msg
+    with pytest.raises(ConfigError, match="bad value 'long' for task.episode_steps"):
+        parse_command_line(["--config", SMOKE, "--config.task.episode_steps=long"])
+    knot = load_config(os.path.join(ROOT, "experiments", "configs", "knot_tying.py:pull_out,smoke"))
+    assert knot.task.init_subtask == "pick_up"  # the run's subtask applies where the task is built
+    k = run_task_config(knot)
+    assert (k.init_subtask, k.last_subtask) == ("pull_out", "pull_out")
+    assert run_task_config(knot, subtask=False).init_subtask == "pick_up"
+
+
+def test_a_config_saved_with_the_task_as_a_string_upgrades_and_compares_equal():
+    """Checkpoints written before the task config nested hold ``"task": "pick"``: read, they are
+    the task's default config plus its name, and an unchanged config resumes with no change."""
+    now = json.loads(smoke().to_json_best_effort())
+    old = dict(now, task="pick")
+    assert upgrade_config(old)["task"] == now["task"] and upgrade_config(now) is now
+    assert train.config_changes(old, now) == []
+    cfg = train.config_from_meta({"config": old})
+    assert cfg == train.config_from_meta({"config": now}) and cfg.task.name == "pick"
+    assert run_task_config(cfg) == tasks.default_config("pick")
+    now["task"]["episode_steps"] = 60  # a task field the old run did not have is a change
+    assert train.config_changes(old, now) == ["task.episode_steps (110 -> 60)"]
+
+
+@pytest.mark.slow
+def test_a_run_saved_with_the_task_as_a_string_resumes_and_evaluates(tmp_path):
+    """A run directory of the older layout (checkpoint meta and config.json with ``"task":
+    "pick"``) resumes with the same config and loads for evaluation as before."""
+    from dail_jax.evaluation import inputs
+
+    wd = str(tmp_path / "run")
+    train.run(smoke(**{"train.max_steps": 2}), wd)
+    rewritten = 0
+    for root, _, files in os.walk(os.path.join(wd, "checkpoints")):
+        if os.path.basename(root) == "meta" and "metadata" in files:
+            path = os.path.join(root, "metadata")
+            meta = json.load(open(path))
+            meta["config"]["task"] = "pick"
+            json.dump(meta, open(path, "w"))
+            rewritten += 1
+    doc = json.load(open(os.path.join(wd, "config.json")))
+    json.dump(dict(doc, task="pick"), open(os.path.join(wd, "config.json"), "w"))
+    assert rewritten >= 1
+    _, meta = train.restore_checkpoint(wd, which="latest")
+    assert meta["config"]["task"] == "pick"
+    ck = inputs.load_checkpoint(wd, "pick", which="latest")
+    assert ck["config"].task.name == "pick"
+    assert run_task_config(ck["config"]) == tasks.default_config("pick")
+    s = train.run(smoke(**{"train.max_steps": 4}), wd)  # not refused as a changed config
+    assert s["step"] == 4 and not os.path.exists(os.path.join(wd, "config_changes.jsonl"))
 
 
 def test_cli_typo_exit_code_and_single_line():

@@ -40,6 +40,7 @@ from dail_jax.models import get_model
 from dail_jax.models.foveation import foveate
 from dail_jax.models.pipeline import denormalize_action, make_infer, normalize_state, to_float_image
 from dail_jax.sim import constants as C
+from dail_jax.training.config import task_name
 from dail_jax.training.loop import CheckpointError, config_from_meta, restore_checkpoint
 from dail_jax.models.transformer import ACTION_DIM, GRIPPER_DIM
 import importlib.metadata as md
@@ -394,7 +395,7 @@ def export_policy(
             "created_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(
                 timespec="seconds"
             ),
-            "task": str(config.task),
+            "task": task_name(config),
             "model": str(config.model.name),
             "payload": {
                 "format": fmt,

@@ -18,23 +18,19 @@ import numpy as np
 
 from dail_jax import io
 from dail_jax.evaluation import stats
-from dail_jax import tasks
 from dail_jax.evaluation import inputs
 from dail_jax.evaluation.core import Evaluator
 from dail_jax.evaluation.plots import PALETTE
+from dail_jax.training.config import run_task
 
 CURVE_JSON = "learning_curve.json"
 CURVE_PNG = "learning_curve.png"
 
 
 def curve_task(cfg):
-    """The task object a run's closed loop is scored with (KnotTying: the run's subtask alone)."""
-    tcfg = tasks.default_config(cfg.task)
-    sub = cfg.dataset.get("subtask")
-    if sub:
-        tcfg.init_subtask = sub
-        tcfg.last_subtask = sub
-    return tasks.get_task(cfg.task, tcfg)
+    """The task object a run's closed loop is scored with: the run's task config (KnotTying: the
+    run's subtask alone; ``config.run_task``)."""
+    return run_task(cfg)
 
 
 def learning_curve_hook(cfg, workdir: str, task=None, progress: bool = False):

@@ -13,6 +13,7 @@ from dail_jax.runtime import guard
 from dail_jax.data import open_dataset
 from dail_jax.evaluation import inputs, offline, replay, trace
 from dail_jax.evaluation.core import EvalError
+from dail_jax.training.config import task_name
 from dail_jax.training.data import open_train_data
 
 
@@ -234,8 +235,8 @@ def _trace(args) -> dict:
 def _task_of(run_dir: str) -> str:
     """The task a training run (config.json) or a pretrained copy (pretrained.json) was trained on."""
     for name, get in (
-        ("config.json", lambda d: d["task"]),
-        ("pretrained.json", lambda d: d["config"]["task"]),
+        ("config.json", task_name),
+        ("pretrained.json", lambda d: task_name(d["config"])),
     ):
         path = os.path.join(run_dir, name)
         if os.path.isfile(path):

@@ -28,7 +28,7 @@ from dail_jax.tasks import rollout as rollout_lib
 from dail_jax.data import DatasetError, open_dataset, split_episodes
 from dail_jax.models import STATE_DIM, get_model
 from dail_jax.training import loop as train
-from dail_jax.training.config import TASKS
+from dail_jax.training.config import TASKS, task_name as config_task
 
 
 # ---------------------------------------------------------------------------------- starts
@@ -218,10 +218,11 @@ def load_checkpoint(
         cfg = train.config_from_meta(meta)
     except Exception as e:
         raise EvalError(f"checkpoint {path} has no readable config in its metadata ({e})") from None
-    if cfg.get("task") != task_name:
+    trained_for = config_task(cfg)
+    if trained_for != task_name:
         raise EvalError(
-            f"checkpoint {path} was trained for task {cfg.get('task')!r}, not {task_name!r}; "
-            f"pass --task {cfg.get('task')} or another checkpoint"
+            f"checkpoint {path} was trained for task {trained_for!r}, not {task_name!r}; "
+            f"pass --task {trained_for} or another checkpoint"
         )
     if model is not None and cfg.model.name != model:
         raise EvalError(f"checkpoint {path} holds a {cfg.model.name!r} model, not {model!r}")

@@ -16,12 +16,14 @@ from __future__ import annotations
 
 import ast
 import importlib.util
+import json
 import os
 from typing import Sequence
 
 import ml_collections
 from ml_collections import config_dict
 from dail_jax.models import POLICY_NAMES
+from dail_jax import tasks
 from dail_jax.runtime import guard
 from dail_jax.tasks import task_names
 
@@ -41,7 +43,8 @@ def base_config(task: str, dataset_name: str, mlp_hidden: int = 200) -> ml_colle
     """Every field a run reads, with the paper's values where the paper gives one."""
     c = ml_collections.ConfigDict()
     c.seed = 0
-    c.task = task
+    # The task's own config (tasks.default_config) plus its name: --config.task.KEY=VALUE edits it.
+    c.task = task_section(task)
 
     c.dataset = ml_collections.ConfigDict()
     c.dataset.name = dataset_name
@@ -170,6 +173,50 @@ def base_config(task: str, dataset_name: str, mlp_hidden: int = 200) -> ml_colle
     c.train.eval_steps = 0  # control steps per episode (0 = the task's episode_steps)
     c.train.best_by = "val_loss"
     return c
+
+
+def task_section(name: str) -> ml_collections.ConfigDict:
+    """A run config's ``task`` section: the task's ``default_config()`` plus ``name``."""
+    c = tasks.default_config(name)
+    c.name = name
+    return c
+
+
+def upgrade_config(saved: dict) -> dict:
+    """A saved run config (JSON: checkpoint meta, config.json, pretrained.json) in today's layout.
+
+    Configs written before the task config nested in the run config hold ``"task": "<name>"``;
+    that string becomes the section ``base_config`` gives a new run, ``task_section(name)``, so an
+    old run loads, evaluates and resumes as it did (it ran with the task's default config)."""
+    if not isinstance(saved.get("task"), str):
+        return saved
+    section = json.loads(task_section(saved["task"]).to_json_best_effort())
+    return {**saved, "task": section}
+
+
+def task_name(cfg) -> str:
+    """The task name of a run config (a ConfigDict or its saved JSON, in either layout)."""
+    t = cfg["task"]
+    return t if isinstance(t, str) else t["name"]
+
+
+def run_task_config(cfg, subtask: bool = True) -> ml_collections.ConfigDict:
+    """The task config of a run config: its ``task`` section without ``name`` (a copy); with
+    ``subtask``, a KnotTying run's ``dataset.subtask`` as the task's range (init_subtask =
+    last_subtask = it): the episodes the run's demonstrations and learning curve cover."""
+    tcfg = cfg.task.copy_and_resolve_references()
+    tcfg.unlock()  # as tasks.default_config gives it
+    del tcfg["name"]
+    sub = cfg.dataset.get("subtask") if subtask else None
+    if sub:
+        tcfg.init_subtask = sub
+        tcfg.last_subtask = sub
+    return tcfg
+
+
+def run_task(cfg, subtask: bool = True):
+    """The task object of a run config (``run_task_config``; the one place it is built)."""
+    return tasks.get_task(cfg.task.name, run_task_config(cfg, subtask))
 
 
 def apply_smoke(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
@@ -372,6 +419,44 @@ def parse_command_line(argv: Sequence[str], extra: Sequence[str] = ("workdir",))
     for k, v in overrides:
         set_override(cfg, k, v)
     return cfg, extras
+
+
+def take_overrides(argv: Sequence[str], section: str = "task") -> tuple[list[str], list]:
+    """Split ``--config.<section>.KEY=VALUE`` (or ``--config.<section>.KEY VALUE``) out of an argv
+    for a tool whose other flags are argparse's (evaluate, generate_demos): (the other arguments,
+    [(dotted key, text)]) for ``set_override`` on a run config. Any other ``--config...`` flag is a
+    ConfigError (one line)."""
+    rest, found = [], []
+    args = list(argv)
+    i = 0
+    while i < len(args):
+        a = args[i]
+        name, eq, value = a[2:].partition("=") if a.startswith("--config") else ("", "", "")
+        if not name:
+            rest.append(a)
+        elif not name.startswith(f"config.{section}.") or name == f"config.{section}.":
+            raise ConfigError(
+                f"unknown flag --{name}; this tool takes only --config.{section}.KEY=VALUE overrides"
+            )
+        else:
+            if not eq:
+                if i + 1 >= len(args):
+                    raise ConfigError(f"{a} needs a value")
+                value = args[i + 1]
+                i += 1
+            found.append((name[len("config.") :], value))
+        i += 1
+    return rest, found
+
+
+def apply_overrides(cfg: ml_collections.ConfigDict, overrides) -> ml_collections.ConfigDict:
+    """A locked copy of ``cfg`` with ``overrides`` ([(dotted key, text)]) applied by
+    ``set_override`` (ConfigError, one line, on a typo or a bad value)."""
+    out = cfg.copy_and_resolve_references()
+    out.lock()
+    for k, v in overrides:
+        set_override(out, k, v)
+    return out
 
 
 def check_config(cfg: ml_collections.ConfigDict) -> None:

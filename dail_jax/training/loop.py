@@ -49,7 +49,7 @@ from tensorboardX.summary import scalar as scalar_summary
 
 from dail_jax import io
 from dail_jax.training import losses
-from dail_jax.training.config import PARTS
+from dail_jax.training.config import PARTS, upgrade_config
 from dail_jax.data.loader import prefetch
 from dail_jax.runtime import quiet_loggers
 from dail_jax.models import get_model
@@ -611,7 +611,8 @@ def load_pretrained(path: str):
 
 
 def config_from_meta(meta) -> ml_collections.ConfigDict:
-    """The run's config as saved in a checkpoint (lists turned back into tuples)."""
+    """The run's config as saved in a checkpoint (lists turned back into tuples; an older layout
+    upgraded by ``config.upgrade_config``)."""
 
     def fix(d):
         return {
@@ -619,7 +620,7 @@ def config_from_meta(meta) -> ml_collections.ConfigDict:
             for k, v in d.items()
         }
 
-    return ml_collections.ConfigDict(fix(meta["config"]))
+    return ml_collections.ConfigDict(fix(upgrade_config(meta["config"])))
 
 
 # ----------------------------------------------------------------------------- loop helpers
@@ -817,9 +818,10 @@ FIELDS_ADDED = {
 
 
 def config_changes(saved: dict, now: dict) -> list[str]:
-    """``key (saved -> now)`` for every config value a resume would change, RESUME_MAY_CHANGE aside."""
+    """``key (saved -> now)`` for every config value a resume would change, RESUME_MAY_CHANGE aside
+    (``saved`` in an older layout is upgraded first: ``config.upgrade_config``)."""
     b = _flat(now)
-    a = {**{k: v for k, v in FIELDS_ADDED.items() if k in b}, **_flat(saved)}
+    a = {**{k: v for k, v in FIELDS_ADDED.items() if k in b}, **_flat(upgrade_config(saved))}
     keys = sorted(k for k in set(a) | set(b) if k not in RESUME_MAY_CHANGE and a.get(k) != b.get(k))
     return [f"{k} ({a.get(k)!r} -> {b.get(k)!r})" for k in keys]
 
