@@ -239,7 +239,22 @@ def test_bad_inputs_give_one_line_errors(ckpts, capsys, tmp_path, monkeypatch):
     assert (
         "synthetic data" in msg and "--initial-positions random" in msg
     )  # no dataset to take positions from
+    msg = _one_line_error(
+        capsys,
+        ["--checkpoint", ckpts[0], "--task", "pick", "--config.task.episode_stps=6", "--out", out],
+    )
+    assert "unknown config key 'task.episode_stps'" in msg and "episode_steps" in msg
+    msg = _one_line_error(
+        capsys,
+        ["--checkpoint", ckpts[0], "--task", "pick", "--config.model.d_model=8", "--out", out],
+    )
+    assert "only --config.task.KEY=VALUE" in msg
     assert not os.path.exists(out)
+    # the checkpoint's task config, with --config.task overrides, is the one the episodes run with
+    cks = [inputs.load_checkpoint(c, "pick") for c in ckpts]
+    t = run.eval_task("pick", cks, [("task.episode_steps", "60"), ("task.idle.scale", "0")])
+    assert t.config.episode_steps == 60 and t.config.idle.scale == 0.0 and "name" not in t.config
+    assert run.eval_task("pick", cks).config == tasks.default_config("pick")
     # params that do not fit the checkpoint's own model config (e.g. another d_model)
     real = train.restore_checkpoint
 
@@ -252,6 +267,31 @@ def test_bad_inputs_give_one_line_errors(ckpts, capsys, tmp_path, monkeypatch):
     with pytest.raises(core.EvalError, match="does not match its model config") as e:
         inputs.load_checkpoint(ckpts[0], "pick")
     assert "\n" not in str(e.value)
+
+
+def test_cli_task_overrides_reach_the_task_the_episodes_run_with(tmp_path, monkeypatch, capsys):
+    """``--config.task.KEY=VALUE`` edits the task config before the evaluator is built (here the
+    scripted expert's: the task's default config)."""
+    seen = {}
+
+    def fake_evaluate(task, policies, starts, seeds, **kw):
+        seen["task"], seen["steps"] = task, kw["steps"]
+        raise core.EvalError("stop here")
+
+    monkeypatch.setattr(run, "evaluate", fake_evaluate)
+    argv = ["--task", "pick", "--policy", "expert", "--initial-positions", "random"]
+    argv += ["--num-episodes", "2", "--out", str(tmp_path / "o"), "--no-progress"]
+    assert (
+        run.main(argv + ["--config.task.episode_steps=60", "--config.task.x_range", "(0.4,0.5)"])
+        == 2
+    )
+    assert capsys.readouterr().err.strip() == "error: stop here"
+    cfg = seen["task"].config
+    assert cfg.episode_steps == 60 and cfg.x_range == (0.4, 0.5) and seen["steps"] is None
+    assert "name" not in cfg and cfg.apple_y == tasks.default_config("pick").apple_y
+    assert run.main(argv + ["--config.task.nosuch=1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "unknown config key 'task.nosuch'; valid keys in task:" in err[0]
 
 
 def test_cli_exit_code_subprocess(tmp_path):

@@ -9,8 +9,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
+import sys
 import time
 
+import ml_collections
 import numpy as np
 
 from dail_jax import io, tasks
@@ -25,6 +27,13 @@ from dail_jax.evaluation.core import (
     device_info,
     num_worlds,
     switch_values,
+)
+from dail_jax.training.config import (
+    apply_overrides,
+    run_task,
+    run_task_config,
+    take_overrides,
+    task_section,
 )
 
 
@@ -187,7 +196,11 @@ def build_parser() -> argparse.ArgumentParser:
         description="Closed-loop batched evaluation of policies on thousands of initial positions "
         "(one jitted scan per chunk of worlds, sharded over all local devices).",
         epilog="example: python -m experiments.evaluate --checkpoint runs/pick/transformer --task pick "
-        "--num-episodes 1024 --out results/pick_transformer/   (docs/EVALUATION.md)",
+        "--num-episodes 1024 --out results/pick_transformer/   (docs/EVALUATION.md). "
+        "--config.task.KEY=VALUE (repeatable) overrides a field of the task config the episodes "
+        "run with (the first checkpoint's; the task's default without one), e.g. "
+        "--config.task.episode_steps=60; KnotTying one subtask: --config.task.init_subtask=grasp "
+        "--config.task.last_subtask=grasp",
     )
     p.add_argument(
         "--checkpoint",
@@ -355,7 +368,28 @@ def cli_starts(
     return starts, seeds, [f"dataset:{int(i)}" for i in ids], ip
 
 
+def eval_task(task_name: str, ckpts: list, overrides=()):
+    """The task the episodes run with: the first checkpoint's task config (a run config's ``task``
+    section; the task's default config without a checkpoint) with ``overrides`` ([("task.KEY",
+    text)], ``--config.task.KEY=VALUE``) applied. The run's ``dataset.subtask`` is not applied
+    (a KnotTying subtask checkpoint runs the configured range; the overrides choose another)."""
+    root = (
+        ckpts[0]["config"]
+        if ckpts
+        else ml_collections.ConfigDict({"task": task_section(task_name)})
+    )
+    for ck in ckpts[1:]:
+        if run_task_config(ck["config"], False) != run_task_config(root, False):
+            print(
+                f"warning: {ck['path']} was trained with another {task_name} config than "
+                f"{ckpts[0]['path']}; every policy runs with the first's",
+                file=sys.stderr,
+            )
+    return run_task(apply_overrides(root, overrides), subtask=False)
+
+
 def run_cli(argv) -> dict:
+    argv, overrides = take_overrides(sys.argv[1:] if argv is None else argv, "task")
     args = build_parser().parse_args(argv)
     if args.video < 0:
         raise EvalError(f"--video must be >= 0, got {args.video}")
@@ -372,7 +406,7 @@ def run_cli(argv) -> dict:
             "--policy model needs at least one --checkpoint DIR (or use --policy expert|random|zero)"
         )
     ckpts = [inputs.load_checkpoint(c, args.task, args.model, args.which) for c in args.checkpoint]
-    task = tasks.get_task(args.task)
+    task = eval_task(args.task, ckpts, overrides)
     if args.policy == "model":
         policies = [Policy("model", lb, ck) for lb, ck in zip(_labels(args.checkpoint), ckpts)]
     else:
