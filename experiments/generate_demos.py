@@ -3,9 +3,14 @@
     python -m experiments.generate_demos --task pick --num 1030 --out data/pick.h5
     python -m experiments.generate_demos --task box_push --out data/box_push.h5 --video 4
     python -m experiments.generate_demos --task pick --num 2 --image-size 32 --batch-size 2 --out /tmp/p.h5
+    python -m experiments.generate_demos --task knot_tying --config.task.init_subtask=pull_out \
+        --config.task.last_subtask=pull_out --out data/knot_tying/pull_out.h5
 
+--config.task.KEY=VALUE (repeatable) overrides a field of the task's config, as in
+experiments.train (e.g. --config.task.episode_steps=100, --config.task.idle.scale=0); an
+unknown key is a one-line error naming the valid ones (--set KEY=VALUE: a deprecated alias).
 Defaults are the paper's counts (Pick 1,030; BoxPush 460; ChangeHands 256; KnotTying per
-subtask with --set init_subtask=X --set last_subtask=X: PickUp 1,858, Grasp 2,251,
+subtask with --config.task.init_subtask=X --config.task.last_subtask=X: PickUp 1,858, Grasp 2,251,
 PullOut 607, ReleaseAndPick 1,950; full episodes of all four, the training data of one
 KnotTying policy: 2,251, so each subtask has at least the paper's count). Worlds run --batch-size
 at a time in MJX (images rendered in the same jit); only episodes where every
@@ -16,11 +21,13 @@ On CPU use a small --image-size (e.g. 32-64) and --batch-size <= 64 (128 hung on
 from __future__ import annotations
 
 import argparse
-import ast
 import sys
+
+import ml_collections
 
 from dail_jax import tasks
 from dail_jax.data.hdf5 import COMPRESSIONS
+from dail_jax.training.config import ConfigError, apply_overrides, take_overrides
 
 
 def parse_args(argv=None):
@@ -80,8 +87,7 @@ def parse_args(argv=None):
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="override a top-level task config field, e.g. --set episode_steps=100 "
-        "(KnotTying per subtask: --set init_subtask=pull_out --set last_subtask=pull_out)",
+        help="deprecated: --config.task.KEY=VALUE",
     )
     p.add_argument(
         "--compression",
@@ -100,21 +106,31 @@ def main(argv=None) -> int:
     return guard(_main, argv)  # a bad value or path: one line, exit 2 (--debug: the traceback)
 
 
+def task_config(task: str, overrides, deprecated_set=()):
+    """The task's default config with ``--config.task.KEY=VALUE`` overrides ([("task.KEY", text)],
+    parsed by ``training.config.set_override``: a typo is the same one-line ConfigError as in
+    experiments.train) and the deprecated ``--set KEY=VALUE`` ones, which mean the same."""
+    if deprecated_set:
+        print("warning: --set is deprecated; use --config.task.KEY=VALUE", file=sys.stderr)
+    for kv in deprecated_set:
+        k, sep, v = kv.partition("=")
+        if not sep or not k:
+            raise ConfigError(f"--set expects KEY=VALUE, got {kv!r}; use --config.task.KEY=VALUE")
+        overrides = [*overrides, (f"task.{k}", v)]
+    root = ml_collections.ConfigDict({"task": tasks.default_config(task)})
+    cfg = apply_overrides(root, overrides).task
+    cfg.unlock()  # as tasks.default_config gives it
+    return cfg
+
+
 def _main(argv) -> int:
+    argv, overrides = take_overrides(argv, "task")
     args = parse_args(argv)
     from dail_jax.data import generate as demos  # heavy imports after --help
 
-    overrides = {}
-    for kv in args.set:
-        k, sep, v = kv.partition("=")
-        if not sep or not k:
-            print(f"error: --set expects KEY=VALUE, got '{kv}'", file=sys.stderr)
-            return 2
-        try:
-            overrides[k] = ast.literal_eval(v)
-        except (ValueError, SyntaxError):
-            overrides[k] = v  # a bare string such as pull_out
-    num = args.num if args.num is not None else tasks.paper_demo_count(args.task, overrides)
+    # an unknown --task: generate's own one-line error
+    cfg = task_config(args.task, overrides, args.set) if args.task in tasks.task_names() else None
+    num = args.num if args.num is not None else tasks.paper_demo_count(args.task, cfg)
     s = demos.generate(
         args.task,
         num,
@@ -127,7 +143,7 @@ def _main(argv) -> int:
         video=args.video,
         max_attempts=args.max_attempts,
         progress=not args.no_progress,
-        config_overrides=overrides,
+        task_config=cfg,
         compression=args.compression,
         force=args.force,
     )

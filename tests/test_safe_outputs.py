@@ -818,17 +818,16 @@ BAD_INPUT = {
             "{ws}/d.h5",
         ],
     ),
-    "generate_demos --set an unknown key": (
+    "generate_demos --config.task an unknown key": (
         2,
-        "unknown pick config key 'nosuch'",
+        "unknown config key 'task.nosuch'",
         [
             "experiments.generate_demos",
             "--task",
             "pick",
             "--num",
             "1",
-            "--set",
-            "nosuch=1",
+            "--config.task.nosuch=1",
             "--out",
             "{ws}/d.h5",
         ],

@@ -264,13 +264,17 @@ def test_generate_demos_bad_args_one_line(tmp_path, capsys):
         generate_demos.main(["--task", "pick", "--num", "0", "--out", str(tmp_path / "x.h5")]) == 2
     )
     assert "--num must be >= 1" in capsys.readouterr().err
-    assert (
-        generate_demos.main(
-            ["--task", "pick", "--set", "no_such_key=1", "--out", str(tmp_path / "x.h5")]
-        )
-        == 2
-    )
-    assert "unknown pick config key 'no_such_key'" in capsys.readouterr().err
+    out = ["--out", str(tmp_path / "x.h5")]
+    assert generate_demos.main(["--task", "pick", "--config.task.no_such_key=1"] + out) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "unknown config key 'task.no_such_key'; valid keys in task:" in err[0]
+    assert generate_demos.main(["--task", "pick", "--set", "no_such_key=1"] + out) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "warning: --set is deprecated; use --config.task.KEY=VALUE",
+        err[0],
+    ]
+    assert generate_demos.main(["--task", "pick", "--config.task.episode_steps=many"] + out) == 2
+    assert "bad value 'many' for task.episode_steps" in capsys.readouterr().err
     assert tasks.paper_demo_count("pick") == 1030
     assert (
         tasks.paper_demo_count(
@@ -282,6 +286,45 @@ def test_generate_demos_bad_args_one_line(tmp_path, capsys):
         tasks.paper_demo_count("knot_tying") == 2251
     )  # full episodes: each subtask at least the paper's count
     assert not os.path.exists(tmp_path / "x.h5")
+
+
+def test_generate_demos_task_overrides_reach_the_generator(tmp_path, monkeypatch, capsys):
+    """--config.task.KEY=VALUE (and the deprecated --set KEY=VALUE, the same thing) edit the task
+    config the demonstrations are generated with, nested fields too; the default count follows."""
+    from dail_jax.data import generate as demos
+    from experiments import generate_demos
+
+    seen = []
+
+    def fake_generate(task, num, out, **kw):
+        seen.append((task, num, kw["task_config"]))
+        raise demos.GenerateError("stop here")
+
+    monkeypatch.setattr(demos, "generate", fake_generate)
+    out = ["--out", str(tmp_path / "x.h5")]
+    assert (
+        generate_demos.main(
+            ["--task", "pick", "--config.task.episode_steps=100", "--config.task.idle.scale", "0"]
+            + out
+        )
+        == 2
+    )
+    task, num, cfg = seen[-1]
+    assert (task, num, cfg.episode_steps, cfg.idle.scale) == ("pick", 1030, 100, 0.0)
+    assert "name" not in cfg and cfg.x_range == tasks.default_config("pick").x_range
+    assert "warning" not in capsys.readouterr().err
+    knot = ["--task", "knot_tying"]
+    sub = ["--config.task.init_subtask=pull_out", "--config.task.last_subtask=pull_out"]
+    assert generate_demos.main(knot + sub + out) == 2
+    assert (
+        generate_demos.main(
+            knot + ["--set", "init_subtask=pull_out", "--set"] + ["last_subtask=pull_out"] + out
+        )
+        == 2
+    )
+    assert capsys.readouterr().err.count("warning: --set is deprecated") == 1
+    (_, n1, c1), (_, n2, c2) = seen[-2:]
+    assert n1 == n2 == 607 and c1 == c2 and (c1.init_subtask, c1.last_subtask) == ("pull_out",) * 2
 
 
 def test_base_helpers_shared_by_the_tasks(pick):

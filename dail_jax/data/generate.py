@@ -100,6 +100,7 @@ def generate(
     config_overrides: dict | None = None,
     compression: str = "gzip",
     force: bool = False,
+    task_config=None,
 ) -> Summary:
     """Roll out experts until `num` episodes are kept and write them to `out` (atomically).
 
@@ -107,6 +108,8 @@ def generate(
     faster to inflate), "none" (fastest to read when the file fits the page cache).
     An existing ``out`` is replaced only if it is a demonstration file (or empty), or with
     ``force`` (``check_out``; checked before anything is compiled).
+    ``task_config``: the task's config (default: ``tasks.default_config(task)``), which
+    ``config_overrides`` ({top-level key: value}) then edit.
     """
     _check(
         task in tasks_lib.task_names(),
@@ -132,7 +135,11 @@ def generate(
     except OSError as e:
         raise GenerateError(f"cannot create output directory {out_dir}: {e.strerror}") from None
 
-    cfg = tasks_lib.default_config(task)
+    cfg = (
+        tasks_lib.default_config(task)
+        if task_config is None
+        else task_config.copy_and_resolve_references()
+    )
     for k, v in (config_overrides or {}).items():
         _check(
             k in cfg,
