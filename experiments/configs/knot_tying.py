@@ -11,7 +11,7 @@ Run (a subtask dataset, or ``full`` for one policy on full-episode demonstration
 Arg (comma list): one subtask or ``full``, optionally ``smoke`` and/or a model name.
 The dataset name recorded in the checkpoint is ``knot_tying/<subtask>`` (``knot_tying/full``).
 Real data: --config.dataset.path=data/knot_tying/<subtask>.h5 (per subtask:
-``generate_demos --task knot_tying --set init_subtask=S --set last_subtask=S``), or a
+``generate_demos --task knot_tying --config.task.init_subtask=S --config.task.last_subtask=S``), or a
 full-episode file (``generate_demos --task knot_tying``, the default range: every step of all
 four subtasks, the union of the four subtask datasets); evaluate the ``full`` policy with
 ``evaluate --task knot_tying`` (full episodes from the initial layout, 235 steps).
