@@ -13,6 +13,7 @@ import pytest
 from dail_jax.reproduce import pipeline as rp
 from dail_jax.training import loop as train
 from dail_jax.evaluation import stats
+from dail_jax.training.config import run_task
 
 pytestmark = pytest.mark.slow  # every test here runs the pipeline (pyproject.toml's slow marker)
 
@@ -440,6 +441,10 @@ def test_knot_tying_one_policy_unit_and_its_claim(tmp_path):
     full = rp.Unit("knot_tying", rp.KNOT_FULL)
     assert rp.units_for("knot_tying")[-1] == full and full.task_overrides == {}
     assert rp.unit_task(full).config.init_subtask == "pick_up"
+    # a unit's run config builds the unit's task (its learning curve runs on it)
+    for u in rp.units_for("knot_tying") + rp.units_for("pick"):
+        ucfg = rp.train_config(scale, u, "transformer", 0, str(tmp_path / "k.h5"))
+        assert run_task(ucfg).config == rp.unit_task(u).config, u
     cfg = rp.train_config(scale, full, "baseline", 0, str(tmp_path / "k.h5"))
     assert (
         cfg.dataset.subtask is None

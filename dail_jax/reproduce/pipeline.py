@@ -583,7 +583,8 @@ def _train(cfg, run_dir: str, p: Paths, progress: bool, done: str, extra: dict) 
         with cfg.unlocked():
             cfg.train.progress = False
     t0 = time.perf_counter()
-    hook = learning_curve_hook(cfg, run_dir, task=unit_task(p.unit), progress=progress)
+    # the curve's task: the run config's (config.run_task), the unit's task (tests/test_reproduce.py)
+    hook = learning_curve_hook(cfg, run_dir, progress=progress)
     summary = train.run(cfg, run_dir, data=unit_data(cfg), closed_loop=hook)
     info = {
         **extra,
