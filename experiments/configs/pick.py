@@ -15,8 +15,8 @@ learning scale, dail_jax.training.config.apply_cpu: 64 px images of real demos f
 otherwise, lr 1e-3 cosine, 12,000 steps, 1 px gaze augmentation, a closed-loop learning curve
 every 2,400 steps on 32 positions; ``experiments.reproduce --scale cpu`` trains it as one
 6,000-step gaze network and 12,000-step policies (--config.train.parts); expect apple and orange to
-reach ~96 % / ~86 % on 256 fresh positions at the end (one run; the learning curve and the
-numbers in docs/TRAINING.md) and/or a model name (transformer |
+reach ~95 % / ~86-89 % on 256 fresh positions at the end (two runs; the learning curves and
+the numbers in docs/TRAINING.md) and/or a model name (transformer |
 baseline | baseline_gap; same as --config.model.name=...).
 Real data: --config.dataset.path=data/pick (HDF5 episodes from dail_jax.data);
 without it the synthetic provider is used. Expect the policy loss to fall steadily
