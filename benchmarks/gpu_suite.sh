@@ -345,7 +345,7 @@ PY
                 # (PICK_POLICY_STEPS, 4,000, each stopped by PICK_POLICY_S; global batch 512, lr 1e-3 cosine,
                 # validation every 1,000 steps choosing "best"), the three on the same 1,024 positions (seed
                 # 1000) in one evaluation program, RESULTS.md. PICK_CURVE_EVERY=N adds a learning curve every N
-                # steps on 32 positions (seed 2000) that chooses "best" instead (~25 s a model: its compile).
+                # steps on 32 positions (seed 2000) that chooses "best" instead (an estimated ~25 s a model, mostly its compile).
                 # Back under $out: pick_models.txt (the log), pick_models_results.tgz (RESULTS.md/.json,
                 # figures, stage outputs, no checkpoints) and pick_models_pretrained.tgz (each model's
                 # evaluated checkpoint in float16, for experiments.evaluate / experiments.distraction).

@@ -378,8 +378,9 @@ def eval_task(task_name: str, ckpts: list, overrides=()):
         if ckpts
         else ml_collections.ConfigDict({"task": task_section(task_name)})
     )
+    first = run_task_config(root, False)
     for ck in ckpts[1:]:
-        if run_task_config(ck["config"], False) != run_task_config(root, False):
+        if run_task_config(ck["config"], False) != first:
             print(
                 f"warning: {ck['path']} was trained with another {task_name} config than "
                 f"{ckpts[0]['path']}; every policy runs with the first's",

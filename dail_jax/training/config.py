@@ -380,6 +380,17 @@ def set_override(cfg: ml_collections.ConfigDict, dotted: str, text: str) -> None
         ) from None
 
 
+def _flag_value(args: list, i: int) -> tuple[str, str, int]:
+    """(name, value, index of the value's argument) of ``args[i]``: ``--name=value`` or
+    ``--name value``."""
+    name, eq, value = args[i][2:].partition("=")
+    if eq:
+        return name, value, i
+    if i + 1 >= len(args):
+        raise ConfigError(f"{args[i]} needs a value")
+    return name, args[i + 1], i + 1
+
+
 def parse_command_line(argv: Sequence[str], extra: Sequence[str] = ("workdir",)):
     """Parse ``--config SPEC``, ``--config.a.b=V`` (or ``--config.a.b V``) and ``--<extra> V``.
 
@@ -395,12 +406,7 @@ def parse_command_line(argv: Sequence[str], extra: Sequence[str] = ("workdir",))
                 f"unexpected argument {a!r}; use --config SPEC, --config.KEY=VALUE"
                 + "".join(f", --{e} VALUE" for e in extra)
             )
-        name, eq, value = a[2:].partition("=")
-        if not eq:
-            if i + 1 >= len(args):
-                raise ConfigError(f"{a} needs a value")
-            value = args[i + 1]
-            i += 1
+        name, value, i = _flag_value(args, i)
         if name == "config":
             spec = value
         elif name.startswith("config."):
@@ -430,20 +436,14 @@ def take_overrides(argv: Sequence[str], section: str = "task") -> tuple[list[str
     args = list(argv)
     i = 0
     while i < len(args):
-        a = args[i]
-        name, eq, value = a[2:].partition("=") if a.startswith("--config") else ("", "", "")
-        if not name:
-            rest.append(a)
-        elif not name.startswith(f"config.{section}.") or name == f"config.{section}.":
-            raise ConfigError(
-                f"unknown flag --{name}; this tool takes only --config.{section}.KEY=VALUE overrides"
-            )
+        if not args[i].startswith("--config"):
+            rest.append(args[i])
         else:
-            if not eq:
-                if i + 1 >= len(args):
-                    raise ConfigError(f"{a} needs a value")
-                value = args[i + 1]
-                i += 1
+            name, value, i = _flag_value(args, i)
+            if not name.startswith(f"config.{section}.") or name == f"config.{section}.":
+                raise ConfigError(
+                    f"unknown flag --{name}; this tool takes only --config.{section}.KEY=VALUE overrides"
+                )
             found.append((name[len("config.") :], value))
         i += 1
     return rest, found

@@ -686,9 +686,9 @@ _ON_DEVICE: dict = {}
 def device_data(data: TrainData, par: "Parallel") -> tuple:
     """(train arrays, val arrays or None) of ``data`` in device memory, reused while ``data`` is
     the object last placed on these devices."""
-    key = (id(data), tuple(d.id for d in par.mesh.devices.flat))
+    devices = tuple(d.id for d in par.mesh.devices.flat)
     ref = _ON_DEVICE.get("ref")
-    if _ON_DEVICE.get("key") == key and ref is not None and ref() is data:
+    if ref is not None and ref() is data and _ON_DEVICE["devices"] == devices:
         return _ON_DEVICE["arrays"]
     _ON_DEVICE.clear()  # the previous copy is freed before the next is made
     t0 = time.perf_counter()
@@ -697,13 +697,17 @@ def device_data(data: TrainData, par: "Parallel") -> tuple:
     jax.block_until_ready(train_arrays)
     gib = (data.train.nbytes(data.image_size) + data.val.nbytes(data.image_size)) / 2**30
     log(f"training data in device memory: {gib:.2f} GiB in {time.perf_counter() - t0:.1f} s")
-    _ON_DEVICE.update(key=key, ref=weakref.ref(data), arrays=(train_arrays, val_arrays))
-    weakref.finalize(data, _forget_device_data, key)
+    _ON_DEVICE.update(
+        ref=weakref.ref(data, _forget_device_data),
+        devices=devices,
+        arrays=(train_arrays, val_arrays),
+    )
     return train_arrays, val_arrays
 
 
-def _forget_device_data(key) -> None:
-    if _ON_DEVICE.get("key") == key:
+def _forget_device_data(ref) -> None:
+    """``data``'s weakref callback: its end frees its device copy (unless another replaced it)."""
+    if _ON_DEVICE.get("ref") is ref:
         _ON_DEVICE.clear()
 
 
