@@ -8,6 +8,7 @@ source is a runtime switch), the fake-override task, and the smoke model.
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -19,10 +20,12 @@ import pytest
 from dail_jax import tasks
 from dail_jax.training import loop as train
 from dail_jax.data import DatasetMeta, Episode, write_dataset
-from dail_jax.evaluation import core, inputs, report, run
+from dail_jax.analysis import collect
+from dail_jax.evaluation import core, dagger, distraction, inputs, report, run
 from dail_jax.sim import constants as C
 from dail_jax.tasks import knot_tying as knot_lib
 from dail_jax.tasks import pick as pick_lib
+from dail_jax.training.config import base_config
 
 from _helpers import ROOT, cpu_env, smoke
 
@@ -292,6 +295,45 @@ def test_cli_task_overrides_reach_the_task_the_episodes_run_with(tmp_path, monke
     assert run.main(argv + ["--config.task.nosuch=1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "unknown config key 'task.nosuch'; valid keys in task:" in err[0]
+
+
+@pytest.mark.parametrize("cli", ["distraction", "attention", "dagger"])
+def test_other_closed_loop_clis_take_task_overrides(cli, tmp_path, monkeypatch, capsys):
+    """experiments.distraction, .attention and .dagger run their closed loop with the checkpoint's
+    task config and ``--config.task.KEY=VALUE`` applied, as experiments.evaluate does; a typo is
+    one line naming the valid keys, before anything is compiled."""
+    cfg = base_config("pick", "pick")
+    cfg.task.episode_steps = 77  # the checkpoint's own task config, kept unless overridden
+    fake = {"path": str(tmp_path), "config": cfg, "dataset": {"path": None}, "step": 1}
+    seen = {}
+
+    def stop(task, *a, **kw):
+        seen["task"] = task
+        raise core.EvalError("stop here")
+
+    monkeypatch.setattr(inputs, "load_checkpoint", lambda *a, **kw: fake)
+    ck, out = ["--checkpoint", str(tmp_path)], ["--out", str(tmp_path / "o")]
+    if cli == "distraction":
+        monkeypatch.setattr(distraction, "sweep", stop)
+        main, argv = distraction.main, ["--task", "pick", "--num-episodes", "2"] + ck + out
+    elif cli == "attention":
+        monkeypatch.setattr(collect, "collect_closed_loop", stop)
+        argv = ["--task", "pick", "--initial-positions", "random", "--num-episodes", "2"]
+        main, argv = collect.main, argv + ck + out
+    else:
+        demos = str(tmp_path / "demos.h5")
+        monkeypatch.setattr(dagger, "is_dataset_file", lambda p: p == demos)
+        monkeypatch.setattr(dagger, "collect", stop)
+        main, argv = dagger.main, ["--task", "pick", "--demos", demos] + ck + out
+    assert main(argv + ["--config.task.x_range=(0.4,0.5)", "--config.task.idle.scale", "0"]) == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == "error: stop here"
+    t = seen["task"].config
+    assert t.x_range == (0.4, 0.5) and t.idle.scale == 0.0 and t.episode_steps == 77
+    shutil.rmtree(tmp_path / "o", ignore_errors=True)  # dagger's resumable iter_1/, begun
+    assert main(argv + ["--config.task.nosuch=1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "unknown config key 'task.nosuch'; valid keys in task:" in err[0]
+    assert not (tmp_path / "o").exists()
 
 
 def test_cli_exit_code_subprocess(tmp_path):

@@ -43,6 +43,7 @@ import dataclasses
 import json
 import math
 import os
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -50,10 +51,11 @@ import numpy as np
 from tqdm import tqdm
 
 from dail_jax.analysis import rollout as att
-from dail_jax import io, tasks
+from dail_jax import io
 from dail_jax.evaluation import inputs
 from dail_jax.evaluation.report import json_clean
-from dail_jax.evaluation.run import check_args, cli_starts, guarded_main
+from dail_jax.evaluation.run import check_args, cli_starts, eval_task, guarded_main
+from dail_jax.training.config import take_overrides
 from dail_jax.evaluation.core import EvalError, Evaluator, Starts, num_worlds, switch_values, take
 from dail_jax.models import get_model
 from dail_jax.models.pipeline import make_infer
@@ -554,7 +556,8 @@ def build_parser():
         description="Attention rollout of a Transformer policy per step, aggregated by subtask "
         "(attention.json + PNG figures like the paper's).",
         epilog="example: python -m experiments.attention --checkpoint runs/pick/transformer --task pick "
-        "--num-episodes 256 --out results/pick_attention",
+        "--num-episodes 256 --out results/pick_attention. --config.task.KEY=VALUE (repeatable) edits "
+        "the closed loop's task config (the checkpoint's), as in experiments.evaluate.",
     )
     p.add_argument(
         "--checkpoint", required=True, help="training run directory of a transformer model"
@@ -605,8 +608,14 @@ def build_parser():
 
 
 def run_cli(argv) -> dict:
+    argv, overrides = take_overrides(sys.argv[1:] if argv is None else argv, "task")
     args = build_parser().parse_args(argv)
     check_args(args, check_out)
+    if overrides and args.offline:
+        raise EvalError(
+            "--config.task.KEY=VALUE edits the closed loop's task; --offline replays a dataset, "
+            "so drop one of them"
+        )
     ckpt = inputs.load_checkpoint(args.checkpoint, args.task, "transformer", args.which)
     cfg = ckpt["config"]
     path = args.dataset or ckpt["dataset"]["path"]
@@ -621,7 +630,7 @@ def run_cli(argv) -> dict:
             args.task, ckpt, path, args.num_episodes, progress=progress, null_seed=args.null_seed
         )
     else:
-        task = tasks.get_task(args.task)
+        task = eval_task(args.task, [ckpt], overrides)
         starts, _, sources, _ = cli_starts(
             task,
             args.initial_positions,

@@ -27,6 +27,7 @@ import argparse
 import dataclasses
 import json
 import os
+import sys
 import time
 
 import jax
@@ -41,7 +42,8 @@ from dail_jax.evaluation.core import EvalError, Evaluator, run_recorded
 from dail_jax.runtime import guard
 from dail_jax.tasks import rollout as rollout_lib
 from dail_jax.training import loop as train_loop
-from dail_jax.training.config import check_config, set_override
+from dail_jax.training.config import check_config, set_override, take_overrides
+from dail_jax.evaluation.run import eval_task
 
 GENERATOR = "dail_jax.evaluation.dagger"
 
@@ -198,11 +200,16 @@ def dagger(
     steps: int | None = None,
     beta: float = 0.0,
     train_overrides: dict | None = None,
+    task_overrides=(),
     log=print,
 ) -> list[Iteration]:
     """``iterations`` DAgger rounds from the run (or pretrained checkpoint) ``checkpoint`` trained
-    on ``demos``; returns one ``Iteration`` per round. The last round's run is ``OUT/iter_K/run``."""
-    task = tasks.get_task(task_name)
+    on ``demos``; returns one ``Iteration`` per round. The last round's run is ``OUT/iter_K/run``.
+    The closed loop (policy and expert labels) runs the checkpoint's task config with
+    ``task_overrides`` ([("task.KEY", text)], ``--config.task.KEY=VALUE``) applied."""
+    task = eval_task(
+        task_name, [inputs.load_checkpoint(checkpoint, task_name, which="latest")], task_overrides
+    )
     overrides = dict(train_overrides or {})
     prev_run, prev_data = checkpoint, demos
     done = []
@@ -260,6 +267,9 @@ USAGE = """DAgger with the scripted expert: the policy drives, the expert labels
     python -m experiments.dagger --task pick --checkpoint runs/pick/t --demos data/pick.h5 \\
         --out runs/pick/dagger --iterations 2 --episodes 64 \\
         --train-set train.max_steps=1000 --train-set optim.lr=3e-4
+    # the closed loop with a longer episode (--config.task.KEY=VALUE, repeatable, as in evaluate)
+    python -m experiments.dagger --task pick --checkpoint runs/pick/t --demos data/pick.h5 \\
+        --out runs/pick/dagger_long --config.task.episode_steps=150
     # then evaluate the last round as any run
     python -m experiments.evaluate --checkpoint runs/pick/dagger/iter_2/run --task pick \\
         --which latest --initial-positions random --seed 1000 --num-episodes 256
@@ -322,6 +332,7 @@ def main(argv=None) -> int:
 
 
 def _main(argv) -> int:
+    argv, task_overrides = take_overrides(sys.argv[1:] if argv is None else argv, "task")
     a = build_parser().parse_args(argv)
     overrides = check_args(a)
     its = dagger(
@@ -335,6 +346,7 @@ def _main(argv) -> int:
         steps=a.steps,
         beta=a.beta,
         train_overrides=overrides,
+        task_overrides=task_overrides,
     )
     io.write_text(
         os.path.join(a.out, "dagger.json"),

@@ -27,16 +27,17 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 import time
 
 import numpy as np
 
 from dail_jax import io
 from dail_jax.evaluation import stats
-from dail_jax import tasks
 from dail_jax.evaluation import inputs
 from dail_jax.evaluation import plots, report
 from dail_jax.evaluation.core import EvalError, Evaluator, device_info
+from dail_jax.training.config import take_overrides
 from dail_jax.evaluation.run import (
     Policy,
     _evaluator_key,
@@ -44,6 +45,7 @@ from dail_jax.evaluation.run import (
     check_args,
     check_partner,
     cli_starts,
+    eval_task,
     guarded_main,
 )
 
@@ -356,7 +358,9 @@ def build_parser() -> argparse.ArgumentParser:
         "at K times the demonstrations' idle motion, the policy drives the working arm "
         "(docs/EVALUATION.md, 'Distraction').",
         epilog="example: python -m experiments.distraction --task pick --checkpoint runs/pick/transformer "
-        "--checkpoint runs/pick/baseline --scales 0,1,2,4 --num-episodes 1024 --seed 1000 --out results/distraction",
+        "--checkpoint runs/pick/baseline --scales 0,1,2,4 --num-episodes 1024 --seed 1000 --out results/distraction. "
+        "--config.task.KEY=VALUE (repeatable) edits the task config the episodes run with (the first "
+        "checkpoint's), as in experiments.evaluate, e.g. --config.task.episode_steps=150.",
     )
     p.add_argument(
         "--checkpoint",
@@ -404,12 +408,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run_cli(argv) -> dict:
+    argv, overrides = take_overrides(sys.argv[1:] if argv is None else argv, "task")
     args = build_parser().parse_args(argv)
     scales = parse_scales(args.scales)
     check_args(args, check_out=check_out)
     check_partner(args.task, True, scales)
     ckpts = [inputs.load_checkpoint(c, args.task, None, args.which) for c in args.checkpoint]
-    task = tasks.get_task(args.task)
+    task = eval_task(args.task, ckpts, overrides)
     policies = [Policy("model", lb, ck) for lb, ck in zip(_labels(args.checkpoint), ckpts)]
     starts, seeds, _, ip = cli_starts(
         task, "random", int(args.num_episodes), args.seed, None, 0, 0.0, ""
