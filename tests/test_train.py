@@ -29,6 +29,7 @@ from dail_jax.training.config import (
     parse_command_line,
     run_task,
     run_task_config,
+    task_config,
     upgrade_config,
 )
 from dail_jax.models.pipeline import make_infer
@@ -485,6 +486,36 @@ def test_task_config_nests_in_the_run_config_and_takes_overrides():
     k = run_task_config(knot)
     assert (k.init_subtask, k.last_subtask) == ("pull_out", "pull_out")
     assert run_task_config(knot, subtask=False).init_subtask == "pick_up"
+
+
+def test_task_config_files_set_the_papers_values_and_refuse_a_bad_arg_in_one_line():
+    """experiments/configs/<task>.py is the one source of a task's run config: the paper's MLP
+    width per task (200; KnotTying 400), the dataset name, a KnotTying run's subtask, the model and
+    the scale its arg chose (applied last); a bad arg is a one-line ConfigError."""
+    widths = {"pick": 200, "box_push": 200, "change_hands": 200}
+    for name, width in widths.items():
+        c = task_config(name)
+        assert (c.task.name, c.dataset.name, c.model.mlp_hidden) == (name, name, width)
+        assert c.model.name == "transformer" and c.dataset.image_size == 256
+    knot = task_config("knot_tying", "grasp,baseline")
+    assert knot.model.mlp_hidden == 400 and knot.model.name == "baseline"
+    assert (knot.dataset.name, knot.dataset.subtask) == ("knot_tying/grasp", "grasp")
+    full = task_config("knot_tying", "full")
+    assert full.dataset.name == "knot_tying/full" and full.dataset.subtask is None
+    cpu = task_config("pick", "cpu,baseline_gap")
+    assert cpu.dataset.image_size == 64 and cpu.model.name == "baseline_gap"
+    bad = {
+        "knot_tying": "needs exactly one dataset, e.g. knot_tying.py:pick_up",
+        "knot_tying:grasp,full": "needs exactly one dataset",
+        "pick:smoke,cpu": "pick one scale: smoke or cpu",
+        "pick:baseline,transformer": "pick one model, got baseline, transformer",
+        "pick:tiny": "unknown config argument 'tiny'; valid: smoke, cpu, transformer",
+    }
+    for spec, msg in bad.items():
+        name, _, arg = spec.partition(":")
+        with pytest.raises(ConfigError, match=msg) as e:
+            task_config(name, arg)
+        assert "\n" not in str(e.value)
 
 
 def test_a_config_saved_with_the_task_as_a_string_upgrades_and_compares_equal():

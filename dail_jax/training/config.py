@@ -15,6 +15,7 @@ message is one line naming the valid keys at that level.
 from __future__ import annotations
 
 import ast
+import dataclasses
 import importlib.util
 import json
 import os
@@ -32,6 +33,12 @@ TASKS = task_names()
 PARTS = {"all": ("gaze", "policy"), "gaze": ("gaze",), "policy": ("policy",)}
 FULL_EPISODES = (
     "full"  # KnotTying config arg: one policy on full-episode demonstrations (every step)
+)
+# experiments/configs/<task>.py: each task's run config (a checkout's; not part of the package)
+CONFIGS_DIR = os.path.join(
+    os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
+    "experiments",
+    "configs",
 )
 
 
@@ -548,40 +555,51 @@ def main_guard(fn, argv=None):
 # ----------------------------------------------------------------------------- task configs
 
 MODEL_ARGS = POLICY_NAMES
+SCALES = ("smoke", "cpu")  # apply_smoke, apply_cpu
 
 
-def task_config(
-    task: str, arg: str | None, mlp_hidden: int = 200, subtasks: Sequence[str] = ()
-) -> ml_collections.ConfigDict:
-    """Shared body of experiments/configs/<task>.py.
+@dataclasses.dataclass(frozen=True)
+class ConfigArg:
+    """What the ``:arg`` of ``experiments/configs/<task>.py:arg`` chose (``parse_config_arg``)."""
 
-    ``arg`` is a comma list of: ``smoke``, a model name (transformer, baseline,
-    baseline_gap) and, for knot tying, the subtask dataset (required).
-    """
-    datasets = tuple(subtasks) + ((FULL_EPISODES,) if subtasks else ())
-    allowed = ("smoke", "cpu") + MODEL_ARGS + datasets
-    parts = parse_arg(arg, allowed)
-    name = task
-    if subtasks:
-        chosen = [p for p in parts if p in datasets]
-        if len(chosen) != 1:
-            raise ConfigError(
-                f"{task} needs exactly one subtask dataset, e.g. {task}.py:{subtasks[0]}, or "
-                f"{task}.py:{FULL_EPISODES} (one policy on full episodes); valid: {', '.join(datasets)}"
-            )
-        name = f"{task}/{chosen[0]}"
-    c = base_config(task, name, mlp_hidden=mlp_hidden)
-    if subtasks and chosen[0] != FULL_EPISODES:
-        c.dataset.subtask = chosen[0]
+    scale: str | None  # smoke | cpu | None: the paper's scale
+    model: str | None  # a policy name | None: the config's (the Transformer)
+    dataset: str | None  # one of the task's datasets (KnotTying: a subtask or "full") | None
+
+
+def parse_config_arg(arg: str | None, task: str, datasets: Sequence[str] = ()) -> ConfigArg:
+    """A config file's ``arg``, a comma list of: a scale (``smoke`` | ``cpu``), a model name
+    (transformer | baseline | baseline_gap) and, for a task with ``datasets``, exactly one of them."""
+    parts = parse_arg(arg, SCALES + MODEL_ARGS + tuple(datasets))
+    scales = [p for p in parts if p in SCALES]
     models = [p for p in parts if p in MODEL_ARGS]
+    chosen = [p for p in parts if p in datasets]
+    if len(scales) > 1:
+        raise ConfigError(f"pick one scale: {' or '.join(SCALES)}")
     if len(models) > 1:
         raise ConfigError(f"pick one model, got {', '.join(models)}")
-    if models:
-        c.model.name = models[0]
-    if "smoke" in parts and "cpu" in parts:
-        raise ConfigError("pick one scale: smoke or cpu")
-    if "smoke" in parts:
+    if datasets and len(chosen) != 1:
+        raise ConfigError(
+            f"{task} needs exactly one dataset, e.g. {task}.py:{datasets[0]}; "
+            f"valid: {', '.join(datasets)}"
+        )
+    return ConfigArg(
+        scales[0] if scales else None, models[0] if models else None, chosen[0] if chosen else None
+    )
+
+
+def apply_config_arg(c: ml_collections.ConfigDict, a: ConfigArg) -> ml_collections.ConfigDict:
+    """The model and the scale a config file's ``arg`` chose, applied last (over the task's fields)."""
+    if a.model:
+        c.model.name = a.model
+    if a.scale == "smoke":
         apply_smoke(c)
-    if "cpu" in parts:
+    elif a.scale == "cpu":
         apply_cpu(c)
     return c
+
+
+def task_config(task: str, arg: str | None = None) -> ml_collections.ConfigDict:
+    """``experiments/configs/<task>.py:<arg>``'s config (for code outside the CLIs: benchmarks,
+    tests); the config files are the one source of each task's run config."""
+    return load_config(os.path.join(CONFIGS_DIR, f"{task}.py") + (f":{arg}" if arg else ""))

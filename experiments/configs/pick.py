@@ -1,31 +1,40 @@
-"""Pick (paper Table I: 1,030 demos): left arm picks the apple, right arm the orange.
+"""Pick (paper §IV-A, Table I): the left arm picks up the apple, then the right arm the orange.
 
 Run:
-    python -m experiments.train --config experiments/configs/pick.py --workdir runs/pick/transformer
-    python -m experiments.train --config experiments/configs/pick.py:baseline --workdir runs/pick/baseline
+    python -m experiments.generate_demos --task pick --num 1030 --out data/pick.h5
+    python -m experiments.train --config experiments/configs/pick.py \
+        --config.dataset.path=data/pick.h5 --workdir runs/pick/transformer
+    python -m experiments.train --config experiments/configs/pick.py:baseline \
+        --config.dataset.path=data/pick.h5 --workdir runs/pick/baseline
     python -m experiments.train --config experiments/configs/pick.py:smoke --workdir /tmp/pick_smoke
-
     python -m experiments.train --config experiments/configs/pick.py:cpu \
         --config.dataset.path=data/pick_cpu.h5 --workdir runs/pick_cpu/transformer
 
-Arg (comma list): ``smoke`` (64x64 images, 16x16 crop, tiny widths, synthetic data,
-2 epochs: a few seconds of training on CPU after ~20 s of compiling), ``cpu`` (the CPU
-learning scale, dail_jax.training.config.apply_cpu: 64 px images of real demos from
-``generate_demos --image-size 64``, 16 px crop with three conv blocks, the paper's widths
-otherwise, lr 1e-3 cosine, 12,000 steps, 1 px gaze augmentation, a closed-loop learning curve
-every 2,400 steps on 32 positions; ``experiments.reproduce --scale cpu`` trains it as one
-6,000-step gaze network and 12,000-step policies (--config.train.parts); expect apple and orange to
-reach ~95 % / ~86-89 % on 256 fresh positions at the end (two runs; the learning curves and
-the numbers in docs/TRAINING.md) and/or a model name (transformer |
-baseline | baseline_gap; same as --config.model.name=...).
-Real data: --config.dataset.path=data/pick (HDF5 episodes from dail_jax.data);
-without it the synthetic provider is used. Expect the policy loss to fall steadily
-and the gaze NLL to go negative as the MDN sharpens; paper hyper-parameters
-(RAdam, lr 1e-5, batch 64 per device, MLP hidden 200).
+Arg (comma list): a scale, ``smoke`` (64 px images, a 16 px crop, tiny widths, synthetic data
+without --config.dataset.path, 2 epochs: seconds of training on CPU after ~20 s of compiling) or
+``cpu`` (the CPU learning scale, ``dail_jax.training.config.apply_cpu``: 64 px images of
+``generate_demos --image-size 64``, 12,000 steps at lr 1e-3 cosine), and/or a model name
+(transformer | baseline | baseline_gap; the same as --config.model.name=...). Without a scale:
+the paper's (256 px, RAdam at lr 1e-5, batch 64); ``dail_jax.training.config.base_config`` holds
+every field with its paper value, and this file sets only what Pick changes.
+
+What to expect: the policy loss falls steadily and the gaze NLL goes negative as the MDN sharpens.
+At the ``cpu`` scale (``experiments.reproduce --scale cpu``: one 6,000-step gaze network and
+12,000-step policies) the Transformer reached apple ~95 % and orange ~86-89 % on 256 fresh
+positions, the baseline 87 % / 60 % (docs/TRAINING.md, docs/REPRODUCE.md).
+The task itself (sampler ranges, detectors, the scripted expert, the idle arm's motion) is
+``dail_jax/tasks/pick.py:default_config``, in ``c.task``: ``--config.task.KEY=VALUE`` edits it,
+e.g. --config.task.episode_steps=150.
 """
 
-from dail_jax.training.config import task_config
+from dail_jax.training import config as config_lib
 
 
 def get_config(arg=None):
-    return task_config("pick", arg, mlp_hidden=200)
+    a = config_lib.parse_config_arg(arg, "pick")
+    c = config_lib.base_config("pick", dataset_name="pick")
+    # §IV-A: "The size of the MLP hidden layer is 200 for Pick, BoxPush and ChangeHands".
+    c.model.mlp_hidden = 200
+    # Table I: 1,030 demonstrations (85.4 min) of the training set; §IV-A: split 90 / 10.
+    c.dataset.val_fraction = 0.1
+    return config_lib.apply_config_arg(c, a)
