@@ -1,7 +1,7 @@
 """DAgger (Ross et al. 2011) for the scripted experts: the policy drives, the expert labels.
 
 Behaviour cloning learns the demonstrations' states; closed loop the policy visits others (the
-learning ladder's trace, docs/TRAINING.md) and nothing tells it what to do there. Here the
+closed-loop trace, docs/TRAINING.md) and nothing tells it what to do there. Here the
 scripted expert labels every state the policy visits, as the trace asks it already, and the
 operator-gaze model gives the gaze label, so the closed loop's own frames become training data:
 

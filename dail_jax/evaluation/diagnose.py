@@ -1,4 +1,4 @@
-"""CLI of the learning ladder's diagnostics (``python -m experiments.diagnose``)."""
+"""CLI of the diagnostics of a failing policy (``python -m experiments.diagnose``)."""
 
 from __future__ import annotations
 
@@ -111,9 +111,8 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-MARKER = (
-    "diagnose"  # the key naming the rung in every --json this CLI writes (its overwrite marker)
-)
+# the key naming the diagnostic in every --json this CLI writes (its overwrite marker)
+MARKER = "diagnose"
 
 
 def _is_diagnose_json(path: str) -> bool:

@@ -1,4 +1,4 @@
-"""Open-loop errors of a checkpoint on its dataset's frames (rung 4 of the learning ladder).
+"""Open-loop errors of a checkpoint on its dataset's frames (docs/TRAINING.md, "Open-loop fit").
 
 Closed-loop success and open-loop error answer different questions: a policy can fit the
 validation frames well and still fail closed loop (its small errors take it to states the

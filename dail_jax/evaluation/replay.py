@@ -1,6 +1,6 @@
 """Label replay: recorded episodes re-run through the evaluator's action path.
 
-Rung (1) of the learning ladder (docs/TRAINING.md): if a policy that outputs exactly the
+The first check of docs/TRAINING.md's "Why a policy fails": if a policy that outputs exactly the
 recorded labels cannot redo the demonstrations, no trained model can, and the fault is in the
 conventions shared by the data and the evaluator (action layout, units, normalisation, gripper
 close), not in learning.

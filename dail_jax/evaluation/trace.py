@@ -1,11 +1,11 @@
 """Per-step trace of a checkpoint in closed loop, with the scripted expert asked at every state the
 policy visits (``python -m experiments.diagnose trace``).
 
-The learning ladder's open-loop rung says how well a policy fits the demonstrations' frames; this
-one says where, closed loop, it leaves them: for a few worlds it records each control step's arm
-states, the policy's action and close signals, its gaze and the operator gaze, the task's metrics
-(object heights, held flags), each subtask's condition at that step, latched and scored, and what
-the expert would command from the same state. ``summarize`` turns that into one line per world:
+The open-loop errors (``offline``) say how well a policy fits the demonstrations' frames; the
+trace says where, closed loop, it leaves them (docs/TRAINING.md, "Why a policy fails"): for a few
+worlds it records each control step's arm states, the policy's action and close signals, its gaze
+and the operator gaze, the task's metrics (object heights, held flags), each subtask's condition at
+that step, latched and scored, and what the expert would command from the same state. ``summarize`` turns that into one line per world:
 per subtask when the condition first held, when it was lost again, whether it counted and how far
 the policy's gaze was from the operator gaze before its grasp, and the first step at which
 the policy's close signal disagreed with the expert's; ``aggregate`` sums that over the worlds.

@@ -222,7 +222,7 @@ SCALES = {
         eval_groups="shared",
         seeds=(0,),
         models=("transformer", "baseline"),
-        # the policies' 12,000 steps need a gaze network of 6,000 (docs/TRAINING.md, rung 12)
+        # the policies' 12,000 steps need a gaze network of 6,000 (docs/TRAINING.md, "Two budgets")
         gaze_overrides={"train.max_steps": 6000},
         note="**CPU scale: evidence that the pipeline learns, not about the paper's claims.** "
         "{scale.num_demos[pick]} Pick demonstrations at {scale.image_size} px (paper 1,030 at 256), "

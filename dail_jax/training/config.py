@@ -261,16 +261,17 @@ def apply_cpu(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
       100 epochs): the paper's rate needs ~100x the steps; the decay lets the last steps settle.
     * Three conv blocks on the crop, ``model.conv_channels = (8, 16, 32)`` (paper: five, [8, 16,
       16, 32, 64]): the 16 px crop then ends as a 2x2 map, as the paper's 64 px crop does after
-      five; five stride-2 blocks left it 1x1 and the grasp short of alignment (docs/TRAINING.md,
-      rung 8). The gaze MDN keeps the paper's five blocks (8x8 at 64 px).
+      five; five stride-2 blocks leave it 1x1 and the grasp short of alignment (docs/TRAINING.md,
+      "Three conv blocks on the crop"). The gaze MDN keeps the paper's five blocks (8x8 at 64 px).
     * 12,000 steps at batch 64 (~66 epochs of 256 demonstrations; paper: epochs): the policy's
-      orange, the second subtask, is the last thing learnt (docs/TRAINING.md, rungs 11 and 12: on
-      the same 6,000-step gaze network, orange 57 % after 6,000 policy steps, 86 % after 12,000).
-      ``experiments.reproduce --scale cpu`` trains its one gaze network for 6,000 of them (its
-      closed-loop success fell with 3,000; rung 12), which halves that run's most expensive part.
+      orange, the second subtask, is the last thing learnt (docs/TRAINING.md, "Steps" and "Two
+      budgets": on the same 6,000-step gaze network, orange 57 % after 6,000 policy steps, 86 %
+      after 12,000). ``experiments.reproduce --scale cpu`` trains its one gaze network for 6,000 of
+      them (its closed-loop success falls with 3,000; "Two budgets"), which halves that run's most
+      expensive part.
     * Gaze augmentation of 1 px (``train.gaze_aug_px``; not in the paper): at 64 px the gaze
       MDN's error is 1-2 px (2-4 cm on the table), and a policy trained only on crops centred on
-      the object missed its grasps (docs/TRAINING.md, "Why a policy fails").
+      the object misses its grasps (docs/TRAINING.md, "Why a policy fails").
     * A closed-loop learning curve every ``eval_every`` steps on ``eval_episodes`` fixed positions.
     * Validation (and its checkpoints) every 1,200 steps, not at each of the 182-step epochs'
       ends: ten passes instead of 66 in a policy's run.
