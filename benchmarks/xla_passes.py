@@ -17,8 +17,9 @@ its own module, on a pool of threads), so a pass line belongs to the module its 
 started a pipeline for. The second table times each pipeline of the module by the clock, from its
 start line to the module's next pipeline on the same thread (the last one has no end and is not
 listed), with the module families compiled meanwhile: which candidates the autotuners compiled.
-On an H200 in session 13 the ``config-assigner`` pass, where XLA:GPU's GEMM and convolution
-autotuners run, was 6.5 of the evaluation loop's 9.5 s of HLO passes.
+On one H200 (2026-12-17; raw output in benchmarks/results/2026-12-17_h200_s13/) the
+``config-assigner`` pass, where XLA:GPU's GEMM and convolution autotuners run, was 6.5 of the
+evaluation loop's 9.5 s of HLO passes.
 """
 
 from __future__ import annotations
