@@ -481,6 +481,9 @@ def test_task_config_nests_in_the_run_config_and_takes_overrides():
     assert "valid keys in task:" in msg and "episode_steps" in msg
     with pytest.raises(ConfigError, match="bad value 'long' for task.episode_steps"):
         parse_command_line(["--config", SMOKE, "--config.task.episode_steps=long"])
+    with pytest.raises(ConfigError, match="task.name is the config's task .'pick'.; for another"):
+        parse_command_line(["--config", SMOKE, "--config.task.name=box_push"])
+    assert parse_command_line(["--config", SMOKE, "--config.task.name=pick"])[0].task.name == "pick"
     knot = load_config(os.path.join(ROOT, "experiments", "configs", "knot_tying.py:pull_out,smoke"))
     assert knot.task.init_subtask == "pick_up"  # the run's subtask applies where the task is built
     k = run_task_config(knot)

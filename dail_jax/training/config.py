@@ -376,6 +376,13 @@ def set_override(cfg: ml_collections.ConfigDict, dotted: str, text: str) -> None
         raise ConfigError(
             f"{dotted!r} is a section, not a field; set one of: {_valid_keys(node[leaf])}"
         )
+    if dotted == "task.name" and text != node[leaf]:
+        # the task section holds that task's fields; another name would run one task's config
+        # under another's name
+        raise ConfigError(
+            f"task.name is the config's task ({node[leaf]!r}); for another task use its config "
+            "file (--config experiments/configs/<task>.py) or --task"
+        )
     current = node[leaf]
     value = _parse_value(text, current)
     try:
