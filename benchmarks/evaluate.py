@@ -3,16 +3,38 @@
     python benchmarks/evaluate.py --cpu-worlds 256 --workers 16    # accelerator: paper config (256 px), N = 256, 1024, 4096, 300 steps
     python benchmarks/evaluate.py --sizes 8,16 --cpu-worlds ''     # CPU: the defaults there are N = 8, 16 and 5 steps
     python benchmarks/evaluate.py --smoke --sizes 4,16 --steps 5 --cpu-worlds 4,16 --cpu-steps 3   # 64 px smoke widths
+    python benchmarks/evaluate.py --no-full --cpu-worlds '' --parts mdn,crop_policy   # two parts alone
 
 JAX rows (the device JAX picks; random-init params: throughput does not depend on the weights):
   full      ``evaluation.core.Evaluator`` with policy 'model': render head_left -> gaze MDN ->
             foveate -> Transformer -> Cartesian controller -> physics -> detectors, one jitted
             lax.scan over ``--steps`` control steps, N worlds in one chunk.
-  physics   the same scan with only ``vmap(env.step)`` (IK + 20 MJX substeps), zero actions.
-  camera    the same scan with only ``render_batch`` of head_left, in the evaluator's chunks of
-            worlds (poses nudged per step so the render cannot be hoisted out of the loop).
-  policy    the same scan with only ``make_infer`` on N images (nudged per step likewise), in the
-            evaluator's chunks of ``policy_worlds`` worlds (``core.map_worlds``).
+The parts of that step, each timed alone in a scan of the same length (``_scan_time``), chosen
+with ``--parts`` (default all, in this order; ``--no-components`` = none). Each consumes inputs
+that change every step (nudged by 1e-7, or its own output fed back), so XLA cannot hoist it out
+of the loop:
+  camera        ``render_batch`` of head_left, in the evaluator's chunks of worlds (geom poses
+                nudged per step).
+  policy        ``make_infer`` (gaze MDN -> foveated crop -> policy) on N images (nudged per step
+                by the action), in the evaluator's chunks of ``policy_worlds`` worlds
+                (``core.map_worlds``): mdn + crop+policy.
+    mdn         the same call keeping only its gaze: the gaze MDN on the global images (+ the
+                state normalisation and the mixture's gaze); XLA drops the crop and policy as
+                dead code.
+    crop+policy the same call with ``gaze=`` given (fed back from the action each step), keeping
+                only the action: the foveated crop + the policy network; the MDN is dead code.
+  physics       ``vmap(env.step)`` with zero actions: controller + substeps.
+    controller  ``vmap(env.control)``: paper action -> TCP targets -> DLS IK -> actuator command
+                (qpos nudged per step, the command fed back as ctrl).
+    substeps    ``vmap(env.physics)`` with the command held: ``Env.substeps`` (the 20 MJX
+                substeps and the one that refreshes the derived fields) + ``Env.settle`` (the
+                non-finite check), what ``env.step`` runs after the controller.
+  detectors     ``vmap(task.update)``, what the evaluator's ``_settle`` runs per step: the
+                task's detectors, the success scoring and the expert's phase machine (the
+                env-state leaves it reads, found from its jaxpr, nudged per step).
+The leaves (camera, mdn, crop+policy, controller, substeps, detectors) cover the step but for
+the task's synthetic gaze and the arm states (Pick has no programmed override); policy and
+physics are their composites, timed as one program so the leaves can be checked against them.
 One table, one row per (path, N): compile s (lower + XLA compile; persistent cache OFF unless
 --cache, so the cold number), run s (one batch of N episodes of --steps steps, best of --reps
 for the parts), env-steps/s = N * steps / run s, episodes/min, "XLA MiB/w" = the compiled loop's
@@ -20,7 +42,10 @@ memory_analysis() (arguments + outputs + temporaries, what ``Evaluator.choose_ch
 per world, "XLA GiB" the same in all, "peak GiB" = the device's ``memory_stats()``
 peak_bytes_in_use after the row (the process's peak so far, so rows run in increasing N; "-"
 where the backend has no memory stats, e.g. the CPU), "share" = the part's run time as a share of
-the three parts' sum. A program that does not fit the device prints its XLA plan and "OOM".
+the sum of the leaf parts that ran (a composite stands in for its leaves where they did not all
+run; a share in brackets is not in the sum). A "check" line per N compares the leaves with their
+composite: run s, and XLA's flops (``cost_analysis``), which match where each part computes
+what it claims. A program that does not fit the device prints its XLA plan and "OOM".
 ``full+compile`` = compile + run of the full row.
 
 CPU peer (what one would otherwise write): one ``mujoco.MjData`` per world, split over worker
@@ -267,8 +292,19 @@ def _peak_bytes() -> float:
         return float("nan")
 
 
+def _xla_flops(compiled) -> float:
+    """XLA's cost analysis of a compiled program: its floating-point operations (NaN without one;
+    a loop's body counted as XLA's cost analysis counts it, so compare rows, not absolute values)."""
+    try:
+        c = compiled.cost_analysis()
+        c = c[0] if isinstance(c, (list, tuple)) else c
+        return float(c["flops"])
+    except Exception:
+        return float("nan")
+
+
 def _scan_time(fn, carry, steps, reps=2, options=None):
-    """(best run s, compile s, XLA bytes) of ``fn`` scanned ``steps`` times."""
+    """(best run s, compile s, XLA bytes, XLA flops) of ``fn`` scanned ``steps`` times."""
     import jax
 
     f = jax.jit(lambda c: jax.lax.scan(lambda c, _: (fn(c), None), c, None, length=steps)[0])
@@ -281,7 +317,88 @@ def _scan_time(fn, carry, steps, reps=2, options=None):
         t0 = time.perf_counter()
         jax.block_until_ready(comp(carry))
         best = min(best, time.perf_counter() - t0)
-    return best, c_s, _xla_bytes(comp)
+    return best, c_s, _xla_bytes(comp), _xla_flops(comp)
+
+
+def _read_leaves(fn, *args) -> list[bool]:
+    """Per leaf of ``args`` (flattened): does ``fn(*args)`` read it? From its jaxpr, as
+    ``Evaluator.lower_finish`` finds the carry leaves the metrics read."""
+    import jax
+    from dail_jax.evaluation.core import _JaxprVar
+
+    leaves, tree = jax.tree.flatten(args)
+    jaxpr = jax.make_jaxpr(lambda *xs: fn(*tree.unflatten(xs)))(*leaves).jaxpr
+    read = {v for e in jaxpr.eqns for v in e.invars if isinstance(v, _JaxprVar)}
+    read |= {v for v in jaxpr.outvars if isinstance(v, _JaxprVar)}
+    return [v in read for v in jaxpr.invars]
+
+
+def _nudge(tree, mask, eps=1e-7):
+    """``tree`` with ``eps`` added to its floating leaves where ``mask`` (per leaf) is set: a part
+    timed alone gets new inputs each step, so XLA cannot hoist it out of the loop."""
+    import jax
+    import jax.numpy as jnp
+
+    leaves, td = jax.tree.flatten(tree)
+    return td.unflatten(
+        [
+            x + jnp.asarray(eps, x.dtype) if m and jnp.issubdtype(x.dtype, jnp.floating) else x
+            for x, m in zip(leaves, mask)
+        ]
+    )
+
+
+# The parts timed alone, in the order of the control step. A composite (physics, policy) is its
+# leaves timed together; the share sums each stage of the step once (``_summed``).
+PARTS = (
+    "camera",
+    "policy",
+    "mdn",
+    "crop_policy",
+    "physics",
+    "controller",
+    "substeps",
+    "detectors",
+)
+COMPOSITES = {"policy": ("mdn", "crop_policy"), "physics": ("controller", "substeps")}
+LABELS = {
+    "camera": "  camera alone",
+    "policy": "  policy alone",
+    "mdn": "    mdn alone",
+    "crop_policy": "    crop+policy alone",
+    "physics": "  physics alone",
+    "controller": "    controller alone",
+    "substeps": "    substeps alone",
+    "detectors": "  detectors alone",
+}
+
+
+def parts_arg(s: str) -> list[str]:
+    """--parts: comma-separated PARTS ('crop+policy' = crop_policy), 'all', or '' for none."""
+    names = [x.strip().replace("+", "_") for x in s.split(",") if x.strip()]
+    if names == ["all"]:
+        return list(PARTS)
+    bad = [x for x in names if x not in PARTS]
+    if bad:
+        raise argparse.ArgumentTypeError(
+            f"unknown part(s) {', '.join(bad)}; valid: {', '.join(PARTS)}, all"
+        )
+    return [x for x in PARTS if x in names]
+
+
+def _summed(timed) -> list[str]:
+    """The parts whose run times the share sums: each stage of the step once, by its leaf rows
+    where all of them ran, else by its composite row, else by the leaves that ran."""
+    out = []
+    for stage in ("camera", "policy", "physics", "detectors"):
+        leaves = COMPOSITES.get(stage, ())
+        if leaves and all(k in timed for k in leaves):
+            out += leaves
+        elif stage in timed:
+            out.append(stage)
+        else:
+            out += [k for k in leaves if k in timed]
+    return out
 
 
 def main(argv=None) -> int:
@@ -314,7 +431,14 @@ def main(argv=None) -> int:
         "--workers", type=int, default=os.cpu_count() or 1, help="CPU peer worker processes"
     )
     p.add_argument(
-        "--no-components", action="store_true", help="skip the physics/camera/policy-alone rows"
+        "--parts",
+        type=parts_arg,
+        default=list(PARTS),
+        help="the parts timed alone, comma-separated: " + ", ".join(PARTS) + " (crop+policy is "
+        "accepted for crop_policy; default all; '' = none)",
+    )
+    p.add_argument(
+        "--no-components", action="store_true", help="skip the parts-alone rows (= --parts '')"
     )
     p.add_argument(
         "--no-full",
@@ -366,6 +490,8 @@ def main(argv=None) -> int:
         "default); --xla-option none=0 compiles with no options at all",
     )
     args = p.parse_args(argv)
+    if args.no_components:
+        args.parts = []
 
     if (
         args.cache
@@ -442,7 +568,7 @@ def main(argv=None) -> int:
     print(hdr, flush=True)
     cam, scene = ev.camera, ev.scene
 
-    def row(name, n, compile_s, run_s, mem=np.nan, share=None, note=""):
+    def row(name, n, compile_s, run_s, mem=np.nan, share=None, note="", bracket=False):
         ok = run_s is not None and np.isfinite(run_s)
         rate = lambda x: f"{x:,.0f}" if ok else "-"
         peak = _peak_bytes()
@@ -450,7 +576,8 @@ def main(argv=None) -> int:
             f"{name:<30}{n:>6}{compile_s:>11.1f}{(f'{run_s:.2f}' if ok else 'OOM'):>10}"
             f"{rate(n * args.steps / run_s if ok else 0):>13}{rate(n * 60 / run_s if ok else 0):>14}"
             f"{mem / n / 2**20:>11.2f}{mem / 2**30:>9.2f}{(f'{peak / 2**30:.2f}' if peak == peak else '-'):>10}"
-            f"{(f'{100 * share:.0f}%' if share is not None else ''):>7}{('   ' + note) if note else ''}",
+            f"{(f'({100 * share:.0f}%)' if bracket else f'{100 * share:.0f}%') if share is not None else '':>7}"
+            f"{('   ' + note) if note else ''}",
             flush=True,
         )
 
@@ -495,47 +622,117 @@ def main(argv=None) -> int:
             if out is not None and out["failed"].any():
                 print(f"  note: {int(out['failed'].sum())} worlds went non-finite")
             ev._compiled.pop(n, None)  # its executable's memory back before the next program
-        comp = {}  # part -> (run s, compile s, XLA bytes)
-        if not args.no_components:
-            s0, _ = jax.jit(jax.vmap(task.reset_from_init))(
+        comp = {}  # part -> (run s, compile s, XLA bytes, XLA flops)
+        want = set(args.parts)
+        if want:
+            s0, ts0 = jax.jit(jax.vmap(task.reset_from_init))(
                 jax.tree.map(jnp.asarray, starts.init), jax.random.split(jax.random.PRNGKey(0), n)
             )
-            zero_a, zero_c = jnp.zeros((n, 14)), jnp.zeros((n, 2))
-            comp["physics"] = _scan_time(
-                lambda s: jax.vmap(env.step)(s, zero_a, zero_c), s0, args.steps, args.reps, options
-            )
             d0 = s0.data
+            zero_a, zero_c = jnp.zeros((n, 14)), jnp.zeros((n, 2))
+            img0 = jax.random.uniform(jax.random.PRNGKey(2), (n, S, S, 3))
+            arm0 = jax.vmap(env.arm_states)(d0)
+            gaze0 = jax.random.uniform(jax.random.PRNGKey(3), (n, 2), minval=0.25, maxval=0.75)
+            scan = lambda fn, carry: _scan_time(fn, carry, args.steps, args.reps, options)
 
             def cam_step(c):
                 d, acc = c
                 d = d.replace(geom_xpos=d.geom_xpos + 1e-7)
                 img = render_lib.render_batch(cam, scene, d, ev.block_size, ev.render_worlds)[0]
+                assert img.shape[:3] == (n, S, S), img.shape
                 return d, acc + img[:, 0, 0, 0].astype(jnp.float32).sum()
 
-            comp["camera"] = _scan_time(
-                cam_step, (d0, jnp.zeros(())), args.steps, args.reps, options
-            )
-            img0 = jax.random.uniform(jax.random.PRNGKey(2), (n, S, S, 3))
-            arm0 = jax.vmap(env.arm_states)(d0)
-
-            def pol_step(c):
+            # policy, mdn, crop+policy: ``infer`` (the evaluator's function) in the evaluator's
+            # chunks of policy_worlds worlds (``core.map_worlds``); each row keeps only the output
+            # it claims, and XLA drops the rest as dead code (the check line compares their flops).
+            def pol_step(c):  # gaze MDN -> foveated crop -> policy
                 img, acc = c
 
                 def one(x):
                     im, a = x
                     return infer(params, im, a[:, :10], a[:, 10:], norm)["action"]
 
-                act = core.map_worlds(
-                    one, (img, arm0), ev.policy_worlds
-                )  # as the evaluator calls it
+                act = core.map_worlds(one, (img, arm0), ev.policy_worlds)
+                assert act.shape == (n, 14), act.shape
                 return jnp.clip(img + 1e-3 * act[:, :1, None, None], 0, 1), acc + act.sum()
 
-            comp["policy"] = _scan_time(
-                pol_step, (img0, jnp.zeros(())), args.steps, args.reps, options
-            )
-        tot = sum(v[0] for v in comp.values()) or np.nan
-        for k, (v, c_s, mem) in comp.items():
-            row(f"  {k} alone", n, c_s, v, mem, v / tot)
+            def mdn_step(c):  # the gaze MDN alone: its gaze, nothing downstream of it
+                img, acc = c
+
+                def one(x):
+                    im, a = x
+                    return infer(params, im, a[:, :10], a[:, 10:], norm)["gaze"]
+
+                g = core.map_worlds(one, (img, arm0), ev.policy_worlds)
+                assert g.shape == (n, 2), g.shape
+                return jnp.clip(img + 1e-3 * g[:, :1, None, None], 0, 1), acc + g.sum()
+
+            def crop_step(c):  # the crop at a given gaze + the policy: the MDN's output unused
+                img, gaze, acc = c
+
+                def one(x):
+                    im, a, g = x
+                    return infer(params, im, a[:, :10], a[:, 10:], norm, gaze=g)["action"]
+
+                act = core.map_worlds(one, (img, arm0, gaze), ev.policy_worlds)
+                assert act.shape == (n, 14), act.shape
+                return img, jnp.clip(gaze + 1e-3 * act[:, :2], 0, 1), acc + act.sum()
+
+            def ctl_step(d):  # the Cartesian controller (targets + DLS IK) that env.step runs first
+                d = d.replace(qpos=d.qpos + 1e-7)
+                ctrl = jax.vmap(env.control)(d, zero_a, zero_c)
+                assert ctrl.shape == d.ctrl.shape, (ctrl.shape, d.ctrl.shape)
+                return d.replace(ctrl=ctrl)
+
+            def sub_step(c):  # what env.step runs after the controller: substeps + settle
+                s, ctrl = c
+                s = jax.vmap(env.physics)(s, ctrl)
+                assert s.data.qpos.shape == d0.qpos.shape
+                return s, ctrl
+
+            det_reads = _read_leaves(jax.vmap(task.update), s0, ts0)[
+                : len(jax.tree.leaves(s0))
+            ]  # the env-state leaves the detectors read: the ones to nudge
+
+            def det_step(c):  # the task's per-step detectors + scoring + expert phase (_settle)
+                s, ts = c
+                s = _nudge(s, det_reads)
+                ts1 = jax.vmap(task.update)(s, ts)
+                assert jax.tree.structure(ts1) == jax.tree.structure(ts)
+                return s, ts1
+
+            steps_of = {
+                "camera": (cam_step, (d0, jnp.zeros(()))),
+                "policy": (pol_step, (img0, jnp.zeros(()))),
+                "mdn": (mdn_step, (img0, jnp.zeros(()))),
+                "crop_policy": (crop_step, (img0, gaze0, jnp.zeros(()))),
+                "physics": (lambda s: jax.vmap(env.step)(s, zero_a, zero_c), s0),
+                "controller": (ctl_step, d0),
+                "substeps": (
+                    sub_step,
+                    (s0, jax.jit(jax.vmap(env.control))(d0, zero_a, zero_c)),
+                ),
+                "detectors": (det_step, (s0, ts0)),
+            }
+            for k in PARTS:
+                if k in want:
+                    comp[k] = scan(*steps_of[k])
+        summed = _summed(comp)
+        tot = sum(comp[k][0] for k in summed) or np.nan
+        for k, (v, c_s, mem, _) in comp.items():
+            row(LABELS[k], n, c_s, v, mem, v / tot, bracket=k not in summed)
+        checks = []
+        for whole, leaves in COMPOSITES.items():
+            if whole in comp and all(k in comp for k in leaves):
+                t = sum(comp[k][0] for k in leaves)
+                fl = [comp[k][3] / 1e9 for k in (*leaves, whole)]
+                checks.append(
+                    f"{' + '.join(LABELS[k].strip()[:-6] for k in leaves)} = {t:.3g} s vs {whole} "
+                    f"{comp[whole][0]:.3g} s ({t / comp[whole][0] - 1:+.0%}); XLA GFLOP "
+                    f"{' + '.join(f'{x:.3g}' for x in fl[:-1])} = {sum(fl[:-1]):.3g} vs {fl[-1]:.3g}"
+                )
+        for c in checks:
+            print(f"  check: {c}", flush=True)
     for n in args.cpu_worlds or []:
         starts, _ = inputs.random_starts(task, 0, n)
         s0, _ = jax.jit(jax.vmap(task.reset_from_init))(
@@ -553,7 +750,10 @@ def main(argv=None) -> int:
         )
     print()
     print(
-        "JAX '... alone' rows: share = of the sum of the three parts timed alone. XLA MiB/w, XLA GiB: the loop's "
+        "JAX '... alone' rows: share = of the sum of the leaf parts that ran (camera, mdn, crop+policy, "
+        "controller, substeps, detectors; a composite, policy = mdn + crop+policy or physics = controller + "
+        "substeps, stands in for leaves of its own that did not run); a share in brackets is not in that sum. "
+        "check: the leaves' run s and XLA flops against their composite's. XLA MiB/w, XLA GiB: the loop's "
         "memory_analysis (arguments + outputs + temporaries); peak GiB: memory_stats peak_bytes_in_use so far. "
         "CPU peer: shares of its measured step time (camera + policy on the JAX CPU backend, physics in worker "
         "processes), times scaled from --cpu-steps to --steps."
