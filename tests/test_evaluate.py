@@ -640,6 +640,21 @@ def test_benchmark_xla_option_parsing(monkeypatch):
     assert bench.xla_option("a=FUSION,WHILE") == ("a", "FUSION,WHILE")
     with pytest.raises(Exception, match="KEY=VALUE"):
         bench.xla_option("no_equals_sign")
+    # --parts: names in the step's order, crop+policy spelt either way; the share sums each stage
+    # once (the leaves where all ran, else the composite)
+    assert bench.parts_arg("substeps,crop+policy,mdn") == ["mdn", "crop_policy", "substeps"]
+    assert bench.parts_arg("all") == list(bench.PARTS) and bench.parts_arg("") == []
+    with pytest.raises(Exception, match="unknown part.s. cam; valid: camera"):
+        bench.parts_arg("cam")
+    assert bench._summed(set(bench.PARTS)) == [
+        "camera",
+        "mdn",
+        "crop_policy",
+        "controller",
+        "substeps",
+        "detectors",
+    ]
+    assert bench._summed({"policy", "physics", "controller"}) == ["policy", "physics"]
 
 
 def test_gemm_shaped_dots_follow_xla_gpu_rule():
