@@ -1,4 +1,4 @@
-"""Shared, session-cached smoke artifacts for tests/test_export.py and tests/test_deploy.py.
+"""Shared, session-cached smoke artifacts for tests/deploy/test_export.py and tests/deploy/test_deploy.py.
 
 Exporting costs ~10 s (StableHLO) / ~20 s (ONNX) on this CPU, so each format is built once
 per pytest session under the session's base temp dir and reused by both test files.

@@ -326,6 +326,19 @@ def test_the_top_of_the_package_holds_only_the_base_and_the_subpackages():
     assert packages == {layer.split(".")[1] for _, ps in LAYERS[1:] for layer in ps}
 
 
+def test_the_tests_mirror_the_packages():
+    """tests/<subpackage>/test_*.py for each dail_jax subpackage's tests; only the whole-package
+    checks (layers, CLI hygiene, safe outputs) and the shared helpers sit at the top of tests/."""
+    tests = os.path.join(_root(), "tests")
+    top = os.path.join(_root(), "dail_jax")
+    packages = {f for f in os.listdir(top) if os.path.isfile(os.path.join(top, f, "__init__.py"))}
+    folders = {f for f in os.listdir(tests) if os.path.isdir(os.path.join(tests, f))}
+    folders -= {"__pycache__"}
+    assert folders <= packages, sorted(folders - packages)
+    at_top = sorted(f for f in os.listdir(tests) if f.startswith("test_") and f.endswith(".py"))
+    assert at_top == ["test_cli.py", "test_package.py", "test_safe_outputs.py"], at_top
+
+
 def test_the_old_top_level_names_still_import_with_a_warning():
     import importlib
 

@@ -6,7 +6,7 @@ standard library and numpy at module level, plus ONE inference backend on
 ``jax.export``) or ``onnxruntime`` (for an ONNX artifact). It never imports
 flax, optax, orbax, mujoco or any other dail_jax module, so a robot PC needs
 only ``numpy`` + ``jax`` or ``numpy`` + ``onnxruntime`` (checked by
-tests/test_deploy.py in a fresh interpreter).
+tests/deploy/test_deploy.py in a fresh interpreter).
 
 It is also the authority on the artifact format (docs/EXPORT.md): the format
 version, file names, input/output names and the integrity check live here and

@@ -535,7 +535,7 @@ def gaze_config(scale: Scale, unit: Unit, seed: int, data_path: str):
     """The gaze network's run of one seed (``train.parts=gaze``): the same config, data, seed and
     batches as each model's, so its MDN is the one each model's joint run would have trained (the
     two networks have disjoint parameters, their own losses and RAdam's per-parameter steps; the
-    MDN's init and the batch order depend on the seed only: tests/test_train.py checks the
+    MDN's init and the batch order depend on the seed only: tests/training/test_train.py checks the
     identity). Trained once instead of once per model; ``scale.gaze_overrides`` may give it a
     budget of its own."""
     from dail_jax.training.config import set_override
@@ -583,7 +583,7 @@ def _train(cfg, run_dir: str, p: Paths, progress: bool, done: str, extra: dict) 
         with cfg.unlocked():
             cfg.train.progress = False
     t0 = time.perf_counter()
-    # the curve's task: the run config's (config.run_task), the unit's task (tests/test_reproduce.py)
+    # the curve's task: the run config's (config.run_task), the unit's task (tests/reproduce/test_reproduce.py)
     hook = learning_curve_hook(cfg, run_dir, progress=progress)
     summary = train.run(cfg, run_dir, data=unit_data(cfg), closed_loop=hook)
     info = {

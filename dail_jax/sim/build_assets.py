@@ -2,7 +2,7 @@
 
 MJCF <include> cannot rename things, so the two arms need two files; they are
 generated from one template here so the arms can never drift apart.
-tests/test_kinematics.py checks the committed files equal this output.
+tests/sim/test_kinematics.py checks the committed files equal this output.
 
   python -m dail_jax.sim.build_assets
 """

@@ -79,7 +79,7 @@ TIMESTEP = 0.005
 SUBSTEPS = int(round(CONTROL_DT / TIMESTEP))
 
 # Home joint configuration (UR order) per arm: TCP pointing straight down,
-# HOME_TCP_POS[arm] in world (checked in tests/test_kinematics.py).
+# HOME_TCP_POS[arm] in world (checked in tests/sim/test_kinematics.py).
 HOME_TCP_POS = {
     "left": np.array([0.40, 0.20, TABLE_Z + 0.25]),
     "right": np.array([0.40, -0.20, TABLE_Z + 0.25]),

@@ -1,4 +1,4 @@
-"""A scripted two-arm fruit pick used by `make run`, tests/test_scene.py and the viewer.
+"""A scripted two-arm fruit pick used by `make run`, tests/sim/test_scene.py and the viewer.
 
 Not a task expert (those live in dail_jax/tasks/): a fixed open-loop schedule
 of absolute TCP targets -- above the fruit, down, close, lift -- that

@@ -16,7 +16,7 @@ Products with constants (the tree's matrices, quaternion tables, model rotations
 multiply-adds, not dots: inside a vmap a dot with a constant is a GEMM to XLA:GPU, autotuned shape
 by shape and possibly in TF32 at jax's default precision; the one einsum left is at
 ``precision=HIGHEST``.
-The results equal MJX's up to float32 rounding (tests/test_fast_mjx.py); Pick's
+The results equal MJX's up to float32 rounding (tests/sim/test_fast_mjx.py); Pick's
 ``vmap(mjx.step)`` is 5,688 operations.
 
 Covered: JAX-backend models in which every body has at most one joint (hinge, slide, ball or
@@ -652,7 +652,7 @@ _installed = False
 _install_lock = threading.Lock()
 
 # mujoco-mjx minor versions whose private stages (the names in _STAGES, their signatures and the
-# fields they write) tests/test_fast_mjx.py found equal to the ones here.
+# fields they write) tests/sim/test_fast_mjx.py found equal to the ones here.
 TESTED_MJX = ((4, 2),)
 
 

@@ -11,7 +11,7 @@ from mujoco import mjx
 
 from dail_jax.sim import render
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 PICK_XML = os.path.join(ROOT, "assets", "pick.xml")
 
 # Several primitive types on free bodies, a static table, a camera on a rotating arm, a fixed

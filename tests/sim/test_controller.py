@@ -10,7 +10,7 @@ from dail_jax.sim import controller as ctl
 from dail_jax.sim import kinematics as K
 from dail_jax.sim.env import Env
 
-B, T = 8, 30  # shared with tests/test_scene.py so the compiled rollout is reused
+B, T = 8, 30  # shared with tests/sim/test_scene.py so the compiled rollout is reused
 
 
 @pytest.mark.parametrize("arm", C.ARMS)

@@ -13,7 +13,7 @@ def test_generated_file_stores_executed_actions(tmp_path):
     from experiments import generate_demos
 
     p = str(tmp_path / "a.h5")
-    # the same arguments as tests/test_tasks.py's generator test, so the compiled rollout is cached
+    # the same arguments as tests/tasks/test_tasks.py's generator test, so the compiled rollout is cached
     args = [
         "--task",
         "pick",

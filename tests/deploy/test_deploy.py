@@ -15,7 +15,7 @@ from _export_artifacts import artifact
 from dail_jax.deploy import runtime as deploy
 from dail_jax.deploy.robot import LoopStats, Robot, run_loop
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from _helpers import ROOT
 
 
 def _copy(tmp_path, tmp_path_factory, fmt="stablehlo"):
@@ -162,7 +162,7 @@ print('JAX', 'jax' in sys.modules, 'ORT', 'onnxruntime' in sys.modules)
 """
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     out = subprocess.run(
-        [sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True, timeout=120
+        [sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120
     )
     assert out.returncode == 0, out.stderr[-2000:]
     lines = out.stdout.splitlines()

@@ -25,7 +25,8 @@ from dail_jax.data import (
 )
 from dail_jax.data.stats import NormStats
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from _helpers import ROOT
+
 H = W = 16
 NAMES = ("apple", "orange")
 

@@ -110,7 +110,7 @@ def test_substeps_physics_is_n_steps_and_poses_are_the_final_states(env):
     # step's state back: the physics must be that of n plain steps, and the poses those of the
     # final qpos (one substep stale would be off by ~velocity x 5 ms, far above the tolerance).
     # The plain steps are the env's own step function (sim.fast_mjx's, whose equality with
-    # mjx.step is tests/test_fast_mjx.py's), so this compares the restoring alone.
+    # mjx.step is tests/sim/test_fast_mjx.py's), so this compares the restoring alone.
     from mujoco import mjx
 
     m, n = env.mjx_model, env.config.substeps

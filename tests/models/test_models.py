@@ -14,9 +14,9 @@ from dail_jax.models.foveation import foveate
 from dail_jax.models.gaze_mdn import select_gaze
 from dail_jax.models.pipeline import make_infer
 
-CFG = os.path.join(
-    os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "experiments", "configs", ""
-)
+from _helpers import ROOT
+
+CFG = os.path.join(ROOT, "experiments", "configs", "")
 # Tests check values, not speed: skip XLA's slow backend passes (4x faster CPU compiles).
 FAST = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 TASK_SPECS = [

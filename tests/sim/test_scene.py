@@ -9,7 +9,7 @@ from dail_jax.sim import constants as C
 from dail_jax.sim import demo
 from dail_jax.sim.env import Env
 
-B, T = 8, 30  # same shapes as tests/test_controller.py: one compiled rollout for both
+B, T = 8, 30  # same shapes as tests/sim/test_controller.py: one compiled rollout for both
 LIFT = demo.LIFT
 
 
