@@ -6,7 +6,7 @@
     python benchmarks/xla_passes.py log.txt --module jit__program --top 40
 
 Why: on a GPU, XLA's HLO passes (which include the GEMM/convolution autotuners) were most of
-the evaluation loop's compile (11.5 of 15.8 s on an H200, benchmarks/results/2026-12-16_h200_s11/),
+the evaluation loop's compile (11.5 of 15.8 s on an H200, benchmarks/results/2026-12-16_h200_xla_passes/),
 and which pass dominates decides what to cut. XLA logs each pipeline (``Running HLO pass pipeline
 on module M: P``) and times nested pipelines and passes with the same ``HLO pass: NAME time:``
 line, so nested pipelines are left out of the sum (a naive total counts their passes twice).
@@ -17,7 +17,7 @@ its own module, on a pool of threads), so a pass line belongs to the module its 
 started a pipeline for. The second table times each pipeline of the module by the clock, from its
 start line to the module's next pipeline on the same thread (the last one has no end and is not
 listed), with the module families compiled meanwhile: which candidates the autotuners compiled.
-On one H200 (2026-12-17; raw output in benchmarks/results/2026-12-17_h200_s13/) the
+On one H200 (2026-12-17; raw output in benchmarks/results/2026-12-17_h200_xla_passes/) the
 ``config-assigner`` pass, where XLA:GPU's GEMM and convolution autotuners run, was 6.5 of the
 evaluation loop's 9.5 s of HLO passes.
 """
