@@ -12,7 +12,7 @@ random-init params, and prints ``compiled.memory_analysis()``: arguments, output
 ``--buffers K``, the K largest slices of XLA's buffer assignment with the shapes of the values
 that share each over the run (``--xla_dump_to``'s ``*memory-usage-report.txt``). Works on every
 backend; on the CPU the numbers are XLA:CPU's plan, which is not XLA:GPU's (fusion decides what
-is materialised), so the GPU run repeats it (``benchmarks/gpu_suite.sh mem42``).
+is materialised), so the GPU run repeats it (``benchmarks/gpu_suite.sh memory``).
 """
 
 from __future__ import annotations

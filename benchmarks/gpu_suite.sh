@@ -205,38 +205,38 @@ case "${1:-core}" in
     run sim 90 python3 benchmarks/sim.py --batch 4096 --control-steps 5 --cpu-worlds 4096 --threads 16
     run train 80 python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --no-full
     ;;
-  pick1)  # in one call: the full train step fed by the HDF5 loader vs from device memory
+  pick_transformer)  # in one call: the full train step fed by the HDF5 loader vs from device memory
           # (batch 64, 512), then the paper-scale Pick Transformer end to end (1,030 demos at 256 px,
           # global batch 512, a learning curve, 1,024 evaluation positions); back under $out: the logs,
           # the float16 pretrained copy, and the work directory without data (for --resume-from).
-          # PICK1_S: the reproduce row's limit; PICK1_ARGS: its extra arguments (--train-set ...,
+          # PICK_T_S: the reproduce row's limit; PICK_T_ARGS: its extra arguments (--train-set ...,
           # --models transformer,baseline --resume-from DIR: DIR = a previous call's work tarball unpacked).
-    run train_data "${PICK1_BENCH_S:-100}" python3 benchmarks/train.py --models transformer --no-torch --no-policy \
-        --no-full --data hdf5,device --data-batches "${PICK1_BENCH_BATCHES:-64,512}" --steps "${PICK1_BENCH_STEPS:-10}" --warmup 2
-    w=${PICK1_WORK:-/tmp/pick1}
+    run train_data "${PICK_T_BENCH_S:-100}" python3 benchmarks/train.py --models transformer --no-torch --no-policy \
+        --no-full --data hdf5,device --data-batches "${PICK_T_BENCH_BATCHES:-64,512}" --steps "${PICK_T_BENCH_STEPS:-10}" --warmup 2
+    w=${PICK_T_WORK:-/tmp/pick_transformer}
     # shellcheck disable=SC2086
-    run pick1 "${PICK1_S:-420}" python3 -m experiments.reproduce --scale full --tasks pick --models transformer \
-        --seeds 0 --no-attention --out "$w" --results "$w/RESULTS.md" --no-progress ${PICK1_ARGS:-}
-    run pick1_pretrained 60 python3 -m experiments.make_pretrained --run "$w/runs/pick/transformer_s0" \
+    run pick_transformer "${PICK_T_S:-420}" python3 -m experiments.reproduce --scale full --tasks pick --models transformer \
+        --seeds 0 --no-attention --out "$w" --results "$w/RESULTS.md" --no-progress ${PICK_T_ARGS:-}
+    run pick_transformer_pretrained 60 python3 -m experiments.make_pretrained --run "$w/runs/pick/transformer_s0" \
         --out "$w/pretrained" --results "$w/eval/pick/transformer/results.json" --max-mb 8
-    [ -d "$w/pretrained" ] && tar czf "$out/pick1_pretrained.tgz" -C "$w" pretrained
+    [ -d "$w/pretrained" ] && tar czf "$out/pick_transformer_pretrained.tgz" -C "$w" pretrained
     # the work directory for --resume-from: no data, no pretrained copy, no "best" (the latest suffices)
     (cd "$w" && tar czf - --exclude=./data --exclude=./pretrained --exclude='*/checkpoints/best' . | \
-        split -b 15m - "$out/pick1_work.tgz.part-")
+        split -b 15m - "$out/pick_transformer_work.tgz.part-")
     ;;
-  mem42)  # closed-loop memory in one call of <= 4 min: the Pick closed loop (256 px, MEM42_STEPS = 100
+  memory)  # closed-loop memory in one call of <= 4 min: the Pick closed loop (256 px, MEMORY_STEPS = 100
           # steps) at 1,024 and 4,096 worlds in one chunk each (compile, run, env-steps/s, XLA's plan per
           # world, memory_stats peak: does 4,096 fit one card?); the policy over all worlds at once
           # (--policy-worlds 0) at 1,024 on the same card; XLA's largest buffers of the
-          # 4,096-world loop; then the parts alone at 1,024 in what is left of MEM42_BUDGET.
-          # MEM42_*_S=0 skips a row.
-    st=${MEM42_STEPS:-100}
-    run evaluate_mem "${MEM42_FULL_S:-130}" python3 benchmarks/evaluate.py --sizes 1024,4096 --steps "$st" \
+          # 4,096-world loop; then the parts alone at 1,024 in what is left of MEMORY_BUDGET.
+          # MEMORY_*_S=0 skips a row.
+    st=${MEMORY_STEPS:-100}
+    run evaluate_mem "${MEMORY_FULL_S:-130}" python3 benchmarks/evaluate.py --sizes 1024,4096 --steps "$st" \
         --cpu-worlds '' --reps 1 --no-components
-    run evaluate_old "${MEM42_OLD_S:-45}" python3 benchmarks/evaluate.py --sizes 1024 --steps "$st" \
+    run evaluate_old "${MEMORY_OLD_S:-45}" python3 benchmarks/evaluate.py --sizes 1024 --steps "$st" \
         --cpu-worlds '' --reps 1 --no-components --policy-worlds 0
-    run eval_memory "${MEM42_BUF_S:-55}" python3 benchmarks/eval_memory.py --image 256 --worlds 4096 --steps "$st" --buffers 10
-    left=$(( ${MEM42_BUDGET:-235} - SECONDS ))
+    run eval_memory "${MEMORY_BUF_S:-55}" python3 benchmarks/eval_memory.py --image 256 --worlds 4096 --steps "$st" --buffers 10
+    left=$(( ${MEMORY_BUDGET:-235} - SECONDS ))
     [ "$left" -gt 20 ] && run evaluate_parts "$left" python3 benchmarks/evaluate.py --sizes 1024 --steps "$st" \
         --cpu-worlds '' --reps 1 --no-full
     ;;
@@ -365,5 +365,5 @@ for m in ('transformer', 'baseline', 'baseline_gap'):
     main(['--run', f'$w/runs/pick/{m}_s0', '--out', f'$w/pretrained/{m}_s0', '--max-mb', '8'])"
     [ -d "$w/pretrained" ] && tar czf "$out/pick_models_pretrained.tgz" -C "$w" pretrained
     ;;
-  *) echo "unknown section $1 (core|tasks|all|mini|formats|short|camera_sweep|closed_loop|camera_demos|compile_options|compile|pick1|mem42|dagger|steps|budget|pick_models)"; exit 2;;
+  *) echo "unknown section $1 (core|tasks|all|mini|formats|short|camera_sweep|closed_loop|camera_demos|compile_options|compile|pick_transformer|memory|dagger|steps|budget|pick_models)"; exit 2;;
 esac
