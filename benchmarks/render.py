@@ -70,7 +70,8 @@ def random_worlds(m: mujoco.MjModel, n: int, seed: int = 0) -> list[mujoco.MjDat
         d.qpos[:] = m.qpos0
         for j in range(m.njnt):
             a = m.jnt_qposadr[j]
-            if m.jnt_type[j] in (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE):
+            # int(): a numpy int is never `in` a tuple of mjtJoint members
+            if int(m.jnt_type[j]) in (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE):
                 lo, hi = m.jnt_range[j] if m.jnt_limited[j] else (-0.5, 0.5)
                 d.qpos[a] = rng.uniform(lo, hi)
             elif m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE:

@@ -316,7 +316,8 @@ def test_pick_scene_seg_matches_mj_ray():
         lo, hi = m.jnt_range[:, 0], m.jnt_range[:, 1]
         for j in range(m.njnt):
             adr = m.jnt_qposadr[j]
-            if m.jnt_type[j] in (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE):
+            # int(): a numpy int is never `in` a tuple of mjtJoint members
+            if int(m.jnt_type[j]) in (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE):
                 if m.jnt_limited[j]:
                     d.qpos[adr] = rng.uniform(lo[j], hi[j])
                 else:
