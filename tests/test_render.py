@@ -113,17 +113,25 @@ def agreement(m, d, seg, ref, ref_dist, rays):
     return same.mean(), (same | tie).mean()
 
 
-def test_seg_matches_mj_ray(model):
+# Tile culling on the test scene: its box and cylinder groups (2 geoms each) are cut to 1
+# candidate per 8x8 tile, up to 4 crowded tiles a world cast densely.
+CULL_TEST = dict(cull_tile=8, cull_k=1, cull_spill=4)
+
+
+@pytest.mark.parametrize("cull", [{}, CULL_TEST], ids=["dense", "culled"])
+def test_seg_matches_mj_ray(model, cull):
     m = model
-    scene = render.Scene.create(m)
+    scene = render.Scene.create(m, **cull)
     rng = np.random.default_rng(0)
     h, w = 24, 32
     cams = {name: render.Camera.create(m, name, h, w) for name in ("head", "fixed")}
     fn = jax.jit(render.render_seg, static_argnums=(3,))
-    agree, total, seen = 0, 0, set()
+    culled = jax.jit(lambda c, p: render._cull(c, scene, p)[2] if cull else True)
+    agree, total, seen, n_culled = 0, 0, set(), 0
     for k in range(8):
         d = random_state(m, rng)
         for name, cam in cams.items():
+            n_culled += not culled(cam, render.Poses.from_data(d))
             seg, dist = fn(cam, scene, render.Poses.from_data(d), 256)
             ref_seg, ref_dist, rays = mj_ray_image(m, d, cam.cam_id, h, w)
             seg, dist = np.asarray(seg), np.asarray(dist)
@@ -141,6 +149,8 @@ def test_seg_matches_mj_ray(model):
     types = {int(m.geom_type[g]) for g in seen if g >= 0}
     assert types == {0, 2, 3, 4, 5, 6}, types
     assert "ghost" not in names and "hidden" not in names
+    if cull:  # most images went through the culled caster, not its dense fallback
+        assert scene.culled_groups and n_culled >= 12, n_culled
 
 
 def test_camera_convention(model):
@@ -304,26 +314,34 @@ def test_bad_input(model):
         render.Scene.create(model, geomgroup=(1, 1))
 
 
-def test_pick_scene_seg_matches_mj_ray():
-    m = mujoco.MjModel.from_xml_path(PICK_XML)
-    scene = render.Scene.create(m)
-    cam = render.Camera.create(m, "head_left", 32, 32)
-    rng = np.random.default_rng(2)
-    fn = jax.jit(render.render_seg)
-    exact, tie_aware = [], []
-    for _ in range(3):
+def _pick_states(m, rng, n):
+    """``n`` random joint states of the Pick scene after kinematics + camlight."""
+    out = []
+    for _ in range(n):
         d = mujoco.MjData(m)
-        lo, hi = m.jnt_range[:, 0], m.jnt_range[:, 1]
         for j in range(m.njnt):
             adr = m.jnt_qposadr[j]
-            # int(): a numpy int is never `in` a tuple of mjtJoint members
             if int(m.jnt_type[j]) in (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE):
-                if m.jnt_limited[j]:
-                    d.qpos[adr] = rng.uniform(lo[j], hi[j])
-                else:
-                    d.qpos[adr] = rng.uniform(-1, 1)
+                lo, hi = m.jnt_range[j] if m.jnt_limited[j] else (-1.0, 1.0)
+                d.qpos[adr] = rng.uniform(lo, hi)
         mujoco.mj_kinematics(m, d)
         mujoco.mj_camlight(m, d)
+        out.append(d)
+    return out
+
+
+@pytest.mark.parametrize(
+    "cull", [{}, dict(cull_tile=8, cull_k=4, cull_spill=8)], ids=["dense", "culled"]
+)
+def test_pick_scene_seg_matches_mj_ray(cull):
+    m = mujoco.MjModel.from_xml_path(PICK_XML)
+    scene = render.Scene.create(m, **cull)
+    cam = render.Camera.create(m, "head_left", 32, 32)
+    fn = jax.jit(render.render_seg)
+    culled = jax.jit(lambda p: render._cull(cam, scene, p)[2] if cull else False)
+    exact, tie_aware = [], []
+    for d in _pick_states(m, np.random.default_rng(2), 3):
+        assert not culled(render.Poses.from_data(d))  # the culled caster, not its fallback
         seg, _ = fn(cam, scene, render.Poses.from_data(d))
         ref, ref_dist, rays = mj_ray_image(m, d, cam.cam_id, 32, 32)
         e, t = agreement(m, d, seg, ref, ref_dist, rays)
@@ -335,3 +353,97 @@ def test_pick_scene_seg_matches_mj_ray():
     # right; count those as ties and require the rest to match.
     assert np.mean(tie_aware) >= 0.995, (exact, tie_aware)
     assert np.mean(exact) >= 0.95, (exact, tie_aware)
+
+
+def _stack(states):
+    return jax.tree.map(lambda *x: jnp.stack(x), *[render.Poses.from_data(d) for d in states])
+
+
+def test_tile_culling_gives_the_dense_pixels():
+    """Scene.create(cull_tile=...) on the Pick scene: seg and depth exactly the dense caster's,
+    rgb within 1/255 (shading fuses differently), through the culled caster itself (no
+    fallback), through its crowded-tile spill, through the per-call dense fallback (K = 3: some
+    worlds have more crowded tiles than spill slots), and through render / render_seg /
+    render_batch (chunked); the image is not a multiple of the tile."""
+    m = mujoco.MjModel.from_xml_path(PICK_XML)
+    cam = render.Camera.create(m, "head_left", 30, 36)
+    states = _pick_states(m, np.random.default_rng(5), 6)
+    # the arm at qpos0: folded, its many geoms crowd a few tiles
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)
+    mujoco.mj_camlight(m, d)
+    states.append(d)
+    poses = _stack(states)
+    dense = render.Scene.create(m)
+    ref = jax.jit(jax.vmap(lambda p: render.render(cam, dense, p, 256, with_depth=True)))(poses)
+    ref_rgb, ref_seg, ref_depth = map(np.asarray, ref)
+    assert np.all(ref_seg.max((1, 2)) >= 0)
+
+    def check(rgb, seg, depth, who):
+        np.testing.assert_array_equal(np.asarray(seg), ref_seg, err_msg=who)
+        if depth is not None:
+            np.testing.assert_array_equal(np.asarray(depth), ref_depth, err_msg=who)
+        if rgb is not None:
+            diff = np.abs(np.asarray(rgb, int) - ref_rgb.astype(int))
+            assert diff.max() <= 1 and (diff > 0).mean() < 1e-3, (who, diff.max())
+
+    for cfg in (dict(cull_k=4, cull_spill=8), dict(cull_k=3, cull_spill=8)):
+        scene = render.Scene.create(m, cull_tile=4, **cfg)
+        assert [g[0] for g in scene.culled_groups] == [render.CAPSULE, render.BOX]
+        cull = jax.jit(jax.vmap(lambda p: render._cull(cam, scene, p)))(poses)
+        cands, spill, over = cull
+        ntile = 8 * 9
+        assert all(c.shape == (7, ntile, cfg["cull_k"]) for c in cands)
+        over = np.asarray(over)
+        # the culled caster forced on every world: exact wherever it claims to be
+        run = jax.vmap(lambda p, c: render._run(cam, scene, p, 256, True, c))
+        seg, depth, rgb = jax.jit(run)(poses, cull)
+        ok = ~over
+        assert ok.sum() >= 3, over
+        np.testing.assert_array_equal(np.asarray(seg)[ok], ref_seg[ok])
+        np.testing.assert_array_equal(np.asarray(depth)[ok], ref_depth[ok])
+        assert np.abs(np.asarray(render._to_uint8(rgb), int)[ok] - ref_rgb[ok]).max() <= 1
+        if cfg["cull_k"] == 3:  # more crowded tiles than spill slots: those worlds go dense
+            assert over.any() and not over.all(), over
+        else:
+            assert not over.any(), over
+        # the public entry points: per world (lax.cond), chunked batch (cond per chunk)
+        one = jax.jit(lambda p: render.render(cam, scene, p, 256, with_depth=True))
+        segonly = jax.jit(lambda p: render.render_seg(cam, scene, p, 256))
+        for k in (0, len(states) - 1):
+            pk = jax.tree.map(lambda x: x[k], poses)
+            rgb, seg, depth = one(pk)
+            np.testing.assert_array_equal(np.asarray(seg), ref_seg[k])
+            np.testing.assert_array_equal(np.asarray(depth), ref_depth[k])
+            assert np.abs(np.asarray(rgb, int) - ref_rgb[k]).max() <= 1
+            seg, depth = segonly(pk)
+            np.testing.assert_array_equal(np.asarray(seg), ref_seg[k])
+            np.testing.assert_array_equal(np.asarray(depth), ref_depth[k])
+        for w in (3, 0):  # 7 worlds in padded chunks of 3 (some chunks fall back), one call
+            rgb, seg = jax.jit(lambda p: render.render_batch(cam, scene, p, 256, w))(poses)
+            check(rgb, seg, None, f"render_batch {cfg} worlds/call {w}")
+
+
+def test_tile_culling_is_conservative():
+    """No geom that some pixel of a tile shows is left out of that tile's candidates (the test
+    behind exactness), on many random Pick states at 16x16 tiles."""
+    m = mujoco.MjModel.from_xml_path(PICK_XML)
+    cam = render.Camera.create(m, "head_left", 64, 64)
+    scene = render.Scene.create(m, cull_tile=16, cull_k=4)
+    poses = _stack(_pick_states(m, np.random.default_rng(7), 16))
+    ok = jax.jit(jax.vmap(lambda p: render._cull(cam, scene, p, _mask=True)))(poses)
+    seg = jax.jit(jax.vmap(lambda p: render.render_seg(cam, render.Scene.create(m), p)[0]))(poses)
+    ok, seg = np.asarray(ok), np.asarray(seg)
+    compact = {int(g): i for i, g in enumerate(np.asarray(scene.geom_ids))}
+    tile_pix = render._tile_layout(64, 64, 16, 1)[0]
+    culled = {i for _, s0, n in scene.culled_groups for i in range(s0, s0 + n)}
+    shown = 0
+    for w in range(seg.shape[0]):
+        flat = seg[w].reshape(-1)
+        for t, pix in enumerate(tile_pix):
+            for g in set(flat[pix].tolist()) - {-1}:
+                if compact[g] in culled:
+                    shown += 1
+                    assert ok[w, t, compact[g]], (w, t, g)
+    assert shown > 100
+    assert ok[:, :, sorted(culled)].mean() < 0.25  # and it culls

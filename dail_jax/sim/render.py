@@ -29,6 +29,7 @@ textures, reflections, fog/haze, skybox (background is a constant colour), meshe
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Sequence
 
@@ -163,6 +164,15 @@ class Scene:
     # reduction; split compiles faster at the same speed (SPLIT_GROUPS, docs/RENDER.md). Same
     # pixels either way (integer min).
     split_groups: bool = struct.field(pytree_node=False, default=SPLIT_GROUPS)
+    # Tile culling (``cull_tile`` px square tiles, 0 = off: every ray against every geom). Per
+    # geom a conservative bound for the tile-frustum test: support along a unit n is
+    # sum_k |n . axis_k| * cull_ext[k] + cull_rad (box/ellipsoid: half-sizes; capsule/cylinder:
+    # the swept sphere of its axis segment; sphere: its radius).
+    cull_ext: jax.Array | None = None  # (K, 3)
+    cull_rad: jax.Array | None = None  # (K,)
+    cull_tile: int = struct.field(pytree_node=False, default=0)
+    cull_k: int = struct.field(pytree_node=False, default=4)
+    cull_spill: int = struct.field(pytree_node=False, default=16)
 
     @classmethod
     def create(
@@ -173,9 +183,19 @@ class Scene:
         shadows: bool = False,
         background: Sequence[float] = (0.0, 0.0, 0.0),
         split_groups: bool = SPLIT_GROUPS,
+        cull_tile: int = 0,
+        cull_k: int = 4,
+        cull_spill: int = 16,
     ) -> "Scene":
         """``geomgroup``: 6 flags as in ``mj_ray``/``mjvOption`` (None = all groups);
-        ``split_groups``: see the field."""
+        ``split_groups``: see the field; ``cull_tile`` > 0: tile culling with tiles of that many
+        pixels square and at most ``cull_k`` candidates per tile and geom type (see ``_cull``;
+        same pixels as the dense caster, 0 = off)."""
+        if cull_tile < 0 or cull_spill < 0 or (cull_tile and cull_k < 1):
+            raise ValueError(
+                "need cull_tile >= 0, cull_k >= 1, cull_spill >= 0; got "
+                f"{cull_tile}, {cull_k}, {cull_spill}"
+            )
         m = mj_model
         if geomgroup is not None and len(geomgroup) != mujoco.mjNGROUP:
             raise ValueError(f"geomgroup needs {mujoco.mjNGROUP} flags, got {len(geomgroup)}")
@@ -222,6 +242,15 @@ class Scene:
                 specular.append(0.5)
                 shininess.append(0.5)
             rgb.append(col[:3])
+        ext, rad = np.zeros((len(ids), 3), np.float32), np.zeros(len(ids), np.float32)
+        for i, g in enumerate(ids):
+            t, sz = int(m.geom_type[g]), m.geom_size[g]
+            if t in (BOX, ELLIPSOID):
+                ext[i] = sz
+            elif t in (CAPSULE, CYLINDER):
+                ext[i, 2], rad[i] = sz[1], sz[0]
+            elif t == SPHERE:
+                rad[i] = sz[0]
 
         lights = [i for i in range(m.nlight) if m.light_active[i]]
         kinds, shadow = [], []
@@ -269,11 +298,24 @@ class Scene:
             index_bits=max(1, int(len(ids)).bit_length()),
             shadow_bias=float(5e-4 * max(m.stat.extent, 1e-3)),
             split_groups=bool(split_groups),
+            cull_ext=jnp.asarray(ext),
+            cull_rad=jnp.asarray(rad),
+            cull_tile=int(cull_tile),
+            cull_k=int(cull_k),
+            cull_spill=int(cull_spill),
         )
 
     @property
     def ngeom(self) -> int:
         return sum(n for _, _, n in self.groups)
+
+    @property
+    def culled_groups(self) -> tuple:
+        """The (type, start, count) groups tile culling narrows: bounded types with more than
+        ``cull_k`` geoms (planes are unbounded; a smaller group is cast densely)."""
+        if not self.cull_tile:
+            return ()
+        return tuple(g for g in self.groups if g[0] != PLANE and g[2] > self.cull_k)
 
 
 @struct.dataclass
@@ -443,30 +485,80 @@ def _min_over_groups(scene: Scene, per_group):
     return out
 
 
-def _nearest(scene: Scene, gpos, gmat, origin, dirs):
-    """Nearest hit per ray: (t (B,), compact geom index (B,), hit (B,)).
+def _tile_dists(t, pos, mat, size, origin, dirs):
+    """``_group_dists`` for one group against per-tile candidates: pos (T, K, 3), mat (T, K, 3, 3),
+    size 3 x (T, K), origin (3,), dirs (T, P, 3) -> dist (T, P, K). The same arithmetic, in the
+    same order, as the dense ``[rays x geoms]`` expression, so each (ray, geom) distance is the
+    same float."""
+    rel = origin - pos  # (T, K, 3)
+    size = tuple(s[:, None, :] for s in size)
+    if t == SPHERE:
+        o = tuple(rel[:, None, :, k] for k in range(3))
+        d = tuple(dirs[:, :, None, k] for k in range(3))
+    else:
+        o = tuple(
+            (
+                rel[..., 0] * mat[..., 0, k]
+                + rel[..., 1] * mat[..., 1, k]
+                + rel[..., 2] * mat[..., 2, k]
+            )[:, None, :]
+            for k in range(3)
+        )
+        dx, dy, dz = dirs[:, :, None, 0], dirs[:, :, None, 1], dirs[:, :, None, 2]
+        m = mat[:, None]
+        d = tuple(dx * m[..., 0, k] + dy * m[..., 1, k] + dz * m[..., 2, k] for k in range(3))
+    return _HIT[t](o, d, size)
+
+
+def _nearest_key(scene: Scene, gpos, gmat, origin, dirs, cands=None):
+    """Nearest-hit key per ray (B,) int32 (``_decode`` gives t, compact geom index, hit).
 
     One integer min over keys = float bits of t with the low ``index_bits`` replaced by the geom
     index: non-negative floats order like their bit patterns, so this is argmin and min at once
     (t loses the low mantissa bits, i.e. relative error < 2**(index_bits-23)).
+
+    ``cands`` (tile culling): one (T, K) int32 array of group-local geom indices per group of
+    ``scene.culled_groups``, the rays being T tiles of B/T rays each, in order; those groups are
+    tested only against their tile's K candidates, the other groups densely.
     """
     nbits = scene.index_bits
     mask = (1 << nbits) - 1
     keep = jnp.int32(0x7FFFFFFF & ~mask)
     miss = jnp.int32(0x7F800000 & ~mask)  # bits of +inf with the index bits cleared
+    culled = dict(zip(scene.culled_groups, cands)) if cands is not None else {}
 
     def keys():
-        for start, n, dist in _group_dists(scene, gpos, gmat, origin, dirs):
+        dense = scene.replace(groups=tuple(g for g in scene.groups if g not in culled))
+        for start, n, dist in _group_dists(dense, gpos, gmat, origin, dirs):
             bits = jax.lax.bitcast_convert_type(dist.astype(jnp.float32), jnp.int32)
             yield jnp.min((bits & keep) | (start + jnp.arange(n, dtype=jnp.int32)), axis=-1)
+        for (t, start, n), cand in culled.items():
+            nt = cand.shape[0]
+            pos, mat = gpos[start : start + n][cand], gmat[start : start + n][cand]
+            size = tuple(scene.size[start : start + n, k][cand] for k in range(3))
+            dist = _tile_dists(t, pos, mat, size, origin, dirs.reshape(nt, -1, 3))
+            bits = jax.lax.bitcast_convert_type(dist.astype(jnp.float32), jnp.int32)
+            yield jnp.min((bits & keep) | (start + cand)[:, None, :], axis=-1).reshape(-1)
 
     best = _min_over_groups(scene, keys())
     if best is None:
-        b = dirs.shape[0]
-        return jnp.full((b,), _INF), jnp.zeros((b,), jnp.int32), jnp.zeros((b,), bool)
+        best = jnp.full(dirs.shape[:1], miss)
+    return best
+
+
+def _decode(scene: Scene, best):
+    """(t, compact geom index, hit) of nearest-hit keys (``_nearest_key``)."""
+    mask = (1 << scene.index_bits) - 1
+    keep = jnp.int32(0x7FFFFFFF & ~mask)
+    miss = jnp.int32(0x7F800000 & ~mask)
     hit = best < miss
     t = jax.lax.bitcast_convert_type(best & keep, jnp.float32)
     return t, best & mask, hit
+
+
+def _nearest(scene: Scene, gpos, gmat, origin, dirs, cands=None):
+    """Nearest hit per ray: (t (B,), compact geom index (B,), hit (B,)); see ``_nearest_key``."""
+    return _decode(scene, _nearest_key(scene, gpos, gmat, origin, dirs, cands))
 
 
 def _occluded(scene: Scene, gpos, gmat, origin, dirs, max_t):
@@ -624,9 +716,14 @@ def _shade(scene: Scene, idx, hit, p, n, view, gpos, gmat, lpos, ldir, cam_z):
     return jnp.where(hit[:, None], jnp.clip(col, 0.0, 1.0), scene.background)
 
 
-def _render_block(cam_pos, cam_mat, scene, gpos, gmat, lpos, ldir, dirs_cam, with_rgb):
+def _render_block(cam_pos, cam_mat, scene, gpos, gmat, lpos, ldir, dirs_cam, with_rgb, best=None):
+    """seg, depth (and rgb) of a block of camera-frame rays; ``best``: their nearest-hit keys if
+    already known (tile culling), else cast here against every geom."""
     dirs = _rot(cam_mat, dirs_cam)  # (B,3) world directions
-    t, idx, hit = _nearest(scene, gpos, gmat, cam_pos, dirs)
+    if best is None:
+        t, idx, hit = _nearest(scene, gpos, gmat, cam_pos, dirs)
+    else:
+        t, idx, hit = _decode(scene, best)
     seg = jnp.where(hit, scene.geom_ids[idx], -1)
     depth = jnp.where(hit, t, -1.0)
     if not with_rgb:
@@ -649,16 +746,205 @@ def _blocks(cam: Camera, block_size: int | None):
     return dirs.reshape(nblk, b, 3), npix
 
 
-def _run(cam: Camera, scene: Scene, data, block_size, with_rgb):
+def _run(cam: Camera, scene: Scene, data, block_size, with_rgb, cands=None):
+    """Dense caster (``cands`` None) or the tile-culled one (``cands`` from ``_cull``)."""
     cam_pos, cam_mat = _cam_pose(cam, data)
     gpos, gmat = _gather_poses(scene, data)
     lpos, ldir = _light_poses(scene, data)
+    hw = (cam.height, cam.width)
+    if cands is not None:
+        return _run_tiles(
+            cam, scene, block_size, with_rgb, cands, cam_pos, cam_mat, gpos, gmat, lpos, ldir
+        )
     blocks, npix = _blocks(cam, block_size)
     fn = lambda d: _render_block(cam_pos, cam_mat, scene, gpos, gmat, lpos, ldir, d, with_rgb)
     out = fn(blocks[0]) if blocks.shape[0] == 1 else jax.lax.map(fn, blocks)
     out = [x.reshape((-1,) + x.shape[(1 if blocks.shape[0] == 1 else 2) :])[:npix] for x in out]
-    hw = (cam.height, cam.width)
     return [x.reshape(hw + x.shape[1:]) for x in out]
+
+
+# ----------------------------------------------------------------------------------------------
+# Tile culling (Scene.cull_tile > 0). The image is cut into tile x tile pixel squares; per world
+# and tile, a geom is a candidate unless a conservative test proves that no pixel-centre ray of
+# the tile can hit it (``_cull``); each culled group (``Scene.culled_groups``) is then cast
+# against its tile's K = cull_k candidates only, the other groups against all their geoms.
+# Tiles with more than K candidates of a group ("crowded") are cast again against every geom,
+# up to cull_spill of them per world, and the integer min of the two keys taken (the dense key
+# is exact, the culled one can only be larger); a world with more crowded tiles than that is
+# cast densely (``jax.lax.cond``). Each (ray, geom) distance is the same float expression as in
+# the dense caster and the nearest hit the same integer min, so seg and depth are the dense
+# caster's bit for bit.
+
+
+@functools.lru_cache(maxsize=64)
+def _tile_layout(height: int, width: int, tile: int, tiles_per_block: int):
+    """Pixel indices of each tile, (T, tile*tile) (edge tiles repeat their last row/column), and
+    the same padded to whole blocks: (slot_pix (S, P), slot_tile (S,) tile of each slot, inv (H*W,)
+    slot-major position of each pixel)."""
+    nty, ntx = -(-height // tile), -(-width // tile)
+    r = np.arange(tile)
+    rows = np.minimum(np.arange(nty)[:, None] * tile + r, height - 1)  # (nty, tile)
+    cols = np.minimum(np.arange(ntx)[:, None] * tile + r, width - 1)  # (ntx, tile)
+    pix = rows[:, None, :, None] * width + cols[None, :, None, :]  # (nty, ntx, tile, tile)
+    tile_pix = pix.reshape(nty * ntx, tile * tile)
+    nt = tile_pix.shape[0]
+    tpb = max(1, min(tiles_per_block, nt))
+    ns = -(-nt // tpb) * tpb
+    slot_tile = np.concatenate([np.arange(nt), np.zeros(ns - nt, np.int64)])
+    slot_pix = tile_pix[slot_tile]
+    inv = np.zeros(height * width, np.int64)
+    flat = tile_pix.reshape(-1)
+    inv[flat[::-1]] = np.arange(flat.size)[::-1]  # first occurrence of each pixel
+    return tile_pix, slot_pix, slot_tile.astype(np.int32), inv.astype(np.int32), tpb
+
+
+def _tiles_per_block(scene: Scene, block_size):
+    p = scene.cull_tile * scene.cull_tile
+    return max(1, int(block_size) // p) if block_size else 1 << 30
+
+
+def _mm(spec, *xs):
+    """einsum at full f32 precision: the culling margins (1e-3 relative) must not meet TF32."""
+    return jnp.einsum(spec, *xs, precision=jax.lax.Precision.HIGHEST)
+
+
+def _cull(cam: Camera, scene: Scene, data, _mask=False):
+    """(cands, spill, over): per culled group the tiles' candidates, (T, K) int32 group-local
+    indices (all of a tile's candidates when it has at most K, padded with other geoms); the
+    crowded tiles (more than K candidates of some group), (V,) tile ids, V = cull_spill, padded
+    with other tiles; and ``over``: more than V crowded tiles (the culled cast is not exact, the
+    caller casts densely). ``_mask``: return the candidate mask (T, G) instead.
+
+    The test, in the camera frame: a tile's pixel-centre rays lie in the wedge x/(-z) in [x0, x1]
+    and the wedge y/(-z) in [y0, y1] (min/max over the tile's own rays), i.e. in 4 half-spaces
+    through the camera origin. A geom that a ray of the tile hits (at t >= 0) has a point in all
+    4, so its support along each inward unit normal n reaches the plane: n.c + sup(n) >= 0 with
+    sup(n) = sum_k |n . a_k| ext_k + rad (``Scene.cull_ext``/``cull_rad``: bounds of the geom,
+    axes a_k). A margin of 1e-3 of the geom's distance and size (+1e-6) keeps the test
+    conservative for float rounding in this test and in the intersection code (whose false
+    hits at grazing rays are orders of magnitude closer).
+    """
+    tile_pix = _tile_layout(cam.height, cam.width, scene.cull_tile, 1)[0]
+    dirs = cam.dirs[jnp.asarray(tile_pix)]  # (T, P, 3) camera frame, z < 0
+    xr, yr = dirs[..., 0] / -dirs[..., 2], dirs[..., 1] / -dirs[..., 2]
+    x0, x1, y0, y1 = xr.min(-1), xr.max(-1), yr.min(-1), yr.max(-1)
+    z, o = jnp.zeros_like(x0), jnp.ones_like(x0)
+    nrm = jnp.stack(
+        [
+            jnp.stack([o, z, x0], -1),  # x + x0 z >= 0
+            jnp.stack([-o, z, -x1], -1),  # -x - x1 z >= 0
+            jnp.stack([z, o, y0], -1),
+            jnp.stack([z, -o, -y1], -1),
+        ],
+        1,
+    )  # (T, 4, 3)
+    nrm = nrm / jnp.linalg.norm(nrm, axis=-1, keepdims=True)
+    cam_pos, cam_mat = _cam_pose(cam, data)
+    gpos, gmat = _gather_poses(scene, data)
+    c = _rotT(cam_mat, gpos - cam_pos)  # (G, 3) centres in the camera frame
+    axes = _mm("ji,gjk->gik", cam_mat, gmat)  # (G, 3, 3): column k = axis k, camera frame
+    dist = _mm("tpi,gi->tpg", nrm, c)
+    sup = _mm("tpi,gik->tpgk", nrm, axes)
+    sup = jnp.sum(jnp.abs(sup) * scene.cull_ext, -1) + scene.cull_rad
+    size = jnp.sum(scene.cull_ext, -1) + scene.cull_rad
+    margin = 1e-3 * (jnp.linalg.norm(c, axis=-1) + size) + 1e-6
+    ok = jnp.all(dist + sup + margin >= 0, axis=1)  # (T, G)
+    # capsules/cylinders (a segment of half-length h along local z, swept by radius r): the
+    # plane through the camera and the axis has unit normal m; every point x of the tile's
+    # cone has |m.x| >= alpha |x| (alpha: the corner rays' least |m . corner|, all on one
+    # side), and every point of the geom has |m.x| <= r and |x| >= s_min (its least distance
+    # to the camera): alpha s_min > r means no ray of the tile reaches the geom
+    corners = jnp.stack(
+        [jnp.stack([x, y, -o], -1) for x in (x0, x1) for y in (y0, y1)], 1
+    )  # (T, 4, 3)
+    corners = corners / jnp.linalg.norm(corners, axis=-1, keepdims=True)
+    a = axes[:, :, 2]
+    mv = jnp.cross(a, c)
+    mn = jnp.linalg.norm(mv, axis=-1)
+    mv = mv / jnp.maximum(mn, 1e-30)[:, None]
+    h = scene.cull_ext[:, 2]
+    near = c + jnp.clip(-jnp.sum(c * a, -1), -h, h)[:, None] * a
+    s_min = jnp.maximum(jnp.linalg.norm(near, axis=-1) - scene.cull_rad - margin, 0.0)
+    cosm = _mm("tqi,gi->tqg", corners, mv)
+    alpha = jnp.maximum(cosm.min(1), -cosm.max(1))  # (T, G)
+    apart = (
+        (alpha > 0)
+        & (alpha * s_min > scene.cull_rad + margin)
+        & (mn > 1e-4 * (jnp.linalg.norm(c, axis=-1) + 1e-6))
+    )
+    seg = np.zeros(scene.ngeom, bool)
+    for t, start, n in scene.groups:
+        seg[start : start + n] = t in (CAPSULE, CYLINDER)
+    ok = ok & ~(apart & seg)
+    if _mask:
+        return ok
+    cands, crowded = [], jnp.zeros(ok.shape[:1], bool)
+    k = scene.cull_k
+    for _, start, n in scene.culled_groups:
+        m = ok[:, start : start + n]
+        crowded = crowded | (jnp.sum(m, -1) > k)
+        idx = jnp.arange(n, dtype=jnp.int32)
+        _, top = jax.lax.top_k(jnp.where(m, 2 * n - idx, n - idx), k)  # candidates first
+        cands.append(top.astype(jnp.int32))
+    nt = ok.shape[0]
+    v = min(scene.cull_spill, nt)
+    tid = jnp.arange(nt, dtype=jnp.int32)
+    _, spill = jax.lax.top_k(jnp.where(crowded, 2 * nt - tid, nt - tid), v)  # crowded first
+    return tuple(cands), spill.astype(jnp.int32), jnp.sum(crowded) > v
+
+
+def _run_tiles(cam, scene, block_size, with_rgb, cull, cam_pos, cam_mat, gpos, gmat, lpos, ldir):
+    cands, spill, _ = cull
+    tpb_max = _tiles_per_block(scene, block_size)
+    tile_pix, slot_pix, slot_tile, inv, tpb = _tile_layout(
+        cam.height, cam.width, scene.cull_tile, tpb_max
+    )
+    ns, p = slot_pix.shape
+    nblk = ns // tpb
+    dirs = cam.dirs[jnp.asarray(slot_pix)].reshape(nblk, tpb * p, 3)
+    cb = tuple(c[jnp.asarray(slot_tile)].reshape(nblk, tpb, -1) for c in cands)
+
+    def keys(x):
+        return _nearest_key(scene, gpos, gmat, cam_pos, _rot(cam_mat, x[0]), x[1])
+
+    def shade(x):
+        return _render_block(cam_pos, cam_mat, scene, gpos, gmat, lpos, ldir, x[0], with_rgb, x[1])
+
+    def lmap(f, xs):  # lax.map over the blocks, or one call when there is one block
+        if nblk > 1:
+            return jax.lax.map(f, xs)
+        return jax.tree.map(lambda y: y[None], f(jax.tree.map(lambda y: y[0], xs)))
+
+    best = lmap(keys, (dirs, cb)).reshape(ns, p)
+    if spill.shape[0]:  # the crowded tiles, cast against every geom: exact there
+        v = spill.shape[0]
+        sd = cam.dirs[jnp.asarray(tile_pix)[spill]]  # (V, P, 3)
+        vb = max(1, min(tpb, v))
+        nvb = -(-v // vb)
+        sd = jnp.concatenate([sd, jnp.broadcast_to(sd[:1], (nvb * vb - v,) + sd.shape[1:])])
+        dense = lambda d: _nearest_key(scene, gpos, gmat, cam_pos, _rot(cam_mat, d))
+        sk = (
+            dense(sd.reshape(-1, 3)) if nvb == 1 else jax.lax.map(dense, sd.reshape(nvb, vb * p, 3))
+        )
+        best = best.at[spill].min(sk.reshape(-1, p)[:v])
+    out = lmap(shade, (dirs, best.reshape(nblk, tpb * p)))
+    hw = (cam.height, cam.width)
+    out = [x.reshape((ns * p,) + x.shape[2:])[jnp.asarray(inv)] for x in out]
+    return [x.reshape(hw + x.shape[1:]) for x in out]
+
+
+def _run_culled(cam: Camera, scene: Scene, data, block_size, with_rgb):
+    """``_run`` with tile culling when ``scene.cull_tile`` (dense otherwise): a ``lax.cond``
+    between the culled and the dense caster on the overflow flag. Under ``vmap`` that cond
+    becomes a select that runs both; ``render_batch`` places it outside its vmap instead."""
+    if not scene.cull_tile:
+        return _run(cam, scene, data, block_size, with_rgb)
+    cull = _cull(cam, scene, data)
+    return jax.lax.cond(
+        cull[2],
+        lambda: _run(cam, scene, data, block_size, with_rgb),
+        lambda: _run(cam, scene, data, block_size, with_rgb, cull),
+    )
 
 
 def render(
@@ -672,14 +958,18 @@ def render(
     With ``with_depth`` also returns the float32 distance along each pixel's unit ray (the value
     ``mj_ray`` returns, -1 = background).
     """
-    seg, depth, rgb = _run(cam, scene, data, block_size, True)
-    rgb = jnp.round(rgb * 255.0).astype(jnp.uint8)
+    seg, depth, rgb = _run_culled(cam, scene, data, block_size, True)
+    rgb = _to_uint8(rgb)
     return (rgb, seg, depth) if with_depth else (rgb, seg)
+
+
+def _to_uint8(rgb):
+    return jnp.round(rgb * 255.0).astype(jnp.uint8)
 
 
 def render_seg(cam: Camera, scene: Scene, data, block_size: int | None = 4096):
     """Geom-id segmentation (H, W) int32 and ray distance (H, W) float32 without shading."""
-    seg, depth = _run(cam, scene, data, block_size, False)
+    seg, depth = _run_culled(cam, scene, data, block_size, False)
     return seg, depth
 
 
@@ -695,9 +985,23 @@ def render_batch(
     the compiled body that of ``worlds_per_call`` worlds for any batch. The default is 32, the
     largest measured body that compiled fast (6.1 s, 18.5k frames/s); 64-world chunks at 1,024
     worlds did not compile within 75 s. ``None``/0 = plain vmap.
+    With ``scene.cull_tile`` each call culls its worlds' tiles first and one ``lax.cond`` per
+    call (a real branch: it is outside the vmap) casts them all culled, or all densely if any
+    tile of any of its worlds has more than ``cull_k`` candidates of a geom type.
     Returns (rgb (N, H, W, 3) uint8, seg (N, H, W) int32).
     """
     one = jax.vmap(lambda d: render(cam, scene, d, block_size))
+    if scene.cull_tile:
+
+        def one(p):
+            cull = jax.vmap(lambda d: _cull(cam, scene, d))(p)
+
+            def cast(c):
+                out = jax.vmap(lambda d, c: _run(cam, scene, d, block_size, True, c))(p, c)
+                return _to_uint8(out[2]), out[0]
+
+            return jax.lax.cond(jnp.any(cull[2]), lambda: cast(None), lambda: cast(cull))
+
     poses = Poses(
         geom_xpos=data.geom_xpos,
         geom_xmat=data.geom_xmat,
