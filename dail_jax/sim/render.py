@@ -803,17 +803,43 @@ def _tiles_per_block(scene: Scene, block_size):
     return max(1, int(block_size) // p) if block_size else 1 << 30
 
 
-def _mm(spec, *xs):
-    """einsum at full f32 precision: the culling margins (1e-3 relative) must not meet TF32."""
-    return jnp.einsum(spec, *xs, precision=jax.lax.Precision.HIGHEST)
+def _tile_planes(cam: Camera, tile: int):
+    """Per tile: the inward unit normals of its 4 wedge planes (T, 4, 3) and its 4 corner rays
+    (T, 4, 3), camera frame, from the tile's own pixel rays (x/(-z) and y/(-z) ranges)."""
+    tile_pix = _tile_layout(cam.height, cam.width, tile, 1)[0]
+    dirs = cam.dirs[jnp.asarray(tile_pix)]  # (T, P, 3) camera frame, z < 0
+    xr, yr = dirs[..., 0] / -dirs[..., 2], dirs[..., 1] / -dirs[..., 2]
+    x0, x1, y0, y1 = xr.min(-1), xr.max(-1), yr.min(-1), yr.max(-1)
+    z, o = jnp.zeros_like(x0), jnp.ones_like(x0)
+    # x + x0 z >= 0, -x - x1 z >= 0, y + y0 z >= 0, -y - y1 z >= 0
+    planes = [(o, z, x0), (-o, z, -x1), (z, o, y0), (z, -o, -y1)]
+    nrm = jnp.stack([jnp.stack(q, -1) for q in planes], 1)
+    corners = jnp.stack([jnp.stack([x, y, -o], -1) for x in (x0, x1) for y in (y0, y1)], 1)
+    unit = lambda v: v / jnp.linalg.norm(v, axis=-1, keepdims=True)
+    return unit(nrm), unit(corners)
+
+
+def _dot(a, b):
+    """Sum over the last axis of a * b as multiply-adds (fusible; no TF32 dot on a GPU, whose
+    1e-3 relative error would meet the culling margin)."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
+def _compact(mask, k):
+    """The indices of the first k True entries of each row of mask (R, N) -> (R, k) int32 in
+    increasing order, 0 where a row has fewer (a cumulative sum and a one-hot sum: no sort)."""
+    pos = jnp.cumsum(mask, -1) - 1
+    n = mask.shape[-1]
+    hit = mask[..., None] & (pos[..., None] == jnp.arange(k, dtype=pos.dtype))  # (R, N, k)
+    return jnp.sum(jnp.where(hit, jnp.arange(n, dtype=jnp.int32)[:, None], 0), -2, jnp.int32)
 
 
 def _cull(cam: Camera, scene: Scene, data, _mask=False):
     """(cands, spill, over): per culled group the tiles' candidates, (T, K) int32 group-local
-    indices (all of a tile's candidates when it has at most K, padded with other geoms); the
-    crowded tiles (more than K candidates of some group), (V,) tile ids, V = cull_spill, padded
-    with other tiles; and ``over``: more than V crowded tiles (the culled cast is not exact, the
-    caller casts densely). ``_mask``: return the candidate mask (T, G) instead.
+    indices (all of a tile's candidates when it has at most K, padded with geom 0); the crowded
+    tiles (more than K candidates of some group), (V,) tile ids, V = cull_spill, padded with
+    tile 0; and ``over``: more than V crowded tiles (the culled cast is not exact, the caller
+    casts densely). ``_mask``: return the candidate mask (T, G) instead.
 
     The test, in the camera frame: a tile's pixel-centre rays lie in the wedge x/(-z) in [x0, x1]
     and the wedge y/(-z) in [y0, y1] (min/max over the tile's own rays), i.e. in 4 half-spaces
@@ -824,73 +850,46 @@ def _cull(cam: Camera, scene: Scene, data, _mask=False):
     conservative for float rounding in this test and in the intersection code (whose false
     hits at grazing rays are orders of magnitude closer).
     """
-    tile_pix = _tile_layout(cam.height, cam.width, scene.cull_tile, 1)[0]
-    dirs = cam.dirs[jnp.asarray(tile_pix)]  # (T, P, 3) camera frame, z < 0
-    xr, yr = dirs[..., 0] / -dirs[..., 2], dirs[..., 1] / -dirs[..., 2]
-    x0, x1, y0, y1 = xr.min(-1), xr.max(-1), yr.min(-1), yr.max(-1)
-    z, o = jnp.zeros_like(x0), jnp.ones_like(x0)
-    nrm = jnp.stack(
-        [
-            jnp.stack([o, z, x0], -1),  # x + x0 z >= 0
-            jnp.stack([-o, z, -x1], -1),  # -x - x1 z >= 0
-            jnp.stack([z, o, y0], -1),
-            jnp.stack([z, -o, -y1], -1),
-        ],
-        1,
-    )  # (T, 4, 3)
-    nrm = nrm / jnp.linalg.norm(nrm, axis=-1, keepdims=True)
+    nrm, corners = _tile_planes(cam, scene.cull_tile)  # (T, 4, 3) each
     cam_pos, cam_mat = _cam_pose(cam, data)
     gpos, gmat = _gather_poses(scene, data)
     c = _rotT(cam_mat, gpos - cam_pos)  # (G, 3) centres in the camera frame
-    axes = _mm("ji,gjk->gik", cam_mat, gmat)  # (G, 3, 3): column k = axis k, camera frame
-    dist = _mm("tpi,gi->tpg", nrm, c)
-    sup = _mm("tpi,gik->tpgk", nrm, axes)
-    sup = jnp.sum(jnp.abs(sup) * scene.cull_ext, -1) + scene.cull_rad
-    size = jnp.sum(scene.cull_ext, -1) + scene.cull_rad
-    margin = 1e-3 * (jnp.linalg.norm(c, axis=-1) + size) + 1e-6
-    ok = jnp.all(dist + sup + margin >= 0, axis=1)  # (T, G)
+    axes = [_rotT(cam_mat, gmat[:, :, k]) for k in range(3)]  # 3 x (G, 3), camera frame
+    n4 = nrm[:, :, None, :]  # (T, 4, 1, 3)
+    ext, rad = scene.cull_ext, scene.cull_rad
+    sup = sum(jnp.abs(_dot(n4, axes[k])) * ext[:, k] for k in range(3)) + rad  # (T, 4, G)
+    dist_c = jnp.linalg.norm(c, axis=-1)
+    margin = 1e-3 * (dist_c + jnp.sum(ext, -1) + rad) + 1e-6
+    ok = jnp.all(_dot(n4, c) + sup + margin >= 0, axis=1)  # (T, G)
     # capsules/cylinders (a segment of half-length h along local z, swept by radius r): the
     # plane through the camera and the axis has unit normal m; every point x of the tile's
     # cone has |m.x| >= alpha |x| (alpha: the corner rays' least |m . corner|, all on one
     # side), and every point of the geom has |m.x| <= r and |x| >= s_min (its least distance
     # to the camera): alpha s_min > r means no ray of the tile reaches the geom
-    corners = jnp.stack(
-        [jnp.stack([x, y, -o], -1) for x in (x0, x1) for y in (y0, y1)], 1
-    )  # (T, 4, 3)
-    corners = corners / jnp.linalg.norm(corners, axis=-1, keepdims=True)
-    a = axes[:, :, 2]
+    a = axes[2]
     mv = jnp.cross(a, c)
     mn = jnp.linalg.norm(mv, axis=-1)
     mv = mv / jnp.maximum(mn, 1e-30)[:, None]
-    h = scene.cull_ext[:, 2]
-    near = c + jnp.clip(-jnp.sum(c * a, -1), -h, h)[:, None] * a
-    s_min = jnp.maximum(jnp.linalg.norm(near, axis=-1) - scene.cull_rad - margin, 0.0)
-    cosm = _mm("tqi,gi->tqg", corners, mv)
+    h = ext[:, 2]
+    near = c + jnp.clip(-_dot(c, a), -h, h)[:, None] * a
+    s_min = jnp.maximum(jnp.linalg.norm(near, axis=-1) - rad - margin, 0.0)
+    cosm = _dot(corners[:, :, None, :], mv)  # (T, 4, G)
     alpha = jnp.maximum(cosm.min(1), -cosm.max(1))  # (T, G)
-    apart = (
-        (alpha > 0)
-        & (alpha * s_min > scene.cull_rad + margin)
-        & (mn > 1e-4 * (jnp.linalg.norm(c, axis=-1) + 1e-6))
-    )
     seg = np.zeros(scene.ngeom, bool)
     for t, start, n in scene.groups:
         seg[start : start + n] = t in (CAPSULE, CYLINDER)
+    apart = (alpha > 0) & (alpha * s_min > rad + margin) & (mn > 1e-4 * (dist_c + 1e-6))
     ok = ok & ~(apart & seg)
     if _mask:
         return ok
     cands, crowded = [], jnp.zeros(ok.shape[:1], bool)
-    k = scene.cull_k
     for _, start, n in scene.culled_groups:
         m = ok[:, start : start + n]
-        crowded = crowded | (jnp.sum(m, -1) > k)
-        idx = jnp.arange(n, dtype=jnp.int32)
-        _, top = jax.lax.top_k(jnp.where(m, 2 * n - idx, n - idx), k)  # candidates first
-        cands.append(top.astype(jnp.int32))
-    nt = ok.shape[0]
-    v = min(scene.cull_spill, nt)
-    tid = jnp.arange(nt, dtype=jnp.int32)
-    _, spill = jax.lax.top_k(jnp.where(crowded, 2 * nt - tid, nt - tid), v)  # crowded first
-    return tuple(cands), spill.astype(jnp.int32), jnp.sum(crowded) > v
+        crowded = crowded | (jnp.sum(m, -1) > scene.cull_k)
+        cands.append(_compact(m, scene.cull_k))
+    v = min(scene.cull_spill, ok.shape[0])
+    spill = _compact(crowded[None], v)[0]
+    return tuple(cands), spill, jnp.sum(crowded) > v
 
 
 def _run_tiles(cam, scene, block_size, with_rgb, cull, cam_pos, cam_mat, gpos, gmat, lpos, ldir):
