@@ -2,10 +2,15 @@
 
     python benchmarks/render.py [--scene assets/pick.xml] [--res 64,256] [--batch 1,8,32]
                                 [--block-size 4096] [--shadows] [--compare-mjx 32] [--save out.png]
+                                [--cull-tile 16 --cull-k 4 --cull-spill 16 --vs-dense]
 
 Device-agnostic (runs on whatever JAX's default backend is; the device is printed). Worlds are
 random joint states computed with CPU MuJoCo kinematics, so only rendering is timed. Compile time
-is the first ``jit(vmap(render)).lower().compile()`` per (resolution, batch). ``--compare-mjx R``
+is the first ``jit(vmap(render)).lower().compile()`` per (resolution, batch); ms/call is the median
+call after a warm-up one. ``--cull-tile T`` times the tile-culled caster
+(``render.Scene.create(cull_tile=T, ...)``, through ``render.render_batch``) and prints how many
+worlds exceed its budget; with ``--vs-dense`` the dense caster is timed on the same batch, the two
+called in turns. ``--compare-mjx R``
 also times ``vmap`` over pixels of ``mujoco.mjx.ray`` for an R x R geom-id image of one world
 against this module's ``render_seg`` on the same state (the measurement behind the caster choice).
 """
@@ -86,6 +91,19 @@ def stack(poses: list[render.Poses]) -> render.Poses:
     return jax.tree.map(lambda *x: jnp.stack(x), *poses)
 
 
+def timeit_turns(fns, *args, iters: int, min_time: float = 0.5) -> list[float]:
+    """Median seconds per call of each of ``fns`` (already warmed up), called in turns: at least
+    ``iters`` rounds and ``min_time`` seconds."""
+    ts = [[] for _ in fns]
+    t0 = time.perf_counter()
+    while len(ts[0]) < iters or time.perf_counter() - t0 < min_time:
+        for f, t in zip(fns, ts):
+            t1 = time.perf_counter()
+            jax.block_until_ready(f(*args))
+            t.append(time.perf_counter() - t1)
+    return [float(np.median(t)) for t in ts] if fns else []
+
+
 def timeit(fn, *args, iters: int, min_time: float = 0.5) -> float:
     """Seconds per call (after one warm-up call), at least `iters` calls and `min_time` seconds."""
     jax.block_until_ready(fn(*args))
@@ -127,6 +145,24 @@ def main():
         help="render.Scene.split_groups: one fused kernel per geom type (the default; "
         "--no-split-groups fuses all types into one kernel)",
     )
+    p.add_argument(
+        "--cull-tile",
+        type=int,
+        default=0,
+        help="render.Scene.cull_tile: tile culling with tiles of this many pixels square (0 = off, "
+        "the dense caster); the batch then goes through render.render_batch, whose lax.cond "
+        "between culled and dense is a real branch per call",
+    )
+    p.add_argument("--cull-k", type=int, default=4, help="render.Scene.cull_k (with --cull-tile)")
+    p.add_argument(
+        "--cull-spill", type=int, default=16, help="render.Scene.cull_spill (with --cull-tile)"
+    )
+    p.add_argument(
+        "--vs-dense",
+        action="store_true",
+        help="with --cull-tile: also time the dense caster on the same batch, call for call in "
+        "turns with the culled one",
+    )
     p.add_argument("--seg-only", action="store_true", help="time render_seg (no shading) instead")
     p.add_argument("--iters", type=int, default=3)
     p.add_argument(
@@ -157,7 +193,14 @@ def main():
         "head_left" if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "head_left") >= 0 else 0
     )
     try:
-        scene = render.Scene.create(m, shadows=a.shadows, split_groups=a.split_groups)
+        scene = render.Scene.create(
+            m,
+            shadows=a.shadows,
+            split_groups=a.split_groups,
+            cull_tile=a.cull_tile,
+            cull_k=a.cull_k,
+            cull_spill=a.cull_spill,
+        )
         cams = {r: render.Camera.create(m, cam_name, r, r) for r in res}
     except ValueError as e:
         raise SystemExit(f"error: {e}")
@@ -171,50 +214,89 @@ def main():
         f"{[(render._TYPE_NAMES[t], n) for t, _, n in scene.groups]}; lights {scene.light_kind}; "
         f"shadows {'on' if a.shadows else 'off'}; groups {'split' if a.split_groups else 'fused'}; block {block}; worlds/call {a.worlds_per_call or 'all'}; {'seg only' if a.seg_only else 'rgb+seg'}"
     )
+    if a.cull_tile:
+        print(
+            f"tile culling: {a.cull_tile}x{a.cull_tile} px tiles, K={a.cull_k} candidates per tile "
+            f"for {[(render._TYPE_NAMES[t], n) for t, _, n in scene.culled_groups]}, up to "
+            f"{a.cull_spill} crowded tiles per world cast densely"
+            + (
+                "; --seg-only: vmap(render_seg), so its lax.cond runs as a select (both)"
+                if a.seg_only
+                else ""
+            )
+        )
     worlds = random_worlds(m, max(batches))
     poses = [render.Poses.from_data(d) for d in worlds]
 
+    casters = [("culled" if a.cull_tile else "dense", scene)]
+    if a.cull_tile and a.vs_dense:
+        casters.append(("dense", scene.replace(cull_tile=0)))
     rows = []
     for r in res:
         cam = cams[r]
-        if a.seg_only:
-            one = lambda c, pz: render.render_seg(c, scene, pz, block)
-        else:
-            one = lambda c, pz: render.render(c, scene, pz, block)
         for b in batches:
             if r * r * b > max_pix:
-                rows.append((r, b, None, None, None))
+                rows.append((r, b, "", None, None, None))
                 continue
             batch = stack(poses[:b])
-            if a.worlds_per_call and not a.seg_only:
-                fn = jax.jit(
-                    lambda c, pz: render.render_batch(c, scene, pz, block, a.worlds_per_call)
+            if a.cull_tile:
+                over = np.asarray(
+                    jax.jit(jax.vmap(lambda pz: render._cull(cam, scene, pz)[2]))(batch)
                 )
-            else:
-                fn = jax.jit(jax.vmap(one, in_axes=(None, 0)))
-            try:
-                t0 = time.perf_counter()
-                compiled = fn.lower(cam, batch).compile()
-                tc = time.perf_counter() - t0
-                dt = timeit(compiled, cam, batch, iters=a.iters)
-            except Exception as e:  # e.g. out of device memory: report the row, go on
-                msg = str(e).splitlines()[0][:120]
-                print(f"  {r}x{r} batch {b}: failed: {msg}", flush=True)
-                rows.append((r, b, None, None, msg))
-                continue
-            rows.append((r, b, tc, dt, b / dt))
-            print(
-                f"  {r}x{r} batch {b}: compile {tc:.1f}s, {dt * 1e3:.2f} ms/call, {b / dt:,.0f} frames/s",
-                flush=True,
-            )
+                w = a.worlds_per_call or b
+                nc = -(-b // w)
+                pad = np.concatenate([over, np.repeat(over[:1], nc * w - b)])
+                dense_calls = int(pad.reshape(w, nc).any(0).sum())
+                print(
+                    f"  {r}x{r} batch {b}: {over.mean():.1%} of worlds over the culling budget; "
+                    f"{dense_calls} of {nc} calls cast densely",
+                    flush=True,
+                )
+            done = []
+            for name, sc in casters:
+                label = "" if name == "dense" else " " + name
+                if a.seg_only:
+                    one = lambda c, pz, sc=sc: render.render_seg(c, sc, pz, block)
+                else:
+                    one = lambda c, pz, sc=sc: render.render(c, sc, pz, block)
+                if (a.worlds_per_call or sc.cull_tile) and not a.seg_only:
+                    fn = jax.jit(
+                        lambda c, pz, sc=sc: render.render_batch(
+                            c, sc, pz, block, a.worlds_per_call
+                        )
+                    )
+                else:
+                    fn = jax.jit(jax.vmap(one, in_axes=(None, 0)))
+                try:
+                    t0 = time.perf_counter()
+                    compiled = fn.lower(cam, batch).compile()
+                    tc = time.perf_counter() - t0
+                    jax.block_until_ready(compiled(cam, batch))
+                except Exception as e:  # e.g. out of device memory: report the row, go on
+                    msg = str(e).splitlines()[0][:120]
+                    print(f"  {r}x{r} batch {b}{label}: failed: {msg}", flush=True)
+                    rows.append((r, b, name, None, None, msg))
+                    continue
+                done.append((name, label, tc, compiled))
+            # the casters of one row take turns call by call (A B A B ...): a drift of the
+            # machine's speed hits both alike; the median call is reported
+            times = timeit_turns([c for *_, c in done], cam, batch, iters=a.iters)
+            for (name, label, tc, _), dt in zip(done, times):
+                rows.append((r, b, name, tc, dt, b / dt))
+                print(
+                    f"  {r}x{r} batch {b}{label}: compile {tc:.1f}s, {dt * 1e3:.2f} ms/call, {b / dt:,.0f} frames/s",
+                    flush=True,
+                )
 
-    print("\n| resolution | batch | compile s | ms / batch | frames/s |")
-    print("|---|---|---|---|---|")
-    for r, b, tc, dt, fps in rows:
+    col = "| caster " if a.cull_tile else ""
+    print(f"\n| resolution | batch {col}| compile s | ms / batch | frames/s |")
+    print("|---|---|" + ("---|" if a.cull_tile else "") + "---|---|---|")
+    for r, b, name, tc, dt, fps in rows:
+        c = f"| {name} " if a.cull_tile else ""
         if tc is None:
-            print(f"| {r}x{r} | {b} | {fps or 'skipped (> --max-pixels)'} | | |")
+            print(f"| {r}x{r} | {b} {c}| {fps or 'skipped (> --max-pixels)'} | | |")
         else:
-            print(f"| {r}x{r} | {b} | {tc:.1f} | {dt * 1e3:.2f} | {fps:,.0f} |")
+            print(f"| {r}x{r} | {b} {c}| {tc:.1f} | {dt * 1e3:.2f} | {fps:,.0f} |")
 
     if a.compare_mjx:
         compare_mjx(m, worlds[0], cam_name, a.compare_mjx, scene, block, a.iters)
