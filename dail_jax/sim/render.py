@@ -617,6 +617,7 @@ def _normals(scene: Scene, idx, p, gpos, gmat):
     ax = jnp.argmax(ratio, axis=-1)
     n_box = jax.nn.one_hot(ax, 3, dtype=q.dtype) * jnp.sign(q)
     nl = n_plane
+    present = {t for t, _, _ in scene.groups}
     for t, v in (
         (SPHERE, n_sphere),
         (ELLIPSOID, n_ell),
@@ -624,7 +625,8 @@ def _normals(scene: Scene, idx, p, gpos, gmat):
         (CYLINDER, n_cyl),
         (BOX, n_box),
     ):
-        nl = jnp.where((gtype == t)[:, None], v, nl)
+        if t in present:  # a type without geoms is never selected: skip its arithmetic
+            nl = jnp.where((gtype == t)[:, None], v, nl)
     n = _rot(mat, nl)
     return n / jnp.maximum(jnp.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
 
