@@ -487,25 +487,25 @@ def _min_over_groups(scene: Scene, per_group):
 
 def _tile_dists(t, pos, mat, size, origin, dirs):
     """``_group_dists`` for one group against per-tile candidates: pos (T, K, 3), mat (T, K, 3, 3),
-    size 3 x (T, K), origin (3,), dirs (T, P, 3) -> dist (T, P, K). The same arithmetic, in the
-    same order, as the dense ``[rays x geoms]`` expression, so each (ray, geom) distance is the
-    same float."""
+    size 3 x (T, K), origin (3,), dirs (T, P, 3) -> dist (T, K, P) (rays minor). The same
+    arithmetic, in the same order, as the dense ``[rays x geoms]`` expression, so each
+    (ray, geom) distance is the same float."""
     rel = origin - pos  # (T, K, 3)
-    size = tuple(s[:, None, :] for s in size)
+    size = tuple(s[:, :, None] for s in size)
     if t == SPHERE:
-        o = tuple(rel[:, None, :, k] for k in range(3))
-        d = tuple(dirs[:, :, None, k] for k in range(3))
+        o = tuple(rel[:, :, None, k] for k in range(3))
+        d = tuple(dirs[:, None, :, k] for k in range(3))
     else:
         o = tuple(
             (
                 rel[..., 0] * mat[..., 0, k]
                 + rel[..., 1] * mat[..., 1, k]
                 + rel[..., 2] * mat[..., 2, k]
-            )[:, None, :]
+            )[:, :, None]
             for k in range(3)
         )
-        dx, dy, dz = dirs[:, :, None, 0], dirs[:, :, None, 1], dirs[:, :, None, 2]
-        m = mat[:, None]
+        dx, dy, dz = dirs[:, None, :, 0], dirs[:, None, :, 1], dirs[:, None, :, 2]
+        m = mat[:, :, None]
         d = tuple(dx * m[..., 0, k] + dy * m[..., 1, k] + dz * m[..., 2, k] for k in range(3))
     return _HIT[t](o, d, size)
 
@@ -538,7 +538,7 @@ def _nearest_key(scene: Scene, gpos, gmat, origin, dirs, cands=None):
             size = tuple(scene.size[start : start + n, k][cand] for k in range(3))
             dist = _tile_dists(t, pos, mat, size, origin, dirs.reshape(nt, -1, 3))
             bits = jax.lax.bitcast_convert_type(dist.astype(jnp.float32), jnp.int32)
-            yield jnp.min((bits & keep) | (start + cand)[:, None, :], axis=-1).reshape(-1)
+            yield jnp.min((bits & keep) | (start + cand)[:, :, None], axis=1).reshape(-1)
 
     best = _min_over_groups(scene, keys())
     if best is None:
