@@ -130,6 +130,14 @@ case "${1:-core}" in
     run train_fp32 "${CLOSED_LOOP_TRAIN_S:-90}" python3 benchmarks/train.py --batch 64 --steps 30 --models transformer --no-full \
         --matmul-precision float32
     ;;
+  camera_cull)  # the tile-culled camera vs the dense one at 1,024 worlds, 256x256, 32-world calls
+                # (docs/RENDER.md "Tile culling"): the two called in turns in one process, then
+                # 8x8 tiles; CAMERA_CULL_S=0 skips a row
+    run render_cull16 "${CAMERA_CULL_S:-60}" python3 benchmarks/render.py --res 256 --batch 1024 --iters 3 \
+        --worlds-per-call 32 --block-size 4096 --cull-tile 16 --cull-k 4 --cull-spill 16 --vs-dense
+    run render_cull8 "${CAMERA_CULL_S:-60}" python3 benchmarks/render.py --res 256 --batch 1024 --iters 3 \
+        --worlds-per-call 32 --block-size 4096 --cull-tile 8 --cull-k 4 --cull-spill 32
+    ;;
   camera_demos)  # the 1,024-world camera (32-world calls) and the 1,030 demos through the CLI
     run render "${CAMERA_DEMOS_RENDER_S:-45}" python3 benchmarks/render.py --res 256 --batch 1024 --iters 2 --worlds-per-call 32 --block-size 4096
     run short_demos "${CAMERA_DEMOS_DEMO_S:-130}" python3 -m experiments.generate_demos --task pick --out /tmp/demos/pick.h5 \
@@ -365,5 +373,5 @@ for m in ('transformer', 'baseline', 'baseline_gap'):
     main(['--run', f'$w/runs/pick/{m}_s0', '--out', f'$w/pretrained/{m}_s0', '--max-mb', '8'])"
     [ -d "$w/pretrained" ] && tar czf "$out/pick_models_pretrained.tgz" -C "$w" pretrained
     ;;
-  *) echo "unknown section $1 (core|tasks|all|mini|formats|short|camera_sweep|closed_loop|camera_demos|compile_options|compile|pick1|mem42|dagger|steps|budget|pick_models)"; exit 2;;
+  *) echo "unknown section $1 (core|tasks|all|mini|formats|short|camera_sweep|closed_loop|camera_cull|camera_demos|compile_options|compile|pick1|mem42|dagger|steps|budget|pick_models)"; exit 2;;
 esac
