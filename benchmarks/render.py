@@ -158,6 +158,14 @@ def main():
         "--cull-spill", type=int, default=16, help="render.Scene.cull_spill (with --cull-tile)"
     )
     p.add_argument(
+        "--cull-stats",
+        type=int,
+        default=0,
+        metavar="N",
+        help="with --cull-tile: over N random worlds at each --res, print the crowded tiles per "
+        "world (more than K candidates of a culled type) for K = 2..8, then exit",
+    )
+    p.add_argument(
         "--vs-dense",
         action="store_true",
         help="with --cull-tile: also time the dense caster on the same batch, call for call in "
@@ -225,6 +233,9 @@ def main():
                 else ""
             )
         )
+    if a.cull_tile and a.cull_stats:
+        cull_stats(m, scene, cams, a.cull_stats)
+        return
     worlds = random_worlds(m, max(batches))
     poses = [render.Poses.from_data(d) for d in worlds]
 
@@ -312,6 +323,29 @@ def main():
         iio.imwrite(tmp, np.asarray(rgb), extension=".png")
         os.replace(tmp, a.save)
         print(f"wrote {a.save}")
+
+
+def cull_stats(m, scene, cams, n):
+    """Crowded tiles per world vs K (the choice of cull_k and cull_spill), n random worlds."""
+    batch = stack([render.Poses.from_data(d) for d in random_worlds(m, n, seed=1)])
+    groups = scene.culled_groups or tuple(g for g in scene.groups if g[0] != render.PLANE)
+    print(
+        f"\ncrowded tiles per world over {n} random worlds, {scene.cull_tile}x{scene.cull_tile} px tiles"
+    )
+    print("| resolution | tiles | K | geom tests per ray (culled) | crowded p50 | p99 | max |")
+    print("|---|---|---|---|---|---|---|")
+    for r, cam in cams.items():
+        ok = np.asarray(
+            jax.jit(jax.vmap(lambda pz: render._cull(cam, scene, pz, _mask=True)))(batch)
+        )
+        counts = [ok[:, :, s0 : s0 + k].sum(-1) for _, s0, k in groups]
+        for k in range(2, 9):
+            crowded = np.any([c > k for c in counts], axis=0).sum(-1)
+            tests = scene.ngeom - sum(g[2] - min(k, g[2]) for g in groups)
+            p50, p99 = np.percentile(crowded, [50, 99])
+            print(
+                f"| {r}x{r} | {ok.shape[1]} | {k} | {tests} | {p50:.0f} | {p99:.0f} | {crowded.max()} |"
+            )
 
 
 def compare_mjx(m, d_cpu, cam_name, r, scene, block, iters):
