@@ -227,11 +227,6 @@ def main():
             f"tile culling: {a.cull_tile}x{a.cull_tile} px tiles, K={a.cull_k} candidates per tile "
             f"for {[(render._TYPE_NAMES[t], n) for t, _, n in scene.culled_groups]}, up to "
             f"{a.cull_spill} crowded tiles per world cast densely"
-            + (
-                "; --seg-only: vmap(render_seg), so its lax.cond runs as a select (both)"
-                if a.seg_only
-                else ""
-            )
         )
     if a.cull_tile and a.cull_stats:
         cull_stats(m, scene, cams, a.cull_stats)
@@ -270,10 +265,10 @@ def main():
                     one = lambda c, pz, sc=sc: render.render_seg(c, sc, pz, block)
                 else:
                     one = lambda c, pz, sc=sc: render.render(c, sc, pz, block)
-                if (a.worlds_per_call or sc.cull_tile) and not a.seg_only:
+                if a.worlds_per_call or sc.cull_tile:
                     fn = jax.jit(
                         lambda c, pz, sc=sc: render.render_batch(
-                            c, sc, pz, block, a.worlds_per_call
+                            c, sc, pz, block, a.worlds_per_call, seg_only=a.seg_only
                         )
                     )
                 else:

@@ -422,6 +422,10 @@ def test_tile_culling_gives_the_dense_pixels():
         for w in (3, 0):  # 7 worlds in padded chunks of 3 (some chunks fall back), one call
             rgb, seg = jax.jit(lambda p: render.render_batch(cam, scene, p, 256, w))(poses)
             check(rgb, seg, None, f"render_batch {cfg} worlds/call {w}")
+            seg, depth = jax.jit(
+                lambda p: render.render_batch(cam, scene, p, 256, w, seg_only=True)
+            )(poses)
+            check(None, seg, depth, f"render_batch seg_only {cfg} worlds/call {w}")
 
 
 def test_tile_culling_is_conservative():

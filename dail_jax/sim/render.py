@@ -975,7 +975,12 @@ def render_seg(cam: Camera, scene: Scene, data, block_size: int | None = 4096):
 
 
 def render_batch(
-    cam: Camera, scene: Scene, data, block_size: int | None = 4096, worlds_per_call: int | None = 32
+    cam: Camera,
+    scene: Scene,
+    data,
+    block_size: int | None = 4096,
+    worlds_per_call: int | None = 32,
+    seg_only: bool = False,
 ):
     """``jax.vmap(render)`` over a leading world axis, in ``lax.map`` steps of ``worlds_per_call``
     worlds (the batch is padded with copies of world 0 and the padding dropped).
@@ -987,21 +992,21 @@ def render_batch(
     largest measured body that compiled fast (6.1 s, 18.5k frames/s); 64-world chunks at 1,024
     worlds did not compile within 75 s. ``None``/0 = plain vmap.
     With ``scene.cull_tile`` each call culls its worlds' tiles first and one ``lax.cond`` per
-    call (a real branch: it is outside the vmap) casts them all culled, or all densely if any
-    tile of any of its worlds has more than ``cull_k`` candidates of a geom type.
-    Returns (rgb (N, H, W, 3) uint8, seg (N, H, W) int32).
+    call (a real branch: it is outside the vmap) casts them all culled, or all densely if one
+    of its worlds has more than ``cull_spill`` crowded tiles (see ``_cull``).
+    Returns (rgb (N, H, W, 3) uint8, seg (N, H, W) int32); with ``seg_only`` (no shading)
+    (seg, depth (N, H, W) float32) as ``render_seg``.
     """
-    one = jax.vmap(lambda d: render(cam, scene, d, block_size))
-    if scene.cull_tile:
 
-        def one(p):
-            cull = jax.vmap(lambda d: _cull(cam, scene, d))(p)
+    def cast(p, cull):
+        out = jax.vmap(lambda d, c: _run(cam, scene, d, block_size, not seg_only, c))(p, cull)
+        return (out[0], out[1]) if seg_only else (_to_uint8(out[2]), out[0])
 
-            def cast(c):
-                out = jax.vmap(lambda d, c: _run(cam, scene, d, block_size, True, c))(p, c)
-                return _to_uint8(out[2]), out[0]
-
-            return jax.lax.cond(jnp.any(cull[2]), lambda: cast(None), lambda: cast(cull))
+    def one(p):
+        if not scene.cull_tile:
+            return cast(p, None)
+        cull = jax.vmap(lambda d: _cull(cam, scene, d))(p)
+        return jax.lax.cond(jnp.any(cull[2]), lambda: cast(p, None), lambda: cast(p, cull))
 
     poses = Poses(
         geom_xpos=data.geom_xpos,
