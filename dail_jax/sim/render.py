@@ -10,6 +10,8 @@ the reduction, so nothing of size ``rays x geoms`` need be written to memory. Me
 2-core CPU, Pick scene, one world, 64x64 geom-id image (``benchmarks/render.py --compare-mjx 64``,
 docs/RENDER.md): 2.07 ms/frame here vs 4.85 ms for ``vmap`` over pixels of ``mjx.ray``, with a
 shorter compile; it also draws cylinders and needs no ``<material>``, hence the choice.
+``Scene.create(cull_tile=T)`` (off by default) tests each T x T pixel tile only against the geoms
+a conservative frustum test leaves it, with the same pixels (docs/RENDER.md "Tile culling").
 
 Conventions (MuJoCo's exactly, so that ``seg`` equals ``mujoco.mj_ray`` through pixel centres):
 the camera looks along its frame's -z axis, +y is image up, +x image right; ``cam_fovy`` is the
