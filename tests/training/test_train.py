@@ -619,7 +619,7 @@ def _three_steps(ndev: int, per_device: int) -> dict:
 _MULTI = textwrap.dedent("""
     import json, sys, jax
     assert jax.device_count() == 4, jax.devices()
-    sys.path.insert(0, "tests")  # as pytest does: test modules import _helpers by name
+    sys.path[:0] = ["tests", "tests/training"]  # as pytest does: _helpers and the test by name
     from test_train import _three_steps
     print("RESULT " + json.dumps(_three_steps(4, 2)))
 """)
