@@ -480,6 +480,14 @@ def main(argv=None) -> int:
         "JAX rows; --no-render-split fuses all geom types into one kernel",
     )
     p.add_argument(
+        "--render-cull",
+        type=int,
+        default=0,
+        metavar="TILE",
+        help="camera with tile culling of TILE x TILE px tiles (render.Scene.cull_tile; the same "
+        "pixels) for the JAX rows; 0 (default) = the dense caster",
+    )
+    p.add_argument(
         "--xla-option",
         type=xla_option,
         action="append",
@@ -545,6 +553,7 @@ def main(argv=None) -> int:
         block_size=args.render_block,
         render_worlds=args.render_worlds,
         render_split=split,
+        render_cull=args.render_cull,
         compiler_options=None
         if args.xla_option is None
         else {k: v for k, v in args.xla_option if k != "none"},
@@ -557,7 +566,8 @@ def main(argv=None) -> int:
         f"model {cfg.model.name} ({'smoke' if args.smoke else 'paper'} config, {S} px image, "
         f"{cfg.model.crop_size} px crop); {args.steps} control steps/episode; cache {'on' if args.cache else 'off'}; "
         f"camera {args.render_worlds} worlds x {args.render_block} rays per call, "
-        f"geom groups {'split' if split else 'fused'}; policy {ev.policy_worlds or 'all'} worlds per call; "
+        f"geom groups {'split' if split else 'fused'}"
+        f"{f', {args.render_cull} px culling tiles' if args.render_cull else ''}; policy {ev.policy_worlds or 'all'} worlds per call; "
         f"XLA options {options or 'none'}"
     )
     print()

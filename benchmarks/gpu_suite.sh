@@ -138,6 +138,20 @@ case "${1:-core}" in
     run render_cull8 "${CAMERA_CULL_S:-60}" python3 benchmarks/render.py --res 256 --batch 1024 --iters 3 \
         --worlds-per-call 32 --block-size 4096 --cull-tile 8 --cull-k 4 --cull-spill 32
     ;;
+  speed)  # where the closed loop's time goes, in one call of <= 9 min (docs/EVALUATION.md): the
+          # tile-culled vs the dense camera at 1,024 worlds (camera_cull's first row), the Pick
+          # closed loop at 1,024 worlds x 300 steps with the dense and the culled camera (full rows
+          # only), then each part of the step alone (camera, mdn, crop+policy, controller, substeps,
+          # detectors and the two composites) at 256 and 1,024 worlds; SPEED_*_S=0 skips a row
+    run render_cull16 "${SPEED_CAMERA_S:-60}" python3 benchmarks/render.py --res 256 --batch 1024 --iters 3 \
+        --worlds-per-call 32 --block-size 4096 --cull-tile 16 --cull-k 4 --cull-spill 16 --vs-dense
+    run evaluate_dense "${SPEED_FULL_S:-75}" python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds '' --reps 1 \
+        --no-components
+    run evaluate_culled "${SPEED_FULL_S:-75}" python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds '' --reps 1 \
+        --no-components --render-cull 16
+    run evaluate_parts "${SPEED_PARTS_S:-300}" python3 benchmarks/evaluate.py --sizes 256,1024 --cpu-worlds '' \
+        --reps 1 --no-full
+    ;;
   camera_demos)  # the 1,024-world camera (32-world calls) and the 1,030 demos through the CLI
     run render "${CAMERA_DEMOS_RENDER_S:-45}" python3 benchmarks/render.py --res 256 --batch 1024 --iters 2 --worlds-per-call 32 --block-size 4096
     run short_demos "${CAMERA_DEMOS_DEMO_S:-130}" python3 -m experiments.generate_demos --task pick --out /tmp/demos/pick.h5 \
@@ -373,5 +387,5 @@ for m in ('transformer', 'baseline', 'baseline_gap'):
     main(['--run', f'$w/runs/pick/{m}_s0', '--out', f'$w/pretrained/{m}_s0', '--max-mb', '8'])"
     [ -d "$w/pretrained" ] && tar czf "$out/pick_models_pretrained.tgz" -C "$w" pretrained
     ;;
-  *) echo "unknown section $1 (core|tasks|all|mini|formats|short|camera_sweep|closed_loop|camera_cull|camera_demos|compile_options|compile|pick_transformer|memory|dagger|steps|budget|pick_models)"; exit 2;;
+  *) echo "unknown section $1 (core|tasks|all|mini|formats|short|camera_sweep|closed_loop|camera_cull|speed|camera_demos|compile_options|compile|pick_transformer|memory|dagger|steps|budget|pick_models)"; exit 2;;
 esac

@@ -202,6 +202,7 @@ class Evaluator:
         block_size: int | None = 4096,
         render_worlds: int | None = 32,
         render_split: bool = render_lib.SPLIT_GROUPS,
+        render_cull: int = 0,
         override: ActionOverride | None | bool = True,
         infer: Callable | None = None,
         compiler_options: dict[str, Any] | None = None,
@@ -229,9 +230,8 @@ class Evaluator:
         self.switch_names = tuple(self.switch_defaults)
         m = task.env.mj_model
         cam_name = task.config.gaze.camera
-        self.scene = render_lib.Scene.create(
-            m, split_groups=render_split
-        )  # render.Scene.split_groups
+        # render.Scene.split_groups; render_cull: Scene.cull_tile (tile culling, same pixels; 0 off)
+        self.scene = render_lib.Scene.create(m, split_groups=render_split, cull_tile=render_cull)
         self.block_size = block_size
         self.render_worlds = (
             render_worlds  # worlds per camera call (render.render_batch: bounds its compile)
