@@ -832,10 +832,13 @@ def _dot(a, b):
 def _compact(mask, k):
     """The indices of the first k True entries of each row of mask (R, N) -> (R, k) int32 in
     increasing order, 0 where a row has fewer (a cumulative sum and a one-hot sum: no sort)."""
-    pos = jnp.cumsum(mask, -1) - 1
+    # lax.cumsum, not jnp.cumsum: jax2onnx (the ONNX export) replaces jnp.cumsum process-wide
+    # with a version that refuses a positional axis
+    pos = jax.lax.cumsum(mask.astype(jnp.int32), axis=mask.ndim - 1) - 1
     n = mask.shape[-1]
     hit = mask[..., None] & (pos[..., None] == jnp.arange(k, dtype=pos.dtype))  # (R, N, k)
-    return jnp.sum(jnp.where(hit, jnp.arange(n, dtype=jnp.int32)[:, None], 0), -2, jnp.int32)
+    idx = jnp.where(hit, jnp.arange(n, dtype=jnp.int32)[:, None], 0)
+    return jnp.sum(idx, axis=-2, dtype=jnp.int32)
 
 
 def _cull(cam: Camera, scene: Scene, data, _mask=False):
