@@ -45,3 +45,25 @@ def sizes(s: str) -> list[int]:
 def names(s: str) -> list[str]:
     """Comma-separated names, empty items skipped."""
     return [x for x in s.split(",") if x]
+
+
+def random_model(cfg) -> tuple[dict, dict]:
+    """(params, norm) of a random-initialised gaze MDN and ``cfg``'s policy, with identity
+    normalisation statistics: throughput, memory and latency do not depend on the weights.
+    JAX is imported here, not above: this module runs before the scripts' JAX (its flags)."""
+    import jax
+    import numpy as np
+
+    from dail_jax.models import get_model
+
+    params = {
+        "gaze": get_model("gaze_mdn", cfg).init(jax.random.PRNGKey(0)),
+        "policy": get_model(cfg.model.name, cfg).init(jax.random.PRNGKey(1)),
+    }
+    norm = {
+        "state_mean": np.zeros(22, np.float32),
+        "state_std": np.ones(22, np.float32),
+        "action_mean": np.zeros(14, np.float32),
+        "action_std": np.full(14, 0.01, np.float32),
+    }
+    return params, norm

@@ -25,7 +25,7 @@ import sys
 import tempfile
 import time
 
-import _common  # noqa: F401  first: the checkout on sys.path, XLA's flags before JAX
+import _common  # first: the checkout on sys.path, XLA's flags before JAX
 # isort: split
 
 
@@ -90,11 +90,9 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
 
     import jax
-    import numpy as np
     from dail_jax import tasks
     from dail_jax.training.config import load_config
     from dail_jax.evaluation import core, inputs
-    from dail_jax.models import get_model
 
     task = tasks.get_task("pick")
     dev = core.device_info()
@@ -121,16 +119,7 @@ def main(argv=None) -> int:
             cfg.model.crop_size = max(
                 1, size // 4
             )  # the paper's 256 -> 64 ratio (the cpu scale: 64 -> 16)
-        params = {
-            "gaze": get_model("gaze_mdn", cfg).init(jax.random.PRNGKey(0)),
-            "policy": get_model(cfg.model.name, cfg).init(jax.random.PRNGKey(1)),
-        }
-        norm = {
-            "state_mean": np.zeros(22, np.float32),
-            "state_std": np.ones(22, np.float32),
-            "action_mean": np.zeros(14, np.float32),
-            "action_std": np.full(14, 0.01, np.float32),
-        }
+        params, norm = _common.random_model(cfg)
         for steps in args.steps:
             ev = core.Evaluator(
                 task,

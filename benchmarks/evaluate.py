@@ -65,7 +65,7 @@ import os
 import sys
 import time
 
-import _common  # noqa: F401  first: the checkout on sys.path, XLA's flags before JAX
+import _common  # first: the checkout on sys.path, XLA's flags before JAX
 # isort: split
 
 import numpy as np  # noqa: E402
@@ -515,7 +515,6 @@ def main(argv=None) -> int:
     from dail_jax import tasks
     from dail_jax.training.config import load_config
     from dail_jax.evaluation import core, inputs
-    from dail_jax.models import get_model
     from dail_jax.models.pipeline import make_infer
     from dail_jax.sim import render as render_lib
 
@@ -526,16 +525,7 @@ def main(argv=None) -> int:
     )
     task = tasks.get_task("pick")
     env = task.env
-    params = {
-        "gaze": get_model("gaze_mdn", cfg).init(jax.random.PRNGKey(0)),
-        "policy": get_model(cfg.model.name, cfg).init(jax.random.PRNGKey(1)),
-    }
-    norm = {
-        "state_mean": np.zeros(22, np.float32),
-        "state_std": np.ones(22, np.float32),
-        "action_mean": np.zeros(14, np.float32),
-        "action_std": np.full(14, 0.01, np.float32),
-    }
+    params, norm = _common.random_model(cfg)
     S = int(cfg.dataset.image_size)
     split = render_lib.SPLIT_GROUPS if args.render_split is None else args.render_split
     infer = make_infer(cfg)

@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-import _common  # noqa: F401  first: the checkout on sys.path, XLA's flags before JAX
+import _common  # first: the checkout on sys.path, XLA's flags before JAX
 # isort: split
 
 
@@ -51,11 +51,9 @@ def _device(policy) -> str:
 
 
 def export_random(task: str, fmt: str, out: str, smoke: bool) -> str:
-    import jax
 
     from dail_jax.training.config import task_config
     from dail_jax.deploy.export import export_policy
-    from dail_jax.models import get_model
 
     cfg = task_config(
         task,
@@ -63,16 +61,7 @@ def export_random(task: str, fmt: str, out: str, smoke: bool) -> str:
         if task != "knot_tying"
         else ("grasp,smoke" if smoke else "grasp"),
     )
-    params = {
-        "gaze": get_model("gaze_mdn", cfg).init(jax.random.PRNGKey(0)),
-        "policy": get_model(cfg.model.name, cfg).init(jax.random.PRNGKey(1)),
-    }
-    norm = {
-        "state_mean": np.zeros(22, np.float32),
-        "state_std": np.ones(22, np.float32),
-        "action_mean": np.zeros(14, np.float32),
-        "action_std": np.full(14, 0.01, np.float32),
-    }
+    params, norm = _common.random_model(cfg)
     export_policy(cfg, params, norm, out, fmt)
     return out
 
