@@ -1,6 +1,6 @@
 """Per-subtask success of a task's scripted expert over sampled initial positions (physics only).
 
-    python benchmarks/expert_bar.py --task pick --num 1000              # the issue's bar: >= 95% per subtask
+    python benchmarks/expert_bar.py --task pick --num 1000              # the bar: >= 95% per subtask
     python benchmarks/expert_bar.py --task box_push --num 128 --batch-size 64   # 2-core CPU: a few minutes
     python benchmarks/expert_bar.py --task pick --num 256 --noise-prob 0.05     # with the demo noise
     python benchmarks/expert_bar.py --task knot_tying --num 32 --batch-size 16 \

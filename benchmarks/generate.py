@@ -6,7 +6,7 @@
 Runs the real generator into a temporary file and prints one table row per
 (image size, batch size): compile seconds, generation seconds after compile,
 episodes kept / attempted, kept demos per minute (after compile) and the file size.
-The target of issue 4 is 1,030 Pick demos at 256x256 in <= 5 minutes on one H100.
+The target is 1,030 Pick demos at 256x256 in <= 5 minutes on one H100.
 """
 
 from __future__ import annotations

@@ -9,7 +9,7 @@ not depend on the weights' values) of the given task config to a temp dir in eac
 Timed: the whole ``act`` (input checks, inference, TCP/gripper post-processing), after
 ``--warmup`` calls. Prints one table row per format with the device, p50/p99/mean/max in ms,
 and the host load average (other processes on a shared machine inflate the tails).
-Targets (issue 6): p99 <= 25 ms on 2 CPU cores, <= 3 ms on one H100/H200; 10 Hz = 100 ms budget.
+Targets: p99 <= 25 ms on 2 CPU cores, <= 3 ms on one H100/H200; 10 Hz = 100 ms budget.
 """
 
 from __future__ import annotations

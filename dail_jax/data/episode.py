@@ -111,7 +111,7 @@ class Episode:
     success_all    bool | None          overall success; None -> all(success)
     subtask_name   str                  KnotTying per-subtask recordings: which subtask; "" otherwise
     executed_action (T, 14) float32     what was sent to the controller: the label plus injected
-                                        noise (issue 4: perturb what runs, keep the corrective
+                                        noise (perturb what runs, keep the corrective
                                         label); None -> a copy of ``action`` (no noise / not recorded)
     """
 

@@ -1,4 +1,4 @@
-"""The paper's experiments end to end, stage by stage and resumable (issue 7, docs/REPRODUCE.md).
+"""The paper's experiments end to end, stage by stage and resumable (docs/REPRODUCE.md).
 
     demos -> train (transformer, baseline [+ baseline_gap on Pick]) x seeds (0, 1)
           -> evaluate every model on the SAME initial positions -> attention -> RESULTS.md
