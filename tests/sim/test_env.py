@@ -105,6 +105,7 @@ def test_arm_state_matches_mjx_sites(env, fns):
     np.testing.assert_allclose(arm[..., 9], C.GRIPPER_OPEN_DEG, atol=1e-4)
 
 
+@pytest.mark.slow  # compiles MJX's own step beside the env's
 def test_substeps_physics_is_n_steps_and_poses_are_the_final_states(env):
     # Env.substeps runs one extra mjx.step for its position-derived fields and puts the n-th
     # step's state back: the physics must be that of n plain steps, and the poses those of the
@@ -159,6 +160,7 @@ print("FINITE", bool(np.isfinite(np.asarray(s1.data.qpos)).all()))
 """
 
 
+@pytest.mark.slow  # a fresh interpreter compiles the 32-world step
 def test_step_at_32_worlds_returns_on_cpu():
     # jaxlib 0.10.2's XLA:CPU concurrency-optimized scheduler left this exact call waiting forever
     # (every thread idle) at >= 32 worlds; runtime.setup_xla() turns the scheduler off. A subprocess

@@ -89,7 +89,11 @@ def _assert_same_poses(m, d, atol):
         np.testing.assert_allclose(getattr(new, f), getattr(ref, f), atol=atol, rtol=0, err_msg=f)
 
 
-@pytest.mark.parametrize("xml", [C.PICK_XML, "assets/knot_tying.xml"])
+# the KnotTying scene (a rope of many links) compiles longest: in make test, not make test-fast
+KNOT = pytest.param("assets/knot_tying.xml", marks=pytest.mark.slow, id="assets/knot_tying.xml")
+
+
+@pytest.mark.parametrize("xml", [C.PICK_XML, KNOT])
 def test_matches_mjx_on_the_task_scenes_in_a_quarter_of_the_ops(xml):
     env = E.Env(xml_path=xml)
     assert FK.supported(env.mjx_model)
@@ -143,7 +147,7 @@ def _run_stages(m, d, ours):
     return jax.jit(jax.vmap(lambda x: _stages(m, x, stage_of)))(d)
 
 
-@pytest.mark.parametrize("scene", [C.PICK_XML, "assets/knot_tying.xml", "mixed"])
+@pytest.mark.parametrize("scene", [C.PICK_XML, KNOT, "mixed"])
 def test_dynamics_stages_match_mjx(scene):
     mj = (
         mujoco.MjModel.from_xml_string(MIXED_XML)

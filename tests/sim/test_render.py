@@ -359,6 +359,8 @@ def _stack(states):
     return jax.tree.map(lambda *x: jnp.stack(x), *[render.Poses.from_data(d) for d in states])
 
 
+# slow: it compiles the culled caster in each of its entry points (~1 min cold on 2 cores)
+@pytest.mark.slow
 def test_tile_culling_gives_the_dense_pixels():
     """Scene.create(cull_tile=...) on the Pick scene: seg and depth exactly the dense caster's,
     rgb within 1/255 (shading fuses differently), through the culled caster itself (no
