@@ -91,7 +91,7 @@ def main(argv=None) -> int:
 
     import jax
     from dail_jax import tasks
-    from dail_jax.training.config import load_config
+    from dail_jax.training.config import task_config
     from dail_jax.evaluation import core, inputs
 
     task = tasks.get_task("pick")
@@ -113,7 +113,7 @@ def main(argv=None) -> int:
         f"{'total MiB':>11}{'MiB/world':>11}"
     )
     for size in args.image:
-        cfg = load_config(os.path.join(_common.ROOT, "experiments", "configs", "pick.py"))
+        cfg = task_config("pick")
         if size != 256:
             cfg.dataset.image_size = size
             cfg.model.crop_size = max(

@@ -513,16 +513,12 @@ def main(argv=None) -> int:
     if not args.cache:
         jax.config.update("jax_enable_compilation_cache", False)
     from dail_jax import tasks
-    from dail_jax.training.config import load_config
+    from dail_jax.training.config import task_config
     from dail_jax.evaluation import core, inputs
     from dail_jax.models.pipeline import make_infer
     from dail_jax.sim import render as render_lib
 
-    cfg = load_config(
-        os.path.join(
-            _common.ROOT, "experiments", "configs", "pick.py" + (":smoke" if args.smoke else "")
-        )
-    )
+    cfg = task_config("pick", "smoke" if args.smoke else None)
     task = tasks.get_task("pick")
     env = task.env
     params, norm = _common.random_model(cfg)
@@ -645,27 +641,19 @@ def main(argv=None) -> int:
             # policy, mdn, crop+policy: ``infer`` (the evaluator's function) in the evaluator's
             # chunks of policy_worlds worlds (``core.map_worlds``); each row keeps only the output
             # it claims, and XLA drops the rest as dead code (the check line compares their flops).
-            def pol_step(c):  # gaze MDN -> foveated crop -> policy
-                img, acc = c
+            def image_step(key, width):  # policy: MDN -> crop -> policy; mdn: the MDN alone
+                def step(c):
+                    img, acc = c
 
-                def one(x):
-                    im, a = x
-                    return infer(params, im, a[:, :10], a[:, 10:], norm)["action"]
+                    def one(x):
+                        im, a = x
+                        return infer(params, im, a[:, :10], a[:, 10:], norm)[key]
 
-                act = core.map_worlds(one, (img, arm0), ev.policy_worlds)
-                assert act.shape == (n, 14), act.shape
-                return jnp.clip(img + 1e-3 * act[:, :1, None, None], 0, 1), acc + act.sum()
+                    y = core.map_worlds(one, (img, arm0), ev.policy_worlds)
+                    assert y.shape == (n, width), y.shape
+                    return jnp.clip(img + 1e-3 * y[:, :1, None, None], 0, 1), acc + y.sum()
 
-            def mdn_step(c):  # the gaze MDN alone: its gaze, nothing downstream of it
-                img, acc = c
-
-                def one(x):
-                    im, a = x
-                    return infer(params, im, a[:, :10], a[:, 10:], norm)["gaze"]
-
-                g = core.map_worlds(one, (img, arm0), ev.policy_worlds)
-                assert g.shape == (n, 2), g.shape
-                return jnp.clip(img + 1e-3 * g[:, :1, None, None], 0, 1), acc + g.sum()
+                return step
 
             def crop_step(c):  # the crop at a given gaze + the policy: the MDN's output unused
                 img, gaze, acc = c
@@ -690,9 +678,12 @@ def main(argv=None) -> int:
                 assert s.data.qpos.shape == d0.qpos.shape
                 return s, ctrl
 
-            det_reads = _read_leaves(jax.vmap(task.update), s0, ts0)[
-                : len(jax.tree.leaves(s0))
-            ]  # the env-state leaves the detectors read: the ones to nudge
+            # the env-state leaves the detectors read: the ones to nudge (a trace of task.update)
+            det_reads = (
+                _read_leaves(jax.vmap(task.update), s0, ts0)[: len(jax.tree.leaves(s0))]
+                if "detectors" in want
+                else None
+            )
 
             def det_step(c):  # the task's per-step detectors + scoring + expert phase (_settle)
                 s, ts = c
@@ -701,22 +692,24 @@ def main(argv=None) -> int:
                 assert jax.tree.structure(ts1) == jax.tree.structure(ts)
                 return s, ts1
 
+            # part -> (step, its initial carry); the carry built only for a part that runs
             steps_of = {
-                "camera": (cam_step, (d0, jnp.zeros(()))),
-                "policy": (pol_step, (img0, jnp.zeros(()))),
-                "mdn": (mdn_step, (img0, jnp.zeros(()))),
-                "crop_policy": (crop_step, (img0, gaze0, jnp.zeros(()))),
-                "physics": (lambda s: jax.vmap(env.step)(s, zero_a, zero_c), s0),
-                "controller": (ctl_step, d0),
+                "camera": (cam_step, lambda: (d0, jnp.zeros(()))),
+                "policy": (image_step("action", 14), lambda: (img0, jnp.zeros(()))),
+                "mdn": (image_step("gaze", 2), lambda: (img0, jnp.zeros(()))),
+                "crop_policy": (crop_step, lambda: (img0, gaze0, jnp.zeros(()))),
+                "physics": (lambda s: jax.vmap(env.step)(s, zero_a, zero_c), lambda: s0),
+                "controller": (ctl_step, lambda: d0),
                 "substeps": (
                     sub_step,
-                    (s0, jax.jit(jax.vmap(env.control))(d0, zero_a, zero_c)),
+                    lambda: (s0, jax.jit(jax.vmap(env.control))(d0, zero_a, zero_c)),
                 ),
-                "detectors": (det_step, (s0, ts0)),
+                "detectors": (det_step, lambda: (s0, ts0)),
             }
             for k in PARTS:
                 if k in want:
-                    comp[k] = scan(*steps_of[k])
+                    step, carry = steps_of[k]
+                    comp[k] = scan(step, carry())
         summed = _summed(comp)
         tot = sum(comp[k][0] for k in summed) or np.nan
         for k, (v, c_s, mem, _) in comp.items():

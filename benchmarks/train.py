@@ -41,7 +41,7 @@ import numpy as np  # noqa: E402
 import optax  # noqa: E402
 
 from dail_jax.training import losses  # noqa: E402
-from dail_jax.training.config import load_config, set_override  # noqa: E402
+from dail_jax.training.config import set_override, task_config  # noqa: E402
 from dail_jax.models import get_model  # noqa: E402
 from dail_jax.training import loop as train  # noqa: E402
 from dail_jax.training.data import synthetic_episode  # noqa: E402
@@ -49,14 +49,7 @@ from dail_jax.tasks import task_names  # noqa: E402
 
 
 def make_config(args, model_name):
-    cfg = load_config(
-        os.path.join(
-            _common.ROOT,
-            "experiments",
-            "configs",
-            f"{args.task}.py" + (":pick_up" if args.task == "knot_tying" else ""),
-        )
-    )
+    cfg = task_config(args.task, "pick_up" if args.task == "knot_tying" else None)
     cfg.model.name = model_name
     cfg.model.dtype = args.dtype
     cfg.train.batch_size_per_device = args.batch

@@ -27,12 +27,6 @@ CURVE_JSON = "learning_curve.json"
 CURVE_PNG = "learning_curve.png"
 
 
-def curve_task(cfg):
-    """The task object a run's closed loop is scored with: the run's task config (KnotTying: the
-    run's subtask alone; ``config.run_task``)."""
-    return run_task(cfg)
-
-
 def learning_curve_hook(cfg, workdir: str, task=None, progress: bool = False):
     """The ``closed_loop`` hook of ``train.run`` when ``train.eval_every`` > 0, else None."""
     if int(cfg.train.eval_every) <= 0:
@@ -50,7 +44,8 @@ class LearningCurve:
 
     def __init__(self, cfg, workdir: str, task=None, progress: bool = False):
         t = cfg.train
-        self.task = task if task is not None else curve_task(cfg)
+        # the run's task config (KnotTying: the run's subtask alone)
+        self.task = task if task is not None else run_task(cfg)
         self.n = int(t.eval_episodes)
         if self.n < 1:
             raise ValueError(f"train.eval_episodes must be >= 1, got {self.n}")

@@ -207,9 +207,8 @@ def dagger(
     on ``demos``; returns one ``Iteration`` per round. The last round's run is ``OUT/iter_K/run``.
     The closed loop (policy and expert labels) runs the checkpoint's task config with
     ``task_overrides`` ([("task.KEY", text)], ``--config.task.KEY=VALUE``) applied."""
-    task = eval_task(
-        task_name, [inputs.load_checkpoint(checkpoint, task_name, which="latest")], task_overrides
-    )
+    start = inputs.load_checkpoint(checkpoint, task_name, which="latest")
+    task = eval_task(task_name, [start], task_overrides)
     overrides = dict(train_overrides or {})
     prev_run, prev_data = checkpoint, demos
     done = []
@@ -228,7 +227,11 @@ def dagger(
                 times = {k_: v for k_, v in old.get("seconds", {}).items() if k_ == "collect"}
         else:
             t0 = time.perf_counter()
-            ckpt = inputs.load_checkpoint(prev_run, task_name, which="latest")
+            ckpt = (  # the first round's is the start, loaded above
+                start
+                if prev_run == checkpoint
+                else inputs.load_checkpoint(prev_run, task_name, which="latest")
+            )
             starts, seeds = inputs.random_starts(task, collect_seed + k, episodes)
             eps, rate = collect(task, ckpt, starts, seeds, steps=steps, beta=beta)
             times["collect"] = time.perf_counter() - t0

@@ -507,10 +507,10 @@ def stage_demos(scale: Scale, p: Paths, progress: bool) -> dict:
 
 
 def train_config(scale: Scale, unit: Unit, model: str, seed: int, data_path: str):
-    from dail_jax.training.config import load_config, set_override
+    from dail_jax.training.config import set_override, task_config
 
     arg = ",".join(x for x in (unit.subtask, scale.config_arg, model) if x)
-    cfg = load_config(os.path.join(ROOT, "experiments", "configs", f"{unit.task}.py:{arg}"))
+    cfg = task_config(unit.task, arg)
     set_override(cfg, "dataset.path", os.path.abspath(data_path))
     set_override(cfg, "seed", str(seed))
     if scale.global_batch:

@@ -512,6 +512,13 @@ def _tile_dists(t, pos, mat, size, origin, dirs):
     return _HIT[t](o, d, size)
 
 
+def _key_bits(scene: Scene):
+    """(index mask, distance mask, miss key) of the nearest-hit keys: the low ``index_bits`` hold
+    the geom index, the rest the float bits of t; a miss is +inf's bits with the index cleared."""
+    mask = (1 << scene.index_bits) - 1
+    return mask, jnp.int32(0x7FFFFFFF & ~mask), jnp.int32(0x7F800000 & ~mask)
+
+
 def _nearest_key(scene: Scene, gpos, gmat, origin, dirs, cands=None):
     """Nearest-hit key per ray (B,) int32 (``_decode`` gives t, compact geom index, hit).
 
@@ -523,10 +530,7 @@ def _nearest_key(scene: Scene, gpos, gmat, origin, dirs, cands=None):
     ``scene.culled_groups``, the rays being T tiles of B/T rays each, in order; those groups are
     tested only against their tile's K candidates, the other groups densely.
     """
-    nbits = scene.index_bits
-    mask = (1 << nbits) - 1
-    keep = jnp.int32(0x7FFFFFFF & ~mask)
-    miss = jnp.int32(0x7F800000 & ~mask)  # bits of +inf with the index bits cleared
+    _, keep, miss = _key_bits(scene)
     culled = dict(zip(scene.culled_groups, cands)) if cands is not None else {}
 
     def keys():
@@ -550,9 +554,7 @@ def _nearest_key(scene: Scene, gpos, gmat, origin, dirs, cands=None):
 
 def _decode(scene: Scene, best):
     """(t, compact geom index, hit) of nearest-hit keys (``_nearest_key``)."""
-    mask = (1 << scene.index_bits) - 1
-    keep = jnp.int32(0x7FFFFFFF & ~mask)
-    miss = jnp.int32(0x7F800000 & ~mask)
+    mask, keep, miss = _key_bits(scene)
     hit = best < miss
     t = jax.lax.bitcast_convert_type(best & keep, jnp.float32)
     return t, best & mask, hit

@@ -46,7 +46,7 @@ class ConfigError(ValueError):
     """A bad config spec or override; ``str(err)`` is a one-line, actionable message."""
 
 
-def base_config(task: str, dataset_name: str, mlp_hidden: int = 200) -> ml_collections.ConfigDict:
+def base_config(task: str, dataset_name: str) -> ml_collections.ConfigDict:
     """Every field a run reads, with the paper's values where the paper gives one."""
     c = ml_collections.ConfigDict()
     c.seed = 0
@@ -84,7 +84,7 @@ def base_config(task: str, dataset_name: str, mlp_hidden: int = 200) -> ml_colle
     c.model.dropout = 0.1  # the Transformer's
     c.model.baseline_dropout = 0.0  # after each hidden layer of the baseline
     c.model.baseline_gap_dropout = 0.0  # after each hidden layer of baseline-GAP
-    c.model.mlp_hidden = mlp_hidden  # paper: 200 (400 for knot tying)
+    c.model.mlp_hidden = 200  # paper: 200 (400 for knot tying: experiments/configs/knot_tying.py)
     c.model.baseline_hidden = 0  # 0 = solve for the Transformer's parameter count
     c.model.baseline_gap_hidden = 0  # 0 = solve for the Transformer's parameter count
     c.model.dtype = "float32"  # compute dtype (params stay float32): float32 | bfloat16
@@ -376,15 +376,15 @@ def set_override(cfg: ml_collections.ConfigDict, dotted: str, text: str) -> None
         raise ConfigError(
             f"{dotted!r} is a section, not a field; set one of: {_valid_keys(node[leaf])}"
         )
-    if dotted == "task.name" and text != node[leaf]:
+    current = node[leaf]
+    value = _parse_value(text, current)
+    if dotted == "task.name" and value != current:
         # the task section holds that task's fields; another name would run one task's config
         # under another's name
         raise ConfigError(
-            f"task.name is the config's task ({node[leaf]!r}); for another task use its config "
+            f"task.name is the config's task ({current!r}); for another task use its config "
             "file (--config experiments/configs/<task>.py) or --task"
         )
-    current = node[leaf]
-    value = _parse_value(text, current)
     try:
         with node.unlocked():
             setattr(node, leaf, value)

@@ -25,6 +25,6 @@ def get_config(arg=None):
     c = config_lib.base_config("change_hands", dataset_name="change_hands")
     # §IV-A: "The size of the MLP hidden layer is 200 for Pick, BoxPush and ChangeHands".
     c.model.mlp_hidden = 200
-    # Table I: 256 demonstrations (25.1 min) of the training set; §IV-A: split 90 / 10.
-    c.dataset.val_fraction = 0.1
+    # Table I: 256 demonstrations (25.1 min) in the training set, generate_demos --num's
+    # default. The 90 / 10 train / validation split (§IV-A) is base_config's.
     return config_lib.apply_config_arg(c, a)

@@ -40,6 +40,5 @@ def get_config(arg=None):
     # dataset, trained on that subtask's steps.
     if a.dataset != config_lib.FULL_EPISODES:
         c.dataset.subtask = a.dataset
-    # §IV-A: split 90 / 10.
-    c.dataset.val_fraction = 0.1
+    # The 90 / 10 train / validation split (§IV-A) is base_config's.
     return config_lib.apply_config_arg(c, a)

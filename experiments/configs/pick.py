@@ -35,6 +35,6 @@ def get_config(arg=None):
     c = config_lib.base_config("pick", dataset_name="pick")
     # §IV-A: "The size of the MLP hidden layer is 200 for Pick, BoxPush and ChangeHands".
     c.model.mlp_hidden = 200
-    # Table I: 1,030 demonstrations (85.4 min) of the training set; §IV-A: split 90 / 10.
-    c.dataset.val_fraction = 0.1
+    # Table I: 1,030 demonstrations (85.4 min) in the training set, generate_demos --num's
+    # default. The 90 / 10 train / validation split (§IV-A) is base_config's.
     return config_lib.apply_config_arg(c, a)
