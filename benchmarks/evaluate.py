@@ -596,6 +596,8 @@ def main(argv=None) -> int:
             # process CPU time counts every thread: above the compile wall = XLA used several cores
             compile_s, compile_cpu = time.perf_counter() - t0, time.process_time() - cpu0
             mem = _xla_bytes(ev._compiled[n].loop)
+            # printed before the run: a row cut by a time limit still shows its compile
+            print(f"  N={n}: compiled in {compile_s:.1f} s; running", flush=True)
             try:
                 out, _, timing = ev.run(params, norm, starts, chunk=n, progress=False)
                 run_s = timing["run_s"]

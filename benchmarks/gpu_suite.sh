@@ -141,16 +141,38 @@ case "${1:-core}" in
   speed)  # where the closed loop's time goes, in one call of <= 9 min (docs/EVALUATION.md): the
           # tile-culled vs the dense camera at 1,024 worlds (camera_cull's first row), the Pick
           # closed loop at 1,024 worlds x 300 steps with the dense and the culled camera (full rows
-          # only), then each part of the step alone (camera, mdn, crop+policy, controller, substeps,
-          # detectors and the two composites) at 256 and 1,024 worlds; SPEED_*_S=0 skips a row
-    run render_cull16 "${SPEED_CAMERA_S:-60}" python3 benchmarks/render.py --res 256 --batch 1024 --iters 3 \
+          # only; on an H200 a row is ~20 s of compile + ~27 s of run after ~15 s of start-up), then
+          # each part of the step alone (camera, mdn, crop+policy, controller, substeps, detectors
+          # and the two composites) at 256 and 1,024 worlds; SPEED_*_S=0 skips a row
+    run render_cull16 "${SPEED_CAMERA_S:-120}" python3 benchmarks/render.py --res 256 --batch 1024 --iters 3 \
         --worlds-per-call 32 --block-size 4096 --cull-tile 16 --cull-k 4 --cull-spill 16 --vs-dense
-    run evaluate_dense "${SPEED_FULL_S:-75}" python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds '' --reps 1 \
+    run evaluate_dense "${SPEED_FULL_S:-150}" python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds '' --reps 1 \
         --no-components
-    run evaluate_culled "${SPEED_FULL_S:-75}" python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds '' --reps 1 \
+    run evaluate_culled "${SPEED_FULL_S:-150}" python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds '' --reps 1 \
         --no-components --render-cull 16
     run evaluate_parts "${SPEED_PARTS_S:-300}" python3 benchmarks/evaluate.py --sizes 256,1024 --cpu-worlds '' \
         --reps 1 --no-full
+    ;;
+  command_buffers)  # XLA:GPU command buffers (CUDA graphs) for the loops too: at 1,024 worlds the
+                    # physics substeps take ~2 ms per MJX step, far from the card's arithmetic, so
+                    # kernel launches may set the pace. The full 1,024 x 300 closed loop without and
+                    # with XLA_FLAGS=$CMDBUF_FLAGS, then the parts at 1,024 worlds x 100 steps
+                    # without and with (each ~3 min: 8 compiles); CMDBUF_*_S=0 skips a row
+    flags=${CMDBUF_FLAGS:---xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL}
+    run full_plain "${CMDBUF_FULL_S:-130}" python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds '' --reps 1 \
+        --no-components
+    run full_cmdbuf "${CMDBUF_FULL_S:-130}" env XLA_FLAGS="$flags" python3 benchmarks/evaluate.py --sizes 1024 \
+        --cpu-worlds '' --reps 1 --no-components
+    run parts_plain "${CMDBUF_PARTS_S:-200}" python3 benchmarks/evaluate.py --sizes 1024 --steps 100 --cpu-worlds '' \
+        --reps 1 --no-full
+    run parts_cmdbuf "${CMDBUF_PARTS_S:-200}" env XLA_FLAGS="$flags" python3 benchmarks/evaluate.py --sizes 1024 \
+        --steps 100 --cpu-worlds '' --reps 1 --no-full
+    ;;
+  trace)  # one closed-loop step op by op (benchmarks/trace_step.py): a profiler trace of the
+          # 1,024-world Pick loop over 3 control steps, each kernel attributed to its part; the
+          # trace and the loop's HLO kept under $out/trace (python3 benchmarks/trace_step.py --load)
+    run trace_step "${TRACE_S:-150}" python3 benchmarks/trace_step.py --worlds 1024 --steps 3 \
+        --json "$out/trace_step.json" --save "$out/trace"
     ;;
   camera_demos)  # the 1,024-world camera (32-world calls) and the 1,030 demos through the CLI
     run render "${CAMERA_DEMOS_RENDER_S:-45}" python3 benchmarks/render.py --res 256 --batch 1024 --iters 2 --worlds-per-call 32 --block-size 4096
@@ -387,5 +409,5 @@ for m in ('transformer', 'baseline', 'baseline_gap'):
     main(['--run', f'$w/runs/pick/{m}_s0', '--out', f'$w/pretrained/{m}_s0', '--max-mb', '8'])"
     [ -d "$w/pretrained" ] && tar czf "$out/pick_models_pretrained.tgz" -C "$w" pretrained
     ;;
-  *) echo "unknown section $1 (core|tasks|all|mini|formats|short|camera_sweep|closed_loop|camera_cull|speed|camera_demos|compile_options|compile|pick_transformer|memory|dagger|steps|budget|pick_models)"; exit 2;;
+  *) echo "unknown section $1 (core|tasks|all|mini|formats|short|camera_sweep|closed_loop|camera_cull|speed|command_buffers|trace|camera_demos|compile_options|compile|pick_transformer|memory|dagger|steps|budget|pick_models)"; exit 2;;
 esac

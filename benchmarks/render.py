@@ -277,6 +277,9 @@ def main():
                     t0 = time.perf_counter()
                     compiled = fn.lower(cam, batch).compile()
                     tc = time.perf_counter() - t0
+                    # printed before the first call: a row cut by a time limit still says
+                    # whether the compile or the run took the time
+                    print(f"  {r}x{r} batch {b}{label}: compiled in {tc:.1f}s", flush=True)
                     jax.block_until_ready(compiled(cam, batch))
                 except Exception as e:  # e.g. out of device memory: report the row, go on
                     msg = str(e).splitlines()[0][:120]

@@ -65,6 +65,19 @@ GAZE_SOURCES = (
     "true",
 )  # model: the MDN's prediction; true: the task's synthetic operator gaze
 SCRIPTED = ("expert", "random", "zero")  # one compiled program; the source is a runtime switch
+# The named scopes of the control step (``jax.named_scope`` in ``_program``, ``_sense``, ``_render``
+# and the model pipeline): a compiled op's name starts with the scopes it ran in, outermost first.
+# "policy" holds "mdn" and "crop_policy" for the model source.
+STEP_SCOPES = (
+    "synthetic_gaze",
+    "camera",
+    "policy",
+    "mdn",
+    "crop_policy",
+    "controller",
+    "substeps",
+    "detectors",
+)
 CPU_CHUNK = 64  # CPU MJX batches stay small; hangs seen at >= 32 were XLA:CPU's scheduler (dail_jax/runtime.py)
 MAX_CHUNK_PER_DEVICE = 4096
 MEMORY_FRACTION = 0.6  # of the device's bytes_limit a chunk may plan to use
@@ -290,9 +303,10 @@ class Evaluator:
     # ---------------------------------------------------------------------------- program
     def _render(self, data):
         """RGB of a batch of worlds (leading axis)."""
-        rgb, _ = render_lib.render_batch(
-            self.camera, self.scene, data, self.block_size, self.render_worlds
-        )
+        with jax.named_scope("camera"):
+            rgb, _ = render_lib.render_batch(
+                self.camera, self.scene, data, self.block_size, self.render_worlds
+            )
         return rgb
 
     # The control step in pieces, composed by the scan body (one XLA program: compiling the pieces
@@ -313,10 +327,11 @@ class Evaluator:
         arm states; a scripted source renders only the recorded worlds. -> (ts, gaze, image, arm)."""
         task, env, v = self.task, self.env, jax.vmap
         gcfg = task.config.gaze
-        target = v(task.gaze_target)(s, ts)
-        g_synth, gs = v(lambda d, st, tg: gaze_lib.step(gcfg, env, d, st, tg))(
-            s.data, ts.gaze, target
-        )
+        with jax.named_scope("synthetic_gaze"):
+            target = v(task.gaze_target)(s, ts)
+            g_synth, gs = v(lambda d, st, tg: gaze_lib.step(gcfg, env, d, st, tg))(
+                s.data, ts.gaze, target
+            )
         ts = ts.replace(gaze=gs)
         if self.source == "model":
             return ts, g_synth, self._render(s.data), v(env.arm_states)(s.data)
@@ -410,17 +425,24 @@ class Evaluator:
         K = self.video
 
         def body(carry, t):
+            # The named scopes (STEP_SCOPES) label the step's parts in the compiled program's op
+            # names, so a profile attributes each kernel (benchmarks/trace_step.py)
             s, ts, oc = carry
             ts, g_synth, img, arm = self._sense(s, ts)
-            if self.source == "model":
-                action, close, gaze = self._act_model(params, norm, img, arm, g_synth)
-            elif self.source == "replay":
-                action, close, gaze = self._act_replay(params, norm, t, g_synth)
-            else:
-                action, close, gaze = self._act_scripted(s, ts, keys, t, which, g_synth)
+            with jax.named_scope("policy"):
+                if self.source == "model":
+                    action, close, gaze = self._act_model(params, norm, img, arm, g_synth)
+                elif self.source == "replay":
+                    action, close, gaze = self._act_replay(params, norm, t, g_synth)
+                else:
+                    action, close, gaze = self._act_scripted(s, ts, keys, t, which, g_synth)
             rec = {"frames": img[:K], "gaze": gaze[:K]} if K else {}
-            oc, ctrl = self._control(switches, s, ts, oc, action, close)
-            s, ts = self._settle(s, ts, self._substeps(s.data, ctrl))
+            with jax.named_scope("controller"):
+                oc, ctrl = self._control(switches, s, ts, oc, action, close)
+            with jax.named_scope("substeps"):
+                d1 = self._substeps(s.data, ctrl)
+            with jax.named_scope("detectors"):
+                s, ts = self._settle(s, ts, d1)
             return (s, ts, oc), rec
 
         last, rec = jax.lax.scan(body, carry, jnp.arange(self.steps, dtype=jnp.int32))

@@ -12,6 +12,7 @@ training uses the same pieces (``foveate``, ``normalize_state``, the models'
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from dail_jax.models import get_model
@@ -71,16 +72,23 @@ def make_infer(config, policy_name: str | None = None):
         zeros = jnp.zeros((b, 2), jnp.float32)
         # The MDN only sees the gripper angles; the gaze slots are filled after prediction.
         state0 = jnp.concatenate([zeros, left_state, right_state], axis=-1).astype(jnp.float32)
-        mdn = gaze_model.apply(params["gaze"], img, gaze_inputs(normalize_state(state0, norm)))
-        # The MDN mean may fall outside the image; the crop and the state use it clipped.
-        gaze = jnp.clip(
-            select_gaze(mdn) if gaze is None else jnp.asarray(gaze, jnp.float32), 0.0, 1.0
-        )
-        crop = foveate(img, gaze, crop_size)
-        state = jnp.concatenate([gaze, left_state, right_state], axis=-1).astype(jnp.float32)
-        out = policy.apply(
-            params["policy"], crop, normalize_state(state, norm), return_attention=return_attention
-        )
+        # named scopes: a profile of a program that calls infer attributes its kernels to the
+        # two networks (benchmarks/trace_step.py)
+        with jax.named_scope("mdn"):
+            mdn = gaze_model.apply(params["gaze"], img, gaze_inputs(normalize_state(state0, norm)))
+        with jax.named_scope("crop_policy"):
+            # The MDN mean may fall outside the image; the crop and the state use it clipped.
+            gaze = jnp.clip(
+                select_gaze(mdn) if gaze is None else jnp.asarray(gaze, jnp.float32), 0.0, 1.0
+            )
+            crop = foveate(img, gaze, crop_size)
+            state = jnp.concatenate([gaze, left_state, right_state], axis=-1).astype(jnp.float32)
+            out = policy.apply(
+                params["policy"],
+                crop,
+                normalize_state(state, norm),
+                return_attention=return_attention,
+            )
         res = {
             "gaze": gaze,
             "action": denormalize_action(out["action"], norm),

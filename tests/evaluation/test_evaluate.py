@@ -657,6 +657,46 @@ def test_benchmark_xla_option_parsing(monkeypatch):
     assert bench._summed({"policy", "physics", "controller"}) == ["policy", "physics"]
 
 
+def test_trace_step_attributes_each_op_to_its_innermost_step_scope(monkeypatch):
+    """benchmarks/trace_step.py: a compiled op's part is the innermost STEP_SCOPES name in its
+    op_name; the table's "inside" is the next non-JAX scopes within it."""
+    import importlib.util
+
+    monkeypatch.syspath_prepend(os.path.join(ROOT, "benchmarks"))
+    spec = importlib.util.spec_from_file_location(
+        "bench_trace_step", os.path.join(ROOT, "benchmarks", "trace_step.py")
+    )
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+
+    def step(x):
+        with jax.named_scope("camera"):
+            x = jnp.sin(x) * 2.0
+        with jax.named_scope("policy"), jax.named_scope("mdn"), jax.named_scope("GazeMDN"):
+            x = x @ x
+        return x + 1.0
+
+    text = jax.jit(step).lower(jnp.ones((8, 8))).compile().as_text()
+    part, inner = bench.op_scopes(text, core.STEP_SCOPES)
+    got = set(part.values())
+    assert {"camera", "mdn"} <= got and "policy" not in got  # innermost wins
+    assert any(inner[k] == "GazeMDN" for k, v in part.items() if v == "mdn")
+    # an op_name outside every scope is "other"; an op without op_name metadata is not mapped,
+    # except a fusion, which takes the label of the instructions it fuses
+    p2, _ = bench.op_scopes(
+        "%fused_computation.3 (param_0: f32[2]) -> f32[2] {\n"
+        '  %sine.1 = f32[2] sine(%param_0), metadata={op_name="jit(f)/camera/vmap(sin)"}\n'
+        "}\n"
+        "ENTRY %main.9 (p: f32[2]) -> f32[2] {\n"
+        '  %fusion.1 = f32[2] fusion(%p), kind=kLoop, metadata={op_name="jit(f)/while/body/add"}\n'
+        "  %fusion.2 = f32[2] fusion(%fusion.1), kind=kLoop, calls=%fused_computation.3\n"
+        "  ROOT %copy.2 = f32[2] copy(%fusion.2)\n"
+        "}\n",
+        core.STEP_SCOPES,
+    )
+    assert p2 == {"sine.1": "camera", "fusion.1": "other", "fusion.2": "camera"}
+
+
 def test_gemm_shaped_dots_follow_xla_gpu_rule():
     """core.gemm_shaped_dots: a batched product of tiny matrices and a matrix-vector product stay
     with XLA's loop emitters; a product with an unbatched constant under a vmap is a GEMM."""
