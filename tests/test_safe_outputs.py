@@ -9,9 +9,12 @@ ordinary permissions (the umask's), not mkstemp's 0600 / mkdtemp's 0700.
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import hashlib
+import io as std_io  # dail_jax.io is `io` here
 import json
 import os
+import runpy
 import shutil
 import stat
 import subprocess
@@ -1010,9 +1013,36 @@ def _truncate_arrays(run_dir: str) -> None:
                     fh.truncate(10)
 
 
+# One case per CLI runs as its own process (the real exit status, everything it prints to stderr,
+# logging included); the others run the same ``python -m`` entry in this process (``runpy``), which
+# skips the ~5 s import of a fresh interpreter per case.
+SUBPROCESS_CASES = {
+    next(name for name, (_, _, argv) in BAD_INPUT.items() if argv[0] == module)
+    for module in dict.fromkeys(argv[0] for _, _, argv in BAD_INPUT.values())
+}
+
+
+def _run_module_here(argv: list[str]) -> tuple[int, list[str]]:
+    """``python -m argv[0] argv[1:]`` in this process: (exit status, stderr lines)."""
+    err = std_io.StringIO()
+    saved = sys.argv
+    sys.argv = list(argv)
+    try:
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(std_io.StringIO()):
+            try:
+                runpy.run_module(argv[0], run_name="__main__", alter_sys=True)
+                code = 0
+            except SystemExit as e:
+                code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+    finally:
+        sys.argv = saved
+    return code, err.getvalue().strip().splitlines()
+
+
 @pytest.fixture(scope="module")
 def bad_input_results(tmp_path_factory):
-    """case -> (returncode, stderr lines, workspace tree before, after): all cases, two at a time."""
+    """case -> (returncode, stderr lines, workspace tree before, after): the subprocess cases two
+    at a time beside the in-process ones."""
     base = tmp_path_factory.mktemp("bad_input")
     run = base / "run"
     train.run(smoke(**{"train.max_steps": 1}), str(run))  # one step: a latest checkpoint, no best
@@ -1020,8 +1050,8 @@ def bad_input_results(tmp_path_factory):
     shutil.copytree(run, corrupt)
     _truncate_arrays(str(corrupt))
 
-    def case(name):
-        code, must, argv = BAD_INPUT[name]
+    def prepare(name):
+        _, must, argv = BAD_INPUT[name]
         ws = base / name.replace(" ", "_").replace("'", "").replace("/", "_")
         (ws / "notes" / "sub").mkdir(parents=True)
         (ws / "notes" / "todo.md").write_text("buy milk\n")
@@ -1032,25 +1062,32 @@ def bad_input_results(tmp_path_factory):
         for key, src in (("run", run), ("corrupt", corrupt)):
             if "{" + key + "}" in joined:
                 shutil.copytree(src, paths[key])
+        return ws, [a.format(**paths) for a in argv], must.format(**paths)
+
+    def in_subprocess(name):
+        ws, argv, must = prepare(name)
         before = tree(ws)
         r = subprocess.run(
-            [sys.executable, "-m"] + [a.format(**paths) for a in argv],
+            [sys.executable, "-m"] + argv,
             cwd=ROOT,
             env=cpu_env(),
             capture_output=True,
             text=True,
             timeout=180,
         )
-        return name, (
-            r.returncode,
-            r.stderr.strip().splitlines(),
-            before,
-            tree(ws),
-            must.format(**paths),
-        )
+        return name, (r.returncode, r.stderr.strip().splitlines(), before, tree(ws), must)
 
     with concurrent.futures.ThreadPoolExecutor(2) as pool:
-        return dict(pool.map(case, BAD_INPUT))
+        spawned = pool.map(in_subprocess, [n for n in BAD_INPUT if n in SUBPROCESS_CASES])
+        results = {}
+        for name in BAD_INPUT:
+            if name not in SUBPROCESS_CASES:
+                ws, argv, must = prepare(name)
+                before = tree(ws)
+                code, err = _run_module_here(argv)
+                results[name] = (code, err, before, tree(ws), must)
+        results.update(spawned)
+    return results
 
 
 def test_bad_input_cases_are_at_least_30():

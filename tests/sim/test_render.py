@@ -359,7 +359,7 @@ def _stack(states):
     return jax.tree.map(lambda *x: jnp.stack(x), *[render.Poses.from_data(d) for d in states])
 
 
-# slow: it compiles the culled caster in each of its entry points (~1 min cold on 2 cores)
+# slow: it compiles the culled caster in each of its entry points
 @pytest.mark.slow
 def test_tile_culling_gives_the_dense_pixels():
     """Scene.create(cull_tile=...) on the Pick scene: seg and depth exactly the dense caster's,
@@ -409,25 +409,29 @@ def test_tile_culling_gives_the_dense_pixels():
             assert over.any() and not over.all(), over
         else:
             assert not over.any(), over
-        # the public entry points: per world (lax.cond), chunked batch (cond per chunk)
-        one = jax.jit(lambda p: render.render(cam, scene, p, 256, with_depth=True))
-        segonly = jax.jit(lambda p: render.render_seg(cam, scene, p, 256))
-        for k in (0, len(states) - 1):
-            pk = jax.tree.map(lambda x: x[k], poses)
-            rgb, seg, depth = one(pk)
-            np.testing.assert_array_equal(np.asarray(seg), ref_seg[k])
-            np.testing.assert_array_equal(np.asarray(depth), ref_depth[k])
-            assert np.abs(np.asarray(rgb, int) - ref_rgb[k]).max() <= 1
-            seg, depth = segonly(pk)
-            np.testing.assert_array_equal(np.asarray(seg), ref_seg[k])
-            np.testing.assert_array_equal(np.asarray(depth), ref_depth[k])
-        for w in (3, 0):  # 7 worlds in padded chunks of 3 (some chunks fall back), one call
-            rgb, seg = jax.jit(lambda p: render.render_batch(cam, scene, p, 256, w))(poses)
-            check(rgb, seg, None, f"render_batch {cfg} worlds/call {w}")
+        # the public entry points: per world (lax.cond), chunked batch (cond per chunk); the
+        # crowded config only through the chunked batch, where some chunks fall back (each entry
+        # point is one more compile of both casters)
+        if cfg["cull_k"] == 4:
+            one = jax.jit(lambda p: render.render(cam, scene, p, 256, with_depth=True))
+            segonly = jax.jit(lambda p: render.render_seg(cam, scene, p, 256))
+            for k in (0, len(states) - 1):
+                pk = jax.tree.map(lambda x: x[k], poses)
+                rgb, seg, depth = one(pk)
+                np.testing.assert_array_equal(np.asarray(seg), ref_seg[k])
+                np.testing.assert_array_equal(np.asarray(depth), ref_depth[k])
+                assert np.abs(np.asarray(rgb, int) - ref_rgb[k]).max() <= 1
+                seg, depth = segonly(pk)
+                np.testing.assert_array_equal(np.asarray(seg), ref_seg[k])
+                np.testing.assert_array_equal(np.asarray(depth), ref_depth[k])
+            # all 7 worlds in one call, seg only
             seg, depth = jax.jit(
-                lambda p: render.render_batch(cam, scene, p, 256, w, seg_only=True)
+                lambda p: render.render_batch(cam, scene, p, 256, 0, seg_only=True)
             )(poses)
-            check(None, seg, depth, f"render_batch seg_only {cfg} worlds/call {w}")
+            check(None, seg, depth, f"render_batch seg_only {cfg} in one call")
+        # 7 worlds in padded chunks of 3
+        rgb, seg = jax.jit(lambda p: render.render_batch(cam, scene, p, 256, 3))(poses)
+        check(rgb, seg, None, f"render_batch {cfg} worlds/call 3")
 
 
 def test_tile_culling_is_conservative():

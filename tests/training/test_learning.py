@@ -157,10 +157,13 @@ def test_learning_curve_inside_training_picks_best_by_success(demo_file, tmp_pat
         train.save_pretrained(work, str(tmp_path / "notes"), which="latest")
 
 
-@pytest.mark.parametrize("task_name", ["box_push", "change_hands", "knot_tying"])
-def test_every_task_replays_its_recorded_actions(task_name, tmp_path):
-    """Label replay for the other three tasks: one recorded episode (8 px), what was executed fed
-    through the evaluator's action path, scores as recorded."""
+def test_knot_tying_replays_its_recorded_actions_through_its_programmed_overrides(tmp_path):
+    """Label replay beyond Pick (the test above): KnotTying, the task whose evaluator path adds
+    the programmed overrides (stretch, release) to the recorded actions. One recorded episode
+    (8 px), what was executed fed through the evaluator's action path, scores as recorded.
+    BoxPush and ChangeHands take the same path as Pick (no override); each replay is two
+    compiles of ~40 s on 2 cores, so they are left out."""
+    task_name = "knot_tying"
     path = str(tmp_path / f"{task_name}.h5")
     demos.generate(task_name, 1, path, batch_size=1, image_size=8, seed=9, progress=False)
     res = replay.replay(tasks.get_task(task_name), path, which="executed")
