@@ -26,9 +26,10 @@ run: $(STAMP)
 	$(BIN)/python -m experiments.run_default
 
 # Two workers (pytest-xdist), one test file each at a time: the suite is compile-bound, and a file's
-# module fixtures (a trained run, a demo file) are built once, on its worker.
+# module fixtures (a trained run, a demo file) are built once, on its worker. The 15 slowest tests
+# are listed at the end (where the suite's time goes).
 test: $(STAMP)
-	$(BIN)/python -m pytest -n 2 --dist loadfile
+	$(BIN)/python -m pytest -n 2 --dist loadfile --durations=15
 
 # The unit tier: every test not marked slow (pyproject.toml says which are); make test, which CI
 # runs, is still the whole suite.

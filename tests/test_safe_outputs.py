@@ -19,6 +19,7 @@ import shutil
 import stat
 import subprocess
 import sys
+import warnings
 
 import numpy as np
 import pytest
@@ -1028,7 +1029,16 @@ def _run_module_here(argv: list[str]) -> tuple[int, list[str]]:
     saved = sys.argv
     sys.argv = list(argv)
     try:
-        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(std_io.StringIO()):
+        with (
+            contextlib.redirect_stderr(err),
+            contextlib.redirect_stdout(std_io.StringIO()),
+            warnings.catch_warnings(),
+        ):
+            # runpy warns that the CLI module is already imported (other tests import it): the
+            # __main__ run executes a fresh copy of it, which is what `python -m` does
+            warnings.filterwarnings(
+                "ignore", message=".*found in sys.modules", category=RuntimeWarning
+            )
             try:
                 runpy.run_module(argv[0], run_name="__main__", alter_sys=True)
                 code = 0
