@@ -141,7 +141,7 @@ case "${1:-core}" in
   speed)  # where the closed loop's time goes, in one call of <= 9 min (docs/EVALUATION.md): the
           # tile-culled vs the dense camera at 1,024 worlds (camera_cull's first row), the Pick
           # closed loop at 1,024 worlds x 300 steps with the dense and the culled camera (full rows
-          # only; on an H200 a row is ~20 s of compile + ~27 s of run after ~15 s of start-up), then
+          # only; on an H200 on 2026-12-25 a row compiled in 34 s and ran 30 s), then
           # each part of the step alone (camera, mdn, crop+policy, controller, substeps, detectors
           # and the two composites) at 256 and 1,024 worlds; SPEED_*_S=0 skips a row
     run render_cull16 "${SPEED_CAMERA_S:-120}" python3 benchmarks/render.py --res 256 --batch 1024 --iters 3 \
@@ -157,7 +157,8 @@ case "${1:-core}" in
                     # physics substeps take ~2 ms per MJX step, far from the card's arithmetic, so
                     # kernel launches may set the pace. The full 1,024 x 300 closed loop without and
                     # with XLA_FLAGS=$CMDBUF_FLAGS, then the parts at 1,024 worlds x 100 steps
-                    # without and with (each ~3 min: 8 compiles); CMDBUF_*_S=0 skips a row
+                    # without and with (8 compiles each: 90 s was too short on an H200);
+                    # CMDBUF_*_S=0 skips a row
     flags=${CMDBUF_FLAGS:---xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL}
     run full_plain "${CMDBUF_FULL_S:-130}" python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds '' --reps 1 \
         --no-components

@@ -53,7 +53,7 @@ _GENERIC = re.compile(
     r"scan|map|xla_call|custom_jvp_call|custom_vjp_call|core_call|mul|add|sub|"
     r"dot_general|reshape|broadcast|select|gather|scatter|concatenate|slice|"
     r"dynamic_slice|dynamic_update_slice|convert_element_type|reduce|squeeze|"
-    r"iota|pad|transpose)\b"
+    r"iota|pad)\b"
 )
 _CONTROL = re.compile(r"^(while|conditional|call|end: )")
 _COMPUTATION = re.compile(r"^(?:ENTRY\s+)?%?([\w.\-]+)\s.*\{\s*$")
@@ -113,11 +113,10 @@ def _stats(event) -> dict:
         return {}
 
 
-def device_ops(xplane_path: str, module: str, platform: str) -> list[tuple[str, float, float]]:
+def device_ops(xspace: ProfileData, module: str, platform: str) -> list[tuple[str, float, float]]:
     """(hlo op, start ns, duration ns) of every op of ``module`` the device executed."""
-    pd = ProfileData.from_file(xplane_path)
     out = []
-    for plane in pd.planes:
+    for plane in xspace.planes:
         gpu = plane.name.startswith("/device:GPU")
         if platform == "gpu" and not gpu:
             continue
@@ -140,10 +139,10 @@ def device_ops(xplane_path: str, module: str, platform: str) -> list[tuple[str, 
     return out
 
 
-def describe(xplane_path: str) -> None:
+def describe(xspace: ProfileData) -> None:
     """Prints the trace's planes and lines with a few events each (what to match when no op of
     the loop was found: another profiler version may name its stats differently)."""
-    for plane in ProfileData.from_file(xplane_path).planes:
+    for plane in xspace.planes:
         lines = list(plane.lines)
         print(f"plane {plane.name}: {len(lines)} lines")
         for line in lines[:6]:
@@ -187,14 +186,13 @@ def main(argv=None):
                 meta = json.load(f)
             with gzip.open(os.path.join(a.load, "loop.hlo.gz"), "rt") as f:
                 text = f.read()
+            with gzip.open(os.path.join(a.load, "trace.xplane.pb.gz"), "rb") as f:
+                pb_bytes = f.read()
         except OSError as e:
             raise SystemExit(f"error: --load {a.load}: {e} (a directory written by --save)")
         print(f"device: {meta['device']}; {meta['worlds']} worlds x {meta['steps']} steps (loaded)")
-        with tempfile.NamedTemporaryFile(suffix=".xplane.pb") as f:
-            with gzip.open(os.path.join(a.load, "trace.xplane.pb.gz"), "rb") as g:
-                shutil.copyfileobj(g, f)
-            f.flush()
-            ops = device_ops(f.name, meta["module"], meta["platform"])
+        xspace = ProfileData.from_serialized_xspace(pb_bytes)
+        ops = device_ops(xspace, meta["module"], meta["platform"])
         _summarise(ops, *op_scopes(text, STEP_SCOPES), meta["steps"], meta["wall"], a.json, meta)
         return
     meta, text, pb_bytes = capture(a.worlds, a.steps, a.render_cull)
@@ -206,12 +204,10 @@ def main(argv=None):
             f.write(text)
         with open(os.path.join(a.save, "meta.json"), "w") as f:
             json.dump(meta, f, indent=1)
-    with tempfile.NamedTemporaryFile(suffix=".xplane.pb") as f:
-        f.write(pb_bytes)
-        f.flush()
-        ops = device_ops(f.name, meta["module"], meta["platform"])
-        if not ops:
-            describe(f.name)
+    xspace = ProfileData.from_serialized_xspace(pb_bytes)
+    ops = device_ops(xspace, meta["module"], meta["platform"])
+    if not ops:
+        describe(xspace)
     _summarise(ops, *op_scopes(text, STEP_SCOPES), meta["steps"], meta["wall"], a.json, meta)
 
 
