@@ -175,6 +175,18 @@ case "${1:-core}" in
     run trace_step "${TRACE_S:-150}" python3 benchmarks/trace_step.py --worlds 1024 --steps 3 \
         --json "$out/trace_step.json" --save "$out/trace"
     ;;
+  physics)  # the MJX physics alone at 1,024 worlds (benchmarks/sim.py, 10 control steps, cold compile)
+            # under the solver settings that set its kernel count: the XML's (Newton, 5 iterations,
+            # 8 line-search steps), 3 iterations, 4 line-search steps, CG, and the XML's with
+            # XLA_FLAGS=$CMDBUF_FLAGS (CUDA graphs); PHYSICS_S=0 skips the rows
+    flags=${CMDBUF_FLAGS:---xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL}
+    for row in xml: it3:--iterations=3 ls4:--ls-iterations=4 cg:--solver=cg; do
+      run "physics_${row%%:*}" "${PHYSICS_S:-75}" python3 benchmarks/sim.py --batch 1024 --control-steps 10 \
+          --reps 2 --cpu-worlds 0 ${row#*:}
+    done
+    run physics_cmdbuf "${PHYSICS_S:-75}" env XLA_FLAGS="$flags" python3 benchmarks/sim.py --batch 1024 \
+        --control-steps 10 --reps 2 --cpu-worlds 0
+    ;;
   camera_demos)  # the 1,024-world camera (32-world calls) and the 1,030 demos through the CLI
     run render "${CAMERA_DEMOS_RENDER_S:-45}" python3 benchmarks/render.py --res 256 --batch 1024 --iters 2 --worlds-per-call 32 --block-size 4096
     run short_demos "${CAMERA_DEMOS_DEMO_S:-130}" python3 -m experiments.generate_demos --task pick --out /tmp/demos/pick.h5 \

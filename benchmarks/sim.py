@@ -106,6 +106,9 @@ def main(argv=None) -> int:
     )
     p.add_argument("--iterations", type=int, default=0, help="override solver iterations (0 = XML)")
     p.add_argument(
+        "--ls-iterations", type=int, default=0, help="override line-search iterations (0 = XML)"
+    )
+    p.add_argument(
         "--cpu-worlds", type=int, default=1024, help="worlds for the CPU MuJoCo peer (0 = skip)"
     )
     p.add_argument(
@@ -126,7 +129,12 @@ def main(argv=None) -> int:
     if not args.cache:
         jax.config.update("jax_enable_compilation_cache", False)
 
-    env = Env(xml_path=args.xml, solver=args.solver, iterations=args.iterations)
+    env = Env(
+        xml_path=args.xml,
+        solver=args.solver,
+        iterations=args.iterations,
+        ls_iterations=args.ls_iterations,
+    )
     m = env.mj_model
     dev = jax.devices()[0]
     print(

@@ -48,6 +48,7 @@ class EnvConfig:
     # solver overrides for experiments/benchmarks ("" / 0 = as in the XML).
     solver: str = ""  # "newton" | "cg"
     iterations: int = 0
+    ls_iterations: int = 0
     impratio: float = 0.0  # friction-to-normal impedance ratio; 0 = as in the XML
     # MJX's tree passes (kinematics, com_pos, crb, com_vel, rne, passive, camlight) and position
     # integration vectorised (sim/fast_mjx.py): mjx.step in under half the operations, the same
@@ -115,6 +116,8 @@ class Env:
             }[cfg.solver]
         if cfg.iterations:
             m.opt.iterations = cfg.iterations
+        if cfg.ls_iterations:
+            m.opt.ls_iterations = cfg.ls_iterations
         if cfg.impratio:
             m.opt.impratio = float(cfg.impratio)
         self.mj_model = m
