@@ -25,16 +25,17 @@ install: $(STAMP)
 run: $(STAMP)
 	$(BIN)/python -m experiments.run_default
 
-# Two workers (pytest-xdist), one test file each at a time: the suite is compile-bound, and a file's
-# module fixtures (a trained run, a demo file) are built once, on its worker. The 15 slowest tests
-# are listed at the end (where the suite's time goes).
+# Two workers (pytest-xdist), one test file each at a time (or one group of files that share
+# compiled programs, tests/conftest.py): the suite is compile-bound, and a file's module fixtures
+# (a trained run, a demo file) are built once, on its worker. The 15 slowest tests are listed at
+# the end (where the suite's time goes).
 test: $(STAMP)
-	$(BIN)/python -m pytest -n 2 --dist loadfile --durations=15
+	$(BIN)/python -m pytest -n 2 --dist loadgroup --durations=15
 
 # The unit tier: every test not marked slow (pyproject.toml says which are); make test, which CI
 # runs, is still the whole suite.
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -n 2 --dist loadfile -m "not slow"
+	$(BIN)/python -m pytest -n 2 --dist loadgroup -m "not slow"
 
 # ruff ([tool.ruff] in pyproject.toml); make test runs the same two checks (tests/test_package.py).
 lint: $(STAMP)

@@ -1,4 +1,8 @@
-"""Demo generator output: the executed (noise-perturbed) actions are stored next to the labels."""
+"""The demo generator through its CLI: a readable file, the same bytes for the same seed, and the
+executed (noise-perturbed) actions stored next to the labels."""
+
+import hashlib
+import os
 
 import numpy as np
 import pytest
@@ -8,28 +12,63 @@ from dail_jax.tasks import rollout
 
 pytestmark = pytest.mark.slow  # generates demonstrations (pyproject.toml's slow marker)
 
+# One xdist work unit with tests/training/test_learning.py (tests/conftest.py), which runs after
+# this file on the same worker: its demo file is generated with DEMO_ARGS' task, count, batch,
+# image size and seed, so the rollout program compiled here is a persistent-cache hit there.
+XDIST_GROUP = "pick_demos_3x16"
+
+# Pick, 3 episodes in one batch of 3 worlds, 16 px, seed 7 (tests/training/test_learning.py's).
+DEMO_ARGS = [
+    "--task",
+    "pick",
+    "--num",
+    "3",
+    "--batch-size",
+    "3",
+    "--image-size",
+    "16",
+    "--seed",
+    "7",
+    "--no-progress",
+]
+
+
+def _sha(path):
+    return hashlib.sha256(open(path, "rb").read()).hexdigest()
+
+
+def test_generate_demos_file_readable_and_repeatable(tmp_path):
+    from experiments import generate_demos
+
+    p1, p2 = str(tmp_path / "a.h5"), str(tmp_path / "b.h5")
+    assert generate_demos.main(DEMO_ARGS + ["--out", p1, "--video", "1"]) == 0
+    assert generate_demos.main(DEMO_ARGS + ["--out", p2]) == 0
+    assert _sha(p1) == _sha(p2)  # same seed -> same bytes
+    assert os.path.getsize(str(tmp_path / "a_videos" / "episode_000000.mp4")) > 1000
+    ds = open_dataset(p1)
+    assert ds.meta.task == "pick" and tuple(ds.meta.subtask_names) == ("apple", "orange")
+    assert ds.num_episodes == 3
+    for i in range(3):
+        ep = ds.episode(i)
+        T = ep.length
+        assert ep.images.shape == (T, 16, 16, 3) and ep.images.std() > 5
+        assert ep.success.all()
+        assert ((ep.gaze >= 0) & (ep.gaze <= 1)).all()
+        np.testing.assert_array_equal(ep.state[:, :2], ep.gaze)
+        assert set(np.unique(ep.subtask)) <= {-1, 0, 1} and ep.subtask[0] == 0
+        assert ep.gripper_close[:, 0].max() == 1 and ep.gripper_close[:, 1].max() == 1
+    # a different seed gives different episodes
+    p3 = str(tmp_path / "c.h5")
+    seed8 = DEMO_ARGS[: DEMO_ARGS.index("--seed")] + ["--seed", "8", "--no-progress"]
+    assert generate_demos.main(seed8 + ["--out", p3]) == 0
+    assert _sha(p3) != _sha(p1)
+
 
 def test_generated_file_stores_executed_actions(tmp_path):
     from experiments import generate_demos
 
     p = str(tmp_path / "a.h5")
-    # the same arguments as tests/tasks/test_tasks.py's generator test, so the compiled rollout is cached
-    args = [
-        "--task",
-        "pick",
-        "--num",
-        "2",
-        "--batch-size",
-        "2",
-        "--image-size",
-        "32",
-        "--seed",
-        "7",
-        "--no-progress",
-        "--out",
-        p,
-    ]
-    assert generate_demos.main(args) == 0
+    assert generate_demos.main(DEMO_ARGS + ["--out", p]) == 0
     noise = rollout.demo_noise_config()
     with open_dataset(p) as ds:
         assert ds.executed_action_recorded.all()
@@ -47,5 +86,5 @@ def test_generated_file_stores_executed_actions(tmp_path):
             )
             assert moved.mean() < 0.9  # most steps run the label as is
         assert perturbed > 0, (
-            "the demo noise (prob 0.05 per step) perturbed no step of two episodes"
+            "the demo noise (prob 0.05 per step) perturbed no step of three episodes"
         )

@@ -1,6 +1,7 @@
 """experiments.reproduce at smoke scale: every artifact, resumability, and a report whose tables
 and verdicts follow from the numbers written beside them (perturbing the numbers changes them)."""
 
+import dataclasses
 import json
 import os
 import re
@@ -16,6 +17,11 @@ from dail_jax.evaluation import stats
 from dail_jax.training.config import run_task
 
 pytestmark = pytest.mark.slow  # every test here runs the pipeline (pyproject.toml's slow marker)
+
+# The smoke scale (make run's) with 30-step evaluation episodes instead of Pick's 110: these tests
+# are about the stages, their artifacts and the report, which do not depend on the episode length
+# (the evaluator's own tests run whole episodes); the evaluation of six models is then ~1/4 as long.
+SMOKE = dataclasses.replace(rp.SCALES["smoke"], eval_steps=30)
 
 
 def test_claim_verdict_rule():
@@ -64,7 +70,7 @@ def _mtimes(root):
 def smoke(tmp_path_factory):
     out = str(tmp_path_factory.mktemp("repro") / "smoke")
     logs = []
-    r = rp.run("smoke", out, ["pick"], progress=False, log=logs.append, video=1)
+    r = rp.run(SMOKE, out, ["pick"], progress=False, log=logs.append, video=1)
     return out, r, logs
 
 
@@ -102,7 +108,8 @@ def test_smoke_pipeline_artifacts_and_verdicts(smoke):
     res = json.load(open(os.path.join(ev, "results.json")))
     assert [m["label"] for m in res["models"]] == labels
     assert res["num_episodes"] == 4 and res["wall_time"]["programs_compiled"] == 1
-    for m in res["models"]:  # every model ran (its own params) on the full episode
+    assert res["steps"] == SMOKE.eval_steps  # the scale's episode length reached the evaluator
+    for m in res["models"]:  # every model ran (its own params) on the same episodes
         assert m["num_episodes"] == 4 and m["checkpoint_step"] == 4
     for s in (0, 1):
         a = os.path.join(out, "attention", f"pick_s{s}")
@@ -180,7 +187,7 @@ def test_report_is_derived_from_the_numbers(smoke, tmp_path):
             )
     success["baseline_s1"][:] = False
     _rewrite_eval(ev, success)
-    scale = rp.SCALES["smoke"]
+    scale = SMOKE
     md, data = rp.build_report(scale, cp, ["pick"], [])
     comps = data["claims"]["a"]["comparisons"]
     for c in comps:  # every paired difference is the one of the rewritten episodes
@@ -357,19 +364,19 @@ def test_rerun_skips_completed_stages(smoke):
     out, _, _ = smoke
     before = _mtimes(out)
     logs = []
-    r = rp.run("smoke", out, ["pick"], progress=False, log=logs.append)
+    r = rp.run(SMOKE, out, ["pick"], progress=False, log=logs.append)
     assert all(s["status"].startswith("skipped") for s in r["stages"]), r["stages"]
     assert _mtimes(out) == before  # nothing rewritten
     # remove one stage's outputs: only that stage and the report run again
     shutil.rmtree(os.path.join(out, "attention", "pick_s1"))
-    r = rp.run("smoke", out, ["pick"], progress=False, log=logs.append)
+    r = rp.run(SMOKE, out, ["pick"], progress=False, log=logs.append)
     ran = [s["stage"] for s in r["stages"] if s["status"] == "ran"]
     assert ran == ["pick/attention/transformer_s1", "report"]
     assert re.search(r"\| pick/attention/transformer_s1 \| ran \|", open(r["results"]).read())
     # a time budget that is already spent starts nothing and writes no report
     shutil.rmtree(os.path.join(out, "attention", "pick_s1"))
     os.remove(r["results"])
-    r = rp.run("smoke", out, ["pick"], progress=False, log=logs.append, max_seconds=0.0)
+    r = rp.run(SMOKE, out, ["pick"], progress=False, log=logs.append, max_seconds=0.0)
     assert not r["finished"] and not os.path.exists(os.path.join(out, "RESULTS.md"))
     assert any(x.startswith("[stop]") for x in logs)
 

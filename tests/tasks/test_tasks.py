@@ -1,6 +1,5 @@
-"""Tasks: experts succeed (with injected noise), gaze projection = renderer, demo files are right and repeatable."""
+"""Tasks: experts succeed (with injected noise), gaze projection = renderer, the generator CLI refuses bad arguments."""
 
-import hashlib
 import os
 
 import jax
@@ -10,7 +9,6 @@ import numpy as np
 import pytest
 
 from dail_jax import tasks
-from dail_jax.data import open_dataset
 from dail_jax.sim import render
 from dail_jax.tasks import gaze, rollout
 
@@ -208,50 +206,6 @@ def test_gaze_jitter_and_switch_lag(pick):
     assert (
         lags.min() >= cfg.lag_min and lags.max() <= cfg.lag_max + 1 and len(set(lags.tolist())) > 1
     )
-
-
-def _sha(path):
-    return hashlib.sha256(open(path, "rb").read()).hexdigest()
-
-
-@pytest.mark.slow
-def test_generate_demos_file_readable_and_repeatable(tmp_path):
-    from experiments import generate_demos
-
-    p1, p2 = str(tmp_path / "a.h5"), str(tmp_path / "b.h5")
-    args = [
-        "--task",
-        "pick",
-        "--num",
-        "2",
-        "--batch-size",
-        "2",
-        "--image-size",
-        "32",
-        "--seed",
-        "7",
-        "--no-progress",
-    ]
-    assert generate_demos.main(args + ["--out", p1, "--video", "1"]) == 0
-    assert generate_demos.main(args + ["--out", p2]) == 0
-    assert _sha(p1) == _sha(p2)  # same seed -> same bytes
-    assert os.path.getsize(str(tmp_path / "a_videos" / "episode_000000.mp4")) > 1000
-    ds = open_dataset(p1)
-    assert ds.meta.task == "pick" and tuple(ds.meta.subtask_names) == ("apple", "orange")
-    assert ds.num_episodes == 2
-    for i in range(2):
-        ep = ds.episode(i)
-        T = ep.length
-        assert ep.images.shape == (T, 32, 32, 3) and ep.images.std() > 5
-        assert ep.success.all()
-        assert ((ep.gaze >= 0) & (ep.gaze <= 1)).all()
-        np.testing.assert_array_equal(ep.state[:, :2], ep.gaze)
-        assert set(np.unique(ep.subtask)) <= {-1, 0, 1} and ep.subtask[0] == 0
-        assert ep.gripper_close[:, 0].max() == 1 and ep.gripper_close[:, 1].max() == 1
-    # a different seed gives different episodes
-    p3 = str(tmp_path / "c.h5")
-    assert generate_demos.main(args[:-3] + ["--seed", "8", "--no-progress", "--out", p3]) == 0
-    assert _sha(p3) != _sha(p1)
 
 
 def test_generate_demos_bad_args_one_line(tmp_path, capsys):

@@ -1,5 +1,6 @@
 """ChangeHands and KnotTying: experts go through every subtask, detectors start false, the
-programmed release fires only under its condition (and agrees with deploy.ReleaseRule)."""
+programmed release fires only under its condition (and agrees with deploy.ReleaseRule), and
+KnotTying's recorded actions replay through the evaluator's programmed overrides."""
 
 import jax
 import jax.numpy as jnp
@@ -7,6 +8,8 @@ import numpy as np
 import pytest
 
 from dail_jax import tasks
+from dail_jax.data import generate as demos
+from dail_jax.evaluation import replay
 from dail_jax.tasks import knot_tying, rollout
 
 B = 2
@@ -102,15 +105,47 @@ def knot():
     return tasks.get_task("knot_tying")
 
 
+# KnotTying's expert rollout, built as ``data.generate`` builds it (square gaze frame, the demo
+# noise, 8 px images): the replay test below then generates from the same seeds and batch, so the
+# generator's compile is a persistent-cache hit and the 2 episodes it records are these.
+KNOT_SEED = 5
+
+
+@pytest.fixture(scope="module")
+def knot_demo_rollout():
+    cfg = tasks.default_config("knot_tying")
+    cfg.gaze.aspect = 1.0
+    t = tasks.get_task("knot_tying", cfg)
+    roll = rollout.Rollout(t, image_size=8, noise=rollout.demo_noise_config())
+    return t, roll.run(rollout.episode_seeds(KNOT_SEED, 0, B))
+
+
 @pytest.mark.slow
-def test_knot_tying_expert_all_subtasks(knot):
-    t = knot
-    out = rollout.Rollout(t, image_size=None).run(rollout.episode_seeds(5, 0, B))
+def test_knot_tying_expert_all_subtasks(knot_demo_rollout):
+    t, out = knot_demo_rollout
     _check_rollout(t, out)
     m = out["metrics"]
     assert m["release_fired"].all()
     # the programmed stretch pulled the hands (and the rope's ends) apart
     assert (m["hand_distance_m"] > 0.2).all() and (m["rope_end_distance_m"] > 0.2).all()
+
+
+@pytest.mark.slow
+def test_knot_tying_replays_its_recorded_actions_through_its_programmed_overrides(
+    knot_demo_rollout, tmp_path
+):
+    """Label replay beyond Pick (tests/training/test_learning.py): KnotTying, the task whose
+    evaluator path adds the programmed overrides (stretch, release) to the recorded actions. The
+    expert episodes above recorded (8 px); what was executed, fed through the evaluator's action
+    path, scores as recorded. BoxPush and ChangeHands take Pick's path (no override)."""
+    path = str(tmp_path / "knot_tying.h5")
+    s = demos.generate(
+        "knot_tying", B, path, batch_size=B, image_size=8, seed=KNOT_SEED, progress=False
+    )
+    assert s.kept == s.attempted == B  # the fixture's episodes, none dropped
+    res = replay.replay(tasks.get_task("knot_tying"), path, which="executed")
+    assert res["recorded_success"].all()
+    np.testing.assert_array_equal(res["replayed_success"], res["recorded_success"])
 
 
 def test_knot_tying_detectors_false_at_reset(knot):

@@ -24,6 +24,11 @@ pytestmark = (
 
 N = 3
 
+# tests/data/test_demos.py's work unit (tests/conftest.py): that file runs first on the same worker
+# and generates with the same task, count, batch, image size and seed as ``demo_file`` here, so the
+# rollout program ``demo_file`` needs is already in the persistent cache.
+XDIST_GROUP = "pick_demos_3x16"
+
 
 @pytest.fixture(scope="module")
 def demo_file(tmp_path_factory):
@@ -155,20 +160,6 @@ def test_learning_curve_inside_training_picks_best_by_success(demo_file, tmp_pat
     os.makedirs(tmp_path / "notes")
     with pytest.raises(FileExistsError, match="not a pretrained checkpoint"):
         train.save_pretrained(work, str(tmp_path / "notes"), which="latest")
-
-
-def test_knot_tying_replays_its_recorded_actions_through_its_programmed_overrides(tmp_path):
-    """Label replay beyond Pick (the test above): KnotTying, the task whose evaluator path adds
-    the programmed overrides (stretch, release) to the recorded actions. One recorded episode
-    (8 px), what was executed fed through the evaluator's action path, scores as recorded.
-    BoxPush and ChangeHands take the same path as Pick (no override); each replay is two
-    compiles of ~40 s on 2 cores, so they are left out."""
-    task_name = "knot_tying"
-    path = str(tmp_path / f"{task_name}.h5")
-    demos.generate(task_name, 1, path, batch_size=1, image_size=8, seed=9, progress=False)
-    res = replay.replay(tasks.get_task(task_name), path, which="executed")
-    assert res["recorded_success"].all()
-    np.testing.assert_array_equal(res["replayed_success"], res["recorded_success"])
 
 
 def test_trace_records_every_step_and_asks_the_expert(tiny_run, tmp_path, capsys):
