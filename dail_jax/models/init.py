@@ -16,7 +16,6 @@ import hashlib
 
 import jax
 import numpy as np
-from scipy import stats
 
 # std of a standard normal truncated to [-2, 2] (Flax/JAX variance_scaling's correction).
 _TRUNC_STD = 0.87962566103423978
@@ -36,6 +35,10 @@ def _value(path: str, leaf, key):
     name = path.rsplit("/", 1)[-1]
     shape, dtype = leaf.shape, leaf.dtype
     if name == "kernel":
+        # Deferred on purpose: scipy.stats takes ~0.7 s to import, and every process that loads a
+        # model imports this module (evaluation, export, the CLIs); only a fresh init draws.
+        from scipy import stats
+
         fan_in = int(np.prod(shape[:-1]))
         rng = np.random.default_rng(_seed(key, path))
         z = stats.truncnorm.rvs(-2.0, 2.0, size=shape, random_state=rng)
