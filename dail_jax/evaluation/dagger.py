@@ -8,7 +8,7 @@ operator-gaze model gives the gaze label, so the closed loop's own frames become
     for k in 1..iterations:
         roll the current policy out in MJX from fresh positions (sampler seed collect_seed + k),
             recording per step the head_left image, the arm states, the operator gaze, and the
-            expert's action and close signal at that state (``DaggerEvaluator``)
+            expert's action and close signal at that state (``record``)
         data_k = data_{k-1} + those episodes (an HDF5 file of the same format, docs/DATASET.md)
         fine-tune the previous run on data_k (``train.init_from``), a fresh optimiser
 
@@ -30,15 +30,13 @@ import os
 import sys
 import time
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from dail_jax import io, tasks
 from dail_jax.data import DatasetMeta, DatasetWriter, Episode, open_dataset
 from dail_jax.data.hdf5 import is_dataset_file
-from dail_jax.evaluation import inputs
-from dail_jax.evaluation.core import EvalError, Evaluator, run_recorded
+from dail_jax.evaluation import inputs, recorded
+from dail_jax.evaluation.core import EvalError
 from dail_jax.runtime import guard
 from dail_jax.tasks import rollout as rollout_lib
 from dail_jax.training import loop as train_loop
@@ -48,47 +46,39 @@ from dail_jax.evaluation.run import eval_task
 GENERATOR = "dail_jax.evaluation.dagger"
 
 
-class DaggerEvaluator(Evaluator):
-    """The model evaluator whose scan executes the policy's action (or, with probability ``beta``
-    per world and step, the expert's) and records what a demonstration holds at every step, with
-    the expert's labels. ``beta`` enters as the program's ``which`` argument in percent, so one
-    compiled program serves every mixture."""
+# What a demonstration holds, from RecordingEvaluator's records: the operator gaze is the gaze
+# label, the expert's action and close signal the labels, and the episode's flags after each step.
+_DAGGER_NAMES = {
+    "images": "images",
+    "arm": "arm",
+    "operator_gaze": "gaze",
+    "expert_action": "action",
+    "expert_close": "close",
+    "executed": "executed",
+    "subtask": "subtask",
+    "qpos": "qpos",
+    "qvel": "qvel",
+    "latched_after": "latched",
+    "counted_after": "success",
+    "failed_after": "failed",
+}
 
-    def _program(self, params, norm, carry, keys, switches, which):
-        task, v = self.task, jax.vmap
-        beta = which.astype(jnp.float32) / 100.0
 
-        def body(carry, t):
-            s, ts, oc = carry
-            ts, g_synth, img, arm = self._sense(s, ts)
-            action, close, _ = self._act_model(params, norm, img, arm, g_synth)
-            expert_action, expert_close = v(task.expert)(s, ts, keys[:, t])
-            u = v(lambda k: jax.random.uniform(jax.random.fold_in(k, 0xDA)))(keys[:, t])
-            use_expert = (u < beta)[:, None]
-            action = jnp.where(use_expert, expert_action, action)
-            close = jnp.where(use_expert, expert_close, close)
-            rec = {
-                "images": img,
-                "arm": arm,
-                "gaze": g_synth,
-                "action": expert_action,
-                "close": expert_close,
-                "executed": action,
-                "subtask": v(task.current_subtask)(ts),
-                "qpos": s.data.qpos,
-                "qvel": s.data.qvel,
-            }
-            oc, ctrl = self._control(switches, s, ts, oc, action, close)
-            s, ts = self._settle(s, ts, self._substeps(s.data, ctrl))
-            rec.update(latched=ts.achieved, success=ts.success, failed=s.failed)
-            return (s, ts, oc), rec
-
-        last, rec = jax.lax.scan(body, carry, jnp.arange(self.steps, dtype=jnp.int32))
-        return self._for_finish(last), rec
+def record(task, ckpt: dict, starts, *, steps: int | None = None, beta: float = 0.0) -> dict:
+    """The closed loop of ``ckpt`` from ``starts`` that executes the policy's action (or, with
+    probability ``beta`` per world and step, the expert's) and records what a demonstration holds
+    at every step, with the expert's labels (``recorded.RecordingEvaluator``, one program for
+    every ``beta``); -> {name: (worlds, steps, ...)}: ``images``, ``arm``, ``gaze`` (the operator
+    gaze), ``action`` and ``close`` (the expert's), ``executed``, ``subtask``, ``qpos``, ``qvel``,
+    and after each step ``latched``, ``success`` and ``failed``."""
+    if not 0.0 <= beta <= 1.0:
+        raise EvalError(f"beta must be in [0, 1], got {beta}")
+    rec = recorded.record(task, ckpt, starts, steps=steps, beta_percent=int(round(100 * beta)))
+    return {new: rec[old] for old, new in _DAGGER_NAMES.items()}
 
 
 def to_episodes(task, rec: dict, seeds) -> list[Episode]:
-    """One Episode per world of a ``DaggerEvaluator`` record, cut as the demonstrations are
+    """One Episode per world of a ``record`` result, cut as the demonstrations are
     (``rollout.episode_length``: the last subtask's first hold + the task's tail, or all steps);
     a world whose physics failed is left out."""
     held = rec["latched"].astype(bool)  # (W, T, S) after each step
@@ -119,10 +109,7 @@ def to_episodes(task, rec: dict, seeds) -> list[Episode]:
 def collect(task, ckpt: dict, starts, seeds, *, steps: int | None = None, beta: float = 0.0):
     """Closed loop of ``ckpt`` from ``starts`` with the expert's labels -> (episodes, the share of
     worlds that achieved each subtask, as scored)."""
-    if not 0.0 <= beta <= 1.0:
-        raise EvalError(f"beta must be in [0, 1], got {beta}")
-    ev = DaggerEvaluator(task, "model", model_config=ckpt["config"], steps=steps)
-    rec = run_recorded(ev, ckpt, starts, which=int(round(100 * beta)))
+    rec = record(task, ckpt, starts, steps=steps, beta=beta)
     rate = {n: float(rec["success"][:, -1, j].mean()) for j, n in enumerate(task.subtask_names)}
     return to_episodes(task, rec, seeds), rate
 

@@ -13,54 +13,41 @@ the policy's close signal disagreed with the expert's; ``aggregate`` sums that o
 
 from __future__ import annotations
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
-from dail_jax.evaluation.core import Evaluator, Starts, run_recorded
+from dail_jax.evaluation import recorded
+from dail_jax.evaluation.core import Starts
 
 
-class TraceEvaluator(Evaluator):
-    """The model evaluator whose scan also returns the per-step records of every world."""
-
-    def _program(self, params, norm, carry, keys, switches, which):
-        task, v = self.task, jax.vmap
-
-        def body(carry, t):
-            s, ts, oc = carry
-            ts, g_synth, img, arm = self._sense(s, ts)
-            action, close, gaze = self._act_model(params, norm, img, arm, g_synth)
-            expert_action, expert_close = v(task.expert)(s, ts, keys[:, t])
-            rec = {
-                "arm": arm,
-                "action": action,
-                "close": close,
-                "gaze": gaze,
-                "operator_gaze": g_synth,
-                "expert_action": expert_action,
-                "expert_close": expert_close,
-                "condition": v(task.detect)(s, ts),
-                "latched": ts.achieved,
-                "counted": ts.success,
-                **{f"metric/{k}": x for k, x in v(task.metrics)(s, ts).items()},
-            }
-            oc, ctrl = self._control(switches, s, ts, oc, action, close)
-            s, ts = self._settle(s, ts, self._substeps(s.data, ctrl))
-            return (s, ts, oc), rec
-
-        last, rec = jax.lax.scan(body, carry, jnp.arange(self.steps, dtype=jnp.int32))
-        return self._for_finish(last), rec
+# The trace's records: RecordingEvaluator's names (before each step) under the names the summary,
+# the --npz file and docs/TRAINING.md use.
+_TRACE_NAMES = {
+    "arm": "arm",
+    "policy_action": "action",
+    "policy_close": "close",
+    "gaze": "gaze",
+    "operator_gaze": "operator_gaze",
+    "expert_action": "expert_action",
+    "expert_close": "expert_close",
+    "condition": "condition",
+    "latched": "latched",
+    "counted": "counted",
+}
 
 
 def trace(
     task, ckpt: dict, starts: Starts, *, steps: int | None = None, gaze_source: str = "model"
 ) -> dict:
-    """Closed loop of ``ckpt`` (inputs.load_checkpoint) from ``starts`` in one call; returns
-    {name: (worlds, steps, ...) numpy array} (the names of ``TraceEvaluator``'s records)."""
-    ev = TraceEvaluator(
-        task, "model", model_config=ckpt["config"], steps=steps, gaze_source=gaze_source
-    )
-    return run_recorded(ev, ckpt, starts)
+    """Closed loop of ``ckpt`` (inputs.load_checkpoint) from ``starts`` in one call, the policy
+    acting at every step; returns {name: (worlds, steps, ...) numpy array}: ``arm``, the policy's
+    ``action``, ``close`` and ``gaze``, ``operator_gaze``, ``expert_action``, ``expert_close``,
+    each subtask's ``condition``, ``latched`` and ``counted`` flags and ``metric/NAME``, all at
+    the state the step starts from (``recorded.RecordingEvaluator``, the program DAgger collects
+    with)."""
+    rec = recorded.record(task, ckpt, starts, steps=steps, gaze_source=gaze_source)
+    out = {new: rec[old] for old, new in _TRACE_NAMES.items()}
+    out.update({k: x for k, x in rec.items() if k.startswith("metric/")})
+    return out
 
 
 def _first(mask: np.ndarray) -> int | None:

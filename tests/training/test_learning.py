@@ -236,9 +236,8 @@ def test_dagger_collects_expert_labels_and_fine_tunes(demo_file, tiny_run, tmp_p
     task = tasks.get_task("pick")
     ck = inputs.load_checkpoint(work, "pick", which="latest")
     starts, seeds = inputs.random_starts(task, 3, 2)
-    ev = dagger.DaggerEvaluator(task, "model", model_config=ck["config"], steps=6)
-    by_expert = core.run_recorded(ev, ck, starts, which=100)
-    by_policy = core.run_recorded(ev, ck, starts, which=0)
+    by_expert = dagger.record(task, ck, starts, steps=6, beta=1.0)
+    by_policy = dagger.record(task, ck, starts, steps=6, beta=0.0)
     np.testing.assert_array_equal(by_expert["executed"], by_expert["action"])
     assert np.abs(by_policy["executed"] - by_policy["action"]).max() > 1e-4
     assert by_expert["images"].shape == (2, 6, 16, 16, 3) and by_expert["images"].dtype == np.uint8
