@@ -101,7 +101,15 @@ def op_scopes(hlo_text: str, scopes) -> tuple[dict, dict]:
     for name, called in pending:
         if comp_labels[called]:
             part[name], inner[name] = comp_labels[called].most_common(1)[0][0]
+    # A kernel inside an XLA:GPU command buffer (a CUDA graph) is traced under its own name, the
+    # instruction's with "_" for "." and "-" (fusion.12 -> fusion_12), not under an hlo_op.
+    for table in (part, inner):
+        table.update({_kernel_name(k): v for k, v in list(table.items())})
     return part, inner
+
+
+def _kernel_name(instruction: str) -> str:
+    return instruction.replace(".", "_").replace("-", "_")
 
 
 def _stats(event) -> dict:
@@ -130,6 +138,9 @@ def device_ops(xspace: ProfileData, module: str, platform: str) -> list[tuple[st
             for e in line.events:
                 st = _stats(e)
                 op = st.get("hlo_op", e.name if gpu else None)
+                if gpu and str(op).startswith("command_buffer"):
+                    # inside a CUDA graph the hlo_op names the graph: the event names the kernel
+                    op = "(copies)" if e.name.startswith("memcpy") else e.name
                 if op is None or (not gpu and _CONTROL.match(str(op))):
                     continue
                 mod = st.get("hlo_module")
@@ -269,7 +280,7 @@ def _summarise(ops, part, inner, steps, wall, json_path, meta):
     by_inner = collections.defaultdict(lambda: [0, 0.0])
     unmatched = 0
     for op, _, dur in ops:
-        k = part.get(op)
+        k = part.get(op, "(copies)" if op == "(copies)" else None)
         if k is None:  # no op_name: an op XLA added (copies, loop bookkeeping)
             unmatched += 1
             k = "(no op_name)"
