@@ -694,7 +694,10 @@ def test_trace_step_attributes_each_op_to_its_innermost_step_scope(monkeypatch):
         "}\n",
         core.STEP_SCOPES,
     )
-    assert p2 == {"sine.1": "camera", "fusion.1": "other", "fusion.2": "camera"}
+    labels = {"sine.1": "camera", "fusion.1": "other", "fusion.2": "camera"}
+    # ... each under its kernel name as well (fusion.2 -> fusion_2): a kernel inside an XLA:GPU
+    # command buffer is traced under that name, not under its instruction's
+    assert p2 == {**labels, **{k.replace(".", "_"): v for k, v in labels.items()}}
 
 
 def test_gemm_shaped_dots_follow_xla_gpu_rule():
