@@ -105,6 +105,7 @@ def default_base_config() -> ml_collections.ConfigDict:
     # physics overrides (see EnvConfig; "" / 0 = as in the XML)
     c.solver = ""
     c.iterations = 0
+    c.ls_iterations = 0  # line-search steps per solver iteration (the XML's: 8)
     # sim/fast_mjx.py in place of MJX's tree passes (mjx.step in under half the operations, the
     # same physics up to float32 rounding); False = MJX's own
     c.fast_mjx = True
@@ -221,6 +222,7 @@ class Task:
                 xml_path=self.XML,
                 solver=cfg.solver,
                 iterations=cfg.iterations,
+                ls_iterations=int(cfg.get("ls_iterations", 0)),  # older saved configs lack it
                 impratio=float(cfg.impratio or 0.0),
                 fast_mjx=bool(cfg.get("fast_mjx", True)),
                 gripper_open_cmd_deg=float(cfg.get("open_deg", C.GRIPPER_OPEN_DEG))

@@ -816,6 +816,7 @@ FIELDS_ADDED = {
     "model.baseline_dropout": 0.0,
     "model.baseline_gap_dropout": 0.0,
     "dataset.label": "command",
+    "task.ls_iterations": 0,
 }
 
 
