@@ -488,6 +488,13 @@ def main(argv=None) -> int:
         "pixels) for the JAX rows; 0 (default) = the dense caster",
     )
     p.add_argument(
+        "--ls-iterations",
+        type=int,
+        default=0,
+        help="line-search steps per solver iteration (the task config's ls_iterations; 0 = the "
+        "XML's 8)",
+    )
+    p.add_argument(
         "--xla-option",
         type=xla_option,
         action="append",
@@ -519,7 +526,9 @@ def main(argv=None) -> int:
     from dail_jax.sim import render as render_lib
 
     cfg = task_config("pick", "smoke" if args.smoke else None)
-    task = tasks.get_task("pick")
+    tcfg = tasks.default_config("pick")
+    tcfg.ls_iterations = args.ls_iterations
+    task = tasks.get_task("pick", tcfg)
     env = task.env
     params, norm = _common.random_model(cfg)
     S = int(cfg.dataset.image_size)

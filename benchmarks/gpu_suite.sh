@@ -178,12 +178,16 @@ case "${1:-core}" in
   camera_calls)  # fewer, larger camera calls: in 32-world calls of 4,096 rays the 1,024-world camera
                 # ran ~10,000 kernels a control step of ~3.3 us each (H200 trace, docs/EVALUATION.md),
                 # launch-bound; 32, 128, 256 and 1,024 worlds per call (split geom groups), then the
-                # 1,024 x 300 closed loop with the fastest. CAMERA_CALLS_S per camera row (75 s),
-                # CAMERA_CALLS_FULL_S for the loop (140 s)
-    render_sweep "32:4096:split 128:4096:split 256:4096:split 1024:1024:split" "${CAMERA_CALLS_S:-75}"
+                # 1,024 x 300 closed loop with the fastest, and the same with 4 line-search steps (the
+                # physics setting 23 % faster alone). CAMERA_CALLS_S per camera row (60 s),
+                # CAMERA_CALLS_FULL_S per loop (130 s)
+    render_sweep "32:4096:split 128:4096:split 256:4096:split 1024:1024:split" "${CAMERA_CALLS_S:-60}"
     # shellcheck disable=SC2086  # camera_args is several flags
-    run evaluate_camera "${CAMERA_CALLS_FULL_S:-140}" python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds '' \
+    run evaluate_camera "${CAMERA_CALLS_FULL_S:-130}" python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds '' \
         --reps 1 --no-components $camera_args
+    # shellcheck disable=SC2086
+    run evaluate_camera_ls4 "${CAMERA_CALLS_FULL_S:-130}" python3 benchmarks/evaluate.py --sizes 1024 --cpu-worlds '' \
+        --reps 1 --no-components $camera_args --ls-iterations 4
     ;;
   physics)  # the MJX physics alone at 1,024 worlds (benchmarks/sim.py, 10 control steps, cold compile)
             # under the solver settings that set its kernel count: the XML's (Newton, 5 iterations,
