@@ -170,8 +170,7 @@ class AttentionEvaluator(Evaluator):
             action = out["action"].astype(jnp.float32)
             close = (out["gripper_logit"] > 0.0).astype(jnp.float32)
             alive = ~s.failed
-            oc, ctrl = self._control(switches, s, ts, oc, action, close)
-            s, ts = self._settle(s, ts, self._substeps(s.data, ctrl))
+            s, ts, oc = self._advance(switches, s, ts, oc, action, close)
             return (s, ts, oc), {
                 "attn": _head_mean(out["attention"]),
                 "null_attn": _head_mean(null["attention"]),

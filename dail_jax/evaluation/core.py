@@ -404,6 +404,17 @@ class Evaluator:
         s = jax.vmap(self.env.settle)(s, d1)
         return s, jax.vmap(self.task.update)(s, ts)
 
+    def _advance(self, switches, s, ts, oc, action, close):
+        """One control step after the action: override + controller, the physics substeps, the
+        detectors, each in its named scope (STEP_SCOPES) -> (s, ts, override carry)."""
+        with jax.named_scope("controller"):
+            oc, ctrl = self._control(switches, s, ts, oc, action, close)
+        with jax.named_scope("substeps"):
+            d1 = self._substeps(s.data, ctrl)
+        with jax.named_scope("detectors"):
+            s, ts = self._settle(s, ts, d1)
+        return s, ts, oc
+
     def _finish(self, s, ts, oc):
         """The last carry -> per-episode results (its own program: ``Program``)."""
         v = jax.vmap
@@ -437,12 +448,7 @@ class Evaluator:
                 else:
                     action, close, gaze = self._act_scripted(s, ts, keys, t, which, g_synth)
             rec = {"frames": img[:K], "gaze": gaze[:K]} if K else {}
-            with jax.named_scope("controller"):
-                oc, ctrl = self._control(switches, s, ts, oc, action, close)
-            with jax.named_scope("substeps"):
-                d1 = self._substeps(s.data, ctrl)
-            with jax.named_scope("detectors"):
-                s, ts = self._settle(s, ts, d1)
+            s, ts, oc = self._advance(switches, s, ts, oc, action, close)
             return (s, ts, oc), rec
 
         last, rec = jax.lax.scan(body, carry, jnp.arange(self.steps, dtype=jnp.int32))

@@ -55,8 +55,7 @@ class RecordingEvaluator(Evaluator):
                 "counted": ts.success,
                 **{f"metric/{k}": x for k, x in v(task.metrics)(s, ts).items()},
             }
-            oc, ctrl = self._control(switches, s, ts, oc, executed, executed_close)
-            s, ts = self._settle(s, ts, self._substeps(s.data, ctrl))
+            s, ts, oc = self._advance(switches, s, ts, oc, executed, executed_close)
             rec.update(
                 executed=executed,
                 executed_close=executed_close,

@@ -9,28 +9,14 @@ import pytest
 
 from dail_jax.data import open_dataset
 from dail_jax.tasks import rollout
+from _helpers import PICK_DEMOS_XDIST_GROUP, pick_demos_cli_args
 
 pytestmark = pytest.mark.slow  # generates demonstrations (pyproject.toml's slow marker)
 
 # One xdist work unit with tests/training/test_learning.py (tests/conftest.py), which runs after
-# this file on the same worker: its demo file is generated with DEMO_ARGS' task, count, batch,
-# image size and seed, so the rollout program compiled here is a persistent-cache hit there.
-XDIST_GROUP = "pick_demos_3x16"
-
-# Pick, 3 episodes in one batch of 3 worlds, 16 px, seed 7 (tests/training/test_learning.py's).
-DEMO_ARGS = [
-    "--task",
-    "pick",
-    "--num",
-    "3",
-    "--batch-size",
-    "3",
-    "--image-size",
-    "16",
-    "--seed",
-    "7",
-    "--no-progress",
-]
+# this file on the same worker and generates the same demonstrations (_helpers.PICK_DEMOS).
+XDIST_GROUP = PICK_DEMOS_XDIST_GROUP
+DEMO_ARGS = pick_demos_cli_args()
 
 
 def _sha(path):

@@ -17,23 +17,25 @@ from dail_jax import tasks
 from dail_jax.data import generate as demos
 from dail_jax.data import compute_stats, open_dataset
 from dail_jax.evaluation import core, inputs, replay, trace
+from _helpers import PICK_DEMOS, PICK_DEMOS_XDIST_GROUP
 
 pytestmark = (
     pytest.mark.slow
 )  # generates demonstrations, trains, replays (pyproject.toml's slow marker)
 
-N = 3
+N = PICK_DEMOS["num"]
 
 # tests/data/test_demos.py's work unit (tests/conftest.py): that file runs first on the same worker
-# and generates with the same task, count, batch, image size and seed as ``demo_file`` here, so the
-# rollout program ``demo_file`` needs is already in the persistent cache.
-XDIST_GROUP = "pick_demos_3x16"
+# and generates the same demonstrations (_helpers.PICK_DEMOS), so the rollout program ``demo_file``
+# needs is already in the persistent cache.
+XDIST_GROUP = PICK_DEMOS_XDIST_GROUP
 
 
 @pytest.fixture(scope="module")
 def demo_file(tmp_path_factory):
     path = str(tmp_path_factory.mktemp("learn") / "pick.h5")
-    demos.generate("pick", N, path, batch_size=N, image_size=16, seed=7, progress=False)
+    kw = dict(PICK_DEMOS)
+    demos.generate(kw.pop("task"), kw.pop("num"), path, **kw, progress=False)
     return path
 
 
@@ -41,7 +43,7 @@ def tiny(demo_file: str) -> dict:
     """Overrides of the smoke config for a tiny policy on ``demo_file`` (16 px, one step)."""
     return {
         "dataset.path": demo_file,
-        "dataset.image_size": 16,
+        "dataset.image_size": PICK_DEMOS["image_size"],
         "model.crop_size": 8,
         "dataset.val_fraction": 0.0,
         "train.batch_size_per_device": 4,
